@@ -1,0 +1,62 @@
+"""Throughput of the localizer in one process, side by side in one run.
+
+    python bench/solver.py [models/efiln/1] [--batch 10000] [--repeats 7]
+
+Prints readings/s for the network alone, network + refinement noise-free, and
+network + refinement with 5 % noise stated (root, then posterior median), on
+the same readings, interleaved so machine noise hits them alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from efiln import physics  # noqa: E402
+from efiln.bundle import find_bundles, load_bundle  # noqa: E402
+from efiln.solver import Localizer  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("bundle", nargs="?", help="bundle folder (default: newest under models/)")
+    parser.add_argument("--batch", type=int, default=10_000)
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+    path = args.bundle or find_bundles(Path(__file__).resolve().parents[1] / "models")[-1]
+    bundle = load_bundle(path)
+    localizer = Localizer.from_bundle(bundle)
+    rng = np.random.default_rng(0)
+    truth = bundle.domain.sample(args.batch, rng)
+    clean = physics.field(bundle.layout, truth)
+    noisy = physics.add_noise(clean, 0.05, rng)
+    cases = {
+        "network alone": lambda: localizer.localize(clean, refine=False, noise=0.0),
+        "network + refine, noise-free": lambda: localizer.localize(clean, refine=True, noise=0.0),
+        "network + refine, 5 % noise stated": lambda: localizer.localize(noisy, refine=True, noise=0.05),
+    }
+    for run in cases.values():
+        run()  # warm up
+    seconds = {name: [] for name in cases}
+    for _ in range(args.repeats):
+        for name, run in cases.items():
+            start = time.perf_counter()
+            run()
+            seconds[name].append(time.perf_counter() - start)
+    base = statistics.median(seconds["network alone"])
+    print(f"bundle {path}, batch {args.batch}, median of {args.repeats}")
+    print(f"{'case':40s} {'readings/s':>12s} {'ms/batch':>9s} {'x network':>10s}")
+    for name, times in seconds.items():
+        t = statistics.median(times)
+        print(f"{name:40s} {args.batch / t:12,.0f} {t * 1e3:9.1f} {t / base:10.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,267 @@
+"""Model bundles: `models/<name>/<version>/{manifest.json, weights.safetensors}`.
+
+No pickle anywhere: weights are safetensors, everything else is JSON. Loading
+checks the manifest against its schema and the weights against the sha256 the
+manifest records, and names what is wrong. A version, once written, keeps its
+weights; `efiln evaluate` may add metrics and a report beside them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import uuid
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+
+from efiln import __version__
+from efiln.network import EFILN, INPUT_TRANSFORMS, Architecture, MinMax, Predictor
+from efiln.physics import Domain, Layout
+
+MANIFEST = "manifest.json"
+WEIGHTS = "weights.safetensors"
+FORMAT = 1
+
+
+class BundleError(Exception):
+    """A bundle that cannot be used, with the reason in the message."""
+
+
+class ScaleModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    min: list[float]
+    max: list[float]
+
+
+class NormalizationModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    features: ScaleModel
+    positions: ScaleModel
+
+
+class ArchitectureModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    input_transform: str
+    width: int = Field(gt=0)
+    hidden_layers: int = Field(ge=0)
+    activation: str
+
+    @field_validator("input_transform")
+    @classmethod
+    def known_transform(cls, value: str) -> str:
+        if value not in INPUT_TRANSFORMS:
+            raise ValueError(f"unknown input transform {value!r}")
+        return value
+
+
+class DomainModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    min: tuple[float, float, float]
+    max: tuple[float, float, float]
+
+
+class Manifest(BaseModel):
+    """What `manifest.json` holds; its schema is checked on every load."""
+
+    model_config = ConfigDict(extra="forbid")
+    format: int = FORMAT
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+    version: int = Field(gt=0)
+    created: datetime
+    layout: dict[str, Any]
+    domain: DomainModel
+    normalization: NormalizationModel
+    architecture: ArchitectureModel
+    training: dict[str, Any]
+    metrics: dict[str, Any] = {}
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    code_version: str
+
+    @field_validator("format")
+    @classmethod
+    def known_format(cls, value: int) -> int:
+        if value != FORMAT:
+            raise ValueError(f"bundle format {value} is not supported (this code reads {FORMAT})")
+        return value
+
+    @field_validator("layout")
+    @classmethod
+    def valid_layout(cls, value: dict) -> dict:
+        try:
+            Layout.from_dict(value)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"layout is not valid: {exc!r}") from exc
+        return value
+
+
+@dataclass
+class Bundle:
+    """A loaded, verified bundle, ready to predict."""
+
+    path: Path
+    manifest: Manifest
+    predictor: Predictor
+    layout: Layout
+    domain: Domain
+
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def version(self) -> int:
+        return self.manifest.version
+
+
+def code_version() -> str:
+    """Package version, plus the git commit when run from a checkout."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{__version__}+{commit}" if commit else __version__
+
+
+def existing_versions(name_dir: Path) -> list[int]:
+    if not name_dir.is_dir():
+        return []
+    return sorted(int(p.name) for p in name_dir.iterdir() if p.name.isdigit() and p.is_dir())
+
+
+def save_bundle(
+    models_root: Path,
+    name: str,
+    net: EFILN,
+    arch: Architecture,
+    feature_scale: MinMax,
+    position_scale: MinMax,
+    layout: Layout,
+    domain: Domain,
+    training: dict,
+    metrics: dict | None = None,
+    extra_files: dict[str, bytes] | None = None,
+) -> Path:
+    """Write a new version of `name` under `models_root` and return its path.
+
+    The bundle is assembled in a hidden temporary folder and renamed into
+    place, so a reader never sees half a bundle and two writers never share a
+    version number.
+    """
+    name_dir = Path(models_root) / name
+    name_dir.mkdir(parents=True, exist_ok=True)
+    weights = save_safetensors({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()})
+    staging = name_dir / f".staging-{uuid.uuid4().hex}"
+    staging.mkdir()
+    (staging / WEIGHTS).write_bytes(weights)
+    for filename, content in (extra_files or {}).items():
+        (staging / filename).write_bytes(content)
+    while True:
+        version = max(existing_versions(name_dir), default=0) + 1
+        manifest = Manifest(
+            name=name,
+            version=version,
+            created=datetime.now(timezone.utc).replace(microsecond=0),
+            layout=layout.to_dict(),
+            domain=DomainModel(**domain.to_dict()),
+            normalization=NormalizationModel(
+                features=ScaleModel(**feature_scale.to_dict()),
+                positions=ScaleModel(**position_scale.to_dict()),
+            ),
+            architecture=ArchitectureModel(**arch.__dict__),
+            training=training,
+            metrics=metrics or {},
+            sha256=hashlib.sha256(weights).hexdigest(),
+            code_version=code_version(),
+        )
+        (staging / MANIFEST).write_text(manifest.model_dump_json(indent=2) + "\n")
+        try:
+            os.rename(staging, name_dir / str(version))
+            return name_dir / str(version)
+        except OSError:
+            if not (name_dir / str(version)).exists():
+                raise  # not a lost race: a real file-system error
+
+
+def read_manifest(path: Path) -> Manifest:
+    manifest_path = Path(path) / MANIFEST
+    try:
+        raw = json.loads(manifest_path.read_text())
+    except FileNotFoundError:
+        raise BundleError(f"{path}: no {MANIFEST}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BundleError(f"{manifest_path}: not valid JSON ({exc})") from None
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(map(str, e['loc'])) or 'manifest'}: {e['msg']}" for e in exc.errors()
+        )
+        raise BundleError(f"{manifest_path}: schema check failed: {problems}") from None
+
+
+def load_bundle(path: Path | str) -> Bundle:
+    """Load and verify one bundle folder; raise BundleError naming any fault."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    if path.name.isdigit() and int(path.name) != manifest.version:
+        raise BundleError(f"{path}: folder says version {path.name}, manifest says {manifest.version}")
+    try:
+        weights = (path / WEIGHTS).read_bytes()
+    except FileNotFoundError:
+        raise BundleError(f"{path}: no {WEIGHTS}") from None
+    digest = hashlib.sha256(weights).hexdigest()
+    if digest != manifest.sha256:
+        raise BundleError(
+            f"{path / WEIGHTS}: sha256 {digest[:12]}... does not match the manifest's "
+            f"{manifest.sha256[:12]}... (truncated or tampered weights)"
+        )
+    arch = Architecture(**manifest.architecture.model_dump())
+    net = EFILN(arch)
+    try:
+        net.load_state_dict(load_safetensors(weights))
+    except Exception as exc:  # safetensors and torch raise several types for bad tensors
+        raise BundleError(f"{path / WEIGHTS}: weights do not fit the architecture: {exc}") from None
+    feature_scale = MinMax.from_dict(manifest.normalization.features.model_dump())
+    position_scale = MinMax.from_dict(manifest.normalization.positions.model_dump())
+    if len(feature_scale.min) != arch.inputs or len(position_scale.min) != 3:
+        raise BundleError(f"{path}: normalization statistics do not match the architecture")
+    return Bundle(
+        path=path,
+        manifest=manifest,
+        predictor=Predictor(net, arch, feature_scale, position_scale),
+        layout=Layout.from_dict(manifest.layout),
+        domain=Domain.from_dict(manifest.domain.model_dump()),
+    )
+
+
+def update_metrics(path: Path, metrics: dict) -> Manifest:
+    """Merge evaluation figures into a bundle's manifest (atomically)."""
+    manifest = read_manifest(path)
+    manifest.metrics.update(metrics)
+    tmp = Path(path) / f".{MANIFEST}.{uuid.uuid4().hex}"
+    tmp.write_text(manifest.model_dump_json(indent=2) + "\n")
+    os.replace(tmp, Path(path) / MANIFEST)
+    return manifest
+
+
+def find_bundles(models_root: Path | str) -> list[Path]:
+    """Every `<root>/<name>/<version>/` folder that has a manifest."""
+    root = Path(models_root)
+    if not root.is_dir():
+        return []
+    return sorted(
+        (p for p in root.glob("*/*") if p.name.isdigit() and (p / MANIFEST).is_file()),
+        key=lambda p: (p.parent.name, int(p.name)),
+    )

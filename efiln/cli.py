@@ -1,0 +1,86 @@
+"""The `efiln` command: one entry point, a subcommand per job.
+
+Each subcommand imports its half of the project only when it runs, so
+`efiln serve` never loads the training code and the other way round.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_train(sub) -> None:
+    p = sub.add_parser("train", help="train a bundle from a layout and a preset")
+    p.add_argument("--preset", default="cpu", help="preset file in training/presets (default: cpu)")
+    p.add_argument("--name", help="bundle name (default: efiln)")
+    p.add_argument("--out", help="models root; the bundle lands in OUT/NAME/<next version>/")
+    p.add_argument("--layout", help="electrode layout preset")
+    p.add_argument("--step", type=float, help="grid step in m (grid sampling)")
+    p.add_argument("--points", type=int, help="number of random training points (random sampling)")
+    p.add_argument("--sampling", choices=["grid", "random"])
+    p.add_argument("--noise", type=float, help="relative training noise, e.g. 0.05")
+    p.add_argument("--adam-steps", type=int)
+    p.add_argument("--adam-lr", type=float)
+    p.add_argument("--batch-size", type=int, help="Adam minibatch size; 0 = full batch")
+    p.add_argument("--lbfgs-iters", type=int)
+    p.add_argument("--lbfgs-points", type=int)
+    p.add_argument("--width", type=int)
+    p.add_argument("--hidden-layers", type=int)
+    p.add_argument("--activation")
+    p.add_argument("--input-transform", choices=["raw", "logdir"])
+    p.add_argument("--loss-weights", type=float, nargs=3, metavar=("ALPHA", "BETA", "GAMMA"))
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", help="auto (default), cpu, cuda, cuda:1 ...")
+    p.add_argument("--dtype", choices=["float32", "float64"])
+    p.add_argument("--eval-points", type=int)
+    p.add_argument("--no-evaluate", action="store_true", help="skip the full evaluation after training")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run_train(args) -> None:
+    from training.config import load_config
+    from training.evaluate import evaluate
+    from training.train import train
+
+    skip = {"command", "preset", "quiet", "no_evaluate"}
+    overrides = {k: v for k, v in vars(args).items() if k not in skip}
+    cfg = load_config(args.preset, overrides)
+    path = train(cfg, progress=not args.quiet)
+    print(f"bundle written: {path}")
+    if not args.no_evaluate:
+        evaluate(path, points=cfg.eval_points)
+        print(f"report: {path / 'report.md'}")
+
+
+def add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="evaluate a bundle on fresh points; writes report.md beside it")
+    p.add_argument("bundle", help="models/<name>/<version>")
+    p.add_argument("--points", type=int, default=20000, help="fresh random points per noise level")
+    p.add_argument("--seed", type=int, default=12345)
+
+
+def run_evaluate(args) -> None:
+    from training.evaluate import evaluate
+
+    evaluate(args.bundle, points=args.points, seed=args.seed)
+    print(open(f"{args.bundle}/report.md").read())
+
+
+COMMANDS = {"train": (add_train, run_train), "evaluate": (add_evaluate, run_evaluate)}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="efiln", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add, _ in COMMANDS.values():
+        add(sub)
+    args = parser.parse_args(argv)
+    try:
+        COMMANDS[args.command][1](args)
+    except ValueError as exc:  # bad settings: say what, not a traceback
+        sys.exit(f"efiln {args.command}: {exc}")
+
+
+if __name__ == "__main__":
+    main()

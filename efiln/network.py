@@ -1,0 +1,131 @@
+"""The EFILN network: field readings in, positions out.
+
+The paper's network is a plain tanh MLP on min-max normalized (Ex, Ey, Ez).
+The field spans a ~200x range of magnitudes over the domain, so raw min-max
+puts most readings in a sliver of [0, 1]; the `logdir` transform feeds the
+network what the geometry depends on instead: log10 |E|, the direction E/|E|,
+the direction of the horizontal part (Ex, Ey)/|E_xy| (the azimuth, for
+layouts with a vertical axis) and its doubled angle.
+
+Feature computation runs in float64 (readings span many decades), the MLP in
+float32 (its answer is a first guess that the solver refines).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
+ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU, "gelu": nn.GELU}
+
+
+def field_features(fields: torch.Tensor, transform: str) -> torch.Tensor:
+    """(N, 3) fields -> (N, F) un-normalized network features."""
+    if transform == "raw":
+        return fields
+    if transform == "logdir":
+        magnitude = fields.norm(dim=-1, keepdim=True)
+        horizontal = fields[:, :2].norm(dim=-1, keepdim=True)
+        # On an axis of symmetry the horizontal part vanishes; keep it finite.
+        horizontal = torch.maximum(horizontal, magnitude * 1e-12)
+        hx, hy = (fields[:, :2] / horizontal).unbind(-1)
+        # The doubled angle (cos 2phi, sin 2phi) does not jump where the
+        # horizontal field reverses (the paper's midplane z = 50).
+        doubled = torch.stack([hx * hx - hy * hy, 2 * hx * hy], dim=-1)
+        return torch.cat([magnitude.log10(), fields / magnitude, hx[:, None], hy[:, None], doubled], dim=-1)
+    raise ValueError(f"unknown input transform {transform!r}; expected one of {sorted(INPUT_TRANSFORMS)}")
+
+
+@dataclass(frozen=True)
+class MinMax:
+    """Per-column min-max scaling to [0, 1] (the paper's eq. 18-19)."""
+
+    min: tuple[float, ...]
+    max: tuple[float, ...]
+
+    @classmethod
+    def fit(cls, values: np.ndarray | torch.Tensor) -> "MinMax":
+        values = torch.as_tensor(values)
+        return cls(tuple(values.amin(0).tolist()), tuple(values.amax(0).tolist()))
+
+    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lo = torch.tensor(self.min, dtype=like.dtype, device=like.device)
+        span = torch.tensor(self.max, dtype=like.dtype, device=like.device) - lo
+        return lo, torch.where(span > 0, span, torch.ones_like(span))
+
+    def forward(self, values: torch.Tensor) -> torch.Tensor:
+        lo, span = self._bounds(values)
+        return (values - lo) / span
+
+    def inverse(self, scaled: torch.Tensor) -> torch.Tensor:
+        lo, span = self._bounds(scaled)
+        return scaled * span + lo
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "MinMax":
+        return cls(tuple(map(float, data["min"])), tuple(map(float, data["max"])))
+
+
+@dataclass(frozen=True)
+class Architecture:
+    input_transform: str = "raw"
+    width: int = 16
+    hidden_layers: int = 8  # width -> width layers after the first
+    activation: str = "tanh"
+
+    @property
+    def inputs(self) -> int:
+        return INPUT_TRANSFORMS[self.input_transform]
+
+
+class EFILN(nn.Module):
+    """inputs -> width (act) -> hidden_layers x [width (act)] -> 3.
+
+    Xavier-uniform weights and zero biases, as in the paper.
+    """
+
+    def __init__(self, arch: Architecture):
+        super().__init__()
+        if arch.activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {arch.activation!r}; expected one of {sorted(ACTIVATIONS)}")
+        act = ACTIVATIONS[arch.activation]
+        layers: list[nn.Module] = [nn.Linear(arch.inputs, arch.width), act()]
+        for _ in range(arch.hidden_layers):
+            layers += [nn.Linear(arch.width, arch.width), act()]
+        layers.append(nn.Linear(arch.width, 3))
+        self.layers = nn.Sequential(*layers)
+        for module in self.layers:
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                nn.init.zeros_(module.bias)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.layers(features)
+
+
+class Predictor:
+    """A trained network with its normalization: numpy fields -> numpy positions."""
+
+    def __init__(self, net: EFILN, arch: Architecture, feature_scale: MinMax, position_scale: MinMax):
+        self.net = net.eval()
+        self.arch = arch
+        self.feature_scale = feature_scale
+        self.position_scale = position_scale
+        self.dtype = next(net.parameters()).dtype
+
+    def normalized_features(self, fields: torch.Tensor) -> torch.Tensor:
+        features = field_features(fields.to(torch.float64), self.arch.input_transform)
+        return self.feature_scale.forward(features).to(self.dtype)
+
+    def predict(self, fields: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            x = self.normalized_features(torch.from_numpy(np.ascontiguousarray(fields, dtype=np.float64)))
+            scaled = self.net(x).to(torch.float64)
+            return self.position_scale.inverse(scaled).numpy()

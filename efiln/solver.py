@@ -1,0 +1,307 @@
+"""From readings to positions with an honest error bar.
+
+The network gives a first guess; the forward model is known exactly, so the
+solver finishes the job:
+
+1. Levenberg-Marquardt on E(p) = m, batched over rows, float64, started from
+   the network. Three readings, three unknowns: noise-free, the root is the
+   true point to float64 precision. Rows it cannot fit (a poor start) are
+   retried from fixed starts across the domain.
+2. The Cramer-Rao covariance at the answer, from the Jacobian and the noise
+   model sigma_i = level * |E_i| (the paper's), floored at floor * |E| so a
+   vanishing component does not pose as a perfect one.
+3. With noise stated, the answer is the per-axis posterior median under a
+   uniform prior on the domain (the estimator with the least per-axis MAE),
+   by importance sampling around the root with its Laplace covariance, and
+   the std is the posterior's. Noise-free, the root itself is the answer.
+4. Flags: a direction the readings do not fix (on the paper's layout, the
+   azimuth on the plane z = 50), out-of-domain answers, rows that did not
+   converge, readings that Coulomb's law cannot produce.
+
+Internally coordinates are kept as separate arrays (3, N) and symmetric 3x3
+matrices as their six entries, so every step is a contiguous elementwise
+numpy operation: ~10x faster than batched (N, 3, 3) linear algebra.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from efiln.physics import Domain, Layout, field_components
+
+NOISE_FLOOR = 1e-3  # sigma_i >= level * NOISE_FLOOR * |E|
+# A direction is unobservable where 5 % noise would leave more than a quarter
+# of the domain's span uncertain along it: std per unit noise > 5 x span.
+UNOBSERVABLE_STD_PER_NOISE = 5.0
+AZIMUTH_SHARE = 0.8  # share of the variance along the azimuth to name it so
+RESIDUAL_LIMIT = 1e-6  # relative residual beyond 5 x the stated noise flags a reading
+POSTERIOR_SAMPLES = 192  # importance samples per row for the posterior median
+PROPOSAL_SCALE = 1.6  # proposal = the Laplace Gaussian widened by this factor
+MIN_EFFECTIVE_SAMPLES = 8
+
+# Index pairs of the six stored entries of a symmetric 3x3: xx yy zz xy xz yz.
+_SYM = {(0, 0): 0, (1, 1): 1, (2, 2): 2, (0, 1): 3, (1, 0): 3, (0, 2): 4, (2, 0): 4, (1, 2): 5, (2, 1): 5}
+
+
+def _entry(sym, a, b):
+    return sym[_SYM[a, b]]
+
+
+def sym_inverse(sym):
+    """Inverse of symmetric 3x3 matrices given as six arrays; NaN/inf where singular."""
+    a, b, c, d, e, f = sym  # xx yy zz xy xz yz
+    c00, c11, c22 = b * c - f * f, a * c - e * e, a * b - d * d
+    c01, c02, c12 = e * f - d * c, d * f - b * e, d * e - a * f
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_det = 1.0 / (a * c00 + d * c01 + e * c02)
+        return tuple(v * inv_det for v in (c00, c11, c22, c01, c02, c12))
+
+
+def sym_apply(sym, v):
+    """Matrix-vector product of six-entry symmetric matrices with (3, N) vectors."""
+    return np.stack([sum(_entry(sym, i, j) * v[j] for j in range(3)) for i in range(3)])
+
+
+def sigma(e, level: float, floor: float = NOISE_FLOOR):
+    """Per-component noise std (3, ...) of fields e (3, ...) at relative `level`.
+
+    level 0 gives the std per unit relative noise.
+    """
+    magnitude = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    scale = level if level > 0 else 1.0
+    return scale * np.maximum(np.abs(e), floor * magnitude)
+
+
+def information(jac, weight):
+    """J^T W^2 J as six arrays, for the symmetric Jacobian `jac` and weights (3, N)."""
+    w2 = weight * weight
+    return tuple(
+        sum(w2[k] * _entry(jac, k, a) * _entry(jac, k, b) for k in range(3))
+        for a, b in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+    )
+
+
+def _misfit(layout, p, readings, weight):
+    e, jac = field_components(layout, p[0], p[1], p[2], jacobian=True)
+    r = (np.stack(e) - readings) * weight
+    return r, jac, np.sum(r * r, axis=0)
+
+
+def levenberg_marquardt(layout: Layout, readings: np.ndarray, start: np.ndarray, max_iter: int = 40, tol: float = 1e-13):
+    """Least squares of the relative misfit (E(p) - m) / sigma(m) per column.
+
+    readings, start: (3, N). Returns positions (3, N) and a converged mask.
+    Only columns still moving are computed each iteration.
+    """
+    weight = 1.0 / sigma(readings, 0.0)
+    p = np.array(start, dtype=np.float64)
+    r, jac, cost = _misfit(layout, p, readings, weight)
+    jac = np.stack(jac)
+    lam = np.full(p.shape[1], 1e-3)
+    converged = np.zeros(p.shape[1], dtype=bool)
+    active = np.flatnonzero(np.isfinite(cost))
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        j_a, w_a = jac[:, active], weight[:, active]
+        info = information(j_a, w_a)
+        grad = np.stack([sum(w_a[k] * _entry(j_a, k, a) * r[k, active] for k in range(3)) for a in range(3)])
+        damping = 1.0 + lam[active]
+        damped = (info[0] * damping, info[1] * damping, info[2] * damping) + info[3:]
+        step = -sym_apply(sym_inverse(damped), grad)
+        trial = p[:, active] + step
+        r_t, jac_t, cost_t = _misfit(layout, trial, readings[:, active], w_a)
+        better = np.isfinite(cost_t) & (cost_t <= cost[active])
+        take = active[better]
+        p[:, take], r[:, take], cost[take] = trial[:, better], r_t[:, better], cost_t[better]
+        jac[:, take] = np.stack(jac_t)[:, better]
+        lam[take] = np.maximum(lam[take] / 3, 1e-12)
+        lam[active[~better]] *= 4
+        with np.errstate(invalid="ignore"):
+            step_size = np.sqrt(np.sum(step * step, axis=0))
+        small = better & (step_size <= tol * (1.0 + np.sqrt(np.sum(trial * trial, axis=0))))
+        exact = cost[active] <= 1e-30
+        stuck = lam[active] > 1e10
+        converged[active[small | exact]] = True
+        active = active[~(small | exact | stuck)]
+    return p, converged
+
+
+def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float = NOISE_FLOOR):
+    """Cramer-Rao covariance at positions (3, N), as six arrays.
+
+    level 0 gives the covariance per unit relative noise (scale by level^2).
+    """
+    e, jac = field_components(layout, p[0], p[1], p[2], jacobian=True)
+    info = information(jac, 1.0 / sigma(np.stack(e), level, floor))
+    # A guard far below any real information keeps singular rows finite.
+    guard = (info[0] + info[1] + info[2]) * 1e-24 + 1e-300
+    return sym_inverse((info[0] + guard, info[1] + guard, info[2] + guard) + info[3:])
+
+
+_STANDARD_SAMPLES: dict[int, np.ndarray] = {}
+
+
+def standard_samples(count: int) -> np.ndarray:
+    """A fixed antithetic set of standard-normal 3-vectors (3, K): same input, same answer."""
+    if count not in _STANDARD_SAMPLES:
+        half = np.random.default_rng(20251213).standard_normal((3, count // 2))
+        _STANDARD_SAMPLES[count] = np.concatenate([half, -half], axis=1)
+    return _STANDARD_SAMPLES[count]
+
+
+def cholesky(sym):
+    """Lower Cholesky factor of six-entry SPD matrices, as a dict (i, j) -> array."""
+    a, b, c, d, e, f = sym
+    l00 = np.sqrt(a)
+    l10, l20 = d / l00, e / l00
+    l11 = np.sqrt(np.maximum(b - l10 * l10, 0))
+    l21 = (f - l20 * l10) / l11
+    l22 = np.sqrt(np.maximum(c - l20 * l20 - l21 * l21, 0))
+    return {(0, 0): l00, (1, 0): l10, (2, 0): l20, (1, 1): l11, (2, 1): l21, (2, 2): l22}
+
+
+def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Per-row weighted median of (N, K) values with (N, K) weights summing to 1."""
+    order = np.argsort(values, axis=-1)
+    cum = np.cumsum(np.take_along_axis(weights, order, axis=-1), axis=-1)
+    idx = np.argmax(cum >= 0.5, axis=-1)
+    return np.take_along_axis(values, np.take_along_axis(order, idx[:, None], axis=-1), axis=-1)[:, 0]
+
+
+def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor=NOISE_FLOOR, samples=POSTERIOR_SAMPLES):
+    """Per-axis posterior median and std under a uniform prior on `domain`.
+
+    readings, centre: (3, N); cov: six arrays. Importance sampling from
+    N(centre, PROPOSAL_SCALE^2 cov). Returns median (3, N), std (3, N) and
+    the effective sample size (N,).
+    """
+    z = standard_samples(samples)
+    chol = cholesky(cov)
+    cand = np.stack([
+        centre[i][:, None] + PROPOSAL_SCALE * sum(chol[i, j][:, None] * z[j][None, :] for j in range(i + 1))
+        for i in range(3)
+    ])  # (3, N, K)
+    e, _ = field_components(layout, cand[0], cand[1], cand[2])
+    e = np.stack(e)
+    s = sigma(e, level, floor)
+    resid = (readings[:, :, None] - e) / s
+    logw = -0.5 * np.sum(resid * resid, axis=0) - np.sum(np.log(s), axis=0) + 0.5 * np.sum(z * z, axis=0)
+    lo, hi = np.asarray(domain.min)[:, None, None], np.asarray(domain.max)[:, None, None]
+    inside = np.all((cand >= lo) & (cand <= hi), axis=0)
+    logw = np.where(inside, logw, -np.inf)
+    with np.errstate(invalid="ignore"):
+        logw -= logw.max(axis=-1, keepdims=True)
+        w = np.exp(logw)
+        w /= w.sum(axis=-1, keepdims=True)
+    median = np.stack([weighted_median(cand[a], w) for a in range(3)])
+    mean = np.sum(w[None] * cand, axis=-1)
+    std = np.sqrt(np.sum(w[None] * (cand - mean[:, :, None]) ** 2, axis=-1))
+    return median, std, 1.0 / np.sum(w * w, axis=-1)
+
+
+@dataclass
+class Fixes:
+    """What `Localizer.localize` returns: one entry per reading, in order."""
+
+    positions: np.ndarray  # (N, 3) m
+    std: np.ndarray  # (N, 3) m, 1-sigma per axis
+    residual: np.ndarray  # (N,) |E(p) - m| / |m|
+    in_domain: np.ndarray  # (N,) bool
+    flags: list[list[str]]
+
+
+class Localizer:
+    """Network first guess + physics refinement + uncertainty, for one bundle."""
+
+    def __init__(self, predictor, layout: Layout, domain: Domain, floor: float = NOISE_FLOOR):
+        self.predictor = predictor
+        self.layout = layout
+        self.domain = domain
+        self.floor = floor
+        lo, hi = np.asarray(domain.min), np.asarray(domain.max)
+        self.span = float(np.max(hi - lo))
+        axes = [np.linspace(a + 0.15 * (b - a), b - 0.15 * (b - a), 3) for a, b in zip(lo, hi)]
+        self.restarts = np.stack(np.meshgrid(*axes, indexing="ij")).reshape(3, -1)
+
+    @classmethod
+    def from_bundle(cls, bundle, **kwargs) -> "Localizer":
+        return cls(bundle.predictor, bundle.layout, bundle.domain, **kwargs)
+
+    def localize(self, readings: np.ndarray, refine: bool = True, noise: float = 0.0) -> Fixes:
+        """Positions, std, residual, in_domain and flags for (N, 3) readings."""
+        readings = np.asarray(readings, dtype=np.float64)
+        if readings.ndim != 2 or readings.shape[1] != 3:
+            raise ValueError(f"readings must be N x 3, got shape {readings.shape}")
+        if not np.all(np.isfinite(readings)):
+            raise ValueError("readings must be finite numbers")
+        if not np.all(np.any(readings != 0, axis=1)):
+            raise ValueError("a reading of exactly zero field carries no position")
+        if not (np.isfinite(noise) and noise >= 0):
+            raise ValueError("noise must be a finite number >= 0")
+        m = np.ascontiguousarray(readings.T)
+        p = np.ascontiguousarray(self.predictor.predict(readings).T)
+        flags: list[list[str]] = [[] for _ in range(m.shape[1])]
+        if refine:
+            p, converged = self._root(m, p)
+            for i in np.flatnonzero(~converged):
+                flags[i].append("not-converged")
+        unit_cov = fisher_covariance(self.layout, p, 0.0, self.floor)
+        std = noise * np.sqrt(np.stack(unit_cov[:3]))
+        if refine and noise > 0:
+            p, std = self._posterior(m, p, std, unit_cov, noise)
+        e, _ = field_components(self.layout, p[0], p[1], p[2])
+        residual = np.sqrt(np.sum((np.stack(e) - m) ** 2, axis=0) / np.sum(m * m, axis=0))
+        positions = np.ascontiguousarray(p.T)
+        in_domain = self.domain.contains(positions, tolerance=1e-9)
+        self._flag(p, unit_cov, residual, in_domain, noise, flags)
+        return Fixes(positions, np.ascontiguousarray(std.T), residual, in_domain, flags)
+
+    def _root(self, m, start):
+        p, converged = levenberg_marquardt(self.layout, m, start)
+        retry = np.flatnonzero(~converged | ~np.all(np.isfinite(p), axis=0))
+        if retry.size == 0:
+            return p, converged
+        k = self.restarts.shape[1]
+        reps = np.repeat(m[:, retry], k, axis=1)
+        cand, ok = levenberg_marquardt(self.layout, reps, np.tile(self.restarts, retry.size))
+        e, _ = field_components(self.layout, cand[0], cand[1], cand[2])
+        miss = np.sqrt(np.sum((np.stack(e) - reps) ** 2, axis=0))
+        miss = np.where(ok & np.isfinite(miss), miss, np.inf).reshape(retry.size, k)
+        best = np.argmin(miss, axis=1)
+        found = np.isfinite(miss[np.arange(retry.size), best])
+        cand = cand.reshape(3, retry.size, k)
+        p[:, retry[found]] = cand[:, np.flatnonzero(found), best[found]]
+        converged[retry[found]] = True
+        return p, converged
+
+    def _posterior(self, m, root, std, unit_cov, noise):
+        """Posterior median and spread, for roots inside the domain (within 3 sigma)."""
+        lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
+        near = np.all((root >= lo - 3 * std) & (root <= hi + 3 * std), axis=0)
+        rows = np.flatnonzero(near & np.all(std < 0.5 * (hi - lo), axis=0))
+        p, std = root.copy(), std.copy()
+        if rows.size:
+            cov = tuple(noise * noise * c[rows] for c in unit_cov)
+            median, post_std, ess = posterior_median(self.layout, self.domain, m[:, rows], root[:, rows], cov, noise, self.floor)
+            good = np.all(np.isfinite(median), axis=0) & (ess >= MIN_EFFECTIVE_SAMPLES)
+            p[:, rows[good]] = median[:, good]
+            std[:, rows[good]] = post_std[:, good]
+        return p, std
+
+    def _flag(self, p, unit_cov, residual, in_domain, noise, flags):
+        total = unit_cov[0] + unit_cov[1] + unit_cov[2]  # >= the largest eigenvalue
+        tangent = np.stack([-p[1], p[0], np.zeros_like(p[0])])
+        tangent /= np.maximum(np.sqrt(np.sum(tangent * tangent, axis=0)), 1e-300)
+        azimuth_var = np.sum(tangent * sym_apply(unit_cov, tangent), axis=0)
+        with np.errstate(invalid="ignore"):
+            unobservable = ~(np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * self.span)
+            along_azimuth = azimuth_var >= AZIMUTH_SHARE * total
+        for i in np.flatnonzero(unobservable):
+            flags[i].append("azimuth-unobservable" if along_azimuth[i] else "poorly-conditioned")
+        for i in np.flatnonzero(~in_domain):
+            flags[i].append("out-of-domain")
+        for i in np.flatnonzero(~(residual <= RESIDUAL_LIMIT + 5 * noise)):
+            flags[i].append("inconsistent-reading")

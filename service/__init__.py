@@ -1,0 +1,1 @@
+"""Online half: the FastAPI localization service."""

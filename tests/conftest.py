@@ -1,0 +1,31 @@
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    """A training run small enough for a unit test (seconds on a CPU)."""
+    from training.config import load_config
+
+    def make(out, **overrides):
+        values = dict(
+            out=str(out), sampling="random", points=3000, input_transform="logdir", width=16,
+            hidden_layers=1, adam_steps=300, adam_lr=3e-3, batch_size=512, lbfgs_iters=20,
+            lbfgs_lr=1.0, lbfgs_points=1000, eval_points=500, seed=7,
+        )
+        values.update(overrides)
+        return load_config("paper", values)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tmp_path_factory, tiny_config):
+    from training.train import train
+
+    return train(tiny_config(tmp_path_factory.mktemp("models")), progress=False)

@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+
+from efiln import physics, solver
+from efiln.bundle import load_bundle
+from efiln.solver import Localizer
+
+LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
+
+
+class Offset:
+    """A stand-in network: the truth, pushed `by` metres off in a fixed direction."""
+
+    def __init__(self, truth, by):
+        self.truth, self.by = truth, by
+
+    def predict(self, fields):
+        return self.truth + self.by * np.array([0.6, -0.48, 0.64])
+
+
+def fields_at(points):
+    return physics.field(LAYOUT, np.asarray(points, dtype=float))
+
+
+def test_recovers_points_noise_free_from_a_poor_start():
+    truth = DOMAIN.sample(3000, np.random.default_rng(0))
+    fixes = Localizer(Offset(truth, 5.0), LAYOUT, DOMAIN).localize(fields_at(truth), refine=True, noise=0.0)
+    err = np.linalg.norm(fixes.positions - truth, axis=1)
+    assert np.percentile(err, 99.9) < 1e-6 and err.max() < 1e-4
+    assert np.all(fixes.residual < 1e-9) and fixes.in_domain.all()
+    assert np.all(fixes.std == 0)  # no noise stated: the bound is zero
+
+
+def test_hard_places_midplane_and_corners():
+    corners = np.array([[10, 10, 10], [110, 110, 110], [10, 110, 10], [110, 10, 110], [10.0, 10.0, 100.0]])
+    near_mid = np.array([[40, 30, 50 + 1e-3], [80, 20, 50 - 1e-2], [15, 100, 50.2]])
+    truth = np.concatenate([corners, near_mid])
+    fixes = Localizer(Offset(truth, 3.0), LAYOUT, DOMAIN).localize(fields_at(truth), refine=True, noise=0.0)
+    np.testing.assert_allclose(fixes.positions, truth, atol=1e-6)
+
+
+def test_midplane_is_flagged_and_std_shows_it():
+    truth = np.array([[40.0, 30.0, 50.0], [40.0, 30.0, 80.0]])
+    fixes = Localizer(Offset(truth, 0.0), LAYOUT, DOMAIN).localize(fields_at(truth), refine=False, noise=0.05)
+    assert "azimuth-unobservable" in fixes.flags[0] and fixes.flags[1] == []
+    assert fixes.std[0, 0] > 100 and fixes.std[0, 1] > 100  # x, y unknown separately
+    assert fixes.std[0, 2] < 1  # z still fixed
+    assert fixes.std[1].max() < 10
+
+
+def test_std_matches_the_empirical_spread():
+    rng = np.random.default_rng(3)
+    point = np.array([[60.0, 40.0, 80.0]])
+    clean = fields_at(point)
+    readings = np.repeat(clean, 600, axis=0)
+    readings = physics.add_noise(readings, 0.05, rng)
+    truth = np.repeat(point, 600, axis=0)
+    fixes = Localizer(Offset(truth, 1.0), LAYOUT, DOMAIN).localize(readings, refine=True, noise=0.05)
+    empirical = fixes.positions.std(axis=0)
+    reported = np.sqrt(np.mean(fixes.std**2, axis=0))
+    np.testing.assert_allclose(reported, empirical, rtol=0.2)
+    assert 0.9 <= np.mean(np.abs(fixes.positions - truth) <= 2 * fixes.std) <= 1.0
+
+
+def test_outside_domain_comes_back_out_of_domain():
+    # (Each reading of the paper's layout has a mirror twin at (-x, -y, 100 - z);
+    # these points sit far from theirs.)
+    truth = np.array([[150.0, 60.0, 60.0], [60.0, 60.0, 140.0], [60.0, 5.0, 70.0]])
+    fixes = Localizer(Offset(np.full_like(truth, 60.0), 0.0), LAYOUT, DOMAIN).localize(fields_at(truth), noise=0.0)
+    assert not fixes.in_domain.any()
+    assert all("out-of-domain" in f for f in fixes.flags)
+    np.testing.assert_allclose(fixes.positions, truth, atol=1e-6)  # the true point, not a clamped one
+
+
+def test_degenerate_inputs_are_rejected_not_crashed():
+    loc = Localizer(Offset(np.zeros((1, 3)), 0.0), LAYOUT, DOMAIN)
+    with pytest.raises(ValueError, match="zero field"):
+        loc.localize(np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        loc.localize(np.array([[np.nan, 1.0, 2.0]]))
+    with pytest.raises(ValueError, match="N x 3"):
+        loc.localize(np.ones((2, 2)))
+    with pytest.raises(ValueError, match="noise"):
+        loc.localize(np.ones((1, 3)), noise=-0.1)
+
+
+def test_impossible_reading_is_flagged():
+    # A field pointing straight up with this magnitude exists nowhere near the layout.
+    truth = np.array([[60.0, 60.0, 60.0]])
+    fixes = Localizer(Offset(truth, 0.0), LAYOUT, DOMAIN).localize(np.array([[0.0, 0.0, 1e9]]), noise=0.0)
+    assert "inconsistent-reading" in fixes.flags[0] or "not-converged" in fixes.flags[0]
+
+
+def test_localizer_from_a_real_bundle(tiny_bundle):
+    truth = DOMAIN.sample(500, np.random.default_rng(5))
+    fixes = Localizer.from_bundle(load_bundle(tiny_bundle)).localize(fields_at(truth), refine=True, noise=0.0)
+    assert np.percentile(np.linalg.norm(fixes.positions - truth, axis=1), 99) < 1e-6
+
+
+def test_symmetric_inverse_matches_numpy():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(50, 3, 3))
+    spd = a @ a.transpose(0, 2, 1) + np.eye(3)
+    six = tuple(spd[:, i, j] for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)))
+    inv = solver.sym_inverse(six)
+    ref = np.linalg.inv(spd)
+    for value, (i, j) in zip(inv, ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+        np.testing.assert_allclose(value, ref[:, i, j], rtol=1e-10)

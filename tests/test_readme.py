@@ -1,0 +1,22 @@
+"""The README's commands are the ones CI and newcomers run: keep them in step."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def readme_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    return re.findall(r"^    (python3 -m venv .*)$", text, flags=re.M)
+
+
+def test_ci_runs_the_readme_test_command():
+    commands = readme_commands()
+    assert len(commands) >= 2, "the README opens with the service and the test command"
+    test_command = next(c for c in commands if c.endswith("pytest"))
+    assert test_command in (ROOT / ".ci" / "run").read_text()
+
+
+def test_torch_is_pinned_to_the_cpu_wheel():
+    assert '"torch==2.13.0"' in (ROOT / "pyproject.toml").read_text()

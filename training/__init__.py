@@ -1,0 +1,1 @@
+"""Offline half: layout + preset -> versioned EFILN bundle."""
