@@ -67,7 +67,29 @@ def run_evaluate(args) -> None:
     print(open(f"{args.bundle}/report.md").read())
 
 
-COMMANDS = {"train": (add_train, run_train), "evaluate": (add_evaluate, run_evaluate)}
+def add_serve(sub) -> None:
+    p = sub.add_parser("serve", help="run the HTTP service (settings: EFILN_* variables)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+
+
+def run_serve(args) -> None:
+    import uvicorn
+
+    from service.settings import get_settings
+
+    settings = get_settings()
+    uvicorn.run(
+        "service.main:create_app", factory=True, host=args.host, port=args.port,
+        workers=settings.workers, log_level=settings.log_level, access_log=False,
+    )
+
+
+COMMANDS = {
+    "train": (add_train, run_train),
+    "evaluate": (add_evaluate, run_evaluate),
+    "serve": (add_serve, run_serve),
+}
 
 
 def main(argv: list[str] | None = None) -> None:

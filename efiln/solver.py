@@ -40,6 +40,7 @@ RESIDUAL_LIMIT = 1e-6  # relative residual beyond 5 x the stated noise flags a r
 POSTERIOR_SAMPLES = 192  # importance samples per row for the posterior median
 PROPOSAL_SCALE = 1.6  # proposal = the Laplace Gaussian widened by this factor
 MIN_EFFECTIVE_SAMPLES = 8
+RETRY_MISFIT = 1e-9  # relative misfit after LM above which a row is retried from fixed starts
 
 # Index pairs of the six stored entries of a symmetric 3x3: xx yy zz xy xz yz.
 _SYM = {(0, 0): 0, (1, 1): 1, (2, 2): 2, (0, 1): 3, (1, 0): 3, (0, 2): 4, (2, 0): 4, (1, 2): 5, (2, 1): 5}
@@ -89,17 +90,25 @@ def _misfit(layout, p, readings, weight):
     return r, jac, np.sum(r * r, axis=0)
 
 
-def levenberg_marquardt(layout: Layout, readings: np.ndarray, start: np.ndarray, max_iter: int = 40, tol: float = 1e-13):
-    """Least squares of the relative misfit (E(p) - m) / sigma(m) per column.
+def levenberg_marquardt(
+    layout: Layout, readings: np.ndarray, start: np.ndarray, max_step: float, max_iter: int = 50, tol: float = 1e-13
+):
+    """Least squares of |E(p) - m|^2 / |m|^2 per column: the root of E(p) = m.
 
-    readings, start: (3, N). Returns positions (3, N) and a converged mask.
-    Only columns still moving are computed each iteration.
+    readings, start: (3, N). Steps are capped at `max_step` metres, so a
+    column cannot leap off into the far field, where the misfit flattens out.
+    The isotropic relative weighting has the same root as the noise model's
+    and a far better-conditioned path to it. Returns positions (3, N) and a
+    converged mask; only columns still moving are computed each iteration.
     """
-    weight = 1.0 / sigma(readings, 0.0)
+    weight = np.broadcast_to(1.0 / np.sqrt(np.sum(readings * readings, axis=0)), readings.shape)
     p = np.array(start, dtype=np.float64)
     r, jac, cost = _misfit(layout, p, readings, weight)
     jac = np.stack(jac)
-    lam = np.full(p.shape[1], 1e-3)
+    # Plain Gauss-Newton first (lam 0): damping any direction is costly where
+    # one is weakly observed (near the paper's midplane the azimuth's curvature
+    # is ~1e-6 of the others'). A step that fails brings the damping in.
+    lam = np.zeros(p.shape[1])
     converged = np.zeros(p.shape[1], dtype=bool)
     active = np.flatnonzero(np.isfinite(cost))
     for _ in range(max_iter):
@@ -111,22 +120,47 @@ def levenberg_marquardt(layout: Layout, readings: np.ndarray, start: np.ndarray,
         damping = 1.0 + lam[active]
         damped = (info[0] * damping, info[1] * damping, info[2] * damping) + info[3:]
         step = -sym_apply(sym_inverse(damped), grad)
+        with np.errstate(invalid="ignore"):
+            step_size = np.sqrt(np.sum(step * step, axis=0))
+            step *= np.minimum(1.0, max_step / step_size)
         trial = p[:, active] + step
         r_t, jac_t, cost_t = _misfit(layout, trial, readings[:, active], w_a)
         better = np.isfinite(cost_t) & (cost_t <= cost[active])
         take = active[better]
         p[:, take], r[:, take], cost[take] = trial[:, better], r_t[:, better], cost_t[better]
         jac[:, take] = np.stack(jac_t)[:, better]
-        lam[take] = np.maximum(lam[take] / 3, 1e-12)
-        lam[active[~better]] *= 4
-        with np.errstate(invalid="ignore"):
-            step_size = np.sqrt(np.sum(step * step, axis=0))
+        lam[take] /= 3
+        lam[active[~better]] = np.maximum(lam[active[~better]] * 4, 1e-4)
         small = better & (step_size <= tol * (1.0 + np.sqrt(np.sum(trial * trial, axis=0))))
         exact = cost[active] <= 1e-30
         stuck = lam[active] > 1e10
         converged[active[small | exact]] = True
         active = active[~(small | exact | stuck)]
     return p, converged
+
+
+def newton_best(layout: Layout, readings: np.ndarray, start: np.ndarray, max_step: float, iterations: int = 60):
+    """Plain Newton steps on E(p) = m (capped at `max_step`), keeping each column's best iterate.
+
+    The fallback for columns LM could not finish: near a weakly observed
+    direction the Newton path is not monotone in the misfit (LM would reject
+    its good steps and crawl), yet it lands on the root in a few steps.
+    Returns positions (3, N) and their misfits |E(p) - m|^2 / |m|^2.
+    """
+    weight = np.broadcast_to(1.0 / np.sqrt(np.sum(readings * readings, axis=0)), readings.shape)
+    p = np.array(start, dtype=np.float64)
+    best, best_cost = p.copy(), np.full(p.shape[1], np.inf)
+    for _ in range(iterations):
+        r, jac, cost = _misfit(layout, p, readings, weight)
+        improved = np.isfinite(cost) & (cost < best_cost)
+        best[:, improved], best_cost[improved] = p[:, improved], cost[improved]
+        info = information(jac, weight)
+        grad = np.stack([sum(weight[k] * _entry(jac, k, a) * r[k] for k in range(3)) for a in range(3)])
+        step = -sym_apply(sym_inverse(info), grad)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            step *= np.minimum(1.0, max_step / np.sqrt(np.sum(step * step, axis=0)))
+        p = np.where(np.isfinite(step), p + step, best)  # a singular step: back to the best
+    return best, best_cost
 
 
 def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float = NOISE_FLOOR):
@@ -136,8 +170,9 @@ def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float 
     """
     e, jac = field_components(layout, p[0], p[1], p[2], jacobian=True)
     info = information(jac, 1.0 / sigma(np.stack(e), level, floor))
-    # A guard far below any real information keeps singular rows finite.
-    guard = (info[0] + info[1] + info[2]) * 1e-24 + 1e-300
+    # A guard 1e-12 below the total information keeps singular rows finite and
+    # positive (their std then reads ~1e6 x the well-observed ones: unobservable).
+    guard = (info[0] + info[1] + info[2]) * 1e-12 + 1e-300
     return sym_inverse((info[0] + guard, info[1] + guard, info[2] + guard) + info[3:])
 
 
@@ -223,6 +258,7 @@ class Localizer:
         self.floor = floor
         lo, hi = np.asarray(domain.min), np.asarray(domain.max)
         self.span = float(np.max(hi - lo))
+        self.max_step = 0.1 * self.span
         axes = [np.linspace(a + 0.15 * (b - a), b - 0.15 * (b - a), 3) for a, b in zip(lo, hi)]
         self.restarts = np.stack(np.meshgrid(*axes, indexing="ij")).reshape(3, -1)
 
@@ -252,29 +288,47 @@ class Localizer:
         std = noise * np.sqrt(np.stack(unit_cov[:3]))
         if refine and noise > 0:
             p, std = self._posterior(m, p, std, unit_cov, noise)
-        e, _ = field_components(self.layout, p[0], p[1], p[2])
-        residual = np.sqrt(np.sum((np.stack(e) - m) ** 2, axis=0) / np.sum(m * m, axis=0))
+        residual = self._misses(p, m)
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=1e-9)
         self._flag(p, unit_cov, residual, in_domain, noise, flags)
         return Fixes(positions, np.ascontiguousarray(std.T), residual, in_domain, flags)
 
+    def _misses(self, p, m):
+        """Relative misfit |E(p) - m| / |m| per column; inf where not finite."""
+        e, _ = field_components(self.layout, p[0], p[1], p[2])
+        miss = np.sqrt(np.sum((np.stack(e) - m) ** 2, axis=0) / np.sum(m * m, axis=0))
+        return np.where(np.isfinite(miss), miss, np.inf)
+
     def _root(self, m, start):
-        p, converged = levenberg_marquardt(self.layout, m, start)
-        retry = np.flatnonzero(~converged | ~np.all(np.isfinite(p), axis=0))
+        """LM from the network; rows left unfitted are retried from more starts.
+
+        A row is retried when LM did not converge, stopped short of a root (a
+        local minimum of the misfit, from a poor start) or found a root
+        outside the domain (a reading can have a twin: on the paper's layout
+        (x, y, z) and (-x, -y, 100 - z) read alike). The retry continues from
+        where it stopped, with more iterations, and starts afresh from a grid
+        across the domain; a row keeps the best fit, preferring roots inside.
+        """
+        p, converged = levenberg_marquardt(self.layout, m, start, self.max_step)
+        miss = self._misses(p, m)
+        inside = self.domain.contains(p.T)
+        retry = np.flatnonzero(~converged | (miss > RETRY_MISFIT) | ~inside)
         if retry.size == 0:
             return p, converged
-        k = self.restarts.shape[1]
+        starts = np.concatenate([p[:, retry, None], np.repeat(self.restarts[:, None, :], retry.size, axis=1)], axis=2)
+        k = starts.shape[2]
         reps = np.repeat(m[:, retry], k, axis=1)
-        cand, ok = levenberg_marquardt(self.layout, reps, np.tile(self.restarts, retry.size))
-        e, _ = field_components(self.layout, cand[0], cand[1], cand[2])
-        miss = np.sqrt(np.sum((np.stack(e) - reps) ** 2, axis=0))
-        miss = np.where(ok & np.isfinite(miss), miss, np.inf).reshape(retry.size, k)
-        best = np.argmin(miss, axis=1)
-        found = np.isfinite(miss[np.arange(retry.size), best])
-        cand = cand.reshape(3, retry.size, k)
-        p[:, retry[found]] = cand[:, np.flatnonzero(found), best[found]]
-        converged[retry[found]] = True
+        # The first start is where LM stopped, so the best candidate is never worse.
+        cand, _ = newton_best(self.layout, reps, starts.reshape(3, -1), self.max_step)
+        cand_miss = self._misses(cand, reps)
+        # Rank: a fitting root inside the domain, then any fitting root, then the misfit.
+        fits = cand_miss <= RETRY_MISFIT
+        rank = cand_miss - 2.0 * fits - 1.0 * (fits & self.domain.contains(cand.T))
+        best = np.argmin(rank.reshape(retry.size, k), axis=1)
+        pick = np.arange(retry.size) * k + best
+        p[:, retry] = cand[:, pick]
+        converged[retry] = fits[pick]
         return p, converged
 
     def _posterior(self, m, root, std, unit_cov, noise):

@@ -84,11 +84,19 @@ def test_degenerate_inputs_are_rejected_not_crashed():
         loc.localize(np.ones((1, 3)), noise=-0.1)
 
 
-def test_impossible_reading_is_flagged():
-    # A field pointing straight up with this magnitude exists nowhere near the layout.
+def test_answers_that_misfit_the_reading_are_flagged():
+    # Unrefined, a network answer 5 m off does not reproduce the reading.
     truth = np.array([[60.0, 60.0, 60.0]])
-    fixes = Localizer(Offset(truth, 0.0), LAYOUT, DOMAIN).localize(np.array([[0.0, 0.0, 1e9]]), noise=0.0)
-    assert "inconsistent-reading" in fixes.flags[0] or "not-converged" in fixes.flags[0]
+    fixes = Localizer(Offset(truth, 5.0), LAYOUT, DOMAIN).localize(fields_at(truth), refine=False, noise=0.0)
+    assert fixes.residual[0] > 0.01 and "inconsistent-reading" in fixes.flags[0]
+
+
+def test_strong_axial_reading_is_found_below_the_layout():
+    # 1e9 V/m straight up exists: on the axis, 3 m below the -1 C charge.
+    fixes = Localizer(Offset(np.full((1, 3), 60.0), 0.0), LAYOUT, DOMAIN).localize(np.array([[0.0, 0.0, 1e9]]))
+    assert fixes.flags[0] == ["out-of-domain"] and fixes.residual[0] < 1e-12
+    np.testing.assert_allclose(fixes.positions[0, :2], 0, atol=1e-9)
+    assert -4 < fixes.positions[0, 2] < -2
 
 
 def test_localizer_from_a_real_bundle(tiny_bundle):

@@ -1,0 +1,110 @@
+"""Fast, strict request bodies: one orjson parse, vectorized checks, numpy out.
+
+Large batches must not pay per-element pydantic validation (a plain
+list[list[float]] model manages ~76,000 readings/s at batch 1,000). The
+OpenAPI document still describes every body exactly: see schemas.py.
+"""
+
+from __future__ import annotations
+
+from itertools import chain
+
+import numpy as np
+import orjson
+from fastapi import Request, Response
+
+
+NUMBER_TYPES = {int, float}
+
+
+class ApiError(Exception):
+    """An answer other than 2xx, with its status and a message for people."""
+
+    def __init__(self, status: int, detail: str, headers: dict[str, str] | None = None):
+        super().__init__(detail)
+        self.status, self.detail, self.headers = status, detail, headers
+
+
+def answer(content, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
+    """A JSON response by orjson, numpy arrays included."""
+    return Response(
+        orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY),
+        status_code=status_code, headers=headers, media_type="application/json",
+    )
+
+
+async def read_json(request: Request, max_bytes: int) -> dict:
+    """The body as a JSON object; 413 past `max_bytes` without reading the rest."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > max_bytes:
+        raise ApiError(413, f"body of {declared} bytes is over the limit of {max_bytes}")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > max_bytes:
+            raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
+        chunks.append(chunk)
+    try:
+        body = orjson.loads(b"".join(chunks))
+    except orjson.JSONDecodeError as exc:
+        if "infinity" in str(exc):  # valid JSON, but a number beyond float64
+            raise ApiError(422, f"body holds a number that is not finite in float64: {exc}") from None
+        raise ApiError(400, f"body is not valid JSON: {exc}") from None
+    if not isinstance(body, dict):
+        raise ApiError(422, "body must be a JSON object")
+    return body
+
+
+def vectors(body: dict, key: str, max_rows: int) -> np.ndarray:
+    """body[key] as an (N, 3) float64 array of finite numbers, 1 <= N <= max_rows."""
+    value = body.get(key)
+    if not isinstance(value, list) or not value:
+        raise ApiError(422, f"{key!r} must be a non-empty list of [x, y, z] rows")
+    if len(value) > max_rows:
+        raise ApiError(413, f"{len(value)} rows in {key!r} is over the limit of {max_rows}")
+    try:
+        kinds = set(map(type, chain.from_iterable(value)))
+    except TypeError:
+        raise ApiError(422, f"every row of {key!r} must be a list of 3 numbers") from None
+    if not kinds <= NUMBER_TYPES:  # bool is not int here: type(True) is bool
+        raise ApiError(422, f"{key!r} holds non-numeric values ({', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))})")
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (ValueError, OverflowError):
+        array = None
+    if array is None or array.ndim != 2 or array.shape[1] != 3:
+        bad = next((i for i, row in enumerate(value) if not isinstance(row, list) or len(row) != 3), 0)
+        raise ApiError(422, f"every row of {key!r} must have 3 numbers; row {bad} does not")
+    finite = np.isfinite(array).all(axis=1)
+    if not finite.all():
+        raise ApiError(422, f"{key!r} row {int(np.argmin(finite))} is not finite")
+    return array
+
+
+def optional_model(body: dict) -> str | None:
+    model = body.get("model")
+    if model is not None and not isinstance(model, str):
+        raise ApiError(422, "'model' must be a string: 'name' or 'name@version'")
+    return model
+
+
+def optional_bool(body: dict, key: str, default: bool) -> bool:
+    value = body.get(key, default)
+    if not isinstance(value, bool):
+        raise ApiError(422, f"{key!r} must be true or false")
+    return value
+
+
+def optional_noise(body: dict, default: float) -> float:
+    value = body.get("noise", default)
+    if value is None:
+        return default
+    if type(value) not in NUMBER_TYPES or not (0 <= value <= 1):
+        raise ApiError(422, "'noise' must be a number from 0 to 1 (relative noise, 0.05 = 5 %)")
+    return float(value)
+
+
+def unknown_keys(body: dict, allowed: set[str]) -> None:
+    extra = set(body) - allowed
+    if extra:
+        raise ApiError(422, f"unknown fields: {sorted(extra)}; allowed: {sorted(allowed)}")

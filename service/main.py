@@ -1,0 +1,43 @@
+"""The app factory: settings, bundles, middleware and routes, assembled."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from efiln import __version__
+from service import errors
+from service.metrics import MetricsMiddleware
+from service.registry import Registry
+from service.routes import forward, health, localize, models
+from service.settings import Settings, get_settings
+
+log = logging.getLogger("efiln.service")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        registry = Registry.scan(settings.models_dir, settings.default_model)
+        if registry.ready:
+            registry.warm()
+        else:
+            log.error("default model %r not found under %s", settings.default_model, settings.models_dir)
+        app.state.registry = registry
+        yield
+
+    app = FastAPI(title="EFILN localization service", version=__version__, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.registry = Registry(settings.default_model)  # empty until the lifespan has loaded
+    errors.install(app)
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"])
+    app.add_middleware(MetricsMiddleware)
+    for module in (health, models, localize, forward):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,46 @@
+"""Prometheus metrics, recorded by a plain ASGI middleware (cheap per request).
+
+Routes label their answers with the model they used by setting
+scope["efiln.model"]; the middleware reads it when the answer is sent.
+"""
+
+from __future__ import annotations
+
+import time
+
+from prometheus_client import Counter, Histogram
+
+REQUESTS = Counter("efiln_requests_total", "HTTP requests", ["route", "method", "status", "model"])
+LATENCY = Histogram(
+    "efiln_request_seconds", "HTTP request latency", ["route", "method"],
+    buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
+)
+ROWS = Counter("efiln_rows_total", "Readings localized or positions forwarded", ["route", "model"])
+
+
+class MetricsMiddleware:
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        status = 500
+
+        async def send_and_record(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_record)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            model = scope.get("efiln.model", "")
+            REQUESTS.labels(route, scope["method"], str(status), model).inc()
+            LATENCY.labels(route, scope["method"]).observe(time.perf_counter() - start)
+            rows = scope.get("efiln.rows")
+            if rows:
+                ROWS.labels(route, model).inc(rows)

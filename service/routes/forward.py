@@ -1,0 +1,37 @@
+"""POST /v1/forward: positions to fields with the bundle's own layout (float64)."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Request
+
+from efiln import physics
+from service import body
+from service.body import ApiError, answer
+from service.deps import RegistryDep, SettingsDep
+from service.routes.localize import model_ref, resolve
+from service.schemas import ERRORS, ForwardRequest, ForwardResponse, request_body
+
+router = APIRouter(tags=["forward"])
+
+
+@router.post(
+    "/v1/forward",
+    response_model=ForwardResponse,
+    responses=ERRORS,
+    openapi_extra=request_body(ForwardRequest),
+)
+async def forward(request: Request, registry: RegistryDep, settings: SettingsDep):
+    """The field at each position by Coulomb's law (paper eq. 11-13)."""
+    payload = await body.read_json(request, settings.max_body_bytes)
+    body.unknown_keys(payload, {"positions", "model"})
+    positions = body.vectors(payload, "positions", settings.max_rows)
+    served = resolve(registry, body.optional_model(payload), request)
+    with np.errstate(all="ignore"):
+        fields = physics.field(served.bundle.layout, positions)
+    finite = np.isfinite(fields).all(axis=1)
+    if not finite.all():
+        raise ApiError(422, f"'positions' row {int(np.argmin(finite))} lies on an electrode: the field is infinite there")
+    request.scope["efiln.rows"] = len(positions)
+    result = {"model": model_ref(served), "fields": fields}
+    return answer(result)

@@ -1,0 +1,33 @@
+"""Liveness, readiness and Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from service.body import answer
+from service.deps import RegistryDep
+from service.schemas import Readiness, Status
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", response_model=Status)
+async def healthz():
+    """200 while the process lives."""
+    return answer({"status": "ok"})
+
+
+@router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}})
+async def readyz(registry: RegistryDep):
+    """200 once the default bundle is loaded and warmed; 503 otherwise."""
+    body = {"default_model": registry.default_name, "refused_bundles": registry.refused}
+    if registry.ready:
+        return answer({"status": "ready", **body})
+    return answer({"status": "not ready: default model not loaded", **body}, status_code=503)
+
+
+@router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+async def metrics():
+    """Prometheus text format."""
+    return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)

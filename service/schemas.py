@@ -1,0 +1,99 @@
+"""The shapes of the HTTP contract (../shared/spec/http-api.md) as pydantic models.
+
+Metadata routes validate with them; the batch routes parse bodies by hand
+(body.py) for speed and use these models only to document themselves in the
+OpenAPI document, which therefore still describes every body exactly.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Vector = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+
+
+class LocalizeRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    fields: list[Vector] = Field(min_length=1, description="readings [Ex, Ey, Ez] in V/m, finite numbers")
+    model: str | None = Field(None, description="'name' or 'name@version'; the default bundle otherwise")
+    refine: bool = Field(True, description="physics refinement on the forward model; false: the network's own answer")
+    noise: float | None = Field(None, ge=0, le=1, description="relative noise of the readings (0.05 = 5 %), for std")
+
+
+class LocalizeResponse(BaseModel):
+    model: ModelRef
+    positions: list[Vector] = Field(description="[x, y, z] in m, same order and count as fields")
+    residual: list[float] = Field(description="|E(p) - E| / |E| at the answer")
+    std: list[Vector] = Field(description="1-sigma uncertainty per axis, m")
+    in_domain: list[bool] = Field(description="answer inside the bundle's training domain")
+    flags: list[list[str]] = Field(description="per-row quality warnings")
+
+
+class ForwardRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    positions: list[Vector] = Field(min_length=1, description="[x, y, z] in m")
+    model: str | None = None
+
+
+class ForwardResponse(BaseModel):
+    model: ModelRef
+    fields: list[Vector] = Field(description="[Ex, Ey, Ez] in V/m, by Coulomb's law with the bundle's layout")
+
+
+class Domain(BaseModel):
+    min: Vector
+    max: Vector
+
+
+class ModelInfo(BaseModel):
+    name: str
+    version: str
+    default: bool
+    created: datetime
+    layout: dict[str, Any]
+    domain: Domain
+    training: dict[str, Any]
+    metrics: dict[str, Any]
+    sha256: str
+    architecture: dict[str, Any]
+    code_version: str
+
+
+class ModelList(BaseModel):
+    models: list[ModelInfo]
+
+
+class ModelVersions(BaseModel):
+    name: str
+    default: str
+    versions: list[ModelInfo] = Field(description="newest first")
+
+
+class Status(BaseModel):
+    status: str
+
+
+class Readiness(BaseModel):
+    status: str
+    default_model: str | None = None
+    refused_bundles: dict[str, str] = Field(default_factory=dict)
+
+
+class ErrorBody(BaseModel):
+    detail: str
+
+
+ERRORS = {code: {"model": ErrorBody} for code in (400, 404, 413, 422)}
+
+
+def request_body(model: type[BaseModel]) -> dict:
+    """openapi_extra for a route that parses `model`-shaped bodies itself."""
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": model.model_json_schema()}}}}

@@ -1,0 +1,107 @@
+import numpy as np
+import orjson
+import pytest
+
+from efiln import physics
+
+pytestmark = pytest.mark.anyio
+LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
+
+
+def readings(points):
+    return physics.field(LAYOUT, np.asarray(points, dtype=float)).tolist()
+
+
+async def test_localize_refined_recovers_points(client):
+    truth = DOMAIN.sample(50, np.random.default_rng(0))
+    r = await client.post("/v1/localize", json={"fields": readings(truth)})
+    assert r.status_code == 200
+    body = r.json()
+    assert body["model"] == {"name": "efiln", "version": "2"}  # the newest is the default
+    np.testing.assert_allclose(body["positions"], truth, atol=1e-6)
+    assert len(body["residual"]) == len(body["std"]) == len(body["in_domain"]) == len(body["flags"]) == 50
+    assert all(body["in_domain"]) and max(body["residual"]) < 1e-9
+
+
+async def test_refine_false_is_the_network_answer(client):
+    truth = DOMAIN.sample(20, np.random.default_rng(1))
+    raw = (await client.post("/v1/localize", json={"fields": readings(truth), "refine": False})).json()
+    refined = (await client.post("/v1/localize", json={"fields": readings(truth)})).json()
+    raw_err = np.abs(np.array(raw["positions"]) - truth).mean()
+    refined_err = np.abs(np.array(refined["positions"]) - truth).mean()
+    assert refined_err < 1e-6 < raw_err  # the tiny test network is far from exact
+
+
+async def test_noise_gives_std_and_flags_midplane(client):
+    fields = readings([[60.0, 40.0, 80.0], [40.0, 30.0, 50.0]])
+    body = (await client.post("/v1/localize", json={"fields": fields, "noise": 0.05})).json()
+    assert 0 < max(body["std"][0]) < 10
+    assert "azimuth-unobservable" in body["flags"][1]
+
+
+async def test_model_selection_by_version(client):
+    fields = readings([[60.0, 40.0, 80.0]])
+    for selector, version in (("efiln@1", "1"), ("efiln@2", "2"), ("efiln", "2")):
+        body = (await client.post("/v1/localize", json={"fields": fields, "model": selector})).json()
+        assert body["model"] == {"name": "efiln", "version": version}
+
+
+async def test_large_batch_runs_off_the_event_loop_and_keeps_order(client):
+    truth = DOMAIN.sample(2000, np.random.default_rng(2))
+    r = await client.post("/v1/localize", content=orjson.dumps({"fields": readings(truth)}))
+    np.testing.assert_allclose(r.json()["positions"], truth, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "payload, status, words",
+    [
+        (b"{not json", 400, "not valid JSON"),
+        (b"[1, 2, 3]", 422, "JSON object"),
+        (b'{"fields": []}', 422, "non-empty"),
+        (b'{"fields": [[1, 2]]}', 422, "3 numbers"),
+        (b'{"fields": [[1, 2, 3, 4]]}', 422, "3 numbers"),
+        (b'{"fields": [[1, "2", 3]]}', 422, "non-numeric"),
+        (b'{"fields": [[1, true, 3]]}', 422, "non-numeric"),
+        (b'{"fields": [[1, null, 3]]}', 422, "non-numeric"),
+        (b'{"fields": [5]}', 422, "list of 3 numbers"),
+        (b'{"fields": [[1e400, 1, 1]]}', 422, "not finite"),
+        (b'{"fields": [[0, 0, 0]]}', 422, "zero field"),
+        (b'{"fields": [[1, 2, 3]], "refine": "yes"}', 422, "refine"),
+        (b'{"fields": [[1, 2, 3]], "noise": -1}', 422, "noise"),
+        (b'{"fields": [[1, 2, 3]], "noise": "high"}', 422, "noise"),
+        (b'{"fields": [[1, 2, 3]], "model": 3}', 422, "model"),
+        (b'{"feilds": [[1, 2, 3]]}', 422, "unknown fields"),
+        (b'{"fields": [[1, 2, 3]], "model": "nope"}', 404, "no model named"),
+        (b'{"fields": [[1, 2, 3]], "model": "efiln@9"}', 404, "no version"),
+        (b'{"fields": [[1, 2, 3]], "model": "efiln@x"}', 404, "no version"),
+    ],
+)
+async def test_error_rules(client, payload, status, words):
+    r = await client.post("/v1/localize", content=payload, headers={"content-type": "application/json"})
+    assert r.status_code == status, r.text
+    assert words in r.json()["detail"]
+
+
+async def test_too_many_rows_and_too_big_a_body_are_413(make_client):
+    small = await make_client(max_rows=10, max_body_bytes=2000)
+    r = await small.post("/v1/localize", json={"fields": [[1.0, 2.0, 3.0]] * 11})
+    assert r.status_code == 413 and "over the limit of 10" in r.json()["detail"]
+    r = await small.post("/v1/localize", content=b'{"fields": [' + b"[1.5, 2.5, 3.5]," * 200 + b"[1,2,3]]}")
+    assert r.status_code == 413 and "bytes" in r.json()["detail"]
+
+
+async def test_forward_matches_an_independent_coulomb_computation(client):
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-50, 200, (200, 3))
+    body = (await client.post("/v1/forward", json={"positions": points.tolist()})).json()
+    k = 1 / (4 * np.pi * 8.854e-12)
+    expected = np.zeros_like(points)
+    for q, z in ((1.0, 100.0), (-1.0, 0.0)):  # the paper's charges, by hand
+        d = points - np.array([0.0, 0.0, z])
+        expected += k * q * d / np.linalg.norm(d, axis=1, keepdims=True) ** 3
+    np.testing.assert_allclose(body["fields"], expected, rtol=1e-9)
+
+
+async def test_forward_refuses_a_position_on_an_electrode(client):
+    r = await client.post("/v1/forward", json={"positions": [[1, 2, 3], [0, 0, 100]]})
+    assert r.status_code == 422 and "row 1" in r.json()["detail"]
