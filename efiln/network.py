@@ -14,6 +14,7 @@ float32 (its answer is a first guess that the solver refines).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -52,10 +53,15 @@ class MinMax:
         values = torch.as_tensor(values)
         return cls(tuple(values.amin(0).tolist()), tuple(values.amax(0).tolist()))
 
-    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        lo = torch.tensor(self.min, dtype=like.dtype, device=like.device)
-        span = torch.tensor(self.max, dtype=like.dtype, device=like.device) - lo
+    @cached_property
+    def _float64_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        lo = torch.tensor(self.min, dtype=torch.float64)
+        span = torch.tensor(self.max, dtype=torch.float64) - lo
         return lo, torch.where(span > 0, span, torch.ones_like(span))
+
+    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lo, span = self._float64_bounds  # built once: this runs on every request
+        return lo.to(like.device, like.dtype), span.to(like.device, like.dtype)
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:
         lo, span = self._bounds(values)

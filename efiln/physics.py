@@ -176,7 +176,3 @@ def field_and_jacobian(layout: Layout, points: np.ndarray) -> tuple[np.ndarray, 
     )
     jac = np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=-1).reshape(points.shape + (3,))
     return np.stack(e, axis=-1), jac
-
-
-def jacobian(layout: Layout, points: np.ndarray) -> np.ndarray:
-    return field_and_jacobian(layout, points)[1]

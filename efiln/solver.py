@@ -40,6 +40,7 @@ RESIDUAL_LIMIT = 1e-6  # relative residual beyond 5 x the stated noise flags a r
 POSTERIOR_SAMPLES = 192  # importance samples per row for the posterior median
 PROPOSAL_SCALE = 1.6  # proposal = the Laplace Gaussian widened by this factor
 MIN_EFFECTIVE_SAMPLES = 8
+CHI2_GATE = 16.3  # chi-square, 3 degrees of freedom, p = 0.001
 RETRY_MISFIT = 1e-9  # relative misfit after LM above which a row is retried from fixed starts
 
 # Index pairs of the six stored entries of a symmetric 3x3: xx yy zz xy xz yz.
@@ -198,6 +199,13 @@ def cholesky(sym):
     return {(0, 0): l00, (1, 0): l10, (2, 0): l20, (1, 1): l11, (2, 1): l21, (2, 2): l22}
 
 
+def chi_square(layout: Layout, p: np.ndarray, readings: np.ndarray, level: float, floor: float = NOISE_FLOOR):
+    """Sum of squared normalized misfits of readings (3, N) at positions p (3, N)."""
+    e, _ = field_components(layout, p[0], p[1], p[2])
+    e = np.stack(e)
+    return np.sum(((e - readings) / sigma(e, level, floor)) ** 2, axis=0)
+
+
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Per-row weighted median of (N, K) values with (N, K) weights summing to 1."""
     order = np.argsort(values, axis=-1)
@@ -226,7 +234,7 @@ def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor
     logw = -0.5 * np.sum(resid * resid, axis=0) - np.sum(np.log(s), axis=0) + 0.5 * np.sum(z * z, axis=0)
     lo, hi = np.asarray(domain.min)[:, None, None], np.asarray(domain.max)[:, None, None]
     inside = np.all((cand >= lo) & (cand <= hi), axis=0)
-    logw = np.where(inside, logw, -np.inf)
+    logw = np.where(inside & np.isfinite(logw), logw, -np.inf)
     with np.errstate(invalid="ignore"):
         logw -= logw.max(axis=-1, keepdims=True)
         w = np.exp(logw)
@@ -246,6 +254,10 @@ class Fixes:
     residual: np.ndarray  # (N,) |E(p) - m| / |m|
     in_domain: np.ndarray  # (N,) bool
     flags: list[list[str]]
+
+    def rows(self, start: int, end: int) -> "Fixes":
+        return Fixes(self.positions[start:end], self.std[start:end], self.residual[start:end],
+                     self.in_domain[start:end], self.flags[start:end])
 
 
 class Localizer:
@@ -278,16 +290,17 @@ class Localizer:
         if not (np.isfinite(noise) and noise >= 0):
             raise ValueError("noise must be a finite number >= 0")
         m = np.ascontiguousarray(readings.T)
-        p = np.ascontiguousarray(self.predictor.predict(readings).T)
+        guess = np.ascontiguousarray(self.predictor.predict(readings).T)
+        p = guess
         flags: list[list[str]] = [[] for _ in range(m.shape[1])]
         if refine:
-            p, converged = self._root(m, p)
+            p, converged = self._root(m, guess)
             for i in np.flatnonzero(~converged):
                 flags[i].append("not-converged")
         unit_cov = fisher_covariance(self.layout, p, 0.0, self.floor)
         std = noise * np.sqrt(np.stack(unit_cov[:3]))
         if refine and noise > 0:
-            p, std = self._posterior(m, p, std, unit_cov, noise)
+            p, std = self._posterior(m, p, std, unit_cov, noise, guess)
         residual = self._misses(p, m)
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=1e-9)
@@ -331,18 +344,40 @@ class Localizer:
         converged[retry] = fits[pick]
         return p, converged
 
-    def _posterior(self, m, root, std, unit_cov, noise):
-        """Posterior median and spread, for roots inside the domain (within 3 sigma)."""
+    def _posterior(self, m, root, std, unit_cov, noise, guess):
+        """Posterior median and spread where the reading plausibly comes from the domain.
+
+        The proposal is centred on the root. A noisy reading can lack a root
+        near its true point and fit a far twin exactly instead: rows that
+        fail there are tried again centred on the network's guess (moved into
+        the domain). A median is kept only if it explains the reading
+        (chi-square within the gate) from enough effective samples, so a
+        reading from outside the domain is never pulled in: it keeps its
+        root and its Cramer-Rao std.
+        """
         lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
-        near = np.all((root >= lo - 3 * std) & (root <= hi + 3 * std), axis=0)
-        rows = np.flatnonzero(near & np.all(std < 0.5 * (hi - lo), axis=0))
         p, std = root.copy(), std.copy()
-        if rows.size:
-            cov = tuple(noise * noise * c[rows] for c in unit_cov)
-            median, post_std, ess = posterior_median(self.layout, self.domain, m[:, rows], root[:, rows], cov, noise, self.floor)
-            good = np.all(np.isfinite(median), axis=0) & (ess >= MIN_EFFECTIVE_SAMPLES)
+        pending = np.ones(root.shape[1], dtype=bool)
+        guess = np.clip(guess, lo, hi)
+        # The fallback takes a thinner sample: its rows sit in corners, where
+        # the domain cuts off most of the proposal, and any in-domain median
+        # that explains the reading beats a twin outside.
+        for centre, cov, min_ess in ((root, unit_cov, MIN_EFFECTIVE_SAMPLES), (guess, None, 2)):
+            cov = cov or fisher_covariance(self.layout, centre, 0.0, self.floor)
+            spread = noise * np.sqrt(np.stack(cov[:3]))
+            near = np.all((centre >= lo - 3 * spread) & (centre <= hi + 3 * spread), axis=0)
+            rows = np.flatnonzero(pending & near & np.all(spread < 0.5 * (hi - lo), axis=0))
+            if rows.size == 0:
+                continue
+            cov_rows = tuple(noise * noise * c[rows] for c in cov)
+            median, post_std, ess = posterior_median(
+                self.layout, self.domain, m[:, rows], centre[:, rows], cov_rows, noise, self.floor
+            )
+            good = np.all(np.isfinite(median), axis=0) & (ess >= min_ess)
+            good &= chi_square(self.layout, median, m[:, rows], noise, self.floor) <= CHI2_GATE
             p[:, rows[good]] = median[:, good]
             std[:, rows[good]] = post_std[:, good]
+            pending[rows[good]] = False
         return p, std
 
     def _flag(self, p, unit_cov, residual, in_domain, noise, flags):

@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from service.batcher import Batcher
 from service.registry import Registry
 from service.settings import Settings
 
@@ -14,9 +15,14 @@ def get_registry(request: Request) -> Registry:
     return request.app.state.registry
 
 
+def get_batcher(request: Request) -> Batcher:
+    return request.app.state.batcher
+
+
 def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
+BatcherDep = Annotated[Batcher, Depends(get_batcher)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]

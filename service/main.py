@@ -10,6 +10,7 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from efiln import __version__
 from service import errors
+from service.batcher import Batcher
 from service.metrics import MetricsMiddleware
 from service.registry import Registry
 from service.routes import forward, health, localize, models
@@ -33,6 +34,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="EFILN localization service", version=__version__, lifespan=lifespan)
     app.state.settings = settings
+    app.state.batcher = Batcher()
     app.state.registry = Registry(settings.default_model)  # empty until the lifespan has loaded
     errors.install(app)
     if settings.cors_origins:

@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import numpy as np
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
 from service import body
 from service.body import ApiError, answer
-from service.deps import RegistryDep, SettingsDep
+from service.deps import BatcherDep, RegistryDep, SettingsDep
 from service.registry import Served, UnknownModel
 from service.schemas import ERRORS, LocalizeRequest, LocalizeResponse, request_body
 
 router = APIRouter(tags=["localize"])
 
-# Batches up to this size are computed on the event loop (well under a
-# millisecond); larger ones in a worker thread so health checks stay prompt.
+# Batches up to this size join the micro-batcher and are computed on the
+# event loop (well under a millisecond); larger ones run in a worker thread,
+# so health checks stay prompt.
 INLINE_ROWS = 64
 ALLOWED = {"fields", "model", "refine", "noise"}
 
@@ -38,21 +40,21 @@ def model_ref(served: Served) -> dict:
     responses=ERRORS,
     openapi_extra=request_body(LocalizeRequest),
 )
-async def localize(request: Request, registry: RegistryDep, settings: SettingsDep):
+async def localize(request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
     """Positions for a batch of readings; see the HTTP contract."""
     payload = await body.read_json(request, settings.max_body_bytes)
     body.unknown_keys(payload, ALLOWED)
     fields = body.vectors(payload, "fields", settings.max_rows)
     refine = body.optional_bool(payload, "refine", True)
     noise = body.optional_noise(payload, settings.default_noise)
+    zero = ~np.any(fields != 0, axis=1)
+    if zero.any():
+        raise ApiError(422, f"'fields' row {int(np.argmax(zero))} is a zero field: it carries no position")
     served = resolve(registry, body.optional_model(payload), request)
-    try:
-        if len(fields) <= INLINE_ROWS:
-            fixes = served.localizer.localize(fields, refine=refine, noise=noise)
-        else:
-            fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
-    except ValueError as exc:  # e.g. an all-zero reading
-        raise ApiError(422, str(exc)) from None
+    if len(fields) <= INLINE_ROWS:
+        fixes = await batcher.localize(served.localizer, fields, refine, noise)
+    else:
+        fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
     request.scope["efiln.rows"] = len(fields)
     result = {
         "model": model_ref(served),

@@ -65,7 +65,7 @@ async def test_large_batch_runs_off_the_event_loop_and_keeps_order(client):
         (b'{"fields": [[1, null, 3]]}', 422, "non-numeric"),
         (b'{"fields": [5]}', 422, "list of 3 numbers"),
         (b'{"fields": [[1e400, 1, 1]]}', 422, "not finite"),
-        (b'{"fields": [[0, 0, 0]]}', 422, "zero field"),
+        (b'{"fields": [[1, 2, 3], [0, 0, 0]]}', 422, "row 1 is a zero field"),
         (b'{"fields": [[1, 2, 3]], "refine": "yes"}', 422, "refine"),
         (b'{"fields": [[1, 2, 3]], "noise": -1}', 422, "noise"),
         (b'{"fields": [[1, 2, 3]], "noise": "high"}', 422, "noise"),
@@ -105,3 +105,30 @@ async def test_forward_matches_an_independent_coulomb_computation(client):
 async def test_forward_refuses_a_position_on_an_electrode(client):
     r = await client.post("/v1/forward", json={"positions": [[1, 2, 3], [0, 0, 100]]})
     assert r.status_code == 422 and "row 1" in r.json()["detail"]
+
+
+async def test_concurrent_small_requests_each_get_their_own_answer(client):
+    import anyio
+
+    truth = DOMAIN.sample(24, np.random.default_rng(6))
+    answers = {}
+
+    async def one(i, noise):
+        body = {"fields": readings(truth[i : i + 1])}
+        if noise:
+            body["noise"] = noise
+        answers[i] = (await client.post("/v1/localize", json=body)).json()
+
+    async with anyio.create_task_group() as tg:
+        for i in range(len(truth)):
+            tg.start_soon(one, i, 0.05 if i % 3 == 0 else None)
+    for i, body in answers.items():
+        assert len(body["positions"]) == 1
+        if i % 3:
+            np.testing.assert_allclose(body["positions"][0], truth[i], atol=1e-6)
+            assert max(body["std"][0]) == 0
+        else:  # noise stated: the posterior median, the same as asked alone
+            alone = (await client.post("/v1/localize", json={"fields": readings(truth[i : i + 1]), "noise": 0.05})).json()
+            np.testing.assert_allclose(body["positions"], alone["positions"], atol=1e-6)
+            np.testing.assert_allclose(body["std"], alone["std"], rtol=1e-6)
+            assert max(body["std"][0]) > 0

@@ -1,0 +1,135 @@
+"""The service over loopback, measured by wrk, baselines in the same run.
+
+    python bench/service.py [--duration 10] [--connections 8] [--models models]
+
+Starts `efiln serve` (one uvicorn worker) on a free port, waits for /readyz,
+then drives it with wrk (Debian's `wrk` package): /healthz as the baseline,
+/v1/localize at batch 1, and at batch 10,000 with and without refinement.
+Prints requests/s, readings/s and latency percentiles per case, and the
+batch-1 throughput as a share of /healthz's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import orjson
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from efiln import physics  # noqa: E402
+
+POST_SCRIPT = """
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "application/json"
+local f = io.open("{body}", "rb")
+wrk.body = f:read("*all")
+f:close()
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_ready(url: str, timeout: float = 60) -> float:
+    start = time.perf_counter()
+    while time.perf_counter() - start < timeout:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return time.perf_counter() - start
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError("service did not become ready")
+
+
+def parse_wrk(output: str) -> dict:
+    def seconds(text: str) -> float:
+        value, unit = re.match(r"([\d.]+)(us|ms|s)", text).groups()
+        return float(value) * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[unit]
+
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", output).group(1))
+    pct = {p: seconds(v) for p, v in re.findall(r"^\s+(50|90|99)%\s+(\S+)", output, flags=re.M)}
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", output)
+    socket_errors = re.search(r"Socket errors: (.*)", output)
+    return {"rps": rps, "p50": pct.get("50"), "p90": pct.get("90"), "p99": pct.get("99"),
+            "non_2xx": int(errors.group(1)) if errors else 0, "socket_errors": socket_errors.group(1) if socket_errors else ""}
+
+
+def wrk(url: str, duration: int, connections: int, script: Path | None = None) -> dict:
+    cmd = ["wrk", "-t2", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
+    if script:
+        cmd += ["-s", str(script)]
+    out = subprocess.run(cmd + [url], capture_output=True, text=True, check=True).stdout
+    return parse_wrk(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=int, default=10)
+    parser.add_argument("--connections", type=int, default=8)
+    parser.add_argument("--models", default=str(ROOT / "models"))
+    args = parser.parse_args()
+    if not shutil.which("wrk"):
+        sys.exit("wrk not found: apt-get install wrk")
+
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "EFILN_MODELS_DIR": args.models, "EFILN_LOG_LEVEL": "warning"}
+    server = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=env, cwd=ROOT)
+    tmp = Path(tempfile.mkdtemp(prefix="efiln-bench-"))
+    try:
+        ready_s = wait_ready(url)
+        info = httpx.get(f"{url}/v1/models").json()["models"]
+        default = next(m for m in info if m["default"])
+        layout = physics.Layout.from_dict(default["layout"])
+        domain = physics.Domain.from_dict(default["domain"])
+        rng = np.random.default_rng(0)
+
+        def script(name: str, rows: int, **extra) -> Path:
+            fields = physics.field(layout, domain.sample(rows, rng))
+            (tmp / f"{name}.json").write_bytes(orjson.dumps({"fields": fields, **extra}, option=orjson.OPT_SERIALIZE_NUMPY))
+            path = tmp / f"{name}.lua"
+            path.write_text(POST_SCRIPT.format(body=tmp / f"{name}.json"))
+            return path
+
+        cases = [
+            ("GET /healthz", 0, f"{url}/healthz", None),
+            ("localize batch 1", 1, f"{url}/v1/localize", script("one", 1)),
+            ("localize batch 1, 5 % noise", 1, f"{url}/v1/localize", script("one_noisy", 1, noise=0.05)),
+            ("localize batch 10,000, refine false", 10_000, f"{url}/v1/localize", script("big_raw", 10_000, refine=False)),
+            ("localize batch 10,000, refined", 10_000, f"{url}/v1/localize", script("big", 10_000)),
+        ]
+        results = {}
+        for name, rows, target, lua in cases:
+            results[name] = wrk(target, args.duration, args.connections, lua) | {"rows": rows}
+        print(f"one uvicorn worker, loopback, wrk -t2 -c{args.connections} -d{args.duration}s; ready after {ready_s:.1f} s")
+        print(f"{'case':38s} {'req/s':>9s} {'readings/s':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'errors':>7s}")
+        for name, r in results.items():
+            readings = f"{r['rps'] * r['rows']:,.0f}" if r["rows"] else "-"
+            print(f"{name:38s} {r['rps']:9,.0f} {readings:>11s} {r['p50'] * 1e3:8.2f} {r['p99'] * 1e3:8.2f} {r['non_2xx']:7d} {r['socket_errors']}")
+        share = results["localize batch 1"]["rps"] / results["GET /healthz"]["rps"]
+        print(f"batch-1 localize throughput / healthz throughput: {share:.0%}")
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

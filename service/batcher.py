@@ -1,0 +1,59 @@
+"""Micro-batching: concurrent small requests share one Localizer call.
+
+A batch-1 request costs little to parse but the solver's fixed cost per call
+(a few hundred microseconds of numpy dispatch) dwarfs its one row. Requests
+that arrive together (same bundle, `refine` and `noise`) are queued, and one
+callback, scheduled with `call_soon` so that it runs once the event loop has
+taken in everything already received, solves them as one batch and hands
+each request its slice. No request waits for a timer: a lone request is
+solved on the next turn of the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass
+
+import numpy as np
+
+from efiln.solver import Fixes
+
+
+@dataclass
+class _Waiting:
+    fields: np.ndarray
+    future: asyncio.Future
+
+
+class Batcher:
+    def __init__(self) -> None:
+        self._pending: dict[tuple, tuple[object, list[_Waiting]]] = {}
+        self._scheduled = False
+
+    async def localize(self, localizer, fields: np.ndarray, refine: bool, noise: float) -> Fixes:
+        loop = asyncio.get_running_loop()
+        waiting = _Waiting(fields, loop.create_future())
+        key = (id(localizer), refine, noise)
+        self._pending.setdefault(key, (localizer, []))[1].append(waiting)
+        if not self._scheduled:
+            self._scheduled = True
+            loop.call_soon(self._flush)
+        return await waiting.future
+
+    def _flush(self) -> None:
+        self._scheduled = False
+        pending, self._pending = self._pending, {}
+        for (_, refine, noise), (localizer, group) in pending.items():
+            try:
+                fixes = localizer.localize(np.concatenate([w.fields for w in group]), refine=refine, noise=noise)
+            except Exception as exc:  # each waiter gets the error, the loop goes on
+                for w in group:
+                    if not w.future.done():
+                        w.future.set_exception(exc)
+                continue
+            start = 0
+            for w in group:
+                end = start + len(w.fields)
+                if not w.future.done():  # a client that hung up has cancelled its future
+                    w.future.set_result(fixes.rows(start, end))
+                start = end
