@@ -325,7 +325,8 @@ class Localizer:
         """
         p, converged = levenberg_marquardt(self.layout, m, start, self.max_step)
         miss = self._misses(p, m)
-        inside = self.domain.contains(p.T)
+        # Far outside only: a noisy reading near a face may rightly root just outside.
+        inside = self.domain.contains(p.T, tolerance=0.1 * self.span)
         retry = np.flatnonzero(~converged | (miss > RETRY_MISFIT) | ~inside)
         if retry.size == 0:
             return p, converged

@@ -1,12 +1,11 @@
 """Micro-batching: concurrent small requests share one Localizer call.
 
-A batch-1 request costs little to parse but the solver's fixed cost per call
-(a few hundred microseconds of numpy dispatch) dwarfs its one row. Requests
-that arrive together (same bundle, `refine` and `noise`) are queued, and one
-callback, scheduled with `call_soon` so that it runs once the event loop has
-taken in everything already received, solves them as one batch and hands
-each request its slice. No request waits for a timer: a lone request is
-solved on the next turn of the loop.
+A batch-1 request costs little to parse, but the solver's fixed cost per
+call (a few milliseconds of numpy dispatch at any small batch size) dwarfs
+its one row. Requests that arrive within `window` seconds of the first
+(same bundle, `refine` and `noise`) are queued, solved as one batch, and
+each handed its slice. A lone request waits the window once (1 ms by
+default, EFILN_BATCH_WINDOW_MS).
 """
 
 from __future__ import annotations
@@ -26,7 +25,8 @@ class _Waiting:
 
 
 class Batcher:
-    def __init__(self) -> None:
+    def __init__(self, window: float) -> None:
+        self.window = window
         self._pending: dict[tuple, tuple[object, list[_Waiting]]] = {}
         self._scheduled = False
 
@@ -37,7 +37,7 @@ class Batcher:
         self._pending.setdefault(key, (localizer, []))[1].append(waiting)
         if not self._scheduled:
             self._scheduled = True
-            loop.call_soon(self._flush)
+            loop.call_later(self.window, self._flush)
         return await waiting.future
 
     def _flush(self) -> None:

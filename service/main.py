@@ -34,7 +34,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="EFILN localization service", version=__version__, lifespan=lifespan)
     app.state.settings = settings
-    app.state.batcher = Batcher()
+    app.state.batcher = Batcher(settings.batch_window_ms / 1000)
     app.state.registry = Registry(settings.default_model)  # empty until the lifespan has loaded
     errors.install(app)
     if settings.cors_origins:

@@ -22,6 +22,7 @@ class Settings(BaseSettings):
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated allowed origins")
     log_level: str = Field("info", description="uvicorn and service log level")
     workers: int = Field(1, gt=0, description="uvicorn worker processes")
+    batch_window_ms: float = Field(1.0, ge=0, le=100, description="how long small requests gather into one solver call")
 
     @field_validator("cors_origins", mode="before")
     @classmethod
