@@ -132,47 +132,37 @@ def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator) -> np.
     return fields + level * np.abs(fields) * rng.standard_normal(fields.shape)
 
 
-def field_components(layout: Layout, x: np.ndarray, y: np.ndarray, z: np.ndarray, jacobian: bool = False):
-    """The forward model on coordinate arrays (any shape, float64).
+def field_stacked(layout: Layout, p: np.ndarray, jacobian: bool = False):
+    """The forward model on stacked coordinates p (3, ...), float64.
 
-    Returns (ex, ey, ez) and, with `jacobian`, the six distinct entries of the
-    symmetric dE_i/dp_j (E is a gradient field): (xx, yy, zz, xy, xz, yz).
-    For one source, dE/dp = k (I / r^3 - 3 d d^T / r^5). Working on separate
-    coordinate arrays keeps every operation a contiguous elementwise one,
-    which is what makes the batched solver fast.
+    Returns E (3, ...) and, with `jacobian`, dE_i/dp_j (3, 3, ...), symmetric
+    because E is a gradient field: for one source dE/dp = k (I / r^3 -
+    3 d d^T / r^5). Electrodes are a leading axis, not a Python loop, so the
+    cost in numpy calls does not grow with them; keeping coordinates first
+    makes every operation contiguous, which is what the batched solver needs.
     """
-    ex, ey, ez = np.zeros_like(x), np.zeros_like(x), np.zeros_like(x)
-    jac = [np.zeros_like(x) for _ in range(6)] if jacobian else None
-    for (sx, sy, sz), k in zip(layout.positions, layout.coefficients):
-        dx, dy, dz = x - sx, y - sy, z - sz
-        r2 = dx * dx + dy * dy + dz * dz
-        k_r3 = k / (r2 * np.sqrt(r2))
-        ex += k_r3 * dx
-        ey += k_r3 * dy
-        ez += k_r3 * dz
-        if jacobian:
-            k3_r5 = 3.0 * k_r3 / r2
-            jac[0] += k_r3 - k3_r5 * dx * dx
-            jac[1] += k_r3 - k3_r5 * dy * dy
-            jac[2] += k_r3 - k3_r5 * dz * dz
-            jac[3] -= k3_r5 * dx * dy
-            jac[4] -= k3_r5 * dx * dz
-            jac[5] -= k3_r5 * dy * dz
-    return (ex, ey, ez), (tuple(jac) if jacobian else None)
+    extra = (1,) * (p.ndim - 1)
+    d = p[None] - layout.positions.reshape((-1, 3) + extra)  # (E, 3, ...)
+    r2 = np.einsum("ei...,ei...->e...", d, d)
+    k_r3 = layout.coefficients.reshape((-1,) + extra) / (r2 * np.sqrt(r2))
+    e = np.einsum("e...,ei...->i...", k_r3, d)
+    if not jacobian:
+        return e, None
+    jac = -np.einsum("e...,ei...,ej...->ij...", 3.0 * k_r3 / r2, d, d)
+    diagonal = k_r3.sum(axis=0)
+    for i in range(3):
+        jac[i, i] += diagonal
+    return e, jac
 
 
 def field(layout: Layout, points: np.ndarray) -> np.ndarray:
     """E at each point: (N, 3) positions in m -> (N, 3) fields in V/m."""
     points = np.asarray(points, dtype=np.float64)
-    e, _ = field_components(layout, points[..., 0], points[..., 1], points[..., 2])
-    return np.stack(e, axis=-1)
+    return np.moveaxis(field_stacked(layout, np.moveaxis(points, -1, 0))[0], 0, -1)
 
 
 def field_and_jacobian(layout: Layout, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """E and dE_i/dp_j at each point: (N, 3) and (N, 3, 3)."""
     points = np.asarray(points, dtype=np.float64)
-    e, (xx, yy, zz, xy, xz, yz) = field_components(
-        layout, points[..., 0], points[..., 1], points[..., 2], jacobian=True
-    )
-    jac = np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=-1).reshape(points.shape + (3,))
-    return np.stack(e, axis=-1), jac
+    e, jac = field_stacked(layout, np.moveaxis(points, -1, 0), jacobian=True)
+    return np.moveaxis(e, 0, -1), np.moveaxis(jac, (0, 1), (-2, -1))

@@ -18,9 +18,10 @@ solver finishes the job:
    azimuth on the plane z = 50), out-of-domain answers, rows that did not
    converge, readings that Coulomb's law cannot produce.
 
-Internally coordinates are kept as separate arrays (3, N) and symmetric 3x3
-matrices as their six entries, so every step is a contiguous elementwise
-numpy operation: ~10x faster than batched (N, 3, 3) linear algebra.
+Internally coordinates are stacked (3, N) and 3x3 matrices (3, 3, N), batch
+axis last: every step is a handful of contiguous numpy operations whatever
+the batch size, so a batch of one costs little more than its fixed overhead
+and a batch of 10,000 runs at memory speed.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efiln.physics import Domain, Layout, field_components
+from efiln.physics import Domain, Layout, field_stacked
 
 NOISE_FLOOR = 1e-3  # sigma_i >= level * NOISE_FLOOR * |E|
 # A direction is unobservable where 5 % noise would leave more than a quarter
@@ -43,27 +44,27 @@ MIN_EFFECTIVE_SAMPLES = 8
 CHI2_GATE = 16.3  # chi-square, 3 degrees of freedom, p = 0.001
 RETRY_MISFIT = 1e-9  # relative misfit after LM above which a row is retried from fixed starts
 
-# Index pairs of the six stored entries of a symmetric 3x3: xx yy zz xy xz yz.
-_SYM = {(0, 0): 0, (1, 1): 1, (2, 2): 2, (0, 1): 3, (1, 0): 3, (0, 2): 4, (2, 0): 4, (1, 2): 5, (2, 1): 5}
+_EYE = np.eye(3)[:, :, None]
+# Cyclic index arrays: cofactor (i, j) = A[i+1, j+1] A[i+2, j+2] - A[i+1, j+2] A[i+2, j+1].
+_R1 = np.repeat(((np.arange(3) + 1) % 3)[:, None], 3, axis=1)
+_R2 = np.repeat(((np.arange(3) + 2) % 3)[:, None], 3, axis=1)
+_C1, _C2 = _R1.T, _R2.T
 
 
-def _entry(sym, a, b):
-    return sym[_SYM[a, b]]
-
-
-def sym_inverse(sym):
-    """Inverse of symmetric 3x3 matrices given as six arrays; NaN/inf where singular."""
-    a, b, c, d, e, f = sym  # xx yy zz xy xz yz
-    c00, c11, c22 = b * c - f * f, a * c - e * e, a * b - d * d
-    c01, c02, c12 = e * f - d * c, d * f - b * e, d * e - a * f
+def inverse3(a: np.ndarray) -> np.ndarray:
+    """Inverses of 3x3 matrices stacked (3, 3, N), by cofactors; inf/NaN where singular."""
+    cof = a[_R1, _C1] * a[_R2, _C2] - a[_R1, _C2] * a[_R2, _C1]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv_det = 1.0 / (a * c00 + d * c01 + e * c02)
-        return tuple(v * inv_det for v in (c00, c11, c22, c01, c02, c12))
+        return cof.transpose(1, 0, 2) / np.einsum("jn,jn->n", a[0], cof[0])
 
 
-def sym_apply(sym, v):
-    """Matrix-vector product of six-entry symmetric matrices with (3, N) vectors."""
-    return np.stack([sum(_entry(sym, i, j) * v[j] for j in range(3)) for i in range(3)])
+def apply3(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(3, 3, N) matrices times (3, N) vectors."""
+    return np.einsum("ijn,jn->in", a, v)
+
+
+def diagonal(a: np.ndarray) -> np.ndarray:
+    return np.einsum("iin->in", a)
 
 
 def sigma(e, level: float, floor: float = NOISE_FLOOR):
@@ -71,24 +72,25 @@ def sigma(e, level: float, floor: float = NOISE_FLOOR):
 
     level 0 gives the std per unit relative noise.
     """
-    magnitude = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    magnitude = np.sqrt(np.einsum("i...,i...->...", e, e))
     scale = level if level > 0 else 1.0
     return scale * np.maximum(np.abs(e), floor * magnitude)
 
 
-def information(jac, weight):
-    """J^T W^2 J as six arrays, for the symmetric Jacobian `jac` and weights (3, N)."""
-    w2 = weight * weight
-    return tuple(
-        sum(w2[k] * _entry(jac, k, a) * _entry(jac, k, b) for k in range(3))
-        for a, b in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-    )
+def _normal_equations(jac, weight, r):
+    """J^T W^2 J (3, 3, N) and J^T W r (3, N) for weighted residuals r."""
+    jw = jac * weight[:, None, :]
+    return np.einsum("kan,kbn->abn", jw, jw), np.einsum("kan,kn->an", jw, r)
 
 
-def _misfit(layout, p, readings, weight):
-    e, jac = field_components(layout, p[0], p[1], p[2], jacobian=True)
-    r = (np.stack(e) - readings) * weight
-    return r, jac, np.sum(r * r, axis=0)
+def _capped(step: np.ndarray, max_step: float) -> tuple[np.ndarray, np.ndarray]:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        size = np.sqrt(np.einsum("in,in->n", step, step))
+        return step * np.minimum(1.0, max_step / size), size
+
+
+def _relative_weight(readings: np.ndarray) -> np.ndarray:
+    return np.broadcast_to(1.0 / np.sqrt(np.einsum("in,in->n", readings, readings)), readings.shape)
 
 
 def levenberg_marquardt(
@@ -102,10 +104,11 @@ def levenberg_marquardt(
     and a far better-conditioned path to it. Returns positions (3, N) and a
     converged mask; only columns still moving are computed each iteration.
     """
-    weight = np.broadcast_to(1.0 / np.sqrt(np.sum(readings * readings, axis=0)), readings.shape)
+    weight = _relative_weight(readings)
     p = np.array(start, dtype=np.float64)
-    r, jac, cost = _misfit(layout, p, readings, weight)
-    jac = np.stack(jac)
+    e, jac = field_stacked(layout, p, jacobian=True)
+    r = (e - readings) * weight
+    cost = np.einsum("in,in->n", r, r)
     # Plain Gauss-Newton first (lam 0): damping any direction is costly where
     # one is weakly observed (near the paper's midplane the azimuth's curvature
     # is ~1e-6 of the others'). A step that fails brings the damping in.
@@ -115,24 +118,20 @@ def levenberg_marquardt(
     for _ in range(max_iter):
         if active.size == 0:
             break
-        j_a, w_a = jac[:, active], weight[:, active]
-        info = information(j_a, w_a)
-        grad = np.stack([sum(w_a[k] * _entry(j_a, k, a) * r[k, active] for k in range(3)) for a in range(3)])
-        damping = 1.0 + lam[active]
-        damped = (info[0] * damping, info[1] * damping, info[2] * damping) + info[3:]
-        step = -sym_apply(sym_inverse(damped), grad)
-        with np.errstate(invalid="ignore"):
-            step_size = np.sqrt(np.sum(step * step, axis=0))
-            step *= np.minimum(1.0, max_step / step_size)
+        w_a = weight[:, active]
+        info, grad = _normal_equations(jac[:, :, active], w_a, r[:, active])
+        step, step_size = _capped(-apply3(inverse3(info * (1.0 + lam[active] * _EYE)), grad), max_step)
         trial = p[:, active] + step
-        r_t, jac_t, cost_t = _misfit(layout, trial, readings[:, active], w_a)
+        e_t, jac_t = field_stacked(layout, trial, jacobian=True)
+        r_t = (e_t - readings[:, active]) * w_a
+        cost_t = np.einsum("in,in->n", r_t, r_t)
         better = np.isfinite(cost_t) & (cost_t <= cost[active])
         take = active[better]
         p[:, take], r[:, take], cost[take] = trial[:, better], r_t[:, better], cost_t[better]
-        jac[:, take] = np.stack(jac_t)[:, better]
+        jac[:, :, take] = jac_t[:, :, better]
         lam[take] /= 3
         lam[active[~better]] = np.maximum(lam[active[~better]] * 4, 1e-4)
-        small = better & (step_size <= tol * (1.0 + np.sqrt(np.sum(trial * trial, axis=0))))
+        small = better & (step_size <= tol * (1.0 + np.sqrt(np.einsum("in,in->n", trial, trial))))
         exact = cost[active] <= 1e-30
         stuck = lam[active] > 1e10
         converged[active[small | exact]] = True
@@ -148,33 +147,33 @@ def newton_best(layout: Layout, readings: np.ndarray, start: np.ndarray, max_ste
     its good steps and crawl), yet it lands on the root in a few steps.
     Returns positions (3, N) and their misfits |E(p) - m|^2 / |m|^2.
     """
-    weight = np.broadcast_to(1.0 / np.sqrt(np.sum(readings * readings, axis=0)), readings.shape)
+    weight = _relative_weight(readings)
     p = np.array(start, dtype=np.float64)
     best, best_cost = p.copy(), np.full(p.shape[1], np.inf)
     for _ in range(iterations):
-        r, jac, cost = _misfit(layout, p, readings, weight)
+        e, jac = field_stacked(layout, p, jacobian=True)
+        r = (e - readings) * weight
+        cost = np.einsum("in,in->n", r, r)
         improved = np.isfinite(cost) & (cost < best_cost)
         best[:, improved], best_cost[improved] = p[:, improved], cost[improved]
-        info = information(jac, weight)
-        grad = np.stack([sum(weight[k] * _entry(jac, k, a) * r[k] for k in range(3)) for a in range(3)])
-        step = -sym_apply(sym_inverse(info), grad)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            step *= np.minimum(1.0, max_step / np.sqrt(np.sum(step * step, axis=0)))
+        info, grad = _normal_equations(jac, weight, r)
+        step, _ = _capped(-apply3(inverse3(info), grad), max_step)
         p = np.where(np.isfinite(step), p + step, best)  # a singular step: back to the best
     return best, best_cost
 
 
-def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float = NOISE_FLOOR):
-    """Cramer-Rao covariance at positions (3, N), as six arrays.
+def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float = NOISE_FLOOR) -> np.ndarray:
+    """Cramer-Rao covariance (3, 3, N) at positions p (3, N).
 
     level 0 gives the covariance per unit relative noise (scale by level^2).
     """
-    e, jac = field_components(layout, p[0], p[1], p[2], jacobian=True)
-    info = information(jac, 1.0 / sigma(np.stack(e), level, floor))
+    e, jac = field_stacked(layout, p, jacobian=True)
+    jw = jac / sigma(e, level, floor)[:, None, :]
+    info = np.einsum("kan,kbn->abn", jw, jw)
     # A guard 1e-12 below the total information keeps singular rows finite and
     # positive (their std then reads ~1e6 x the well-observed ones: unobservable).
-    guard = (info[0] + info[1] + info[2]) * 1e-12 + 1e-300
-    return sym_inverse((info[0] + guard, info[1] + guard, info[2] + guard) + info[3:])
+    info += _EYE * (np.einsum("iin->n", info) * 1e-12 + 1e-300)
+    return inverse3(info)
 
 
 _STANDARD_SAMPLES: dict[int, np.ndarray] = {}
@@ -188,9 +187,9 @@ def standard_samples(count: int) -> np.ndarray:
     return _STANDARD_SAMPLES[count]
 
 
-def cholesky(sym):
-    """Lower Cholesky factor of six-entry SPD matrices, as a dict (i, j) -> array."""
-    a, b, c, d, e, f = sym
+def cholesky(cov: np.ndarray) -> dict:
+    """Lower Cholesky factors of (3, 3, N) SPD matrices, as a dict (i, j) -> (N,)."""
+    a, b, c, d, e, f = cov[0, 0], cov[1, 1], cov[2, 2], cov[0, 1], cov[0, 2], cov[1, 2]
     l00 = np.sqrt(a)
     l10, l20 = d / l00, e / l00
     l11 = np.sqrt(np.maximum(b - l10 * l10, 0))
@@ -201,8 +200,7 @@ def cholesky(sym):
 
 def chi_square(layout: Layout, p: np.ndarray, readings: np.ndarray, level: float, floor: float = NOISE_FLOOR):
     """Sum of squared normalized misfits of readings (3, N) at positions p (3, N)."""
-    e, _ = field_components(layout, p[0], p[1], p[2])
-    e = np.stack(e)
+    e, _ = field_stacked(layout, p)
     return np.sum(((e - readings) / sigma(e, level, floor)) ** 2, axis=0)
 
 
@@ -217,7 +215,7 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
 def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor=NOISE_FLOOR, samples=POSTERIOR_SAMPLES):
     """Per-axis posterior median and std under a uniform prior on `domain`.
 
-    readings, centre: (3, N); cov: six arrays. Importance sampling from
+    readings, centre: (3, N); cov: (3, 3, N). Importance sampling from
     N(centre, PROPOSAL_SCALE^2 cov). Returns median (3, N), std (3, N) and
     the effective sample size (N,).
     """
@@ -227,8 +225,7 @@ def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor
         centre[i][:, None] + PROPOSAL_SCALE * sum(chol[i, j][:, None] * z[j][None, :] for j in range(i + 1))
         for i in range(3)
     ])  # (3, N, K)
-    e, _ = field_components(layout, cand[0], cand[1], cand[2])
-    e = np.stack(e)
+    e, _ = field_stacked(layout, cand)
     s = sigma(e, level, floor)
     resid = (readings[:, :, None] - e) / s
     logw = -0.5 * np.sum(resid * resid, axis=0) - np.sum(np.log(s), axis=0) + 0.5 * np.sum(z * z, axis=0)
@@ -298,7 +295,7 @@ class Localizer:
             for i in np.flatnonzero(~converged):
                 flags[i].append("not-converged")
         unit_cov = fisher_covariance(self.layout, p, 0.0, self.floor)
-        std = noise * np.sqrt(np.stack(unit_cov[:3]))
+        std = noise * np.sqrt(diagonal(unit_cov))
         if refine and noise > 0:
             p, std = self._posterior(m, p, std, unit_cov, noise, guess)
         residual = self._misses(p, m)
@@ -309,8 +306,8 @@ class Localizer:
 
     def _misses(self, p, m):
         """Relative misfit |E(p) - m| / |m| per column; inf where not finite."""
-        e, _ = field_components(self.layout, p[0], p[1], p[2])
-        miss = np.sqrt(np.sum((np.stack(e) - m) ** 2, axis=0) / np.sum(m * m, axis=0))
+        e, _ = field_stacked(self.layout, p)
+        miss = np.sqrt(np.sum((e - m) ** 2, axis=0) / np.sum(m * m, axis=0))
         return np.where(np.isfinite(miss), miss, np.inf)
 
     def _root(self, m, start):
@@ -364,13 +361,14 @@ class Localizer:
         # the domain cuts off most of the proposal, and any in-domain median
         # that explains the reading beats a twin outside.
         for centre, cov, min_ess in ((root, unit_cov, MIN_EFFECTIVE_SAMPLES), (guess, None, 2)):
-            cov = cov or fisher_covariance(self.layout, centre, 0.0, self.floor)
-            spread = noise * np.sqrt(np.stack(cov[:3]))
+            if cov is None:
+                cov = fisher_covariance(self.layout, centre, 0.0, self.floor)
+            spread = noise * np.sqrt(diagonal(cov))
             near = np.all((centre >= lo - 3 * spread) & (centre <= hi + 3 * spread), axis=0)
             rows = np.flatnonzero(pending & near & np.all(spread < 0.5 * (hi - lo), axis=0))
             if rows.size == 0:
                 continue
-            cov_rows = tuple(noise * noise * c[rows] for c in cov)
+            cov_rows = noise * noise * cov[:, :, rows]
             median, post_std, ess = posterior_median(
                 self.layout, self.domain, m[:, rows], centre[:, rows], cov_rows, noise, self.floor
             )
@@ -382,10 +380,10 @@ class Localizer:
         return p, std
 
     def _flag(self, p, unit_cov, residual, in_domain, noise, flags):
-        total = unit_cov[0] + unit_cov[1] + unit_cov[2]  # >= the largest eigenvalue
+        total = np.einsum("iin->n", unit_cov)  # >= the largest eigenvalue
         tangent = np.stack([-p[1], p[0], np.zeros_like(p[0])])
         tangent /= np.maximum(np.sqrt(np.sum(tangent * tangent, axis=0)), 1e-300)
-        azimuth_var = np.sum(tangent * sym_apply(unit_cov, tangent), axis=0)
+        azimuth_var = np.einsum("in,ijn,jn->n", tangent, unit_cov, tangent)
         with np.errstate(invalid="ignore"):
             unobservable = ~(np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * self.span)
             along_azimuth = azimuth_var >= AZIMUTH_SHARE * total

@@ -40,7 +40,7 @@ def posterior_estimates(layout, domain, truth, reading, level, half_width=8.0):
         lo, hi = np.maximum(truth - half, lo_d), np.minimum(truth + half, hi_d)
         axes = [np.linspace(a, b, GRID) for a, b in zip(lo, hi)]
         gx, gy, gz = np.meshgrid(*axes, indexing="ij")
-        e, _ = physics.field_components(layout, gx, gy, gz)
+        e, _ = physics.field_stacked(layout, np.stack([gx, gy, gz]))
         logp = np.zeros_like(gx)
         for comp, measured in zip(e, reading):
             s = level * np.abs(comp)

@@ -62,7 +62,7 @@ def test_jacobian_matches_finite_differences():
         fd = (physics.field(layout, points + step) - physics.field(layout, points - step)) / (2 * h)
         np.testing.assert_allclose(jac[:, :, j], fd, rtol=1e-6, atol=1e-9 * np.abs(jac).max())
     # E is a gradient field, so its Jacobian is symmetric.
-    np.testing.assert_allclose(jac, np.swapaxes(jac, 1, 2), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(jac, np.swapaxes(jac, 1, 2), rtol=0, atol=1e-14 * np.abs(jac).max())
 
 
 def test_layout_dict_round_trip_matches_spec_shape():

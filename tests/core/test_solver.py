@@ -105,12 +105,8 @@ def test_localizer_from_a_real_bundle(tiny_bundle):
     assert np.percentile(np.linalg.norm(fixes.positions - truth, axis=1), 99) < 1e-6
 
 
-def test_symmetric_inverse_matches_numpy():
+def test_batched_inverse_matches_numpy():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(50, 3, 3))
     spd = a @ a.transpose(0, 2, 1) + np.eye(3)
-    six = tuple(spd[:, i, j] for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)))
-    inv = solver.sym_inverse(six)
-    ref = np.linalg.inv(spd)
-    for value, (i, j) in zip(inv, ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
-        np.testing.assert_allclose(value, ref[:, i, j], rtol=1e-10)
+    np.testing.assert_allclose(solver.inverse3(np.moveaxis(spd, 0, -1)), np.moveaxis(np.linalg.inv(spd), 0, -1), rtol=1e-10)
