@@ -1,4 +1,8 @@
-"""Dependencies as Annotated aliases, so routes say what they need by type."""
+"""Dependencies as Annotated aliases, so routes say what they need by type.
+
+They are `async def` on purpose: FastAPI runs a plain `def` dependency in a
+worker thread, a hop that costs more than a batch-1 localization.
+"""
 
 from __future__ import annotations
 
@@ -11,15 +15,15 @@ from service.registry import Registry
 from service.settings import Settings
 
 
-def get_registry(request: Request) -> Registry:
+async def get_registry(request: Request) -> Registry:
     return request.app.state.registry
 
 
-def get_batcher(request: Request) -> Batcher:
+async def get_batcher(request: Request) -> Batcher:
     return request.app.state.batcher
 
 
-def get_app_settings(request: Request) -> Settings:
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 

@@ -17,18 +17,20 @@ import numpy as np
 
 from efiln import physics
 
-GRID = 64  # points per axis of each reading's box
+GRID = 72  # points per axis of each reading's box
 
 
 def _marginal_stats(axis_values: np.ndarray, mass: np.ndarray) -> tuple[float, float]:
-    """Median (interpolated) and mean of a 1-D marginal on a grid."""
+    """Median and mean of a 1-D marginal on a regular grid.
+
+    Each node's mass is spread evenly over its cell, so the median is
+    interpolated inside the cell where the cumulative mass crosses 1/2.
+    """
+    step = axis_values[1] - axis_values[0]
     cum = np.cumsum(mass)
     i = int(np.searchsorted(cum, 0.5))
-    if i == 0:
-        median = axis_values[0]
-    else:
-        frac = (0.5 - cum[i - 1]) / max(cum[i] - cum[i - 1], 1e-300)
-        median = axis_values[i - 1] + frac * (axis_values[i] - axis_values[i - 1])
+    below = cum[i - 1] if i > 0 else 0.0
+    median = axis_values[i] - step / 2 + step * (0.5 - below) / max(mass[i], 1e-300)
     return float(median), float(np.sum(axis_values * mass))
 
 

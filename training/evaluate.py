@@ -104,7 +104,7 @@ def calibration(truth: np.ndarray, fixes) -> dict:
     return {"within_1sigma": float(np.mean(ratio <= 1)), "within_2sigma": float(np.mean(ratio <= 2))}
 
 
-def evaluate(path: Path | str, points: int = 20000, seed: int = 12345, tail_points: int = 100_000, bayes_points: int = 300) -> dict:
+def evaluate(path: Path | str, points: int = 20000, seed: int = 12345, tail_points: int = 100_000, bayes_points: int = 1000) -> dict:
     """Evaluate a bundle, write report.md and PNGs beside it, update its manifest."""
     path = Path(path)
     bundle = load_bundle(path)
