@@ -5,15 +5,17 @@ solver finishes the job:
 
 1. Levenberg-Marquardt on E(p) = m, batched over rows, float64, started from
    the network. Three readings, three unknowns: noise-free, the root is the
-   true point to float64 precision. Rows it cannot fit (a poor start) are
-   retried from fixed starts across the domain.
+   true point to float64 precision. Rows it cannot finish (a poor start, a
+   far twin root) are retried with plain Newton steps from where it stopped
+   and from a grid of starts across the domain.
 2. The Cramer-Rao covariance at the answer, from the Jacobian and the noise
    model sigma_i = level * |E_i| (the paper's), floored at floor * |E| so a
    vanishing component does not pose as a perfect one.
 3. With noise stated, the answer is the per-axis posterior median under a
    uniform prior on the domain (the estimator with the least per-axis MAE),
-   by importance sampling around the root with its Laplace covariance, and
-   the std is the posterior's. Noise-free, the root itself is the answer.
+   by importance sampling around the root with its Laplace covariance (or
+   around the network's guess when the root is a far twin), and the std is
+   the posterior's. Noise-free, the root itself is the answer.
 4. Flags: a direction the readings do not fix (on the paper's layout, the
    azimuth on the plane z = 50), out-of-domain answers, rows that did not
    converge, readings that Coulomb's law cannot produce.
