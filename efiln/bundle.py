@@ -40,6 +40,7 @@ class ScaleModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
     min: list[float]
     max: list[float]
+    symmetric: bool = False  # scaled to [-1, 1] rather than [0, 1]
 
 
 class NormalizationModel(BaseModel):

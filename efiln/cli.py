@@ -29,6 +29,7 @@ def add_train(sub) -> None:
     p.add_argument("--hidden-layers", type=int)
     p.add_argument("--activation")
     p.add_argument("--input-transform", choices=["raw", "logdir"])
+    p.add_argument("--symmetric-scaling", action=argparse.BooleanOptionalAction, help="min-max to [-1, 1] (default of preset cpu) or [0, 1] (the paper)")
     p.add_argument("--loss-weights", type=float, nargs=3, metavar=("ALPHA", "BETA", "GAMMA"))
     p.add_argument("--seed", type=int)
     p.add_argument("--device", help="auto (default), cpu, cuda, cuda:1 ...")

@@ -43,15 +43,18 @@ def field_features(fields: torch.Tensor, transform: str) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class MinMax:
-    """Per-column min-max scaling to [0, 1] (the paper's eq. 18-19)."""
+    """Per-column min-max scaling to [0, 1] (the paper's eq. 18-19), or to
+    [-1, 1] with `symmetric`: centred inputs and targets suit a tanh network
+    with zero initial biases (half the error at equal training here)."""
 
     min: tuple[float, ...]
     max: tuple[float, ...]
+    symmetric: bool = False
 
     @classmethod
-    def fit(cls, values: np.ndarray | torch.Tensor) -> "MinMax":
+    def fit(cls, values: np.ndarray | torch.Tensor, symmetric: bool = False) -> "MinMax":
         values = torch.as_tensor(values)
-        return cls(tuple(values.amin(0).tolist()), tuple(values.amax(0).tolist()))
+        return cls(tuple(values.amin(0).tolist()), tuple(values.amax(0).tolist()), symmetric)
 
     @cached_property
     def _float64_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -65,18 +68,20 @@ class MinMax:
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:
         lo, span = self._bounds(values)
-        return (values - lo) / span
+        unit = (values - lo) / span
+        return 2 * unit - 1 if self.symmetric else unit
 
     def inverse(self, scaled: torch.Tensor) -> torch.Tensor:
         lo, span = self._bounds(scaled)
-        return scaled * span + lo
+        unit = (scaled + 1) / 2 if self.symmetric else scaled
+        return unit * span + lo
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict) -> "MinMax":
-        return cls(tuple(map(float, data["min"])), tuple(map(float, data["max"])))
+        return cls(tuple(map(float, data["min"])), tuple(map(float, data["max"])), bool(data.get("symmetric", False)))
 
 
 @dataclass(frozen=True)

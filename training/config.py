@@ -29,6 +29,7 @@ class TrainConfig:
     noise: float = 0.0  # relative: each component gets sigma = noise * |E_i|
     # network
     input_transform: str = "raw"
+    symmetric_scaling: bool = False  # min-max to [-1, 1] instead of the paper's [0, 1]
     width: int = 16
     hidden_layers: int = 8
     activation: str = "tanh"

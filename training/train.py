@@ -78,7 +78,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
 
     positions, fields = make_dataset(cfg, layout, domain, rng)
     features = field_features(torch.from_numpy(fields), cfg.input_transform)
-    feature_scale, position_scale = MinMax.fit(features), MinMax.fit(positions)
+    feature_scale = MinMax.fit(features, cfg.symmetric_scaling)
+    position_scale = MinMax.fit(positions, cfg.symmetric_scaling)
     x_all = feature_scale.forward(features).to(device, dtype)
     y_all = position_scale.forward(torch.from_numpy(positions)).to(device, dtype)
     weights = torch.tensor(cfg.loss_weights, device=device, dtype=dtype)

@@ -35,3 +35,13 @@ def test_logdir_features_are_scale_free_directions():
     assert torch.isfinite(f).all()  # the midplane point has no horizontal field
     with pytest.raises(ValueError, match="unknown input transform"):
         field_features(fields, "fourier")
+
+
+def test_symmetric_minmax_maps_to_minus_one_one_and_back():
+    values = torch.from_numpy(np.random.default_rng(1).uniform(-3, 7, (500, 3)))
+    scale = MinMax.fit(values, symmetric=True)
+    scaled = scale.forward(values)
+    torch.testing.assert_close(scaled.amin(0), -torch.ones(3, dtype=scaled.dtype))
+    torch.testing.assert_close(scaled.amax(0), torch.ones(3, dtype=scaled.dtype))
+    torch.testing.assert_close(scale.inverse(scaled), values)
+    assert MinMax.from_dict(scale.to_dict()) == scale

@@ -35,6 +35,7 @@ def test_presets_hold_the_paper_values():
     assert (cfg.step, cfg.width, cfg.hidden_layers, cfg.activation) == (0.5, 16, 8, "tanh")
     assert (cfg.adam_lr, cfg.lbfgs_lr, cfg.lbfgs_history, cfg.lbfgs_tolerance_grad) == (1e-4, 10.0, 50, 1e-12)
     assert cfg.adam_steps == 50000 and cfg.batch_size == 0 and cfg.input_transform == "raw"
+    assert cfg.symmetric_scaling is False  # the paper's [0, 1] (eq. 18-19)
     assert load_config("cpu", {"seed": 3, "noise": None}).seed == 3
 
 
