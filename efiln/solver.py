@@ -290,17 +290,19 @@ class Localizer:
             raise ValueError("noise must be a finite number >= 0")
         m = np.ascontiguousarray(readings.T)
         guess = np.ascontiguousarray(self.predictor.predict(readings).T)
-        p = guess
+        p, residual = guess, None
         flags: list[list[str]] = [[] for _ in range(m.shape[1])]
         if refine:
-            p, converged = self._root(m, guess)
+            p, converged, residual = self._root(m, guess)
             for i in np.flatnonzero(~converged):
                 flags[i].append("not-converged")
         unit_cov = fisher_covariance(self.layout, p, 0.0, self.floor)
         std = noise * np.sqrt(diagonal(unit_cov))
         if refine and noise > 0:
             p, std = self._posterior(m, p, std, unit_cov, noise, guess)
-        residual = self._misses(p, m)
+            residual = None  # the answer moved off the root
+        if residual is None:
+            residual = self._misses(p, m)
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=1e-9)
         self._flag(p, unit_cov, residual, in_domain, noise, flags)
@@ -321,6 +323,7 @@ class Localizer:
         (x, y, z) and (-x, -y, 100 - z) read alike). The retry continues from
         where it stopped, with more iterations, and starts afresh from a grid
         across the domain; a row keeps the best fit, preferring roots inside.
+        Returns positions, the converged mask and the relative misfits.
         """
         p, converged = levenberg_marquardt(self.layout, m, start, self.max_step)
         miss = self._misses(p, m)
@@ -328,7 +331,7 @@ class Localizer:
         inside = self.domain.contains(p.T, tolerance=0.1 * self.span)
         retry = np.flatnonzero(~converged | (miss > RETRY_MISFIT) | ~inside)
         if retry.size == 0:
-            return p, converged
+            return p, converged, miss
         starts = np.concatenate([p[:, retry, None], np.repeat(self.restarts[:, None, :], retry.size, axis=1)], axis=2)
         k = starts.shape[2]
         reps = np.repeat(m[:, retry], k, axis=1)
@@ -342,7 +345,8 @@ class Localizer:
         pick = np.arange(retry.size) * k + best
         p[:, retry] = cand[:, pick]
         converged[retry] = fits[pick]
-        return p, converged
+        miss[retry] = cand_miss[pick]
+        return p, converged, miss
 
     def _posterior(self, m, root, std, unit_cov, noise, guess):
         """Posterior median and spread where the reading plausibly comes from the domain.
