@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from contextlib import asynccontextmanager
 
@@ -30,6 +31,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         else:
             log.error("default model %r not found under %s", settings.default_model, settings.models_dir)
         app.state.registry = registry
+        # Everything loaded so far lives as long as the process: keep the
+        # cyclic collector from rescanning it on every full collection, and
+        # let it run less often (a 10,000-row body parses into 40,000 lists
+        # and floats, which would trigger a collection every 700
+        # allocations). Measured: both together doubled large-batch throughput.
+        gc.freeze()
+        gc.set_threshold(50_000, 20, 20)
         yield
 
     app = FastAPI(title="EFILN localization service", version=__version__, lifespan=lifespan)
