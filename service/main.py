@@ -35,7 +35,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # cyclic collector from rescanning it on every full collection, and
         # let it run less often (a 10,000-row body parses into 40,000 lists
         # and floats, which would trigger a collection every 700
-        # allocations). Measured: both together doubled large-batch throughput.
+        # allocations). Measured: both together more than doubled large-batch
+        # throughput (bench/service.py).
         gc.freeze()
         gc.set_threshold(50_000, 20, 20)
         yield

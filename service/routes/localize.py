@@ -15,7 +15,7 @@ from service.schemas import ERRORS, LocalizeRequest, LocalizeResponse, request_b
 router = APIRouter(tags=["localize"])
 
 # Batches up to this size join the micro-batcher and are computed on the
-# event loop (well under a millisecond); larger ones run in a worker thread,
+# event loop (about a millisecond a call); larger ones run in a worker thread,
 # so health checks stay prompt.
 INLINE_ROWS = 64
 ALLOWED = {"fields", "model", "refine", "noise"}
