@@ -43,6 +43,7 @@ RESIDUAL_LIMIT = 1e-6  # relative residual beyond 5 x the stated noise flags a r
 POSTERIOR_SAMPLES = 192  # importance samples per row for the posterior median
 PROPOSAL_SCALE = 1.6  # proposal = the Laplace Gaussian widened by this factor
 MIN_EFFECTIVE_SAMPLES = 8
+FLAG_NAMES = ("not-converged", "azimuth-unobservable", "poorly-conditioned", "out-of-domain", "inconsistent-reading")
 CHI2_GATE = 16.3  # chi-square, 3 degrees of freedom, p = 0.001
 RETRY_MISFIT = 1e-9  # relative misfit after LM above which a row is retried from fixed starts
 
@@ -252,7 +253,7 @@ class Fixes:
     std: np.ndarray  # (N, 3) m, 1-sigma per axis
     residual: np.ndarray  # (N,) |E(p) - m| / |m|
     in_domain: np.ndarray  # (N,) bool
-    flags: list[list[str]]
+    flags: list[tuple[str, ...]]  # shared, immutable tuples: one per combination
 
     def rows(self, start: int, end: int) -> "Fixes":
         return Fixes(self.positions[start:end], self.std[start:end], self.residual[start:end],
@@ -291,11 +292,9 @@ class Localizer:
         m = np.ascontiguousarray(readings.T)
         guess = np.ascontiguousarray(self.predictor.predict(readings).T)
         p, residual = guess, None
-        flags: list[list[str]] = [[] for _ in range(m.shape[1])]
+        converged = np.ones(m.shape[1], dtype=bool)
         if refine:
             p, converged, residual = self._root(m, guess)
-            for i in np.flatnonzero(~converged):
-                flags[i].append("not-converged")
         unit_cov = fisher_covariance(self.layout, p, 0.0, self.floor)
         std = noise * np.sqrt(diagonal(unit_cov))
         if refine and noise > 0:
@@ -305,7 +304,7 @@ class Localizer:
             residual = self._misses(p, m)
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=1e-9)
-        self._flag(p, unit_cov, residual, in_domain, noise, flags)
+        flags = self._flags(p, unit_cov, converged, residual, in_domain, noise)
         return Fixes(positions, np.ascontiguousarray(std.T), residual, in_domain, flags)
 
     def _misses(self, p, m):
@@ -385,7 +384,12 @@ class Localizer:
             pending[rows[good]] = False
         return p, std
 
-    def _flag(self, p, unit_cov, residual, in_domain, noise, flags):
+    def _flags(self, p, unit_cov, converged, residual, in_domain, noise) -> list[tuple[str, ...]]:
+        """Per-row flags, built from vectorized masks.
+
+        Each row gets the shared tuple of its combination of flags, so a
+        batch of 10,000 costs a few array operations, not 10,000 lists.
+        """
         total = np.einsum("iin->n", unit_cov)  # >= the largest eigenvalue
         tangent = np.stack([-p[1], p[0], np.zeros_like(p[0])])
         tangent /= np.maximum(np.sqrt(np.sum(tangent * tangent, axis=0)), 1e-300)
@@ -393,9 +397,16 @@ class Localizer:
         with np.errstate(invalid="ignore"):
             unobservable = ~(np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * self.span)
             along_azimuth = azimuth_var >= AZIMUTH_SHARE * total
-        for i in np.flatnonzero(unobservable):
-            flags[i].append("azimuth-unobservable" if along_azimuth[i] else "poorly-conditioned")
-        for i in np.flatnonzero(~in_domain):
-            flags[i].append("out-of-domain")
-        for i in np.flatnonzero(~(residual <= RESIDUAL_LIMIT + 5 * noise)):
-            flags[i].append("inconsistent-reading")
+        masks = (
+            ~converged,
+            unobservable & along_azimuth,
+            unobservable & ~along_azimuth,
+            ~in_domain,
+            ~(residual <= RESIDUAL_LIMIT + 5 * noise),
+        )
+        codes = sum(mask.astype(np.int64) << bit for bit, mask in enumerate(masks))
+        table = {
+            code: tuple(name for bit, name in enumerate(FLAG_NAMES) if code >> bit & 1)
+            for code in np.unique(codes).tolist()
+        }
+        return [table[code] for code in codes.tolist()]

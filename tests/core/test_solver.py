@@ -42,7 +42,7 @@ def test_hard_places_midplane_and_corners():
 def test_midplane_is_flagged_and_std_shows_it():
     truth = np.array([[40.0, 30.0, 50.0], [40.0, 30.0, 80.0]])
     fixes = Localizer(Offset(truth, 0.0), LAYOUT, DOMAIN).localize(fields_at(truth), refine=False, noise=0.05)
-    assert "azimuth-unobservable" in fixes.flags[0] and fixes.flags[1] == []
+    assert "azimuth-unobservable" in fixes.flags[0] and fixes.flags[1] == ()
     assert fixes.std[0, 0] > 100 and fixes.std[0, 1] > 100  # x, y unknown separately
     assert fixes.std[0, 2] < 1  # z still fixed
     assert fixes.std[1].max() < 10
@@ -94,7 +94,7 @@ def test_answers_that_misfit_the_reading_are_flagged():
 def test_strong_axial_reading_is_found_below_the_layout():
     # 1e9 V/m straight up exists: on the axis, 3 m below the -1 C charge.
     fixes = Localizer(Offset(np.full((1, 3), 60.0), 0.0), LAYOUT, DOMAIN).localize(np.array([[0.0, 0.0, 1e9]]))
-    assert fixes.flags[0] == ["out-of-domain"] and fixes.residual[0] < 1e-12
+    assert fixes.flags[0] == ("out-of-domain",) and fixes.residual[0] < 1e-12
     np.testing.assert_allclose(fixes.positions[0, :2], 0, atol=1e-9)
     assert -4 < fixes.positions[0, 2] < -2
 
