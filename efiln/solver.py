@@ -285,10 +285,19 @@ class Localizer:
             raise ValueError(f"readings must be N x 3, got shape {readings.shape}")
         if not np.all(np.isfinite(readings)):
             raise ValueError("readings must be finite numbers")
-        if not np.all(np.any(readings != 0, axis=1)):
-            raise ValueError("a reading of exactly zero field carries no position")
+        squared = np.einsum("ni,ni->n", readings, readings)
+        if not np.all(squared > 0):
+            raise ValueError("a reading of zero field (or one too small to square in float64) carries no position")
+        if not np.all(np.isfinite(squared)):
+            raise ValueError("a reading too large to square in float64 (|E| >= 1e154 V/m)")
         if not (np.isfinite(noise) and noise >= 0):
             raise ValueError("noise must be a finite number >= 0")
+        # Overflow and division warnings are expected on the way (singular
+        # rows, far-field trials); every result is checked, so keep logs quiet.
+        with np.errstate(all="ignore"):
+            return self._localize(readings, refine, noise)
+
+    def _localize(self, readings, refine, noise) -> Fixes:
         m = np.ascontiguousarray(readings.T)
         guess = np.ascontiguousarray(self.predictor.predict(readings).T)
         p, residual = guess, None

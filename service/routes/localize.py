@@ -47,14 +47,21 @@ async def localize(request: Request, registry: RegistryDep, settings: SettingsDe
     fields = body.vectors(payload, "fields", settings.max_rows)
     refine = body.optional_bool(payload, "refine", True)
     noise = body.optional_noise(payload, settings.default_noise)
-    zero = ~np.any(fields != 0, axis=1)
+    squared = np.einsum("ni,ni->n", fields, fields)
+    zero = ~(squared > 0)
     if zero.any():
-        raise ApiError(422, f"'fields' row {int(np.argmax(zero))} is a zero field: it carries no position")
+        raise ApiError(422, f"'fields' row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position")
+    huge = ~np.isfinite(squared)
+    if huge.any():
+        raise ApiError(422, f"'fields' row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
     served = resolve(registry, body.optional_model(payload), request)
     if len(fields) <= INLINE_ROWS:
         fixes = await batcher.localize(served.localizer, fields, refine, noise)
     else:
         fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
+    unanswerable = ~(np.isfinite(fixes.positions).all(axis=1) & np.isfinite(fixes.std).all(axis=1) & np.isfinite(fixes.residual))
+    if unanswerable.any():  # never answer null where the contract promises numbers
+        raise ApiError(422, f"'fields' row {int(np.argmax(unanswerable))} has no finite answer in float64")
     request.scope["efiln.rows"] = len(fields)
     result = {
         "model": model_ref(served),

@@ -66,6 +66,8 @@ async def test_large_batch_runs_off_the_event_loop_and_keeps_order(client):
         (b'{"fields": [5]}', 422, "list of 3 numbers"),
         (b'{"fields": [[1e400, 1, 1]]}', 422, "not finite"),
         (b'{"fields": [[1, 2, 3], [0, 0, 0]]}', 422, "row 1 is a zero field"),
+        (b'{"fields": [[1e-300, 0, 0]]}', 422, "row 0 is a zero field"),
+        (b'{"fields": [[1e300, 1e300, 1e300]]}', 422, "too large"),
         (b'{"fields": [[1, 2, 3]], "refine": "yes"}', 422, "refine"),
         (b'{"fields": [[1, 2, 3]], "noise": -1}', 422, "noise"),
         (b'{"fields": [[1, 2, 3]], "noise": "high"}', 422, "noise"),
