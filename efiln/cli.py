@@ -18,7 +18,7 @@ def add_train(sub) -> None:
     p.add_argument("--layout", help="electrode layout preset")
     p.add_argument("--step", type=float, help="grid step in m (grid sampling)")
     p.add_argument("--points", type=int, help="number of random training points (random sampling)")
-    p.add_argument("--sampling", choices=["grid", "random", "adaptive"])
+    p.add_argument("--sampling", choices=["grid", "random"])
     p.add_argument("--noise", type=float, help="relative training noise, e.g. 0.05")
     p.add_argument("--adam-steps", type=int)
     p.add_argument("--adam-lr", type=float)

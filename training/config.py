@@ -23,7 +23,7 @@ class TrainConfig:
     device: str = "auto"  # "auto": CUDA when present, else CPU
     dtype: str = "float32"
     # data
-    sampling: str = "grid"  # "grid" at `step`; "random" or "adaptive" (half where readings pin positions least): `points`
+    sampling: str = "grid"  # "grid" at `step`, or `points` uniform random points
     step: float = 0.5
     points: int = 0
     noise: float = 0.0  # relative: each component gets sigma = noise * |E_i|
@@ -53,8 +53,8 @@ class TrainConfig:
     history_every: int = 10  # record the per-axis loss every this many steps
 
     def __post_init__(self) -> None:
-        if self.sampling not in ("grid", "random", "adaptive"):
-            raise ValueError(f"sampling must be 'grid', 'random' or 'adaptive', not {self.sampling!r}")
+        if self.sampling not in ("grid", "random"):
+            raise ValueError(f"sampling must be 'grid' or 'random', not {self.sampling!r}")
         if self.sampling != "grid" and self.points <= 0:
             raise ValueError(f"{self.sampling} sampling needs points > 0")
         if self.sampling == "grid" and self.step <= 0:

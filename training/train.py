@@ -21,7 +21,6 @@ from tqdm import tqdm
 from efiln import physics
 from efiln.bundle import save_bundle
 from efiln.network import EFILN, Architecture, MinMax, Predictor, field_features
-from efiln.solver import fisher_covariance
 from training.config import TrainConfig
 from training.evaluate import accuracy
 
@@ -34,27 +33,10 @@ def pick_device(requested: str) -> torch.device:
     return torch.device(requested)
 
 
-def adaptive_sample(layout: physics.Layout, domain: physics.Domain, count: int, rng: np.random.Generator):
-    """Half uniform, half drawn where a reading pins the position least.
-
-    The weight is the Cramer-Rao std per unit relative noise (capped at its
-    99th percentile): where a small change in the reading moves the answer
-    far, the network needs the most examples to resolve it.
-    """
-    uniform = domain.sample(count - count // 2, rng)
-    candidates = domain.sample(4 * count, rng)
-    unit_std = np.sqrt(sum(fisher_covariance(layout, candidates.T, 0.0)[:3]))
-    weight = np.minimum(unit_std, np.percentile(unit_std, 99))
-    chosen = rng.choice(len(candidates), count // 2, replace=False, p=weight / weight.sum())
-    return np.concatenate([uniform, candidates[chosen]])
-
-
 def make_dataset(cfg: TrainConfig, layout: physics.Layout, domain: physics.Domain, rng: np.random.Generator):
     """Positions and (noisy) fields, float64 numpy."""
     if cfg.sampling == "grid":
         positions = domain.grid(cfg.step)
-    elif cfg.sampling == "adaptive":
-        positions = adaptive_sample(layout, domain, cfg.points, rng)
     else:
         positions = domain.sample(cfg.points, rng)
     fields = physics.add_noise(physics.field(layout, positions), cfg.noise, rng)
