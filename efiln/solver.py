@@ -245,6 +245,22 @@ def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor
     return median, std, 1.0 / np.sum(w * w, axis=-1)
 
 
+def check_readings(readings: np.ndarray) -> None:
+    """Raise ValueError, naming the first bad row, for readings that carry no answer."""
+    if readings.ndim != 2 or readings.shape[1] != 3:
+        raise ValueError(f"readings must be N x 3, got shape {readings.shape}")
+    finite = np.isfinite(readings).all(axis=1)
+    if not finite.all():
+        raise ValueError(f"row {int(np.argmin(finite))} is not finite")
+    squared = np.einsum("ni,ni->n", readings, readings)
+    zero = ~(squared > 0)
+    if zero.any():
+        raise ValueError(f"row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position")
+    huge = ~np.isfinite(squared)
+    if huge.any():
+        raise ValueError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
+
+
 @dataclass
 class Fixes:
     """What `Localizer.localize` returns: one entry per reading, in order."""
@@ -281,15 +297,7 @@ class Localizer:
     def localize(self, readings: np.ndarray, refine: bool = True, noise: float = 0.0) -> Fixes:
         """Positions, std, residual, in_domain and flags for (N, 3) readings."""
         readings = np.asarray(readings, dtype=np.float64)
-        if readings.ndim != 2 or readings.shape[1] != 3:
-            raise ValueError(f"readings must be N x 3, got shape {readings.shape}")
-        if not np.all(np.isfinite(readings)):
-            raise ValueError("readings must be finite numbers")
-        squared = np.einsum("ni,ni->n", readings, readings)
-        if not np.all(squared > 0):
-            raise ValueError("a reading of zero field (or one too small to square in float64) carries no position")
-        if not np.all(np.isfinite(squared)):
-            raise ValueError("a reading too large to square in float64 (|E| >= 1e154 V/m)")
+        check_readings(readings)
         if not (np.isfinite(noise) and noise >= 0):
             raise ValueError("noise must be a finite number >= 0")
         # Overflow and division warnings are expected on the way (singular

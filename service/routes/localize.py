@@ -6,6 +6,7 @@ import numpy as np
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
+from efiln.solver import check_readings
 from service import body
 from service.body import ApiError, answer
 from service.deps import BatcherDep, RegistryDep, SettingsDep
@@ -47,13 +48,10 @@ async def localize(request: Request, registry: RegistryDep, settings: SettingsDe
     fields = body.vectors(payload, "fields", settings.max_rows)
     refine = body.optional_bool(payload, "refine", True)
     noise = body.optional_noise(payload, settings.default_noise)
-    squared = np.einsum("ni,ni->n", fields, fields)
-    zero = ~(squared > 0)
-    if zero.any():
-        raise ApiError(422, f"'fields' row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position")
-    huge = ~np.isfinite(squared)
-    if huge.any():
-        raise ApiError(422, f"'fields' row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
+    try:  # here, not in the batcher: one bad request must not fail its batch-mates
+        check_readings(fields)
+    except ValueError as exc:
+        raise ApiError(422, f"'fields' {exc}") from None
     served = resolve(registry, body.optional_model(payload), request)
     if len(fields) <= INLINE_ROWS:
         fixes = await batcher.localize(served.localizer, fields, refine, noise)
