@@ -38,6 +38,12 @@ def error_metrics(truth: np.ndarray, estimate: np.ndarray) -> dict:
     }
 
 
+def fresh_readings(layout, domain, count: int, noise: float, rng: np.random.Generator):
+    """`count` uniform random points of the domain and their readings at `noise`."""
+    truth = domain.sample(count, rng)
+    return truth, physics.add_noise(physics.field(layout, truth), noise, rng)
+
+
 def accuracy(
     estimate: Estimator,
     layout: physics.Layout,
@@ -47,8 +53,7 @@ def accuracy(
     rng: np.random.Generator,
 ) -> dict:
     """Error metrics of `estimate` on `count` fresh random points at `noise`."""
-    truth = domain.sample(count, rng)
-    readings = physics.add_noise(physics.field(layout, truth), noise, rng)
+    truth, readings = fresh_readings(layout, domain, count, noise, rng)
     return error_metrics(truth, estimate(readings))
 
 
@@ -114,8 +119,7 @@ def evaluate(path: Path | str, points: int = 20000, seed: int = 12345, tail_poin
     network = bundle.predictor.predict
     table = {}
     for noise in NOISE_LEVELS:
-        truth = domain.sample(points, rng)
-        readings = physics.add_noise(physics.field(layout, truth), noise, rng)
+        truth, readings = fresh_readings(layout, domain, points, noise, rng)
         fixes = localizer.localize(readings, refine=True, noise=noise)
         row = {
             "network": error_metrics(truth, network(readings)),
@@ -134,8 +138,7 @@ def evaluate(path: Path | str, points: int = 20000, seed: int = 12345, tail_poin
     # The Bayes bound, on the very readings every estimator sees (a paired comparison).
     bayes = {}
     for noise in NOISE_LEVELS[1:]:
-        truth = domain.sample(bayes_points, rng)
-        readings = physics.add_noise(physics.field(layout, truth), noise, rng)
+        truth, readings = fresh_readings(layout, domain, bayes_points, noise, rng)
         bound = bayes_bound(layout, domain, truth, readings, noise)
         root = localizer.localize(readings, refine=True, noise=0.0).positions
         bayes[f"{noise:g}"] = {
