@@ -12,14 +12,9 @@ batch-1 throughput as a share of /healthz's.
 from __future__ import annotations
 
 import argparse
-import os
-import re
 import shutil
-import socket
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import httpx
@@ -30,53 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
-
-POST_SCRIPT = """
-wrk.method = "POST"
-wrk.headers["Content-Type"] = "application/json"
-local f = io.open("{body}", "rb")
-wrk.body = f:read("*all")
-f:close()
-"""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_ready(url: str, timeout: float = 60) -> float:
-    start = time.perf_counter()
-    while time.perf_counter() - start < timeout:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return time.perf_counter() - start
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError("service did not become ready")
-
-
-def parse_wrk(output: str) -> dict:
-    def seconds(text: str) -> float:
-        value, unit = re.match(r"([\d.]+)(us|ms|s)", text).groups()
-        return float(value) * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[unit]
-
-    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", output).group(1))
-    pct = {p: seconds(v) for p, v in re.findall(r"^\s+(50|90|99)%\s+(\S+)", output, flags=re.M)}
-    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", output)
-    socket_errors = re.search(r"Socket errors: (.*)", output)
-    return {"rps": rps, "p50": pct.get("50"), "p90": pct.get("90"), "p99": pct.get("99"),
-            "non_2xx": int(errors.group(1)) if errors else 0, "socket_errors": socket_errors.group(1) if socket_errors else ""}
-
-
-def wrk(url: str, duration: int, connections: int, script: Path | None = None) -> dict:
-    cmd = ["wrk", "-t2", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
-    if script:
-        cmd += ["-s", str(script)]
-    out = subprocess.run(cmd + [url], capture_output=True, text=True, check=True).stdout
-    return parse_wrk(out)
+from loadgen import POST_FILE_SCRIPT, serve, wrk  # noqa: E402
 
 
 def main() -> None:
@@ -85,16 +34,9 @@ def main() -> None:
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--models", default=str(ROOT / "models"))
     args = parser.parse_args()
-    if not shutil.which("wrk"):
-        sys.exit("wrk not found: apt-get install wrk")
 
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "EFILN_MODELS_DIR": args.models, "EFILN_LOG_LEVEL": "warning"}
-    server = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=env, cwd=ROOT)
     tmp = Path(tempfile.mkdtemp(prefix="efiln-bench-"))
-    try:
-        ready_s = wait_ready(url)
+    with serve({"EFILN_MODELS_DIR": args.models, "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}) as (url, ready_s):
         info = httpx.get(f"{url}/v1/models").json()["models"]
         default = next(m for m in info if m["default"])
         layout = physics.Layout.from_dict(default["layout"])
@@ -105,7 +47,7 @@ def main() -> None:
             fields = physics.field(layout, domain.sample(rows, rng))
             (tmp / f"{name}.json").write_bytes(orjson.dumps({"fields": fields, **extra}, option=orjson.OPT_SERIALIZE_NUMPY))
             path = tmp / f"{name}.lua"
-            path.write_text(POST_SCRIPT.format(body=tmp / f"{name}.json"))
+            path.write_text(POST_FILE_SCRIPT.format(body=tmp / f"{name}.json"))
             return path
 
         cases = [
@@ -125,10 +67,7 @@ def main() -> None:
             print(f"{name:38s} {r['rps']:9,.0f} {readings:>11s} {r['p50'] * 1e3:8.2f} {r['p99'] * 1e3:8.2f} {r['non_2xx']:7d} {r['socket_errors']}")
         share = results["localize batch 1"]["rps"] / results["GET /healthz"]["rps"]
         print(f"batch-1 localize throughput / healthz throughput: {share:.0%}")
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
-        shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -86,10 +86,35 @@ def run_serve(args) -> None:
     )
 
 
+def add_simulate(sub) -> None:
+    p = sub.add_parser("simulate", help="fly a synthetic vehicle and post its readings to a running service")
+    p.add_argument("--target", default="auv-1", help="target id")
+    p.add_argument("--trajectory", default="spiral", help="spiral, circle or lawnmower")
+    p.add_argument("--speed", type=float, default=1.5, help="m/s")
+    p.add_argument("--rate", type=float, default=10.0, help="readings per second")
+    p.add_argument("--noise", type=float, default=0.05, help="relative noise of the readings")
+    p.add_argument("--batch", type=int, default=10, help="readings per POST")
+    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--key", help="API key, when the service needs one")
+    p.add_argument("--model", help="name@version to localize with (default: the service's default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fast", action="store_true", help="post as fast as the service answers, not in real time")
+
+
+def run_simulate(args) -> None:
+    from service.simulator import simulate
+
+    simulate(
+        args.url, args.target, args.trajectory, args.speed, args.rate, args.noise, args.batch,
+        args.key, args.fast, args.seed, args.model,
+    )
+
+
 COMMANDS = {
     "train": (add_train, run_train),
     "evaluate": (add_evaluate, run_evaluate),
     "serve": (add_serve, run_serve),
+    "simulate": (add_simulate, run_simulate),
 }
 
 

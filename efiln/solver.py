@@ -324,6 +324,13 @@ class Localizer:
         flags = self._flags(p, unit_cov, converged, residual, in_domain, noise)
         return Fixes(positions, np.ascontiguousarray(std.T), residual, in_domain, flags)
 
+    def misfit(self, positions: np.ndarray, readings: np.ndarray) -> np.ndarray:
+        """Relative misfit |E(p) - m| / |m| of (N, 3) positions against (N, 3) readings."""
+        p = np.ascontiguousarray(np.asarray(positions, dtype=np.float64).T)
+        m = np.ascontiguousarray(np.asarray(readings, dtype=np.float64).T)
+        with np.errstate(all="ignore"):
+            return self._misses(p, m)
+
     def _misses(self, p, m):
         """Relative misfit |E(p) - m| / |m| per column; inf where not finite."""
         e, _ = field_stacked(self.layout, p)

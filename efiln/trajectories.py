@@ -50,3 +50,14 @@ def lawnmower(domain: Domain, t: np.ndarray, lanes: int = 6) -> np.ndarray:
 
 
 TRAJECTORIES = {"spiral": spiral, "circle": circle, "lawnmower": lawnmower}
+
+
+def fly(path, domain: Domain, speed: float, rate: float, samples: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
+    """Times (s from 0) and positions of a vehicle flying `path` at `speed` m/s,
+    read at `rate` Hz: the path is sampled densely and walked by arc length."""
+    dense = path(domain, np.linspace(0.0, 1.0, samples))
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    times = np.arange(0.0, arc[-1] / speed, 1.0 / rate)
+    at = times * speed
+    positions = np.stack([np.interp(at, arc, dense[:, a]) for a in range(3)], axis=-1)
+    return times, positions

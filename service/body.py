@@ -66,6 +66,35 @@ def vectors(body: dict, key: str, max_rows: int) -> np.ndarray:
         raise ApiError(422, f"{key!r} must be a non-empty list of [x, y, z] rows")
     if len(value) > max_rows:
         raise ApiError(413, f"{len(value)} rows in {key!r} is over the limit of {max_rows}")
+    return _as_vectors(value, key)
+
+
+def timed_vectors(body: dict, key: str, max_rows: int, vector_key: str) -> tuple[np.ndarray, np.ndarray]:
+    """body[key] as a list of {"t": seconds, vector_key: [a, b, c]}: (N,) times and (N, 3) vectors."""
+    value = body.get(key)
+    if not isinstance(value, list) or not value:
+        raise ApiError(422, f"{key!r} must be a non-empty list of {{\"t\": ..., \"{vector_key}\": [x, y, z]}} objects")
+    if len(value) > max_rows:
+        raise ApiError(413, f"{len(value)} rows in {key!r} is over the limit of {max_rows}")
+    expected = {"t", vector_key}
+    for i, item in enumerate(value):
+        if not isinstance(item, dict) or item.keys() != expected:
+            raise ApiError(422, f"{key!r} item {i} must be an object with exactly the keys 't' and {vector_key!r}")
+    times = [item["t"] for item in value]
+    kinds = set(map(type, times))
+    if not kinds <= NUMBER_TYPES:
+        raise ApiError(422, f"every 't' in {key!r} must be a number (seconds); found {', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))}")
+    try:
+        t = np.array(times, dtype=np.float64)
+    except OverflowError:
+        t = np.array([np.inf])
+    finite = np.isfinite(t)
+    if not finite.all():
+        raise ApiError(422, f"{key!r} item {int(np.argmin(finite))} has a 't' that is not finite")
+    return t, _as_vectors([item[vector_key] for item in value], f"{key}[].{vector_key}")
+
+
+def _as_vectors(value: list, key: str) -> np.ndarray:
     try:
         kinds = set(map(type, chain.from_iterable(value)))
     except TypeError:

@@ -13,6 +13,7 @@ from fastapi import Depends, Request
 from service.batcher import Batcher
 from service.registry import Registry
 from service.settings import Settings
+from service.store import Store
 
 
 async def get_registry(request: Request) -> Registry:
@@ -27,6 +28,11 @@ async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
+async def get_store(request: Request) -> Store:
+    return request.app.state.store
+
+
 BatcherDep = Annotated[Batcher, Depends(get_batcher)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
+StoreDep = Annotated[Store, Depends(get_store)]

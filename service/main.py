@@ -8,14 +8,16 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.staticfiles import StaticFiles
 
 from efiln import __version__
 from service import errors
 from service.batcher import Batcher
 from service.metrics import MetricsMiddleware
 from service.registry import Registry
-from service.routes import forward, health, localize, models
+from service.routes import dashboard, forward, health, localize, models, targets
 from service.settings import Settings, get_settings
+from service.store import Store, StoreUnavailable
 
 log = logging.getLogger("efiln.service")
 
@@ -31,6 +33,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         else:
             log.error("default model %r not found under %s", settings.default_model, settings.models_dir)
         app.state.registry = registry
+        try:  # an unreachable store must not keep localization down: ingest retries it
+            app.state.store.ensure_schema()
+        except StoreUnavailable:
+            log.error("store %s unreachable at start; localization serves, ingest answers 503 until it returns", settings.database_url.split("@")[-1])
         # Everything loaded so far lives as long as the process: keep the
         # cyclic collector from rescanning it on every full collection, and
         # let it run less often (a 10,000-row body parses into 40,000 lists
@@ -40,15 +46,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         gc.freeze()
         gc.set_threshold(50_000, 20, 20)
         yield
+        app.state.store.dispose()
 
     app = FastAPI(title="EFILN localization service", version=__version__, lifespan=lifespan)
     app.state.settings = settings
     app.state.batcher = Batcher(settings.batch_window_ms / 1000)
     app.state.registry = Registry(settings.default_model)  # empty until the lifespan has loaded
+    app.state.store = Store(settings.database_url, settings.filter_params)  # connects on first use
     errors.install(app)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"])
     app.add_middleware(MetricsMiddleware)
-    for module in (health, models, localize, forward):
+    for module in (localize, health, models, forward, targets, dashboard):
         app.include_router(module.router)
+    app.mount("/static", StaticFiles(directory=dashboard.STATIC), name="static")
     return app

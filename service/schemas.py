@@ -85,6 +85,61 @@ class Readiness(BaseModel):
     status: str
     default_model: str | None = None
     refused_bundles: dict[str, str] = Field(default_factory=dict)
+    store: str = Field("up", description="'up', or 'down: <why>' (ingest answers 503 meanwhile)")
+
+
+class TimedReading(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    t: float = Field(description="time of the reading, s (Unix epoch seconds from the vehicle's clock)")
+    field: Vector = Field(description="[Ex, Ey, Ez] in V/m")
+
+
+class IngestRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    readings: list[TimedReading] = Field(min_length=1, description="any order; repeated times are skipped")
+    model: str | None = Field(None, description="'name' or 'name@version'; the default bundle otherwise")
+    noise: float | None = Field(None, ge=0, le=1, description="relative noise of the readings; EFILN_INGEST_NOISE otherwise")
+
+
+class Fix(BaseModel):
+    seq: int = Field(description="storage sequence number: the cursor just after this fix")
+    t: float
+    position: Vector = Field(description="[x, y, z] in m")
+    std: Vector = Field(description="1-sigma per axis, m")
+    residual: float = Field(description="|E(p) - E| / |E| of the position against its reading")
+    in_domain: bool
+    flags: list[str] = Field(description="localizer flags; 'late' on a raw fix older than the filter; 'gated' or 'reset' on a filtered fix")
+    model: str = Field(description="name@version of the bundle that localized it")
+    velocity: Vector | None = Field(None, description="filtered fixes only: [vx, vy, vz] in m/s")
+    velocity_std: Vector | None = Field(None, description="filtered fixes only: 1-sigma per axis, m/s")
+
+
+class Skipped(BaseModel):
+    t: float
+    reason: str
+
+
+class IngestResponse(BaseModel):
+    target_id: str
+    fixes: list[Fix] = Field(description="the raw fixes stored, in time order")
+    filtered: list[Fix] = Field(description="the filtered fixes stored, in time order")
+    skipped: list[Skipped] = Field(description="readings not stored (duplicate times)")
+
+
+class TargetSummary(BaseModel):
+    id: str
+    last_fix: Fix | None = Field(description="the newest filtered fix (the raw one before any is filtered)")
+    age_s: float | None = Field(description="server time minus last_fix.t, s")
+    count: int = Field(description="raw fixes stored")
+
+
+class TargetList(BaseModel):
+    targets: list[TargetSummary]
+
+
+class Track(BaseModel):
+    fixes: list[Fix] = Field(description="oldest first (in storage order)")
+    next: int = Field(description="cursor: pass as after= to get only what is newer")
 
 
 class ErrorBody(BaseModel):
@@ -92,6 +147,7 @@ class ErrorBody(BaseModel):
 
 
 ERRORS = {code: {"model": ErrorBody} for code in (400, 404, 413, 422)}
+STORE_ERRORS = {code: {"model": ErrorBody} for code in (401, 503)}
 
 
 def request_body(model: type[BaseModel]) -> dict:

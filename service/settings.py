@@ -10,6 +10,8 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from efiln.tracking import FilterParams
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EFILN_", env_file=None)
@@ -23,13 +25,29 @@ class Settings(BaseSettings):
     log_level: str = Field("info", description="uvicorn and service log level")
     workers: int = Field(1, gt=0, description="uvicorn worker processes")
     batch_window_ms: float = Field(1.0, ge=0, le=100, description="how long small requests gather into one solver call")
+    database_url: str = Field("sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db")
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated keys; when set, ingest needs one")
+    protect_reads: bool = Field(False, description="with api_keys set, reads of targets need a key too")
+    ingest_noise: float = Field(0.05, ge=0, le=1, description="relative noise ingest assumes when a batch states none (the filter needs an error bar)")
+    track_process_noise: float = Field(0.02, gt=0, description="tracking filter: white-acceleration density, m^2/s^3")
+    track_gate: float = Field(16.27, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier")
+    track_reset_after: int = Field(5, ge=1, description="tracking filter: outliers in a row that restart it")
+    track_max_gap_s: float = Field(10.0, gt=0, description="tracking filter: a longer gap between fixes restarts it")
+    stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
 
-    @field_validator("cors_origins", mode="before")
+    @field_validator("cors_origins", "api_keys", mode="before")
     @classmethod
-    def split_origins(cls, value):
+    def split_commas(cls, value):
         if isinstance(value, str):
             return [v.strip() for v in value.split(",") if v.strip()]
         return value
+
+    @property
+    def filter_params(self) -> FilterParams:
+        return FilterParams(
+            process_noise=self.track_process_noise, gate=self.track_gate,
+            reset_after=self.track_reset_after, max_gap_s=self.track_max_gap_s,
+        )
 
 
 @lru_cache

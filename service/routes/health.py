@@ -5,8 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from starlette.concurrency import run_in_threadpool
+
 from service.body import answer
-from service.deps import RegistryDep
+from service.deps import RegistryDep, StoreDep
 from service.schemas import Readiness, Status
 
 router = APIRouter(tags=["health"])
@@ -19,9 +21,15 @@ async def healthz():
 
 
 @router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}})
-async def readyz(registry: RegistryDep):
-    """200 once the default bundle is loaded and warmed; 503 otherwise."""
-    body = {"default_model": registry.default_name, "refused_bundles": registry.refused}
+async def readyz(registry: RegistryDep, store: StoreDep):
+    """200 once the default bundle is loaded and warmed; 503 otherwise.
+
+    The store is reported, not required: localization is ready without it."""
+    store_up = await run_in_threadpool(store.healthy)
+    body = {
+        "default_model": registry.default_name, "refused_bundles": registry.refused,
+        "store": "up" if store_up else f"down: {store.last_error}",
+    }
     if registry.ready:
         return answer({"status": "ready", **body})
     return answer({"status": "not ready: default model not loaded", **body}, status_code=503)

@@ -1,0 +1,85 @@
+"""What the bench scripts share: a service on a free port, and wrk to drive it.
+
+wrk (Debian's `wrk` package) is the load generator: a compiled client, so
+the figures measure the service, not a Python client.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+
+POST_FILE_SCRIPT = """
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "application/json"
+local f = io.open("{body}", "rb")
+wrk.body = f:read("*all")
+f:close()
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_ready(url: str, timeout: float = 60) -> float:
+    start = time.perf_counter()
+    while time.perf_counter() - start < timeout:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return time.perf_counter() - start
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError("service did not become ready")
+
+
+@contextmanager
+def serve(env: dict[str, str], port: int | None = None):
+    """`efiln serve` (one uvicorn worker) with EFILN_* `env`; yields (url, seconds to ready)."""
+    if not shutil.which("wrk"):
+        sys.exit("wrk not found: apt-get install wrk")
+    port = port or free_port()
+    url = f"http://127.0.0.1:{port}"
+    full_env = {**os.environ, "EFILN_LOG_LEVEL": "warning", **env}
+    server = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env, cwd=ROOT)
+    try:
+        yield url, wait_ready(url)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def parse_wrk(output: str) -> dict:
+    def seconds(text: str) -> float:
+        value, unit = re.match(r"([\d.]+)(us|ms|s)", text).groups()
+        return float(value) * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[unit]
+
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", output).group(1))
+    total = int(re.search(r"(\d+) requests in", output).group(1))
+    pct = {p: seconds(v) for p, v in re.findall(r"^\s+(50|90|99)%\s+(\S+)", output, flags=re.M)}
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", output)
+    socket_errors = re.search(r"Socket errors: (.*)", output)
+    return {"rps": rps, "requests": total, "p50": pct.get("50"), "p90": pct.get("90"), "p99": pct.get("99"),
+            "non_2xx": int(errors.group(1)) if errors else 0, "socket_errors": socket_errors.group(1) if socket_errors else ""}
+
+
+def wrk(url: str, duration: int, connections: int, script: Path | None = None) -> dict:
+    cmd = ["wrk", "-t2", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
+    if script:
+        cmd += ["-s", str(script)]
+    out = subprocess.run(cmd + [url], capture_output=True, text=True, check=True).stdout
+    return parse_wrk(out)

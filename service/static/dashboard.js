@@ -1,0 +1,159 @@
+// EFILN fleet dashboard: polls the HTTP API once a second and draws every
+// target in plan (x-y) and side (x-z) views. Only what is new is fetched:
+// each track is read with the cursor of the previous answer.
+"use strict";
+
+const STALE_AFTER_S = Number(document.body.dataset.staleAfter) || 10;
+const MAX_POINTS = 5000; // per track and kind: enough for minutes at 10 Hz
+const COLOURS = ["#4cc9f0", "#f72585", "#b5e48c", "#ffb703", "#9d4edd", "#2ec4b6", "#ff9f1c", "#e0aaff"];
+
+const state = { model: null, targets: new Map(), key: localStorage.getItem("efiln-key") || "" };
+
+async function api(path) {
+  const headers = state.key ? { "X-API-Key": state.key } : {};
+  const response = await fetch(path, { headers, cache: "no-store" });
+  if (response.status === 401) {
+    document.getElementById("key-form").hidden = false;
+    throw new Error("an API key is needed to read targets");
+  }
+  if (!response.ok) throw new Error(`${path}: ${response.status}`);
+  return response.json();
+}
+
+function target(id) {
+  if (!state.targets.has(id)) {
+    const colour = COLOURS[state.targets.size % COLOURS.length];
+    state.targets.set(id, { id, colour, raw: [], filtered: [], cursor: { raw: 0, filtered: 0 }, summary: null });
+  }
+  return state.targets.get(id);
+}
+
+async function pollTrack(t, kind) {
+  const page = await api(`/v1/targets/${encodeURIComponent(t.id)}/track?kind=${kind}&after=${t.cursor[kind]}&limit=10000`);
+  t.cursor[kind] = page.next;
+  t[kind].push(...page.fixes.map(f => f.position));
+  if (t[kind].length > MAX_POINTS) t[kind].splice(0, t[kind].length - MAX_POINTS);
+}
+
+async function poll() {
+  const status = document.getElementById("status");
+  try {
+    if (!state.model) {
+      const models = (await api("/v1/models")).models;
+      state.model = models.find(m => m.default) || models[0];
+      document.getElementById("model").textContent = `model: ${state.model.name}@${state.model.version}`;
+    }
+    const { targets } = await api("/v1/targets");
+    for (const summary of targets) {
+      const t = target(summary.id);
+      t.summary = summary;
+      await Promise.all([pollTrack(t, "raw"), pollTrack(t, "filtered")]);
+    }
+    status.textContent = `updated ${new Date().toLocaleTimeString()}`;
+    status.classList.remove("error");
+  } catch (error) {
+    status.textContent = String(error.message || error);
+    status.classList.add("error");
+  }
+  draw();
+  setTimeout(poll, 1000);
+}
+
+function bounds(axes) {
+  // The domain box and every electrode, with a margin.
+  const d = state.model.domain;
+  let lo = axes.map(a => d.min[a]), hi = axes.map(a => d.max[a]);
+  for (const e of state.model.layout.electrodes) {
+    axes.forEach((a, i) => { lo[i] = Math.min(lo[i], e.position[a]); hi[i] = Math.max(hi[i], e.position[a]); });
+  }
+  const span = Math.max(hi[0] - lo[0], hi[1] - lo[1]) * 1.08;
+  const mid = [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2];
+  return { lo: [mid[0] - span / 2, mid[1] - span / 2], span };
+}
+
+function view(canvas, axes) {
+  const ctx = canvas.getContext("2d");
+  const { lo, span } = bounds(axes);
+  const scale = canvas.width / span;
+  const px = p => [(p[axes[0]] - lo[0]) * scale, canvas.height - (p[axes[1]] - lo[1]) * scale];
+  return { ctx, px, scale };
+}
+
+function drawView(canvas, axes) {
+  const { ctx, px, scale } = view(canvas, axes);
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  const d = state.model.domain;
+  const a = px([d.min[0], d.min[1], d.min[2]]), b = px([d.max[0], d.max[1], d.max[2]]);
+  ctx.strokeStyle = "#5c7a99"; ctx.lineWidth = 1; ctx.setLineDash([6, 4]);
+  ctx.strokeRect(a[0], b[1], b[0] - a[0], a[1] - b[1]);
+  ctx.setLineDash([]);
+  ctx.fillStyle = "#e9c46a";
+  for (const e of state.model.layout.electrodes) {
+    const [x, y] = px(e.position);
+    ctx.fillRect(x - 5, y - 5, 10, 10);
+  }
+  for (const t of state.targets.values()) {
+    const stale = t.summary && t.summary.age_s !== null && t.summary.age_s > STALE_AFTER_S;
+    const colour = stale ? "#6c7a89" : t.colour;
+    ctx.fillStyle = colour; ctx.globalAlpha = 0.35;
+    for (const p of t.raw) { const [x, y] = px(p); ctx.fillRect(x - 1, y - 1, 2, 2); }
+    ctx.globalAlpha = 1; ctx.strokeStyle = colour; ctx.lineWidth = 2;
+    ctx.setLineDash(stale ? [4, 4] : []);
+    ctx.beginPath();
+    t.filtered.forEach((p, i) => { const [x, y] = px(p); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
+    ctx.stroke(); ctx.setLineDash([]);
+    const last = t.summary && t.summary.last_fix;
+    if (last) {
+      const [x, y] = px(last.position);
+      ctx.beginPath();
+      ctx.ellipse(x, y, Math.max(2 * last.std[axes[0]] * scale, 3), Math.max(2 * last.std[axes[1]] * scale, 3), 0, 0, 2 * Math.PI);
+      ctx.stroke();
+      ctx.fillStyle = colour;
+      ctx.fillText(`${t.id}${stale ? " (stale)" : ""}`, x + 8, y - 8);
+    }
+  }
+}
+
+function drawTable() {
+  const body = document.querySelector("#targets tbody");
+  body.replaceChildren(...[...state.targets.values()].map(t => {
+    const s = t.summary, f = s && s.last_fix;
+    const stale = s && s.age_s !== null && s.age_s > STALE_AFTER_S;
+    const row = document.createElement("tr");
+    row.dataset.target = t.id;
+    row.className = stale ? "stale" : "live";
+    const cells = [
+      t.id,
+      f ? f.position.map(v => v.toFixed(2)).join(", ") : "–",
+      f ? f.std.map(v => v.toFixed(2)).join(", ") : "–",
+      f && f.velocity ? Math.hypot(...f.velocity).toFixed(2) : "–",
+      s && s.age_s !== null ? `${s.age_s.toFixed(1)} s${stale ? " (stale)" : ""}` : "–",
+      s ? String(s.count) : "0",
+    ];
+    cells.forEach((text, i) => {
+      const cell = document.createElement("td");
+      if (i === 0) { const swatch = document.createElement("span"); swatch.className = "swatch"; swatch.style.background = t.colour; cell.append(swatch); }
+      cell.append(text);
+      row.append(cell);
+    });
+    return row;
+  }));
+}
+
+function draw() {
+  if (!state.model) return;
+  drawView(document.getElementById("plan"), [0, 1]);
+  drawView(document.getElementById("side"), [0, 2]);
+  drawTable();
+  // What is drawn, for tests and for anyone curious: points per target and kind.
+  window.efilnDrawn = Object.fromEntries([...state.targets.values()].map(t => [t.id, { raw: t.raw.length, filtered: t.filtered.length }]));
+}
+
+document.getElementById("key-form").addEventListener("submit", event => {
+  event.preventDefault();
+  state.key = document.getElementById("key").value;
+  localStorage.setItem("efiln-key", state.key);
+  document.getElementById("key-form").hidden = true;
+});
+
+poll();
