@@ -33,7 +33,8 @@ def simulate(
         domain = physics.Domain.from_dict(info["domain"])
         times, truth = trajectories.fly(trajectories.TRAJECTORIES[trajectory], domain, speed, rate)
         readings = physics.add_noise(physics.field(layout, truth), noise, np.random.default_rng(seed))
-        start = time.time()
+        # Real time starts now; a fast replay is a flight that has just ended (no fix from the future).
+        start = time.time() - (times[-1] if fast else 0.0)
         raw, filtered = {}, {}
         log(f"{target}: flying {trajectory} at {speed} m/s, {len(times)} readings at {rate} Hz, {noise:.0%} noise -> {url}")
         for first in range(0, len(times), batch):

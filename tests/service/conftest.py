@@ -25,12 +25,15 @@ def models_dir(tmp_path_factory, tiny_bundle):
 
 
 @pytest.fixture
-async def make_client(models_dir):
-    """Build an httpx client on a fresh app (lifespan run) with settings overrides."""
+async def make_client(models_dir, tmp_path):
+    """Build an httpx client on a fresh app (lifespan run) with settings overrides.
+
+    The store defaults to a SQLite file of the test's own."""
     async with AsyncExitStack() as stack:
 
         async def make(**overrides) -> httpx.AsyncClient:
-            app = create_app(Settings(**{"models_dir": models_dir, **overrides}))
+            defaults = {"models_dir": models_dir, "database_url": f"sqlite:///{tmp_path}/store.sqlite3"}
+            app = create_app(Settings(**{**defaults, **overrides}))
             await stack.enter_async_context(app.router.lifespan_context(app))
             transport = httpx.ASGITransport(app=app)
             return await stack.enter_async_context(httpx.AsyncClient(transport=transport, base_url="http://test"))

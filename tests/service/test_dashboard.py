@@ -1,0 +1,89 @@
+"""The dashboard in a real headless Chromium (Debian's), driven by Playwright."""
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from efiln import physics, trajectories
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (apt-get install chromium)")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def server(models_dir, tmp_path):
+    port = free_port()
+    env = {**os.environ, "EFILN_MODELS_DIR": str(models_dir), "EFILN_LOG_LEVEL": "warning",
+           "EFILN_DATABASE_URL": f"sqlite:///{tmp_path}/store.sqlite3"}
+    proc = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=env)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        assert proc.poll() is None and time.monotonic() < deadline, "service did not start"
+        time.sleep(0.1)
+    yield url
+    proc.terminate()
+    proc.wait(timeout=30)
+
+
+def post_track(url, target, start, n=150, noise=0.05):
+    domain = physics.Domain()
+    times, truth = trajectories.fly(trajectories.spiral, domain, 1.5, 10.0)
+    fields = physics.add_noise(physics.field(physics.paper_layout(), truth[:n]), noise, np.random.default_rng(0))
+    readings = [{"t": start + t, "field": f} for t, f in zip(times[:n].tolist(), fields.tolist())]
+    assert httpx.post(f"{url}/v1/targets/{target}/fixes", json={"readings": readings, "noise": noise}, timeout=30).status_code == 201
+
+
+def test_dashboard_draws_live_and_stale_targets(server):
+    from playwright.sync_api import sync_playwright
+
+    now = time.time()
+    post_track(server, "auv-live", now - 15.0)  # its last fix is about now
+    post_track(server, "auv-old", now - 3600.0)  # an hour ago: stale
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        # The page's CSP forbids eval, which Playwright's waits use; the header itself is checked below.
+        page = browser.new_context(viewport={"width": 1200, "height": 900}, bypass_csp=True).new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+        response = page.goto(server)
+        assert "frame-ancestors 'none'" in response.headers["content-security-policy"]
+        page.wait_for_selector('tr[data-target="auv-live"]', timeout=15_000)
+        page.wait_for_function("window.efilnDrawn && window.efilnDrawn['auv-old'] && window.efilnDrawn['auv-old'].filtered > 0")
+        drawn = page.evaluate("window.efilnDrawn")
+        assert drawn["auv-live"] == {"raw": 150, "filtered": 150}
+        assert page.get_attribute('tr[data-target="auv-live"]', "class") == "live"
+        assert page.get_attribute('tr[data-target="auv-old"]', "class") == "stale"
+        # both views have the track drawn in the live target's colour (#4cc9f0 or the second one)
+        painted = page.evaluate("""() => ['plan', 'side'].map(id => {
+            const c = document.getElementById(id), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++; return n; })""")
+        assert all(n > 2000 for n in painted), painted
+        # polling fetches only what is new: a new batch appears without a reload
+        post_track(server, "auv-live", now + 5.0, n=10)
+        page.wait_for_function("window.efilnDrawn['auv-live'].raw === 160", timeout=10_000)
+        shot = os.environ.get("EFILN_DASHBOARD_SCREENSHOT")
+        if shot:
+            page.screenshot(path=shot, full_page=True)
+        browser.close()
+    assert errors == []

@@ -1,0 +1,182 @@
+"""Targets and tracks over HTTP, against SQLite and PostgreSQL alike."""
+
+import asyncio
+import os
+import uuid
+
+import numpy as np
+import pytest
+from sqlalchemy import create_engine, text
+
+from efiln import physics, trajectories
+
+pytestmark = pytest.mark.anyio
+LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
+POSTGRES = os.environ.get("EFILN_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request, tmp_path):
+    """A fresh, empty store: a SQLite file, or a PostgreSQL schema of its own."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path}/store.sqlite3"
+        return
+    schema = f"efiln_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f"CREATE SCHEMA {schema}"))
+    try:
+        yield f"{POSTGRES}?options=-csearch_path%3D{schema}"
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
+        admin.dispose()
+
+
+def batch(t, points, noise=0.05, seed=0):
+    fields = physics.add_noise(physics.field(LAYOUT, np.asarray(points, dtype=float)), noise, np.random.default_rng(seed))
+    return {"readings": [{"t": float(ti), "field": f} for ti, f in zip(t, fields.tolist())], "noise": noise}
+
+
+def flight(n=200, rate=10.0):
+    times, truth = trajectories.fly(trajectories.spiral, DOMAIN, 1.5, rate)
+    return 1_765_600_000.0 + times[:n], truth[:n]
+
+
+async def test_ingest_stores_raw_and_filtered_fixes(make_client, store_url):
+    client = await make_client(database_url=store_url)
+    t, truth = flight(100)
+    r = await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))
+    assert r.status_code == 201
+    body = r.json()
+    assert body["target_id"] == "auv-1" and body["skipped"] == []
+    assert [f["t"] for f in body["fixes"]] == [f["t"] for f in body["filtered"]] == t.tolist()
+    last = body["filtered"][-1]
+    assert set(last) >= {"t", "position", "std", "residual", "flags", "velocity", "velocity_std", "seq"}
+    assert "velocity" not in body["fixes"][-1]
+    assert body["filtered"][0]["flags"] == ["reset"]  # a new track starts from its first fix
+    # the filtered track is closer to the truth than the raw fixes
+    raw = np.abs(np.array([f["position"] for f in body["fixes"]]) - truth)[30:].mean()
+    filtered = np.abs(np.array([f["position"] for f in body["filtered"]]) - truth)[30:].mean()
+    assert filtered < 0.7 * raw
+
+    listing = (await client.get("/v1/targets")).json()["targets"]
+    assert [(x["id"], x["count"]) for x in listing] == [("auv-1", 100)]
+    assert listing[0]["last_fix"] == last and listing[0]["age_s"] > 0
+
+
+async def test_latest_has_an_etag_and_304_until_it_changes(make_client, store_url):
+    client = await make_client(database_url=store_url)
+    t, truth = flight(20)
+    await client.post("/v1/targets/auv-1/fixes", json=batch(t[:10], truth[:10]))
+    first = await client.get("/v1/targets/auv-1/latest")
+    assert first.status_code == 200 and first.json()["t"] == t[9]
+    etag = first.headers["etag"]
+    assert (await client.get("/v1/targets/auv-1/latest", headers={"If-None-Match": etag})).status_code == 304
+    await client.post("/v1/targets/auv-1/fixes", json=batch(t[10:], truth[10:]))
+    again = await client.get("/v1/targets/auv-1/latest", headers={"If-None-Match": etag})
+    assert again.status_code == 200 and again.json()["t"] == t[19] and again.headers["etag"] != etag
+    raw = await client.get("/v1/targets/auv-1/latest", params={"kind": "raw"})
+    assert raw.json()["t"] == t[19] and "velocity" not in raw.json()
+
+
+async def test_track_cursor_gives_only_what_is_new(make_client, store_url):
+    client = await make_client(database_url=store_url)
+    t, truth = flight(30)
+    await client.post("/v1/targets/auv-1/fixes", json=batch(t[:20], truth[:20]))
+    page = (await client.get("/v1/targets/auv-1/track", params={"limit": 15})).json()
+    assert [f["t"] for f in page["fixes"]] == t[:15].tolist()
+    page2 = (await client.get("/v1/targets/auv-1/track", params={"after": page["next"]})).json()
+    assert [f["t"] for f in page2["fixes"]] == t[15:20].tolist()
+    empty = (await client.get("/v1/targets/auv-1/track", params={"after": page2["next"]})).json()
+    assert empty == {"fixes": [], "next": page2["next"]}
+    await client.post("/v1/targets/auv-1/fixes", json=batch(t[20:], truth[20:]))
+    new = (await client.get("/v1/targets/auv-1/track", params={"after": page2["next"]})).json()
+    assert [f["t"] for f in new["fixes"]] == t[20:].tolist()
+    raw = (await client.get("/v1/targets/auv-1/track", params={"kind": "raw", "from": t[5], "to": t[7]})).json()
+    assert [f["t"] for f in raw["fixes"]] == t[5:8].tolist()
+
+
+async def test_duplicates_are_skipped_and_late_readings_stored_unfiltered(make_client, store_url):
+    client = await make_client(database_url=store_url)
+    t, truth = flight(20)
+    body = batch(t[:10], truth[:10])
+    first = (await client.post("/v1/targets/auv-1/fixes", json=body)).json()
+    # a resent batch (its answer was lost) changes nothing
+    resent = await client.post("/v1/targets/auv-1/fixes", json=body)
+    assert resent.status_code == 201
+    assert resent.json()["fixes"] == [] and len(resent.json()["skipped"]) == 10
+    # a repeat inside a batch, and a reading older than the track: stored raw, flagged late
+    mixed = batch([t[12], t[12], t[11], t[5] + 0.05], [truth[12], truth[12], truth[11], truth[5]])
+    answer = (await client.post("/v1/targets/auv-1/fixes", json=mixed)).json()
+    assert [s["t"] for s in answer["skipped"]] == [t[12]]
+    assert [f["t"] for f in answer["fixes"]] == [t[5] + 0.05, t[11], t[12]]
+    assert "late" in answer["fixes"][0]["flags"]
+    assert [f["t"] for f in answer["filtered"]] == [t[11], t[12]]
+    listing = (await client.get("/v1/targets")).json()["targets"][0]
+    assert listing["count"] == 13 and listing["last_fix"]["t"] == t[12]
+    raw = (await client.get("/v1/targets/auv-1/track", params={"kind": "raw", "after": first["filtered"][-1]["seq"]})).json()
+    assert [f["t"] for f in raw["fixes"]] == [t[5] + 0.05, t[11], t[12]]  # the late fix is new to a poller too
+
+
+async def test_acknowledged_fixes_and_the_filter_survive_a_restart(make_client, store_url):
+    t, truth = flight(40)
+    client = await make_client(database_url=store_url)
+    acked = (await client.post("/v1/targets/auv-1/fixes", json=batch(t[:20], truth[:20]))).json()
+    again = await make_client(database_url=store_url)  # a new process on the same store
+    track = (await again.get("/v1/targets/auv-1/track", params={"kind": "raw"})).json()["fixes"]
+    assert track == acked["fixes"]
+    more = (await again.post("/v1/targets/auv-1/fixes", json=batch(t[20:], truth[20:]))).json()
+    assert more["filtered"][0]["flags"] == []  # the filter picked up where it stopped, no reset
+    assert more["filtered"][0]["seq"] > acked["filtered"][-1]["seq"]
+
+
+async def test_concurrent_batches_of_one_target_are_serialized(make_client, store_url):
+    client = await make_client(database_url=store_url)
+    t, truth = flight(80)
+    answers = await asyncio.gather(*[
+        client.post("/v1/targets/auv-1/fixes", json=batch(t[i:i + 10], truth[i:i + 10], seed=i)) for i in range(0, 80, 10)
+    ])
+    assert all(a.status_code == 201 for a in answers)
+    raw = (await client.get("/v1/targets/auv-1/track", params={"kind": "raw", "limit": 1000})).json()["fixes"]
+    assert sorted(f["t"] for f in raw) == t.tolist()
+    seqs = [f["seq"] for a in answers for f in a.json()["fixes"] + a.json()["filtered"]]
+    assert len(set(seqs)) == len(seqs) == 80 + sum(len(a.json()["filtered"]) for a in answers)
+
+
+@pytest.mark.parametrize("payload, status, message", [
+    ({"readings": []}, 422, "non-empty"),
+    ({"readings": [{"t": 1.0}]}, 422, "exactly the keys"),
+    ({"readings": [{"t": "now", "field": [1, 2, 3]}]}, 422, "must be a number"),
+    ({"readings": [{"t": 1.0, "field": [1, 2]}]}, 422, "3 numbers"),
+    ({"readings": [{"t": 1.0, "field": [0, 0, 0]}]}, 422, "zero field"),
+    ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "noise": 2}, 422, "noise"),
+    ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "extra": 1}, 422, "unknown fields"),
+    ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "model": "nope"}, 404, "no model"),
+])
+async def test_bad_ingest_is_refused_and_stores_nothing(client, payload, status, message):
+    r = await client.post("/v1/targets/auv-1/fixes", json=payload)
+    assert r.status_code == status and message in r.json()["detail"]
+    assert (await client.get("/v1/targets")).json() == {"targets": []}
+
+
+async def test_unknown_target_and_bad_ids_and_queries(client):
+    assert (await client.get("/v1/targets/nobody/latest")).status_code == 404
+    assert (await client.get("/v1/targets/nobody/track")).status_code == 404
+    assert (await client.post("/v1/targets/a b/fixes", json={"readings": []})).status_code == 422
+    t, truth = flight(3)
+    await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))
+    for params in ({"kind": "both"}, {"after": -1}, {"limit": 0}, {"from": "nan"}):
+        r = await client.get("/v1/targets/auv-1/track", params=params)
+        assert r.status_code == 422, params
+
+
+async def test_store_down_ingest_is_503_but_localization_serves(make_client):
+    client = await make_client(database_url="postgresql+psycopg://postgres@127.0.0.1:1/test")
+    t, truth = flight(3)
+    r = await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))
+    assert r.status_code == 503 and r.headers["retry-after"] == "5" and "unavailable" in r.json()["detail"]
+    assert (await client.get("/v1/targets")).status_code == 503
+    assert (await client.post("/v1/localize", json={"fields": physics.field(LAYOUT, truth).tolist()})).status_code == 200
+    ready = await client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["store"].startswith("down")
