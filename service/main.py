@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import logging
 from contextlib import asynccontextmanager
@@ -53,6 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.batcher = Batcher(settings.batch_window_ms / 1000)
     app.state.registry = Registry(settings.default_model)  # empty until the lifespan has loaded
     app.state.store = Store(settings.database_url, settings.filter_params)  # connects on first use
+    app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
     errors.install(app)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"])
