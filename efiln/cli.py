@@ -75,14 +75,21 @@ def add_serve(sub) -> None:
 
 
 def run_serve(args) -> None:
+    import signal
+
     import uvicorn
 
     from service.settings import get_settings
 
     settings = get_settings()
+    # On SIGTERM uvicorn stops accepting, finishes what is in flight, then
+    # re-raises the signal to the handler it found. Ours does nothing, so a
+    # graceful stop exits 0 (what orchestrators expect), not -15.
+    signal.signal(signal.SIGTERM, lambda *_: None)
     uvicorn.run(
         "service.main:create_app", factory=True, host=args.host, port=args.port,
         workers=settings.workers, log_level=settings.log_level, access_log=False,
+        timeout_graceful_shutdown=settings.shutdown_timeout_s,
     )
 
 

@@ -21,9 +21,17 @@ NUMBER_TYPES = {int, float}
 class ApiError(Exception):
     """An answer other than 2xx, with its status and a message for people."""
 
+    key = "detail"  # the error body is {key: message}
+
     def __init__(self, status: int, detail: str, headers: dict[str, str] | None = None):
         super().__init__(detail)
         self.status, self.detail, self.headers = status, detail, headers
+
+
+class V2Error(ApiError):
+    """An error on the open inference protocol's routes: {"error": message}."""
+
+    key = "error"
 
 
 def answer(content, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
@@ -34,8 +42,8 @@ def answer(content, status_code: int = 200, headers: dict[str, str] | None = Non
     )
 
 
-async def read_json(request: Request, max_bytes: int) -> dict:
-    """The body as a JSON object; 413 past `max_bytes` without reading the rest."""
+async def read_body(request: Request, max_bytes: int) -> bytes:
+    """The raw body; 413 past `max_bytes` without reading the rest."""
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > max_bytes:
         raise ApiError(413, f"body of {declared} bytes is over the limit of {max_bytes}")
@@ -48,8 +56,12 @@ async def read_json(request: Request, max_bytes: int) -> dict:
             chunks.append(chunk)
     except ClientDisconnect:  # nobody is left to answer; not a server error
         raise ApiError(400, "client disconnected before sending the whole body") from None
+    return b"".join(chunks)
+
+
+def parse_json_object(raw: bytes) -> dict:
     try:
-        body = orjson.loads(b"".join(chunks))
+        body = orjson.loads(raw)
     except orjson.JSONDecodeError as exc:
         if "infinity" in str(exc):  # valid JSON, but a number beyond float64
             raise ApiError(422, f"body holds a number that is not finite in float64: {exc}") from None
@@ -57,6 +69,11 @@ async def read_json(request: Request, max_bytes: int) -> dict:
     if not isinstance(body, dict):
         raise ApiError(422, "body must be a JSON object")
     return body
+
+
+async def read_json(request: Request, max_bytes: int) -> dict:
+    """The body as a JSON object; 413 past `max_bytes` without reading the rest."""
+    return parse_json_object(await read_body(request, max_bytes))
 
 
 def vectors(body: dict, key: str, max_rows: int) -> np.ndarray:

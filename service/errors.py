@@ -1,4 +1,5 @@
-"""Every error is JSON `{"detail": "<what is wrong>"}`, never a stack trace."""
+"""Every error is JSON `{"detail": "<what is wrong>"}` (`{"error": ...}` on the
+open inference protocol's /v2 routes), never a stack trace."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ def _location(loc) -> str:
 def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_: Request, exc: ApiError):
-        return answer({"detail": exc.detail}, status_code=exc.status, headers=exc.headers)
+        return answer({exc.key: exc.detail}, status_code=exc.status, headers=exc.headers)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_: Request, exc: StarletteHTTPException):

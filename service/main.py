@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
+import signal
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -15,12 +16,20 @@ from efiln import __version__
 from service import errors
 from service.batcher import Batcher
 from service.metrics import MetricsMiddleware
-from service.registry import Registry
-from service.routes import dashboard, forward, health, localize, models, targets
+from service.registry import Registry, ReloadRefused
+from service.routes import dashboard, forward, health, localize, models, targets, v2
 from service.settings import Settings, get_settings
 from service.store import Store, StoreUnavailable
 
 log = logging.getLogger("efiln.service")
+
+
+async def reload_on_signal(app: FastAPI) -> None:
+    """SIGHUP: the same rescan as POST /v1/models/reload; the outcome goes to the log."""
+    try:
+        await models.reload_models(app)
+    except ReloadRefused as exc:
+        log.error("%s", exc)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -46,20 +55,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # throughput (bench/service.py).
         gc.freeze()
         gc.set_threshold(50_000, 20, 20)
+        loop = asyncio.get_running_loop()
+        try:  # only the main thread's loop can take signals (not so in some embedders)
+            loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(reload_on_signal(app)))
+        except (RuntimeError, ValueError, NotImplementedError):
+            log.warning("SIGHUP reload unavailable here; POST /v1/models/reload still works")
         yield
+        loop.remove_signal_handler(signal.SIGHUP)
         app.state.store.dispose()
 
     app = FastAPI(title="EFILN localization service", version=__version__, lifespan=lifespan)
     app.state.settings = settings
     app.state.batcher = Batcher(settings.batch_window_ms / 1000)
-    app.state.registry = Registry(settings.default_model)  # empty until the lifespan has loaded
+    app.state.registry = Registry(settings.default_model, settings.models_dir)  # empty until the lifespan has loaded
     app.state.store = Store(settings.database_url, settings.filter_params)  # connects on first use
     app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
     errors.install(app)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"])
     app.add_middleware(MetricsMiddleware)
-    for module in (localize, health, models, forward, targets, dashboard):
+    for module in (localize, health, models, forward, targets, v2, dashboard):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC), name="static")
     return app

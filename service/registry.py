@@ -2,13 +2,21 @@
 
 A request picks one with "model": "name" (that name's default version) or
 "name@version"; no "model" means the default name's default version. The
-default version of a name is its newest.
+default version of a name is the one pinned in `models/<name>/DEFAULT` (one
+line: the version number), or else its newest.
+
+A registry is never changed in place while it serves: a reload builds a new
+one and the app swaps it in with one assignment, so a request that already
+holds the old registry finishes on it. Bundles that did not change keep
+their loaded objects (and their warm caches).
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+import os
+import tempfile
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +27,15 @@ from efiln.solver import Localizer
 
 log = logging.getLogger("efiln.registry")
 
+PIN_FILE = "DEFAULT"
+
 
 class UnknownModel(LookupError):
     """No bundle answers to that name or version (404)."""
+
+
+class ReloadRefused(RuntimeError):
+    """A reload that would leave the default model unservable; nothing changed (409)."""
 
 
 @dataclass
@@ -41,26 +55,75 @@ class Served:
 @dataclass
 class Registry:
     default_name: str
+    models_dir: Path | None = None
     models: dict[str, dict[int, Served]] = field(default_factory=dict)
     refused: dict[str, str] = field(default_factory=dict)  # bundle path -> why
+    pins: dict[str, int] = field(default_factory=dict)  # name -> pinned default version
 
     @classmethod
-    def scan(cls, models_dir: Path, default_name: str) -> "Registry":
-        """Load and verify every bundle under `models_dir`; log and skip bad ones."""
-        registry = cls(default_name)
+    def scan(cls, models_dir: Path, default_name: str, previous: "Registry | None" = None) -> "Registry":
+        """Load and verify every bundle under `models_dir`; log and skip bad ones.
+
+        With `previous`, a bundle whose manifest (and so its weights' hash) is
+        unchanged keeps its loaded object; a bundle that was served but is now
+        bad on disk keeps being served from memory, where it was verified, and
+        is reported as refused.
+        """
+        registry = cls(default_name, Path(models_dir))
         for path in find_bundles(models_dir):
             try:
                 bundle = load_bundle(path)
             except BundleError as exc:
                 registry.refused[str(path)] = str(exc)
                 log.error("refused bundle %s: %s", path, exc)
+                kept = previous.served_from(path) if previous else None
+                if kept:
+                    registry.models.setdefault(kept.name, {})[kept.version] = kept
                 continue
-            registry.models.setdefault(bundle.name, {})[bundle.version] = Served(bundle, Localizer.from_bundle(bundle))
-            log.info("loaded bundle %s@%s from %s", bundle.name, bundle.version, path)
+            old = previous.served_from(path) if previous else None
+            if old and old.bundle.manifest == bundle.manifest:
+                served = old
+            else:
+                served = Served(bundle, Localizer.from_bundle(bundle))
+                log.info("loaded bundle %s@%s from %s", bundle.name, bundle.version, path)
+            registry.models.setdefault(bundle.name, {})[bundle.version] = served
+        registry.pins = registry._read_pins()
         return registry
 
+    def served_from(self, path: Path) -> Served | None:
+        for versions in self.models.values():
+            for served in versions.values():
+                if Path(served.bundle.path).resolve() == Path(path).resolve():
+                    return served
+        return None
+
+    def _read_pins(self) -> dict[str, int]:
+        pins = {}
+        for name, versions in self.models.items():
+            pin_path = self.models_dir / name / PIN_FILE
+            if not pin_path.is_file():
+                continue
+            text = pin_path.read_text().strip()
+            if text.isdigit() and int(text) in versions:
+                pins[name] = int(text)
+            else:
+                self.refused[str(pin_path)] = f"pins version {text!r}, which is not served; the newest is the default"
+                log.error("ignored pin %s: version %r is not served", pin_path, text)
+        return pins
+
+    def pinned(self, name: str, version: int) -> "Registry":
+        """Write `version` into models/<name>/DEFAULT; a registry with it as the default."""
+        if version not in self.models.get(name, {}):
+            raise UnknownModel(f"model {name!r} has no version {version}; known: {sorted(self.models.get(name, {}), reverse=True)}")
+        folder = self.models_dir / name
+        with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, prefix=".pin-") as tmp:
+            tmp.write(f"{version}\n")
+        os.replace(tmp.name, folder / PIN_FILE)  # atomic: a reader sees the old pin or the new
+        refused = {path: why for path, why in self.refused.items() if path != str(folder / PIN_FILE)}
+        return replace(self, pins={**self.pins, name: version}, refused=refused)
+
     def default_version(self, name: str) -> int:
-        return max(self.models[name])
+        return self.pins.get(name, max(self.models[name]))
 
     def resolve(self, selector: str | None) -> Served:
         """'name', 'name@version' or None (the default) -> the served bundle."""
@@ -83,3 +146,29 @@ class Registry:
         served = self.resolve(None)
         centre = (np.asarray(served.bundle.domain.min) + np.asarray(served.bundle.domain.max)) / 2
         served.localizer.localize(physics.field(served.bundle.layout, centre[None]), refine=True, noise=0.05)
+
+    def labels(self) -> set[str]:
+        return {f"{name}@{v}" for name, versions in self.models.items() for v in versions}
+
+
+def reload(current: Registry) -> tuple[Registry, dict]:
+    """Rescan the models directory; the new registry and what changed.
+
+    Raises ReloadRefused, changing nothing, when the default model would have
+    no version left to serve.
+    """
+    fresh = Registry.scan(current.models_dir, current.default_name, previous=current)
+    if current.ready and not fresh.ready:
+        raise ReloadRefused(f"reload refused: no servable version of the default model {current.default_name!r} would remain")
+    if fresh.ready:
+        fresh.warm()
+    before, after = current.labels(), fresh.labels()
+    report = {
+        "loaded": sorted(after - before),
+        "removed": sorted(before - after),
+        "unchanged": sorted(before & after),
+        "refused": fresh.refused,
+        "defaults": {name: str(fresh.default_version(name)) for name in sorted(fresh.models)},
+    }
+    log.info("models reloaded: %s loaded, %s removed, %s refused", report["loaded"], report["removed"], sorted(fresh.refused))
+    return fresh, report

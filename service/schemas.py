@@ -142,12 +142,26 @@ class Track(BaseModel):
     next: int = Field(description="cursor: pass as after= to get only what is newer")
 
 
+class ReloadReport(BaseModel):
+    loaded: list[str] = Field(description="name@version newly served")
+    removed: list[str] = Field(description="name@version no longer on disk, no longer served")
+    unchanged: list[str]
+    refused: dict[str, str] = Field(description="bundle path -> why it was refused (a served version refused on disk keeps serving from memory)")
+    defaults: dict[str, str] = Field(description="name -> default version after the reload")
+
+
+class PinRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    version: str = Field(description="the version to make the default, e.g. \"2\"")
+
+
 class ErrorBody(BaseModel):
     detail: str
 
 
 ERRORS = {code: {"model": ErrorBody} for code in (400, 404, 413, 422)}
 STORE_ERRORS = {code: {"model": ErrorBody} for code in (401, 503)}
+ADMIN_ERRORS = {code: {"model": ErrorBody} for code in (401, 403, 409, 422)}
 
 
 def request_body(model: type[BaseModel]) -> dict:

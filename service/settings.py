@@ -24,9 +24,11 @@ class Settings(BaseSettings):
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated allowed origins")
     log_level: str = Field("info", description="uvicorn and service log level")
     workers: int = Field(1, gt=0, description="uvicorn worker processes")
+    shutdown_timeout_s: float = Field(30.0, gt=0, description="on SIGTERM, how long requests in flight may take to finish")
     batch_window_ms: float = Field(1.0, ge=0, le=100, description="how long small requests gather into one solver call")
     database_url: str = Field("sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db")
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated keys; when set, ingest needs one")
+    admin_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated keys for the admin routes (reload, pin default); none: those routes are off")
     protect_reads: bool = Field(False, description="with api_keys set, reads of targets need a key too")
     ingest_noise: float = Field(0.05, ge=0, le=1, description="relative noise ingest assumes when a batch states none (the filter needs an error bar)")
     track_process_noise: float = Field(0.02, gt=0, description="tracking filter: white-acceleration density, m^2/s^3")
@@ -36,7 +38,7 @@ class Settings(BaseSettings):
     ingest_concurrency: int = Field(2, ge=1, description="ingest batches computed at once; more wait their turn (oversubscribing the cores is slower)")
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
 
-    @field_validator("cors_origins", "api_keys", mode="before")
+    @field_validator("cors_origins", "api_keys", "admin_keys", mode="before")
     @classmethod
     def split_commas(cls, value):
         if isinstance(value, str):

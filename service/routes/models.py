@@ -1,13 +1,21 @@
-"""GET /v1/models...: what bundles are served, and which is the default."""
+"""/v1/models...: what bundles are served and which is the default; reload and pin (admin)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import asyncio
+import logging
 
-from service.body import ApiError
-from service.deps import RegistryDep
-from service.registry import Registry, Served, UnknownModel
-from service.schemas import ERRORS, ModelInfo, ModelList, ModelVersions
+from fastapi import APIRouter, FastAPI, Request
+from starlette.concurrency import run_in_threadpool
+
+from service import body
+from service.auth import ADMIN_KEY
+from service.body import ApiError, answer
+from service.deps import RegistryDep, SettingsDep
+from service.registry import Registry, ReloadRefused, Served, UnknownModel, reload
+from service.schemas import ADMIN_ERRORS, ERRORS, ModelInfo, ModelList, ModelVersions, PinRequest, ReloadReport, request_body
+
+log = logging.getLogger("efiln.registry")
 
 router = APIRouter(tags=["models"])
 
@@ -69,3 +77,52 @@ async def model_version(name: str, version: str, registry: RegistryDep):
         return model_info(registry, registry.resolve(f"{name}@{version}"))
     except UnknownModel as exc:
         raise ApiError(404, str(exc)) from None
+
+
+_reload_lock = asyncio.Lock()
+
+
+async def reload_models(app: FastAPI) -> dict:
+    """Rescan models/ off the event loop and swap the new registry in (one assignment).
+
+    Requests in flight keep the registry they resolved against, so none is
+    dropped; one reload runs at a time."""
+    async with _reload_lock:
+        fresh, report = await run_in_threadpool(reload, app.state.registry)
+        app.state.registry = fresh
+        return report
+
+
+@router.post("/v1/models/reload", response_model=ReloadReport, responses=ADMIN_ERRORS, dependencies=[ADMIN_KEY])
+async def reload_route(request: Request):
+    """Rescan the models directory: verify and load new bundles, refuse bad ones with the reason."""
+    try:
+        return answer(await reload_models(request.app))
+    except ReloadRefused as exc:
+        log.error("%s", exc)
+        raise ApiError(409, str(exc)) from None
+
+
+@router.put(
+    "/v1/models/{name}/default", response_model=ModelVersions, responses=ADMIN_ERRORS | ERRORS,
+    openapi_extra=request_body(PinRequest), dependencies=[ADMIN_KEY],
+)
+async def pin_default(name: str, request: Request, settings: SettingsDep):
+    """Pin the default version of a model (kept in models/<name>/DEFAULT): rollback is one call."""
+    payload = await body.read_json(request, settings.max_body_bytes)
+    body.unknown_keys(payload, {"version"})
+    version = payload.get("version")
+    if isinstance(version, bool) or not isinstance(version, (str, int)) or not str(version).isdigit():
+        raise ApiError(422, "'version' must be a version number, e.g. \"2\"")
+    async with _reload_lock:
+        registry = request.app.state.registry
+        versions_of(registry, name)
+        try:
+            registry = await run_in_threadpool(registry.pinned, name, int(version))
+        except UnknownModel as exc:
+            raise ApiError(404, str(exc)) from None
+        if name == registry.default_name:
+            await run_in_threadpool(registry.warm)
+        request.app.state.registry = registry
+    log.info("default of %s pinned to version %s", name, version)
+    return await model_versions(name, registry)

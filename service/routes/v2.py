@@ -1,0 +1,247 @@
+"""The open inference protocol (KServe v2, also spoken by Triton) over HTTP/REST.
+
+A model is a bundle name; its versions are the bundle versions. `infer` takes
+one input tensor `fields` of shape [N, 3] (FP32 or FP64) and returns
+`positions` [N, 3], `std` [N, 3], `residual` [N] (FP64), `in_domain` [N]
+(BOOL) and `flags` [N] (BYTES, comma-separated). Request parameters `refine`
+(bool) and `noise` (number) mean what they mean on /v1/localize.
+
+Tensor data may come as JSON (flat or nested, row-major) or in the binary
+tensor extension (`Inference-Header-Content-Length`: a JSON header followed
+by raw little-endian tensors); outputs are binary when the request asks
+(`binary_data_output`, or `binary_data` on a requested output), JSON
+otherwise. Errors are `{"error": message}`, as the protocol has them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import orjson
+from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from efiln import __version__
+from efiln.solver import check_readings
+from service import body
+from service.body import ApiError, V2Error
+from service.deps import BatcherDep, RegistryDep, SettingsDep
+from service.registry import Registry, Served, UnknownModel
+from service.routes.localize import INLINE_ROWS
+
+router = APIRouter(prefix="/v2", tags=["open inference protocol (v2)"])
+
+HEADER_LENGTH = "inference-header-content-length"
+INPUT_DTYPES = {"FP32": np.float32, "FP64": np.float64}
+OUTPUTS = {  # name -> (datatype, per-row shape)
+    "positions": ("FP64", [3]),
+    "std": ("FP64", [3]),
+    "residual": ("FP64", []),
+    "in_domain": ("BOOL", []),
+    "flags": ("BYTES", []),
+}
+
+
+def _served(registry: Registry, name: str, version: str | None) -> Served:
+    try:
+        return registry.resolve(f"{name}@{version}" if version else name)
+    except UnknownModel as exc:
+        raise V2Error(404, str(exc)) from None
+
+
+@router.get("")
+async def server_metadata():
+    """Server metadata."""
+    return {"name": "efiln", "version": __version__, "extensions": ["binary_tensor_data"]}
+
+
+@router.get("/health/live")
+async def live():
+    return {"live": True}
+
+
+@router.get("/health/ready")
+async def ready(registry: RegistryDep):
+    if not registry.ready:
+        return Response(orjson.dumps({"ready": False}), status_code=503, media_type="application/json")
+    return {"ready": True}
+
+
+def _metadata(registry: Registry, served: Served) -> dict:
+    versions = sorted(registry.models[served.name], reverse=True)
+    return {
+        "name": served.name,
+        "versions": [str(v) for v in versions],
+        "platform": "efiln",
+        "inputs": [{"name": "fields", "datatype": "FP64", "shape": [-1, 3]}],
+        "outputs": [{"name": n, "datatype": d, "shape": [-1, *s]} for n, (d, s) in OUTPUTS.items()],
+    }
+
+
+@router.get("/models/{name}")
+async def model_metadata(name: str, registry: RegistryDep):
+    return _metadata(registry, _served(registry, name, None))
+
+
+@router.get("/models/{name}/versions/{version}")
+async def model_version_metadata(name: str, version: str, registry: RegistryDep):
+    return _metadata(registry, _served(registry, name, version))
+
+
+@router.get("/models/{name}/ready")
+async def model_ready(name: str, registry: RegistryDep):
+    _served(registry, name, None)
+    return {"name": name, "ready": True}
+
+
+@router.get("/models/{name}/versions/{version}/ready")
+async def model_version_ready(name: str, version: str, registry: RegistryDep):
+    _served(registry, name, version)
+    return {"name": name, "version": version, "ready": True}
+
+
+@router.post("/models/{name}/infer")
+async def infer(name: str, request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
+    return await _infer(request, _served(registry, name, None), settings, batcher)
+
+
+@router.post("/models/{name}/versions/{version}/infer")
+async def infer_version(name: str, version: str, request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
+    return await _infer(request, _served(registry, name, version), settings, batcher)
+
+
+def _split_body(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
+    """The JSON header and the binary tail (empty without the binary extension)."""
+    if header_length is None:
+        size = len(raw)
+    elif header_length.isdigit() and int(header_length) <= len(raw):
+        size = int(header_length)
+    else:
+        raise V2Error(400, f"Inference-Header-Content-Length {header_length!r} is not a length within the body")
+    try:
+        return body.parse_json_object(raw[:size]), raw[size:]
+    except ApiError as exc:
+        raise V2Error(exc.status, exc.detail) from None
+
+
+def _fields(request_json: dict, tail: bytes, max_rows: int) -> np.ndarray:
+    inputs = request_json.get("inputs")
+    if not isinstance(inputs, list) or len(inputs) != 1 or not isinstance(inputs[0], dict):
+        raise V2Error(400, "'inputs' must hold exactly one tensor, 'fields'")
+    tensor = inputs[0]
+    if tensor.get("name") != "fields":
+        raise V2Error(400, f"unknown input {tensor.get('name')!r}; the input is 'fields'")
+    datatype, shape = tensor.get("datatype"), tensor.get("shape")
+    if datatype not in INPUT_DTYPES:
+        raise V2Error(400, f"'fields' datatype must be FP32 or FP64, not {datatype!r}")
+    if not (isinstance(shape, list) and len(shape) == 2 and all(type(d) is int for d in shape) and shape[1] == 3 and shape[0] >= 1):
+        raise V2Error(400, f"'fields' shape must be [N, 3] with N >= 1, not {shape!r}")
+    if shape[0] > max_rows:
+        raise V2Error(413, f"{shape[0]} rows is over the limit of {max_rows}")
+    count = shape[0] * 3
+    binary_size = (tensor.get("parameters") or {}).get("binary_data_size")
+    if binary_size is not None:
+        itemsize = np.dtype(INPUT_DTYPES[datatype]).itemsize
+        if binary_size != count * itemsize or len(tail) < binary_size:
+            raise V2Error(400, f"binary 'fields' must be {count * itemsize} bytes for shape {shape}")
+        values = np.frombuffer(tail[:binary_size], dtype=np.dtype(INPUT_DTYPES[datatype]).newbyteorder("<"))
+    else:
+        data = tensor.get("data")
+        if not isinstance(data, list):
+            raise V2Error(400, "'fields' needs 'data' (or binary data)")
+        flat = data if all(type(v) in body.NUMBER_TYPES for v in data) else _flatten(data)
+        if len(flat) != count:
+            raise V2Error(400, f"'fields' data has {len(flat)} numbers; shape {shape} needs {count}")
+        values = np.array(flat, dtype=np.float64)
+    fields = values.astype(np.float64).reshape(shape[0], 3)
+    try:
+        check_readings(fields)
+    except ValueError as exc:
+        raise V2Error(400, f"'fields' {exc}") from None
+    return fields
+
+
+def _flatten(data: list) -> list:
+    flat = []
+    for row in data:
+        if not isinstance(row, list) or not all(type(v) in body.NUMBER_TYPES for v in row):
+            raise V2Error(400, "'fields' data must be numbers, flat or as [N][3] rows")
+        flat.extend(row)
+    return flat
+
+
+def _parameters(request_json: dict, default_noise: float) -> tuple[bool, float]:
+    params = request_json.get("parameters") or {}
+    if not isinstance(params, dict):
+        raise V2Error(400, "'parameters' must be an object")
+    refine, noise = params.get("refine", True), params.get("noise", default_noise)
+    if not isinstance(refine, bool):
+        raise V2Error(400, "parameter 'refine' must be true or false")
+    if type(noise) not in body.NUMBER_TYPES or not 0 <= noise <= 1:
+        raise V2Error(400, "parameter 'noise' must be a number from 0 to 1")
+    return refine, float(noise)
+
+
+def _requested(request_json: dict) -> list[tuple[str, bool]]:
+    """(output name, binary?) in the order asked; all outputs when none is named."""
+    binary_default = bool((request_json.get("parameters") or {}).get("binary_data_output", False))
+    outputs = request_json.get("outputs")
+    if outputs is None:
+        return [(name, binary_default) for name in OUTPUTS]
+    if not isinstance(outputs, list) or not all(isinstance(o, dict) for o in outputs):
+        raise V2Error(400, "'outputs' must be a list of {\"name\": ...}")
+    asked = []
+    for output in outputs:
+        if output.get("name") not in OUTPUTS:
+            raise V2Error(400, f"unknown output {output.get('name')!r}; known: {sorted(OUTPUTS)}")
+        asked.append((output["name"], bool((output.get("parameters") or {}).get("binary_data", binary_default))))
+    return asked
+
+
+def _tensor(name: str, values, rows: int, binary: bool) -> tuple[dict, bytes]:
+    datatype, per_row = OUTPUTS[name]
+    out = {"name": name, "datatype": datatype, "shape": [rows, *per_row]}
+    if datatype == "BYTES":
+        strings = [",".join(flags).encode() for flags in values]
+        if not binary:
+            return out | {"data": [s.decode() for s in strings]}, b""
+        raw = b"".join(len(s).to_bytes(4, "little") + s for s in strings)
+    else:
+        array = np.ascontiguousarray(values, dtype=np.float64 if datatype == "FP64" else np.bool_)
+        if not binary:
+            return out | {"data": array.reshape(-1).tolist()}, b""
+        raw = array.astype(array.dtype.newbyteorder("<"), copy=False).tobytes()
+    return out | {"parameters": {"binary_data_size": len(raw)}}, raw
+
+
+async def _infer(request: Request, served: Served, settings, batcher) -> Response:
+    raw = await _read(request, settings.max_body_bytes)
+    request_json, tail = _split_body(raw, request.headers.get(HEADER_LENGTH))
+    fields = _fields(request_json, tail, settings.max_rows)
+    refine, noise = _parameters(request_json, settings.default_noise)
+    asked = _requested(request_json)
+    request.scope["efiln.model"] = f"{served.name}@{served.version}"
+    if len(fields) <= INLINE_ROWS:
+        fixes = await batcher.localize(served.localizer, fields, refine, noise)
+    else:
+        fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
+    if not (np.isfinite(fixes.positions).all() and np.isfinite(fixes.std).all() and np.isfinite(fixes.residual).all()):
+        raise V2Error(400, "a row of 'fields' has no finite answer in float64")
+    request.scope["efiln.rows"] = len(fields)
+    values = {"positions": fixes.positions, "std": fixes.std, "residual": fixes.residual,
+              "in_domain": fixes.in_domain, "flags": fixes.flags}
+    tensors = [_tensor(name, values[name], len(fields), binary) for name, binary in asked]
+    header = {"model_name": served.name, "model_version": str(served.version), "outputs": [t for t, _ in tensors]}
+    if isinstance(request_json.get("id"), str):
+        header["id"] = request_json["id"]
+    head = orjson.dumps(header)
+    tail_out = b"".join(raw for _, raw in tensors)
+    if not tail_out:
+        return Response(head, media_type="application/json")
+    return Response(head + tail_out, media_type="application/octet-stream", headers={"Inference-Header-Content-Length": str(len(head))})
+
+
+async def _read(request: Request, max_bytes: int) -> bytes:
+    try:
+        return await body.read_body(request, max_bytes)
+    except ApiError as exc:
+        raise V2Error(exc.status, exc.detail) from None
