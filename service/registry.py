@@ -75,7 +75,8 @@ class Registry:
                 bundle = load_bundle(path)
             except BundleError as exc:
                 registry.refused[str(path)] = str(exc)
-                log.error("refused bundle %s: %s", path, exc)
+                if not previous or previous.refused.get(str(path)) != str(exc):  # say it once, not every reload
+                    log.error("refused bundle %s: %s", path, exc)
                 kept = previous.served_from(path) if previous else None
                 if kept:
                     registry.models.setdefault(kept.name, {})[kept.version] = kept

@@ -1,5 +1,10 @@
+import os
 import shutil
-from contextlib import AsyncExitStack
+import socket
+import subprocess
+import sys
+import time
+from contextlib import AsyncExitStack, contextmanager
 
 import httpx
 import pytest
@@ -44,3 +49,52 @@ async def make_client(models_dir, tmp_path):
 @pytest.fixture
 async def client(make_client):
     return await make_client()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def running_service(models_dir, tmp_path, **env):
+    """`efiln serve` in a subprocess on a free port, ready; yields (url, process)."""
+    port = free_port()
+    full_env = {**os.environ, "EFILN_MODELS_DIR": str(models_dir), "EFILN_LOG_LEVEL": "warning",
+                "EFILN_DATABASE_URL": f"sqlite:///{tmp_path}/store.sqlite3", **env}
+    proc = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert proc.poll() is None, "the server exited"
+            assert time.monotonic() < deadline, "not ready within 60 s"
+            time.sleep(0.1)
+        yield url, proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=30)
+
+
+@pytest.fixture
+def own_models(models_dir, tmp_path):
+    """A copy of the served models that a test may change."""
+    root = tmp_path / "models"
+    shutil.copytree(models_dir, root)
+    return root
+
+
+def add_version(root, version: int, source: int = 2):
+    """models/efiln/<version>: a copy of <source> renumbered (a valid new bundle)."""
+    target = root / "efiln" / str(version)
+    shutil.copytree(root / "efiln" / str(source), target)
+    manifest = target / "manifest.json"
+    manifest.write_text(manifest.read_text().replace(f'"version": {source}', f'"version": {version}'))
+    return target

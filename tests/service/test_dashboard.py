@@ -2,9 +2,6 @@
 
 import os
 import shutil
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -13,36 +10,16 @@ import numpy as np
 import pytest
 
 from efiln import physics, trajectories
+from tests.service.conftest import running_service
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (apt-get install chromium)")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def server(models_dir, tmp_path):
-    port = free_port()
-    env = {**os.environ, "EFILN_MODELS_DIR": str(models_dir), "EFILN_LOG_LEVEL": "warning",
-           "EFILN_DATABASE_URL": f"sqlite:///{tmp_path}/store.sqlite3"}
-    proc = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=env)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        assert proc.poll() is None and time.monotonic() < deadline, "service did not start"
-        time.sleep(0.1)
-    yield url
-    proc.terminate()
-    proc.wait(timeout=30)
+    with running_service(models_dir, tmp_path) as (url, _):
+        yield url
 
 
 def post_track(url, target, start, n=150, noise=0.05):

@@ -1,0 +1,116 @@
+"""Hot reload, pinned defaults and the admin keys that guard them."""
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from efiln import physics
+from tests.service.conftest import add_version
+
+pytestmark = pytest.mark.anyio
+ADMIN = {"X-API-Key": "admin-1"}
+FIELDS = physics.field(physics.paper_layout(), np.array([[30.0, 70.0, 90.0], [100.0, 20.0, 15.0]])).tolist()
+
+
+async def version_answering(client) -> str:
+    r = await client.post("/v1/localize", json={"fields": FIELDS})
+    assert r.status_code == 200
+    return r.json()["model"]["version"]
+
+
+async def test_admin_routes_are_off_without_keys_and_need_the_right_key(make_client, own_models):
+    off = await make_client(models_dir=own_models)
+    r = await off.post("/v1/models/reload")
+    assert r.status_code == 403 and "EFILN_ADMIN_KEYS" in r.json()["detail"]
+    on = await make_client(models_dir=own_models, admin_keys="admin-1", api_keys="ingest-1")
+    assert (await on.post("/v1/models/reload")).status_code == 401
+    assert (await on.post("/v1/models/reload", headers={"X-API-Key": "ingest-1"})).status_code == 401  # not an admin key
+    assert (await on.put("/v1/models/efiln/default", json={"version": "1"}, headers={"Authorization": "Bearer nope"})).status_code == 401
+    assert (await on.post("/v1/models/reload", headers=ADMIN)).status_code == 200
+
+
+async def test_reload_serves_a_bundle_added_at_run_time(make_client, own_models):
+    client = await make_client(models_dir=own_models, admin_keys="admin-1")
+    assert await version_answering(client) == "2"
+    add_version(own_models, 3)
+    report = (await client.post("/v1/models/reload", headers=ADMIN)).json()
+    assert report["loaded"] == ["efiln@3"] and report["refused"] == {} and report["defaults"] == {"efiln": "3"}
+    assert set(report["unchanged"]) == {"efiln@1", "efiln@2"}
+    assert await version_answering(client) == "3"
+
+
+@pytest.mark.parametrize("damage", ["tampered weights", "truncated manifest", "no weights"])
+async def test_a_bad_bundle_added_at_run_time_is_refused_and_the_default_keeps_answering(make_client, own_models, damage):
+    client = await make_client(models_dir=own_models, admin_keys="admin-1")
+    bad = add_version(own_models, 3)
+    if damage == "tampered weights":
+        data = bytearray((bad / "weights.safetensors").read_bytes())
+        data[-1] ^= 0xFF
+        (bad / "weights.safetensors").write_bytes(bytes(data))
+    elif damage == "truncated manifest":
+        text = (bad / "manifest.json").read_text()
+        (bad / "manifest.json").write_text(text[: len(text) // 2])
+    else:
+        (bad / "weights.safetensors").unlink()
+    r = await client.post("/v1/models/reload", headers=ADMIN)
+    assert r.status_code == 200
+    report = r.json()
+    assert report["loaded"] == [] and list(report["refused"]) == [str(bad)]
+    assert report["defaults"] == {"efiln": "2"}
+    assert await version_answering(client) == "2"
+    assert str(bad) in (await client.get("/readyz")).json()["refused_bundles"]
+
+
+async def test_a_served_bundle_damaged_on_disk_keeps_serving_from_memory(make_client, own_models):
+    client = await make_client(models_dir=own_models, admin_keys="admin-1")
+    weights = own_models / "efiln" / "2" / "weights.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    report = (await client.post("/v1/models/reload", headers=ADMIN)).json()
+    assert str(own_models / "efiln" / "2") in report["refused"]
+    assert "efiln@2" in report["unchanged"] and await version_answering(client) == "2"
+
+
+async def test_a_reload_that_would_leave_no_default_is_refused(make_client, own_models):
+    client = await make_client(models_dir=own_models, admin_keys="admin-1")
+    for version in ("1", "2"):
+        (own_models / "efiln" / version / "manifest.json").unlink()
+    r = await client.post("/v1/models/reload", headers=ADMIN)
+    assert r.status_code == 409 and "efiln" in r.json()["detail"]
+    assert await version_answering(client) == "2"
+
+
+async def test_pin_the_default_for_rollback_and_it_survives_a_restart(make_client, own_models):
+    client = await make_client(models_dir=own_models, admin_keys="admin-1")
+    r = await client.put("/v1/models/efiln/default", json={"version": "1"}, headers=ADMIN)
+    assert r.status_code == 200 and r.json()["default"] == "1"
+    assert (own_models / "efiln" / "DEFAULT").read_text().strip() == "1"
+    assert await version_answering(client) == "1"
+    add_version(own_models, 3)  # a newer bundle does not move a pinned default
+    assert (await client.post("/v1/models/reload", headers=ADMIN)).json()["defaults"] == {"efiln": "1"}
+    restarted = await make_client(models_dir=own_models)
+    assert await version_answering(restarted) == "1"
+    assert (await client.put("/v1/models/efiln/default", json={"version": "3"}, headers=ADMIN)).json()["default"] == "3"
+    for payload, status in (({"version": "9"}, 404), ({"version": "x"}, 422), ({"version": True}, 422), ({}, 422), ({"v": 1}, 422)):
+        assert (await client.put("/v1/models/efiln/default", json=payload, headers=ADMIN)).status_code == status, payload
+    assert (await client.put("/v1/models/nope/default", json={"version": "1"}, headers=ADMIN)).status_code == 404
+
+
+async def test_reload_under_load_loses_no_request(make_client, own_models):
+    client = await make_client(models_dir=own_models, admin_keys="admin-1")
+    statuses = []
+
+    async def traffic():
+        for _ in range(60):
+            r = await client.post("/v1/localize", json={"fields": FIELDS})
+            statuses.append((r.status_code, r.json()["model"]["version"]))
+
+    async def reloads():
+        for version in (3, 4, 5):
+            add_version(own_models, version)
+            assert (await client.post("/v1/models/reload", headers=ADMIN)).status_code == 200
+            await asyncio.sleep(0.01)
+
+    await asyncio.gather(*[traffic() for _ in range(4)], reloads())
+    assert len(statuses) == 240 and all(code == 200 for code, _ in statuses)
+    assert {v for _, v in statuses} >= {"5"}

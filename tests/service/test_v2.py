@@ -1,0 +1,74 @@
+"""The open inference protocol, spoken by a client nobody here wrote: tritonclient[http]."""
+
+import httpx
+import numpy as np
+import pytest
+import tritonclient.http as triton
+from tritonclient.utils import InferenceServerException
+
+from efiln import physics
+from tests.service.conftest import running_service
+
+TRUTH = physics.Domain().sample(40, np.random.default_rng(3))
+FIELDS = physics.add_noise(physics.field(physics.paper_layout(), TRUTH), 0.05, np.random.default_rng(4))
+
+
+@pytest.fixture(scope="module")
+def service(models_dir, tmp_path_factory):
+    with running_service(models_dir, tmp_path_factory.mktemp("v2")) as (url, _):
+        yield url
+
+
+def fields_input(array, datatype="FP64", binary=True):
+    tensor = triton.InferInput("fields", list(array.shape), datatype)
+    tensor.set_data_from_numpy(array.astype(np.float32 if datatype == "FP32" else np.float64), binary_data=binary)
+    return tensor
+
+
+def test_health_and_metadata(service):
+    client = triton.InferenceServerClient(service.removeprefix("http://"))
+    assert client.is_server_live() and client.is_server_ready()
+    assert client.is_model_ready("efiln") and client.is_model_ready("efiln", "1")
+    assert not client.is_model_ready("nope")
+    meta = client.get_model_metadata("efiln")
+    assert meta["versions"] == ["2", "1"]
+    assert meta["inputs"] == [{"name": "fields", "datatype": "FP64", "shape": [-1, 3]}]
+    assert {o["name"] for o in meta["outputs"]} == {"positions", "std", "residual", "in_domain", "flags"}
+
+
+@pytest.mark.parametrize("binary", [True, False])
+@pytest.mark.parametrize("datatype", ["FP64", "FP32"])
+def test_infer_gives_what_v1_localize_gives(service, binary, datatype):
+    client = triton.InferenceServerClient(service.removeprefix("http://"))
+    outputs = [triton.InferRequestedOutput(name, binary_data=binary) for name in ("positions", "std", "residual", "in_domain", "flags")]
+    result = client.infer("efiln", [fields_input(FIELDS, datatype, binary)], outputs=outputs, parameters={"noise": 0.05})
+    sent = FIELDS.astype(np.float32).astype(np.float64) if datatype == "FP32" else FIELDS
+    v1 = httpx.post(f"{service}/v1/localize", json={"fields": sent.tolist(), "noise": 0.05}).json()
+    np.testing.assert_array_equal(result.as_numpy("positions"), np.array(v1["positions"]))
+    np.testing.assert_array_equal(result.as_numpy("std"), np.array(v1["std"]))
+    np.testing.assert_array_equal(result.as_numpy("residual"), np.array(v1["residual"]))
+    np.testing.assert_array_equal(result.as_numpy("in_domain"), np.array(v1["in_domain"]))
+    flags = [f.decode() if isinstance(f, bytes) else f for f in result.as_numpy("flags")]
+    assert flags == [",".join(f) for f in v1["flags"]]
+    assert result.get_response()["model_version"] == "2"
+
+
+def test_infer_a_version_and_all_outputs_by_default(service):
+    client = triton.InferenceServerClient(service.removeprefix("http://"))
+    result = client.infer("efiln", [fields_input(FIELDS[:3])], model_version="1")  # no outputs named: all, binary
+    assert result.get_response()["model_version"] == "1"
+    assert result.as_numpy("positions").shape == (3, 3) and result.as_numpy("residual").shape == (3,)
+
+
+def test_errors_are_v2_errors(service):
+    client = triton.InferenceServerClient(service.removeprefix("http://"))
+    with pytest.raises(InferenceServerException, match="no model named"):
+        client.infer("nope", [fields_input(FIELDS[:2])])
+    with pytest.raises(InferenceServerException, match="shape must be"):
+        client.infer("efiln", [fields_input(FIELDS[:2].reshape(3, 2))])
+    with pytest.raises(InferenceServerException, match="zero field"):
+        client.infer("efiln", [fields_input(np.zeros((1, 3)))])
+    raw = httpx.post(f"{service}/v2/models/efiln/infer", content=b"{not json")
+    assert raw.status_code == 400 and "error" in raw.json()
+    bad = httpx.post(f"{service}/v2/models/efiln/infer", json={"inputs": [{"name": "fields", "datatype": "INT8", "shape": [1, 3], "data": [1, 2, 3]}]})
+    assert bad.status_code == 400 and "FP32 or FP64" in bad.json()["error"]
