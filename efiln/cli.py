@@ -15,7 +15,7 @@ def add_train(sub) -> None:
     p.add_argument("--preset", default="cpu", help="preset file in training/presets (default: cpu)")
     p.add_argument("--name", help="bundle name (default: efiln)")
     p.add_argument("--out", help="models root; the bundle lands in OUT/NAME/<next version>/")
-    p.add_argument("--layout", help="electrode layout preset")
+    p.add_argument("--layout", help="electrode layout: a preset (paper, paper-seawater, seabed-hub) or a .toml/.json file")
     p.add_argument("--step", type=float, help="grid step in m (grid sampling)")
     p.add_argument("--points", type=int, help="number of random training points (random sampling)")
     p.add_argument("--sampling", choices=["grid", "random"])
@@ -93,6 +93,34 @@ def run_serve(args) -> None:
     )
 
 
+def add_layout(sub) -> None:
+    p = sub.add_parser("layout", help="check a layout, or report how well it can localize (Cramer-Rao maps)")
+    actions = p.add_subparsers(dest="action", required=True)
+    report = actions.add_parser("report", help="bound maps, shares under 0.5/1/2 m, unobservable regions")
+    report.add_argument("layout", help="a preset name or a .toml/.json layout file")
+    report.add_argument("--noise", type=float, default=0.05, help="relative noise per component")
+    report.add_argument("--out", required=True, help="folder for report.md, report.json and bound.png")
+    report.add_argument("--points", type=int, default=41, help="grid points per axis")
+    show = actions.add_parser("show", help="validate a layout and print it as a layout file (JSON)")
+    show.add_argument("layout")
+
+
+def run_layout(args) -> None:
+    import json
+
+    from efiln import layouts
+
+    if args.action == "report":
+        from training.layout_report import report
+
+        print(open(report(args.layout, args.noise, args.out, args.points)).read())
+        return
+    layout, domain, warnings = layouts.load(args.layout)
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    print(json.dumps(layouts.to_file_dict(layout, domain), indent=2))
+
+
 def add_simulate(sub) -> None:
     p = sub.add_parser("simulate", help="fly a synthetic vehicle and post its readings to a running service")
     p.add_argument("--target", default="auv-1", help="target id")
@@ -122,6 +150,7 @@ COMMANDS = {
     "evaluate": (add_evaluate, run_evaluate),
     "serve": (add_serve, run_serve),
     "simulate": (add_simulate, run_simulate),
+    "layout": (add_layout, run_layout),
 }
 
 

@@ -115,16 +115,6 @@ def paper_layout() -> Layout:
     )
 
 
-LAYOUTS = {"paper": paper_layout}
-
-
-def layout_by_name(name: str) -> Layout:
-    try:
-        return LAYOUTS[name]()
-    except KeyError:
-        raise ValueError(f"unknown layout {name!r}; expected one of {sorted(LAYOUTS)}") from None
-
-
 def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator) -> np.ndarray:
     """The paper's noise model: each component gets sigma = level * |E_i|."""
     if level == 0:

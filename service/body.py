@@ -112,15 +112,14 @@ def timed_vectors(body: dict, key: str, max_rows: int, vector_key: str) -> tuple
 
 
 def _as_vectors(value: list, key: str) -> np.ndarray:
-    try:
-        kinds = set(map(type, chain.from_iterable(value)))
-    except TypeError:
-        raise ApiError(422, f"every row of {key!r} must be a list of 3 numbers") from None
+    if not all(type(row) is list for row in value):
+        raise ApiError(422, f"every row of {key!r} must be a list of 3 numbers")
+    kinds = set(map(type, chain.from_iterable(value)))
     if not kinds <= NUMBER_TYPES:  # bool is not int here: type(True) is bool
         raise ApiError(422, f"{key!r} holds non-numeric values ({', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))})")
     try:
         array = np.array(value, dtype=np.float64)
-    except (ValueError, OverflowError):
+    except (ValueError, OverflowError, TypeError):
         array = None
     if array is None or array.ndim != 2 or array.shape[1] != 3:
         bad = next((i for i, row in enumerate(value) if not isinstance(row, list) or len(row) != 3), 0)

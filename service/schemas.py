@@ -155,6 +155,83 @@ class PinRequest(BaseModel):
     version: str = Field(description="the version to make the default, e.g. \"2\"")
 
 
+class V2ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class V2Live(BaseModel):
+    live: bool
+
+
+class V2Ready(BaseModel):
+    ready: bool
+
+
+class V2ModelReady(BaseModel):
+    name: str
+    version: str | None = None
+    ready: bool
+
+
+class V2TensorMetadata(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class V2ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[V2TensorMetadata]
+    outputs: list[V2TensorMetadata]
+
+
+class V2InputTensor(BaseModel):
+    name: str = Field(description="'fields'")
+    shape: list[int] = Field(description="[N, 3]")
+    datatype: str = Field(description="FP32 or FP64")
+    parameters: dict[str, Any] | None = Field(None, description="binary_data_size with the binary extension")
+    data: list[Any] | None = Field(None, description="row-major numbers, flat or nested (absent with binary data)")
+
+
+class V2RequestedOutput(BaseModel):
+    name: str
+    parameters: dict[str, Any] | None = None
+
+
+class V2InferRequest(BaseModel):
+    id: str | None = None
+    parameters: dict[str, Any] | None = Field(None, description="refine (bool), noise (0-1), binary_data_output (bool)")
+    inputs: list[V2InputTensor] = Field(min_length=1, max_length=1)
+    outputs: list[V2RequestedOutput] | None = None
+
+
+class V2OutputTensor(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: str
+    parameters: dict[str, Any] | None = None
+    data: list[Any] | None = None
+
+
+class V2InferResponse(BaseModel):
+    model_config = ConfigDict(protected_namespaces=())
+    model_name: str
+    model_version: str
+    id: str | None = None
+    outputs: list[V2OutputTensor]
+
+
+class V2ErrorBody(BaseModel):
+    error: str
+
+
+V2_ERRORS = {code: {"model": V2ErrorBody} for code in (400, 404, 413)}
+
+
 class ErrorBody(BaseModel):
     detail: str
 
@@ -165,5 +242,24 @@ ADMIN_ERRORS = {code: {"model": ErrorBody} for code in (401, 403, 409, 422)}
 
 
 def request_body(model: type[BaseModel]) -> dict:
-    """openapi_extra for a route that parses `model`-shaped bodies itself."""
-    return {"requestBody": {"required": True, "content": {"application/json": {"schema": model.model_json_schema()}}}}
+    """openapi_extra for a route that parses `model`-shaped bodies itself.
+
+    The model's nested definitions are inlined: a `#/$defs/...` reference
+    would not resolve inside the OpenAPI document."""
+    schema = model.model_json_schema()
+    definitions = schema.pop("$defs", {})
+
+    def inline(node):
+        if isinstance(node, dict):
+            if "$ref" in node:
+                return inline(definitions[node["$ref"].rsplit("/", 1)[-1]])
+            return {k: inline(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [inline(v) for v in node]
+        return node
+
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": inline(schema)}}}}
+
+
+# Our validation errors are {"detail": "<message>"}, not FastAPI's default list.
+VALIDATION_ERROR = {422: {"model": ErrorBody, "description": "the request is malformed: the detail says how"}}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import math
 import time
 from dataclasses import asdict
@@ -18,11 +19,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from efiln import physics
+from efiln import layouts, physics
 from efiln.bundle import save_bundle
 from efiln.network import EFILN, Architecture, MinMax, Predictor, field_features
 from training.config import TrainConfig
 from training.evaluate import accuracy
+
+log = logging.getLogger("efiln.train")
 
 AXES = ("x", "y", "z")
 
@@ -55,8 +58,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     rng = np.random.default_rng(cfg.seed)
     device = pick_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
-    layout = physics.layout_by_name(cfg.layout)
-    domain = physics.Domain()
+    layout, domain, warnings = layouts.load(cfg.layout)
+    for warning in warnings:
+        log.warning("layout %s: %s", cfg.layout, warning)
 
     positions, fields = make_dataset(cfg, layout, domain, rng)
     features = field_features(torch.from_numpy(fields), cfg.input_transform)

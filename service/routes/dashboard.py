@@ -13,8 +13,9 @@ from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
 
 from service.deps import SettingsDep
+from service.schemas import VALIDATION_ERROR
 
-router = APIRouter(tags=["dashboard"])
+router = APIRouter(tags=["dashboard"], responses=VALIDATION_ERROR)
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
 SECURITY_HEADERS = {

@@ -10,9 +10,9 @@ from service import body
 from service.body import ApiError, answer
 from service.deps import RegistryDep, SettingsDep
 from service.routes.localize import model_ref, resolve
-from service.schemas import ERRORS, ForwardRequest, ForwardResponse, request_body
+from service.schemas import ERRORS, VALIDATION_ERROR, ForwardRequest, ForwardResponse, request_body
 
-router = APIRouter(tags=["forward"])
+router = APIRouter(tags=["forward"], responses=VALIDATION_ERROR)
 
 
 @router.post(

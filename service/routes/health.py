@@ -9,9 +9,9 @@ from starlette.concurrency import run_in_threadpool
 
 from service.body import answer
 from service.deps import RegistryDep, StoreDep
-from service.schemas import Readiness, Status
+from service.schemas import VALIDATION_ERROR, Readiness, Status
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], responses=VALIDATION_ERROR)
 
 
 @router.get("/healthz", response_model=Status)

@@ -11,9 +11,9 @@ from service import body
 from service.body import ApiError, answer
 from service.deps import BatcherDep, RegistryDep, SettingsDep
 from service.registry import Served, UnknownModel
-from service.schemas import ERRORS, LocalizeRequest, LocalizeResponse, request_body
+from service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
 
-router = APIRouter(tags=["localize"])
+router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR)
 
 # Batches up to this size join the micro-batcher and are computed on the
 # event loop (about a millisecond a call); larger ones run in a worker thread,

@@ -13,11 +13,13 @@ from service.auth import ADMIN_KEY
 from service.body import ApiError, answer
 from service.deps import RegistryDep, SettingsDep
 from service.registry import Registry, ReloadRefused, Served, UnknownModel, reload
-from service.schemas import ADMIN_ERRORS, ERRORS, ModelInfo, ModelList, ModelVersions, PinRequest, ReloadReport, request_body
+from service.schemas import (
+    ADMIN_ERRORS, ERRORS, VALIDATION_ERROR, ModelInfo, ModelList, ModelVersions, PinRequest, ReloadReport, request_body,
+)
 
 log = logging.getLogger("efiln.registry")
 
-router = APIRouter(tags=["models"])
+router = APIRouter(tags=["models"], responses=VALIDATION_ERROR)
 
 
 def model_info(registry: Registry, served: Served) -> dict:

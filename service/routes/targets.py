@@ -21,10 +21,12 @@ from service.auth import READ_KEY, WRITE_KEY
 from service.body import ApiError, answer
 from service.deps import RegistryDep, SettingsDep, StoreDep
 from service.routes.localize import resolve
-from service.schemas import ERRORS, STORE_ERRORS, Fix, IngestRequest, IngestResponse, TargetList, Track, request_body
+from service.schemas import (
+    ERRORS, STORE_ERRORS, VALIDATION_ERROR, Fix, IngestRequest, IngestResponse, TargetList, Track, request_body,
+)
 from service.store import Reading, StoreUnavailable, UnknownTarget
 
-router = APIRouter(tags=["targets"])
+router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
 TargetId = Annotated[str, Path(pattern=r"^[A-Za-z0-9._:-]{1,128}$", description="letters, digits and . _ : -")]
 Kind = Annotated[Literal["raw", "filtered"], Query(description="raw fixes or the filtered track")]

@@ -27,8 +27,12 @@ from service.body import ApiError, V2Error
 from service.deps import BatcherDep, RegistryDep, SettingsDep
 from service.registry import Registry, Served, UnknownModel
 from service.routes.localize import INLINE_ROWS
+from service.schemas import (
+    V2_ERRORS, VALIDATION_ERROR, V2InferRequest, V2InferResponse, V2Live, V2ModelMetadata, V2ModelReady, V2Ready, V2ServerMetadata,
+    request_body,
+)
 
-router = APIRouter(prefix="/v2", tags=["open inference protocol (v2)"])
+router = APIRouter(prefix="/v2", tags=["open inference protocol (v2)"], responses=VALIDATION_ERROR)
 
 HEADER_LENGTH = "inference-header-content-length"
 INPUT_DTYPES = {"FP32": np.float32, "FP64": np.float64}
@@ -48,18 +52,18 @@ def _served(registry: Registry, name: str, version: str | None) -> Served:
         raise V2Error(404, str(exc)) from None
 
 
-@router.get("")
+@router.get("", response_model=V2ServerMetadata)
 async def server_metadata():
     """Server metadata."""
     return {"name": "efiln", "version": __version__, "extensions": ["binary_tensor_data"]}
 
 
-@router.get("/health/live")
+@router.get("/health/live", response_model=V2Live)
 async def live():
     return {"live": True}
 
 
-@router.get("/health/ready")
+@router.get("/health/ready", response_model=V2Ready, responses={503: {"model": V2Ready}})
 async def ready(registry: RegistryDep):
     if not registry.ready:
         return Response(orjson.dumps({"ready": False}), status_code=503, media_type="application/json")
@@ -77,34 +81,40 @@ def _metadata(registry: Registry, served: Served) -> dict:
     }
 
 
-@router.get("/models/{name}")
+@router.get("/models/{name}", response_model=V2ModelMetadata, responses=V2_ERRORS)
 async def model_metadata(name: str, registry: RegistryDep):
     return _metadata(registry, _served(registry, name, None))
 
 
-@router.get("/models/{name}/versions/{version}")
+@router.get("/models/{name}/versions/{version}", response_model=V2ModelMetadata, responses=V2_ERRORS)
 async def model_version_metadata(name: str, version: str, registry: RegistryDep):
     return _metadata(registry, _served(registry, name, version))
 
 
-@router.get("/models/{name}/ready")
+@router.get("/models/{name}/ready", response_model=V2ModelReady, responses=V2_ERRORS)
 async def model_ready(name: str, registry: RegistryDep):
     _served(registry, name, None)
     return {"name": name, "ready": True}
 
 
-@router.get("/models/{name}/versions/{version}/ready")
+@router.get("/models/{name}/versions/{version}/ready", response_model=V2ModelReady, responses=V2_ERRORS)
 async def model_version_ready(name: str, version: str, registry: RegistryDep):
     _served(registry, name, version)
     return {"name": name, "version": version, "ready": True}
 
 
-@router.post("/models/{name}/infer")
+@router.post(
+    "/models/{name}/infer", response_model=V2InferResponse, responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
+    openapi_extra=request_body(V2InferRequest),
+)
 async def infer(name: str, request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
     return await _infer(request, _served(registry, name, None), settings, batcher)
 
 
-@router.post("/models/{name}/versions/{version}/infer")
+@router.post(
+    "/models/{name}/versions/{version}/infer", response_model=V2InferResponse, responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
+    openapi_extra=request_body(V2InferRequest),
+)
 async def infer_version(name: str, version: str, request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
     return await _infer(request, _served(registry, name, version), settings, batcher)
 

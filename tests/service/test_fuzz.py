@@ -1,0 +1,32 @@
+"""Schemathesis against the service's own OpenAPI document: every operation.
+
+The schemathesis CLI generates requests (valid and invalid by the schema)
+for every operation and sends them to a real uvicorn server; every answer
+must not be a 5xx, must use a documented status code and content type, and
+must match the documented schema. Bounded by EFILN_FUZZ_EXAMPLES examples per
+operation (default 30).
+"""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.service.conftest import running_service
+
+EXAMPLES = os.environ.get("EFILN_FUZZ_EXAMPLES", "30")
+CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
+
+
+def test_no_5xx_and_every_answer_matches_the_schema(models_dir, tmp_path):
+    cli = shutil.which("schemathesis") or str(Path(sys.executable).parent / "schemathesis")
+    env = {"EFILN_ADMIN_KEYS": "fuzz-admin", "EFILN_MAX_ROWS": "2000"}
+    with running_service(models_dir, tmp_path, **env) as (url, _):
+        run = subprocess.run(
+            [cli, "run", f"{url}/openapi.json", "--checks", CHECKS, "--max-examples", EXAMPLES,
+             "--request-timeout", "60", "--header", "X-API-Key: fuzz-admin", "--generation-deterministic", "--report-dir", str(tmp_path / "report")],
+            capture_output=True, text=True, timeout=900,
+        )
+    assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
+    assert "operations" in run.stdout.lower() or "api operations" in run.stdout.lower(), run.stdout[-2000:]
