@@ -6,8 +6,11 @@ import sys
 import time
 from contextlib import AsyncExitStack, contextmanager
 
+import uuid
+
 import httpx
 import pytest
+from sqlalchemy import create_engine, text
 
 from service.main import create_app
 from service.settings import Settings
@@ -98,3 +101,36 @@ def add_version(root, version: int, source: int = 2):
     manifest = target / "manifest.json"
     manifest.write_text(manifest.read_text().replace(f'"version": {source}', f'"version": {version}'))
     return target
+
+
+POSTGRES = os.environ.get("EFILN_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+@contextmanager
+def postgres_schema():
+    """A PostgreSQL schema of its own on the machine's server, dropped afterwards; yields its name."""
+    schema = f"efiln_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f"CREATE SCHEMA {schema}"))
+    try:
+        yield schema
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
+        admin.dispose()
+
+
+def postgres_url(schema: str, host_port: str = "127.0.0.1:5432") -> str:
+    base = POSTGRES.replace("127.0.0.1:5432", host_port)
+    return f"{base}?options=-csearch_path%3D{schema}"
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request, tmp_path):
+    """A fresh, empty store: a SQLite file, or a PostgreSQL schema of its own."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path}/store.sqlite3"
+        return
+    with postgres_schema() as schema:
+        yield postgres_url(schema)

@@ -1,36 +1,14 @@
 """Targets and tracks over HTTP, against SQLite and PostgreSQL alike."""
 
 import asyncio
-import os
-import uuid
 
 import numpy as np
 import pytest
-from sqlalchemy import create_engine, text
 
 from efiln import physics, trajectories
 
 pytestmark = pytest.mark.anyio
 LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
-POSTGRES = os.environ.get("EFILN_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def store_url(request, tmp_path):
-    """A fresh, empty store: a SQLite file, or a PostgreSQL schema of its own."""
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path}/store.sqlite3"
-        return
-    schema = f"efiln_test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f"CREATE SCHEMA {schema}"))
-    try:
-        yield f"{POSTGRES}?options=-csearch_path%3D{schema}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
-        admin.dispose()
 
 
 def batch(t, points, noise=0.05, seed=0):
