@@ -1,0 +1,155 @@
+"""Soak: mixed traffic at fixed rates for minutes; errors, latency per route, memory.
+
+    python bench/soak.py [--minutes 5]
+
+Starts `efiln serve` (one worker, SQLite store) and drives it open-loop (each
+request is sent on its schedule whether or not the previous one has
+answered, so a slow server meets more load, not less) with:
+localize batch 1 (40/s), batch 100 (5/s), batch 10,000 (1 every 4 s),
+ingest of 10 readings for 3 vehicles (10/s in all), and a dashboard polling
+once a second (the target list, then each track with its cursor and each
+latest fix with its ETag). The client is Python (httpx, asyncio), so its
+latencies include its own scheduling; the server's resident memory is read
+from /proc after a 10-second warm-up and at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import shutil
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from efiln import physics  # noqa: E402
+from loadgen import serve  # noqa: E402
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+def server_pid(port: int) -> int:
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                cmd = (proc / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"serve" in cmd and str(port).encode() in cmd:
+                return int(proc.name)
+    raise RuntimeError("server process not found")
+
+
+async def run(url: str, minutes: float) -> dict:
+    info = next(m for m in httpx.get(f"{url}/v1/models").json()["models"] if m["default"])
+    layout, domain = physics.Layout.from_dict(info["layout"]), physics.Domain.from_dict(info["domain"])
+    rng = np.random.default_rng(0)
+
+    def fields(n, noise=0.05):
+        return physics.add_noise(physics.field(layout, domain.sample(n, rng)), noise, rng).tolist()
+
+    bodies = {n: {"fields": fields(n), "noise": 0.05} for n in (1, 100, 10_000)}
+    results: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    clock = {"t": 1_765_600_000.0}
+    cursors: dict[str, int] = defaultdict(int)
+    etags: dict[str, str] = {}
+    ingest_fields = fields(10)
+
+    async with httpx.AsyncClient(base_url=url, timeout=60, limits=httpx.Limits(max_connections=64)) as client:
+
+        async def timed(name, method, path, **kw):
+            started = time.perf_counter()
+            try:
+                r = await client.request(method, path, **kw)
+                status = r.status_code
+            except httpx.HTTPError:
+                r, status = None, 0
+            results[name].append((status, time.perf_counter() - started))
+            return r
+
+        async def ingest(k):
+            target = f"soak-{k % 3}"
+            clock["t"] += 1.0
+            t0 = clock["t"]
+            body = {"readings": [{"t": t0 + 0.1 * i, "field": f} for i, f in enumerate(ingest_fields)], "noise": 0.05}
+            await timed("ingest 10", "POST", f"/v1/targets/{target}/fixes", json=body)
+
+        async def dashboard(_):
+            r = await timed("GET /v1/targets", "GET", "/v1/targets")
+            if r is None or r.status_code != 200:
+                return
+            for target in [t["id"] for t in r.json()["targets"]]:
+                page = await timed("GET track?after", "GET", f"/v1/targets/{target}/track", params={"after": cursors[target]})
+                if page is not None and page.status_code == 200:
+                    cursors[target] = page.json()["next"]
+                headers = {"If-None-Match": etags[target]} if target in etags else {}
+                latest = await timed("GET latest (ETag)", "GET", f"/v1/targets/{target}/latest", headers=headers)
+                if latest is not None and latest.status_code in (200, 304):
+                    etags[target] = latest.headers.get("etag", etags.get(target, ""))
+
+        def localize(n):
+            return lambda _: timed(f"localize batch {n:,}", "POST", "/v1/localize", json=bodies[n])
+
+        schedule = [(40.0, localize(1)), (5.0, localize(100)), (0.25, localize(10_000)), (10.0, ingest), (1.0, dashboard)]
+        end = time.perf_counter() + 60 * minutes
+        pending: set[asyncio.Task] = set()
+
+        async def paced(rate, make):
+            k, start = 0, time.perf_counter()
+            while (now := time.perf_counter()) < end:
+                due = start + k / rate
+                if due > now:
+                    await asyncio.sleep(due - now)
+                    continue
+                task = asyncio.create_task(make(k))
+                pending.add(task)
+                task.add_done_callback(pending.discard)
+                k += 1
+
+        await asyncio.gather(*[paced(rate, make) for rate, make in schedule])
+        await asyncio.gather(*pending)
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=5.0)
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="efiln-soak-"))
+    env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
+    with serve(env) as (url, _):
+        pid = server_pid(int(url.rsplit(":", 1)[1]))
+        warm = asyncio.run(run(url, 10 / 60))  # warm-up: caches, pools, first targets
+        start_mb = rss_mb(pid)
+        results = asyncio.run(run(url, args.minutes))
+        end_mb = rss_mb(pid)
+    errors_warm = sum(1 for r in warm.values() for s, _ in r if not (200 <= s < 400))
+    print(f"soak: {args.minutes:g} min of mixed traffic, one uvicorn worker, SQLite (warm-up errors: {errors_warm})")
+    print(f"{'route':24s} {'requests':>9s} {'errors':>7s} {'p50 ms':>8s} {'p99 ms':>9s}")
+    total_errors = 0
+    for name, rows in results.items():
+        statuses = np.array([s for s, _ in rows])
+        latency = np.array([t for _, t in rows]) * 1e3
+        errors = int(np.sum((statuses < 200) | (statuses >= 400)))
+        total_errors += errors
+        print(f"{name:24s} {len(rows):9,d} {errors:7d} {np.percentile(latency, 50):8.1f} {np.percentile(latency, 99):9.1f}")
+    growth = (end_mb - start_mb) / start_mb
+    print(f"errors in all: {total_errors}; resident memory {start_mb:.0f} MB at the start, {end_mb:.0f} MB at the end ({growth:+.1%})")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
