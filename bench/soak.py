@@ -10,7 +10,8 @@ ingest of 10 readings for 3 vehicles (10/s in all), and a dashboard polling
 once a second (the target list, then each track with its cursor and each
 latest fix with its ETag). The client is Python (httpx, asyncio), so its
 latencies include its own scheduling; the server's resident memory is read
-from /proc after a 10-second warm-up and at the end.
+from /proc after a warm-up of the same traffic (--warmup, 60 s) and at
+the end, and every 30 s between.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import asyncio
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -127,17 +129,28 @@ async def run(url: str, minutes: float) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=5.0)
+    parser.add_argument("--warmup", type=float, default=60.0, help="seconds of the same traffic before the start is measured")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="efiln-soak-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
     with serve(env) as (url, _):
         pid = server_pid(int(url.rsplit(":", 1)[1]))
-        warm = asyncio.run(run(url, 10 / 60))  # warm-up: caches, pools, first targets
+        warm = asyncio.run(run(url, args.warmup / 60))  # warm-up: caches, pools, the allocator's working set
         start_mb = rss_mb(pid)
+        timeline, done = [], threading.Event()
+
+        def sample():
+            while not done.wait(30):
+                timeline.append(rss_mb(pid))
+
+        sampler = threading.Thread(target=sample)
+        sampler.start()
         results = asyncio.run(run(url, args.minutes))
+        done.set()
+        sampler.join()
         end_mb = rss_mb(pid)
     errors_warm = sum(1 for r in warm.values() for s, _ in r if not (200 <= s < 400))
-    print(f"soak: {args.minutes:g} min of mixed traffic, one uvicorn worker, SQLite (warm-up errors: {errors_warm})")
+    print(f"soak: {args.minutes:g} min of mixed traffic after {args.warmup:g} s of warm-up, one uvicorn worker, SQLite (warm-up errors: {errors_warm})")
     print(f"{'route':24s} {'requests':>9s} {'errors':>7s} {'p50 ms':>8s} {'p99 ms':>9s}")
     total_errors = 0
     for name, rows in results.items():
@@ -148,6 +161,7 @@ def main() -> None:
         print(f"{name:24s} {len(rows):9,d} {errors:7d} {np.percentile(latency, 50):8.1f} {np.percentile(latency, 99):9.1f}")
     growth = (end_mb - start_mb) / start_mb
     print(f"errors in all: {total_errors}; resident memory {start_mb:.0f} MB at the start, {end_mb:.0f} MB at the end ({growth:+.1%})")
+    print("resident memory every 30 s (MB): " + ", ".join(f"{mb:.0f}" for mb in timeline))
     shutil.rmtree(tmp, ignore_errors=True)
 
 

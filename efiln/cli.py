@@ -74,6 +74,25 @@ def add_serve(sub) -> None:
     p.add_argument("--port", type=int, default=8000)
 
 
+def tune_malloc(arenas: int = 2, mmap_threshold: int = 4 << 20) -> None:
+    """Keep resident memory flat under mixed load (glibc only; elsewhere a no-op).
+
+    glibc gives each allocating thread its own arena, and raises its mmap
+    threshold every time a large block is freed, so the worker threads'
+    large numpy temporaries stayed resident: bench/soak.py climbed from 449
+    to 561 MB in 5 minutes. Two arenas and a fixed 4 MiB threshold (larger
+    blocks are mapped and returned on free): 298 -> 303 MB, at no measured
+    cost in speed (a 1 MiB threshold cost 20-40 % at batch 10,000)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-8, arenas)  # M_ARENA_MAX
+        libc.mallopt(-3, mmap_threshold)  # M_MMAP_THRESHOLD (fixing it also stops the adjustment)
+    except (OSError, AttributeError):
+        pass
+
+
 def run_serve(args) -> None:
     import signal
 
@@ -82,6 +101,7 @@ def run_serve(args) -> None:
     from service.settings import get_settings
 
     settings = get_settings()
+    tune_malloc()
     # On SIGTERM uvicorn stops accepting, finishes what is in flight, then
     # re-raises the signal to the handler it found. Ours does nothing, so a
     # graceful stop exits 0 (what orchestrators expect), not -15.

@@ -71,7 +71,7 @@ async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, s
     # the GIL and torch's threads (measured: 4,750 vs 6,280 readings/s).
     async with request.app.state.ingest_slots:
         fixes = await run_in_threadpool(served.localizer.localize, m_sorted, True, noise)
-        finite = np.isfinite(fixes.positions).all(axis=1) & np.isfinite(fixes.std).all(axis=1)
+        finite = np.isfinite(fixes.positions).all(axis=1) & np.isfinite(fixes.std).all(axis=1) & np.isfinite(fixes.residual)
         if not finite.all():
             raise ApiError(422, f"'readings' item {int(order[np.argmin(finite)])} has no finite answer in float64")
         readings = [
@@ -82,7 +82,12 @@ async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, s
         ]
 
         def misfit(indices, positions):
-            return served.localizer.misfit(np.asarray(positions), m_sorted[indices]).tolist()
+            # Runs inside the store's transaction: raising here stores nothing.
+            values = served.localizer.misfit(np.asarray(positions), m_sorted[indices])
+            if not np.isfinite(values).all():  # found by fuzzing: a reading of ~1e-150 V/m
+                bad = int(order[indices[int(np.argmin(np.isfinite(values)))]])
+                raise ApiError(422, f"'readings' item {bad} has no finite residual in float64 at its filtered position")
+            return values.tolist()
 
         result = await in_store(store.ingest, target_id, f"{served.name}@{served.version}", readings, misfit)
     result["skipped"] = repeats + result["skipped"]
@@ -119,7 +124,7 @@ async def track(
     target_id: TargetId,
     store: StoreDep,
     kind: Kind = "filtered",
-    after: Annotated[int, Query(ge=0, description="cursor from a previous answer's next: only newer fixes")] = 0,
+    after: Annotated[int, Query(ge=0, le=2**63 - 1, description="cursor from a previous answer's next: only newer fixes")] = 0,
     start: Annotated[float | None, Query(alias="from", allow_inf_nan=False, description="earliest t, s")] = None,
     end: Annotated[float | None, Query(alias="to", allow_inf_nan=False, description="latest t, s")] = None,
     limit: Annotated[int, Query(ge=1, le=10_000, description="most fixes in one answer")] = 1000,

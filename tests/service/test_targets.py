@@ -144,9 +144,11 @@ async def test_unknown_target_and_bad_ids_and_queries(client):
     assert (await client.post("/v1/targets/a b/fixes", json={"readings": []})).status_code == 422
     t, truth = flight(3)
     await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))
-    for params in ({"kind": "both"}, {"after": -1}, {"limit": 0}, {"from": "nan"}):
+    for params in ({"kind": "both"}, {"after": -1}, {"after": 2**63}, {"limit": 0}, {"from": "nan"}):
         r = await client.get("/v1/targets/auv-1/track", params=params)
         assert r.status_code == 422, params
+    last = await client.get("/v1/targets/auv-1/track", params={"after": 2**63 - 1})  # found by fuzzing: was a 500
+    assert last.json() == {"fixes": [], "next": 2**63 - 1}
 
 
 async def test_store_down_ingest_is_503_but_localization_serves(make_client):
@@ -158,3 +160,10 @@ async def test_store_down_ingest_is_503_but_localization_serves(make_client):
     assert (await client.post("/v1/localize", json={"fields": physics.field(LAYOUT, truth).tolist()})).status_code == 200
     ready = await client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["store"].startswith("down")
+
+
+async def test_a_reading_without_finite_answers_is_refused_and_nothing_stored(client):
+    # found by fuzzing: a reading of ~1e-150 V/m gave a filtered residual of inf (null in JSON)
+    r = await client.post("/v1/targets/a/fixes", json={"readings": [{"field": [0.0, -3.8786867283955927e-208, -2.8086504273672695e-151], "t": 1.0}]})
+    assert r.status_code == 422 and "finite" in r.json()["detail"]
+    assert (await client.get("/v1/targets")).json() == {"targets": []}
