@@ -19,10 +19,11 @@ EXAMPLES = os.environ.get("EFILN_FUZZ_EXAMPLES", "30")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
 
 
-def test_no_5xx_and_every_answer_matches_the_schema(models_dir, tmp_path):
+def test_no_5xx_and_every_answer_matches_the_schema(own_models, tmp_path):
+    # its own copy of the models: the fuzzer pins defaults with the admin key
     cli = shutil.which("schemathesis") or str(Path(sys.executable).parent / "schemathesis")
     env = {"EFILN_ADMIN_KEYS": "fuzz-admin", "EFILN_MAX_ROWS": "2000"}
-    with running_service(models_dir, tmp_path, **env) as (url, _):
+    with running_service(own_models, tmp_path, **env) as (url, _):
         run = subprocess.run(
             [cli, "run", f"{url}/openapi.json", "--checks", CHECKS, "--max-examples", EXAMPLES,
              "--request-timeout", "60", "--header", "X-API-Key: fuzz-admin", "--generation-deterministic", "--report-dir", str(tmp_path / "report")],
