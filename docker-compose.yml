@@ -8,6 +8,9 @@
 #
 # The replicas publish host ports 8000-8003 (one each); put a load balancer in
 # front for one address. Ingest and admin routes need keys by default.
+# Reloads and pinned defaults act on the replica that got the call: after
+# `PUT /v1/models/{name}/default` or new bundles, reload them all with
+#   docker compose kill -s HUP api
 services:
   api:
     build: .

@@ -137,7 +137,7 @@ def code_version() -> str:
 def existing_versions(name_dir: Path) -> list[int]:
     if not name_dir.is_dir():
         return []
-    return sorted(int(p.name) for p in name_dir.iterdir() if p.name.isdigit() and p.is_dir())
+    return sorted(int(p.name) for p in name_dir.iterdir() if is_version(p.name) and p.is_dir())
 
 
 def save_bundle(
@@ -215,7 +215,7 @@ def load_bundle(path: Path | str) -> Bundle:
     """Load and verify one bundle folder; raise BundleError naming any fault."""
     path = Path(path)
     manifest = read_manifest(path)
-    if path.name.isdigit() and int(path.name) != manifest.version:
+    if is_version(path.name) and int(path.name) != manifest.version:
         raise BundleError(f"{path}: folder says version {path.name}, manifest says {manifest.version}")
     try:
         weights = (path / WEIGHTS).read_bytes()
@@ -256,12 +256,18 @@ def update_metrics(path: Path, metrics: dict) -> Manifest:
     return manifest
 
 
+def is_version(text: str) -> bool:
+    """A plain decimal version number: ASCII digits only ("²".isdigit() is true
+    and int() refuses it) and short enough for int() and for SQL integers."""
+    return text.isascii() and text.isdigit() and len(text) <= 18
+
+
 def find_bundles(models_root: Path | str) -> list[Path]:
     """Every `<root>/<name>/<version>/` folder that has a manifest."""
     root = Path(models_root)
     if not root.is_dir():
         return []
     return sorted(
-        (p for p in root.glob("*/*") if p.name.isdigit() and (p / MANIFEST).is_file()),
+        (p for p in root.glob("*/*") if is_version(p.name) and (p / MANIFEST).is_file()),
         key=lambda p: (p.parent.name, int(p.name)),
     )

@@ -164,9 +164,9 @@ def load(name_or_path: str | Path) -> tuple[Layout, Domain, list[str]]:
     if not path.is_file():
         raise LayoutError(f"{str(name_or_path)!r} is neither a layout preset ({', '.join(sorted(PRESETS))}) nor a file")
     try:
-        data = tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
+        data = tomllib.loads(path.read_text()) if path.suffix.lower() == ".toml" else json.loads(path.read_text())
     except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise LayoutError(f"{path}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'}: {exc}") from None
+        raise LayoutError(f"{path}: not valid {'TOML' if path.suffix.lower() == '.toml' else 'JSON'}: {exc}") from None
     try:
         spec = LayoutFile.model_validate(data)
     except ValidationError as exc:

@@ -45,7 +45,7 @@ def answer(content, status_code: int = 200, headers: dict[str, str] | None = Non
 async def read_body(request: Request, max_bytes: int) -> bytes:
     """The raw body; 413 past `max_bytes` without reading the rest."""
     declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > max_bytes:
+    if declared is not None and declared.isascii() and declared.isdigit() and int(declared) > max_bytes:
         raise ApiError(413, f"body of {declared} bytes is over the limit of {max_bytes}")
     chunks, size = [], 0
     try:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from efiln import physics
-from efiln.bundle import Bundle, BundleError, find_bundles, load_bundle
+from efiln.bundle import Bundle, BundleError, find_bundles, is_version, load_bundle
 from efiln.solver import Localizer
 
 log = logging.getLogger("efiln.registry")
@@ -32,6 +32,10 @@ PIN_FILE = "DEFAULT"
 
 class UnknownModel(LookupError):
     """No bundle answers to that name or version (404)."""
+
+
+class PinFailed(RuntimeError):
+    """The pin file could not be written (read-only models folder?); nothing changed (409)."""
 
 
 class ReloadRefused(RuntimeError):
@@ -105,7 +109,7 @@ class Registry:
             if not pin_path.is_file():
                 continue
             text = pin_path.read_text().strip()
-            if text.isdigit() and int(text) in versions:
+            if is_version(text) and int(text) in versions:
                 pins[name] = int(text)
             else:
                 self.refused[str(pin_path)] = f"pins version {text!r}, which is not served; the newest is the default"
@@ -116,10 +120,15 @@ class Registry:
         """Write `version` into models/<name>/DEFAULT; a registry with it as the default."""
         if version not in self.models.get(name, {}):
             raise UnknownModel(f"model {name!r} has no version {version}; known: {sorted(self.models.get(name, {}), reverse=True)}")
-        folder = self.models_dir / name
-        with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, prefix=".pin-") as tmp:
-            tmp.write(f"{version}\n")
-        os.replace(tmp.name, folder / PIN_FILE)  # atomic: a reader sees the old pin or the new
+        folder = Path(self.models[name][version].bundle.path).parent
+        try:
+            with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, prefix=".pin-") as tmp:
+                tmp.write(f"{version}\n")
+            os.replace(tmp.name, folder / PIN_FILE)  # atomic: a reader sees the old pin or the new
+        except OSError as exc:
+            if "tmp" in locals():
+                Path(tmp.name).unlink(missing_ok=True)
+            raise PinFailed(f"cannot write {folder / PIN_FILE}: {exc.strerror or exc}") from None
         refused = {path: why for path, why in self.refused.items() if path != str(folder / PIN_FILE)}
         return replace(self, pins={**self.pins, name: version}, refused=refused)
 
@@ -134,7 +143,7 @@ class Registry:
             raise UnknownModel(f"no model named {name!r}; known: {sorted(self.models)}")
         if not version:
             return versions[self.default_version(name)]
-        if not version.isdigit() or int(version) not in versions:
+        if not is_version(version) or int(version) not in versions:
             raise UnknownModel(f"model {name!r} has no version {version!r}; known: {sorted(versions, reverse=True)}")
         return versions[int(version)]
 

@@ -37,7 +37,13 @@ from sqlalchemy import (
 )
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import IntegrityError, InterfaceError, InternalError, OperationalError, ProgrammingError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
+
+# Faults of the database or the way to it, not of the request: 503, retry later.
+# (InternalError: e.g. a read-only standby after a failover; PoolTimeout: every
+# connection busy.)
+UNAVAILABLE = (OperationalError, InterfaceError, InternalError, PoolTimeout)
 
 from efiln.tracking import ConstantVelocityFilter, FilterParams, TrackState
 
@@ -149,6 +155,7 @@ class Store:
         # latency flat under concurrent batches.
         self._writer = threading.Lock() if self.is_sqlite else contextlib.nullcontext()
         self.schema_ready = False
+        self._schema_lock = threading.Lock()
         self.last_error: str | None = None
 
     # -- schema and health ------------------------------------------------
@@ -157,20 +164,31 @@ class Store:
         """Create the tables on first contact; raise StoreUnavailable when unreachable."""
         if self.schema_ready:
             return
-        try:
-            with self.engine.connect().execution_options(write=True) as conn, conn.begin():
-                metadata.create_all(conn)
-                version = conn.execute(select(schema_info.c.version)).scalar()
-                if version is None:
-                    conn.execute(insert(schema_info).values(version=SCHEMA_VERSION))
-                elif version > SCHEMA_VERSION:
-                    raise RuntimeError(f"store schema {version} is newer than this service's {SCHEMA_VERSION}")
-        except (OperationalError, InterfaceError) as exc:
-            raise self._unavailable(exc) from None
-        self.schema_ready, self.last_error = True, None
+        with self._schema_lock:  # one thread creates; the others find it done
+            if self.schema_ready:
+                return
+            try:
+                try:
+                    self._create_schema()
+                except (IntegrityError, ProgrammingError):
+                    # Another replica created the tables at the same moment (a
+                    # PostgreSQL catalog race): once more, now they exist.
+                    self._create_schema()
+            except (*UNAVAILABLE, IntegrityError, ProgrammingError) as exc:
+                raise self._unavailable(exc) from None
+            self.schema_ready, self.last_error = True, None
+
+    def _create_schema(self) -> None:
+        with self.engine.connect().execution_options(write=True) as conn, conn.begin():
+            metadata.create_all(conn)
+            version = conn.execute(select(schema_info.c.version)).scalar()
+            if version is None:
+                conn.execute(insert(schema_info).values(version=SCHEMA_VERSION))
+            elif version > SCHEMA_VERSION:
+                raise RuntimeError(f"store schema {version} is newer than this service's {SCHEMA_VERSION}")
 
     def _unavailable(self, exc: Exception) -> StoreUnavailable:
-        self.last_error = str(getattr(exc, "orig", exc)).strip().splitlines()[0]
+        self.last_error = (str(getattr(exc, "orig", exc)).strip().splitlines() or [type(exc).__name__])[0]
         log.error("store unavailable: %s", self.last_error)
         return StoreUnavailable(self.last_error)
 
@@ -183,7 +201,7 @@ class Store:
             return True
         except StoreUnavailable:
             return False
-        except (OperationalError, InterfaceError) as exc:
+        except UNAVAILABLE as exc:
             self._unavailable(exc)
             return False
 
@@ -194,7 +212,7 @@ class Store:
             with self._writer if write else contextlib.nullcontext():
                 with self.engine.connect().execution_options(write=write) as conn, conn.begin():
                     return work(conn)
-        except (OperationalError, InterfaceError) as exc:  # unreachable, or locked past the timeout
+        except UNAVAILABLE as exc:  # unreachable, failed over, or locked past the timeout
             raise self._unavailable(exc) from None
 
     # -- writes -----------------------------------------------------------

@@ -120,10 +120,11 @@ def test_every_variable_is_a_setting_or_comes_from_the_env_file():
             assert var in settings, var
 
 
-def test_no_real_secret_is_committed():
+def test_no_real_secret_is_committed_and_no_placeholder_works():
+    # Empty, so compose's ${VAR:?} refuses a copied example instead of running with known keys.
     for key, value in env_example().items():
         if any(word in key for word in ("PASSWORD", "KEYS")):
-            assert value.startswith("change-me"), key
+            assert value == "", key
     assert ".env" in (ROOT / ".gitignore").read_text().splitlines()
 
 

@@ -12,7 +12,8 @@ from service import body
 from service.auth import ADMIN_KEY
 from service.body import ApiError, answer
 from service.deps import RegistryDep, SettingsDep
-from service.registry import Registry, ReloadRefused, Served, UnknownModel, reload
+from efiln.bundle import is_version
+from service.registry import PinFailed, Registry, ReloadRefused, Served, UnknownModel, reload
 from service.schemas import (
     ADMIN_ERRORS, ERRORS, VALIDATION_ERROR, ModelInfo, ModelList, ModelVersions, PinRequest, ReloadReport, request_body,
 )
@@ -114,7 +115,7 @@ async def pin_default(name: str, request: Request, settings: SettingsDep):
     payload = await body.read_json(request, settings.max_body_bytes)
     body.unknown_keys(payload, {"version"})
     version = payload.get("version")
-    if isinstance(version, bool) or not isinstance(version, (str, int)) or not str(version).isdigit():
+    if isinstance(version, bool) or not isinstance(version, (str, int)) or not is_version(str(version)):
         raise ApiError(422, "'version' must be a version number, e.g. \"2\"")
     async with _reload_lock:
         registry = request.app.state.registry
@@ -123,6 +124,8 @@ async def pin_default(name: str, request: Request, settings: SettingsDep):
             registry = await run_in_threadpool(registry.pinned, name, int(version))
         except UnknownModel as exc:
             raise ApiError(404, str(exc)) from None
+        except PinFailed as exc:
+            raise ApiError(409, str(exc)) from None
         if name == registry.default_name:
             await run_in_threadpool(registry.warm)
         request.app.state.registry = registry

@@ -21,6 +21,7 @@ from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from efiln import __version__
+from efiln.bundle import is_version
 from efiln.solver import check_readings
 from service import body
 from service.body import ApiError, V2Error
@@ -123,7 +124,7 @@ def _split_body(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
     """The JSON header and the binary tail (empty without the binary extension)."""
     if header_length is None:
         size = len(raw)
-    elif header_length.isdigit() and int(header_length) <= len(raw):
+    elif is_version(header_length) and int(header_length) <= len(raw):
         size = int(header_length)
     else:
         raise V2Error(400, f"Inference-Header-Content-Length {header_length!r} is not a length within the body")
@@ -148,10 +149,10 @@ def _fields(request_json: dict, tail: bytes, max_rows: int) -> np.ndarray:
     if shape[0] > max_rows:
         raise V2Error(413, f"{shape[0]} rows is over the limit of {max_rows}")
     count = shape[0] * 3
-    binary_size = (tensor.get("parameters") or {}).get("binary_data_size")
+    binary_size = _object(tensor, "parameters", "'fields' parameters").get("binary_data_size")
     if binary_size is not None:
         itemsize = np.dtype(INPUT_DTYPES[datatype]).itemsize
-        if binary_size != count * itemsize or len(tail) < binary_size:
+        if type(binary_size) is not int or binary_size != count * itemsize or len(tail) < binary_size:
             raise V2Error(400, f"binary 'fields' must be {count * itemsize} bytes for shape {shape}")
         values = np.frombuffer(tail[:binary_size], dtype=np.dtype(INPUT_DTYPES[datatype]).newbyteorder("<"))
     else:
@@ -180,9 +181,7 @@ def _flatten(data: list) -> list:
 
 
 def _parameters(request_json: dict, default_noise: float) -> tuple[bool, float]:
-    params = request_json.get("parameters") or {}
-    if not isinstance(params, dict):
-        raise V2Error(400, "'parameters' must be an object")
+    params = _object(request_json, "parameters", "'parameters'")
     refine, noise = params.get("refine", True), params.get("noise", default_noise)
     if not isinstance(refine, bool):
         raise V2Error(400, "parameter 'refine' must be true or false")
@@ -191,9 +190,26 @@ def _parameters(request_json: dict, default_noise: float) -> tuple[bool, float]:
     return refine, float(noise)
 
 
+def _object(container: dict, key: str, what: str) -> dict:
+    """container[key] as a dict ({} when absent); anything else is a 400."""
+    value = container.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise V2Error(400, f"{what} must be an object")
+    return value
+
+
+def _flag(params: dict, key: str, default: bool) -> bool:
+    value = params.get(key, default)
+    if not isinstance(value, bool):
+        raise V2Error(400, f"parameter {key!r} must be true or false")
+    return value
+
+
 def _requested(request_json: dict) -> list[tuple[str, bool]]:
     """(output name, binary?) in the order asked; all outputs when none is named."""
-    binary_default = bool((request_json.get("parameters") or {}).get("binary_data_output", False))
+    binary_default = _flag(_object(request_json, "parameters", "'parameters'"), "binary_data_output", False)
     outputs = request_json.get("outputs")
     if outputs is None:
         return [(name, binary_default) for name in OUTPUTS]
@@ -203,7 +219,7 @@ def _requested(request_json: dict) -> list[tuple[str, bool]]:
     for output in outputs:
         if output.get("name") not in OUTPUTS:
             raise V2Error(400, f"unknown output {output.get('name')!r}; known: {sorted(OUTPUTS)}")
-        asked.append((output["name"], bool((output.get("parameters") or {}).get("binary_data", binary_default))))
+        asked.append((output["name"], _flag(_object(output, "parameters", "an output's parameters"), "binary_data", binary_default)))
     return asked
 
 

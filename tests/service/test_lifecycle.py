@@ -114,3 +114,25 @@ async def test_reload_under_load_loses_no_request(make_client, own_models):
     await asyncio.gather(*[traffic() for _ in range(4)], reloads())
     assert len(statuses) == 240 and all(code == 200 for code, _ in statuses)
     assert {v for _, v in statuses} >= {"5"}
+
+
+async def test_odd_version_digits_and_an_unwritable_models_folder(make_client, own_models, monkeypatch):
+    client = await make_client(models_dir=own_models, admin_keys="admin-1")
+    for version in ("²", "9" * 5000):  # "²".isdigit() is true; int() refuses both (found in review: 500s)
+        r = await client.put("/v1/models/efiln/default", json={"version": version}, headers=ADMIN)
+        assert r.status_code == 422, version
+        assert (await client.get(f"/v1/models/efiln/versions/{version}")).status_code == 404
+
+    def read_only(*_):
+        raise PermissionError(13, "Read-only file system")
+
+    with monkeypatch.context() as m:  # a read-only bind mount, say
+        m.setattr("service.registry.os.replace", read_only)
+        r = await client.put("/v1/models/efiln/default", json={"version": "1"}, headers=ADMIN)
+    assert r.status_code == 409 and "cannot write" in r.json()["detail"]
+    assert not list((own_models / "efiln").glob(".pin-*"))  # no temporary file left behind
+    assert await version_answering(client) == "2"  # nothing changed
+
+    (own_models / "efiln" / "DEFAULT").write_text("²\n")  # an operator's typo: ignored and reported
+    report = (await client.post("/v1/models/reload", headers=ADMIN)).json()
+    assert report["defaults"] == {"efiln": "2"} and str(own_models / "efiln" / "DEFAULT") in report["refused"]

@@ -72,3 +72,26 @@ def test_errors_are_v2_errors(service):
     assert raw.status_code == 400 and "error" in raw.json()
     bad = httpx.post(f"{service}/v2/models/efiln/infer", json={"inputs": [{"name": "fields", "datatype": "INT8", "shape": [1, 3], "data": [1, 2, 3]}]})
     assert bad.status_code == 400 and "FP32 or FP64" in bad.json()["error"]
+
+
+@pytest.mark.parametrize("body, headers", [
+    # found in review: each of these was a 500
+    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0], "parameters": [1]}]}, {}),
+    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}], "outputs": [{"name": "std", "parameters": [1]}]}, {}),
+    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}], "parameters": {"binary_data_output": "false"}}, {}),
+    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}]}, {"Inference-Header-Content-Length": "9" * 5000}),
+])
+def test_malformed_v2_requests_are_400(service, body, headers):
+    r = httpx.post(f"{service}/v2/models/efiln/infer", json=body, headers=headers)
+    assert r.status_code == 400 and "error" in r.json()
+
+
+def test_a_float_binary_size_and_odd_version_digits_are_refused(service):
+    header = b'{"inputs":[{"name":"fields","datatype":"FP64","shape":[1,3],"parameters":{"binary_data_size":24.0}}]}'
+    raw = header + np.array([1.0, 2.0, 3.0]).tobytes()
+    r = httpx.post(f"{service}/v2/models/efiln/infer", content=raw, headers={"Inference-Header-Content-Length": str(len(header))})
+    assert r.status_code == 400
+    for path in ("/v2/models/efiln/versions/²/ready", "/v2/models/efiln/versions/" + "9" * 5000):
+        assert httpx.get(f"{service}{path}").status_code == 404
+    r = httpx.post(f"{service}/v1/localize", json={"fields": FIELDS[:1].tolist(), "model": "efiln@²"})
+    assert r.status_code == 404
