@@ -43,16 +43,22 @@ class Near:
 
 @settings(max_examples=150, deadline=None)
 @given(layout=layouts(), truth=points, offset=offsets)
-def test_forward_then_inverse_gives_the_point_back(layout, truth, offset):
+def test_forward_then_inverse_gives_the_point_back_or_its_exact_twin(layout, truth, offset):
     truth = np.array([truth])
     reading, jac = physics.field_and_jacobian(layout, truth)
     # Where the layout observes the point: the Jacobian is not near singular
     # (harmonic fields have singular surfaces; on them no reading can tell).
     assume(np.linalg.cond(jac[0]) < 1e6)
     fix = Localizer(Near(truth[0], offset), layout, DOMAIN).localize(reading, refine=True)
-    assert np.linalg.norm(fix.positions[0] - truth[0]) < 1e-6
-    assert fix.residual[0] < 1e-9 and fix.in_domain[0]
-    assert "not-converged" not in fix.flags[0]
+    assert fix.residual[0] < 1e-9 and "not-converged" not in fix.flags[0]
+    found = fix.positions[0]
+    if np.linalg.norm(found - truth[0]) > 1e-6:
+        # Hypothesis found layouts whose field is not one-to-one on the domain
+        # (two points read exactly alike, like the paper pair's mirror twin):
+        # then the answer must be such a twin, inside the domain, reading alike.
+        twin = physics.field(layout, found[None])[0]
+        assert np.linalg.norm(twin - reading[0]) <= 1e-9 * np.linalg.norm(reading[0])
+        assert fix.in_domain[0]
 
 
 @settings(max_examples=100, deadline=None)
@@ -64,3 +70,14 @@ def test_forward_matches_superposed_coulomb(layout, truth):
         d = p - np.array(e.position)
         expected += e.strength * d / (4 * np.pi * layout.constant * np.linalg.norm(d) ** 3)
     np.testing.assert_allclose(physics.field(layout, p[None])[0], expected, rtol=1e-12, atol=1e-300)
+
+
+@settings(max_examples=100, deadline=None)
+@given(position=st.tuples(coordinate, coordinate, coordinate), source=strength, truth=points, offset=offsets)
+def test_one_electrode_always_gives_the_point_back(position, source, truth, offset):
+    # A single source is one-to-one (direction and distance): no twin can exist.
+    assume(not DOMAIN.contains(np.array(position), tolerance=10.0))
+    layout = physics.Layout((physics.Electrode(position, source),), "conductive", 4.0)
+    truth = np.array([truth])
+    fix = Localizer(Near(truth[0], offset), layout, DOMAIN).localize(physics.field(layout, truth), refine=True)
+    assert np.linalg.norm(fix.positions[0] - truth[0]) < 1e-6
