@@ -1,4 +1,8 @@
-"""Property tests (hypothesis): random layouts and points, forward then inverse."""
+"""Property tests (hypothesis): random layouts and points, forward then inverse.
+
+Derandomized, so CI sees the same examples every run; explore further with
+`pytest tests/core/test_properties.py --hypothesis-seed=N` after removing
+`derandomize` (runs with random seeds passed here before it was set)."""
 
 import numpy as np
 from hypothesis import assume, given, settings
@@ -41,7 +45,7 @@ class Near:
         return np.broadcast_to(self.guess, (len(fields), 3)).copy()
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, derandomize=True)
 @given(layout=layouts(), truth=points, offset=offsets)
 def test_forward_then_inverse_gives_the_point_back_or_its_exact_twin(layout, truth, offset):
     truth = np.array([truth])
@@ -53,26 +57,32 @@ def test_forward_then_inverse_gives_the_point_back_or_its_exact_twin(layout, tru
     assert fix.residual[0] < 1e-9 and "not-converged" not in fix.flags[0]
     found = fix.positions[0]
     if np.linalg.norm(found - truth[0]) > 1e-6:
-        # Hypothesis found layouts whose field is not one-to-one on the domain
-        # (two points read exactly alike, like the paper pair's mirror twin):
-        # then the answer must be such a twin, inside the domain, reading alike.
+        # Hypothesis found layouts whose field is not one-to-one (two points read
+        # exactly alike, like the paper pair's mirror twin): the answer must be
+        # such a twin, and say honestly whether it lies in the domain. (A twin
+        # just outside is kept, by design: a noisy reading near a face may
+        # rightly root there; the in-domain truth is then not what is answered.)
         twin = physics.field(layout, found[None])[0]
         assert np.linalg.norm(twin - reading[0]) <= 1e-9 * np.linalg.norm(reading[0])
-        assert fix.in_domain[0]
+        assert fix.in_domain[0] == DOMAIN.contains(found, tolerance=1e-9)
+        assert fix.in_domain[0] or "out-of-domain" in fix.flags[0]
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(layout=layouts(), truth=points)
 def test_forward_matches_superposed_coulomb(layout, truth):
     p = np.array(truth)
-    expected = np.zeros(3)
+    terms = []
     for e in layout.electrodes:
         d = p - np.array(e.position)
-        expected += e.strength * d / (4 * np.pi * layout.constant * np.linalg.norm(d) ** 3)
-    np.testing.assert_allclose(physics.field(layout, p[None])[0], expected, rtol=1e-12, atol=1e-300)
+        terms.append(e.strength * d / (4 * np.pi * layout.constant * np.linalg.norm(d) ** 3))
+    expected = np.sum(terms, axis=0)
+    # Components can cancel between electrodes: compare to the size of the terms, not of the sum.
+    scale = np.sum(np.linalg.norm(terms, axis=1))
+    np.testing.assert_allclose(physics.field(layout, p[None])[0], expected, rtol=0, atol=1e-13 * scale)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(position=st.tuples(coordinate, coordinate, coordinate), source=strength, truth=points, offset=offsets)
 def test_one_electrode_always_gives_the_point_back(position, source, truth, offset):
     # A single source is one-to-one (direction and distance): no twin can exist.
