@@ -32,6 +32,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from efiln.bundle import DomainModel
 from efiln.physics import MEDIA, Domain, Electrode, Layout, paper_layout
 
 SEAWATER_CONDUCTIVITY = 4.0  # S/m
@@ -64,17 +65,11 @@ class _Electrode(BaseModel):
     current: float | None = None
 
 
-class _Domain(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    min: tuple[float, float, float]
-    max: tuple[float, float, float]
-
-
 class LayoutFile(BaseModel):
     model_config = ConfigDict(extra="forbid")
     medium: _Medium
     electrodes: list[_Electrode] = Field(min_length=1)
-    domain: _Domain = _Domain(min=Domain().min, max=Domain().max)
+    domain: DomainModel = DomainModel(**Domain().to_dict())
 
 
 def build(spec: LayoutFile) -> tuple[Layout, Domain]:

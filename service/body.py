@@ -76,23 +76,24 @@ async def read_json(request: Request, max_bytes: int) -> dict:
     return parse_json_object(await read_body(request, max_bytes))
 
 
-def vectors(body: dict, key: str, max_rows: int) -> np.ndarray:
-    """body[key] as an (N, 3) float64 array of finite numbers, 1 <= N <= max_rows."""
+def _rows(body: dict, key: str, max_rows: int, what: str) -> list:
+    """body[key] as a list of 1 to max_rows rows (422 if not a non-empty list, 413 if too long)."""
     value = body.get(key)
     if not isinstance(value, list) or not value:
-        raise ApiError(422, f"{key!r} must be a non-empty list of [x, y, z] rows")
+        raise ApiError(422, f"{key!r} must be a non-empty list of {what}")
     if len(value) > max_rows:
         raise ApiError(413, f"{len(value)} rows in {key!r} is over the limit of {max_rows}")
-    return _as_vectors(value, key)
+    return value
+
+
+def vectors(body: dict, key: str, max_rows: int) -> np.ndarray:
+    """body[key] as an (N, 3) float64 array of finite numbers, 1 <= N <= max_rows."""
+    return _as_vectors(_rows(body, key, max_rows, "[x, y, z] rows"), key)
 
 
 def timed_vectors(body: dict, key: str, max_rows: int, vector_key: str) -> tuple[np.ndarray, np.ndarray]:
     """body[key] as a list of {"t": seconds, vector_key: [a, b, c]}: (N,) times and (N, 3) vectors."""
-    value = body.get(key)
-    if not isinstance(value, list) or not value:
-        raise ApiError(422, f"{key!r} must be a non-empty list of {{\"t\": ..., \"{vector_key}\": [x, y, z]}} objects")
-    if len(value) > max_rows:
-        raise ApiError(413, f"{len(value)} rows in {key!r} is over the limit of {max_rows}")
+    value = _rows(body, key, max_rows, f'{{"t": ..., "{vector_key}": [x, y, z]}} objects')
     expected = {"t", vector_key}
     for i, item in enumerate(value):
         if not isinstance(item, dict) or item.keys() != expected:

@@ -26,19 +26,6 @@ def test_the_non_collinear_preset_breaks_the_paper_symmetry():
     assert np.linalg.matrix_rank(positions[1:] - positions[0]) >= 2  # not all on one line
 
 
-@pytest.mark.parametrize("name", ["paper-seawater", "seabed-hub"])
-def test_jacobian_matches_finite_differences(name):
-    layout, domain, _ = layouts.load(name)
-    p = domain.sample(50, np.random.default_rng(1))
-    _, jac = physics.field_and_jacobian(layout, p)
-    h = 1e-5
-    for axis in range(3):
-        step = np.zeros(3)
-        step[axis] = h
-        numeric = (physics.field(layout, p + step) - physics.field(layout, p - step)) / (2 * h)
-        np.testing.assert_allclose(jac[:, :, axis], numeric, rtol=1e-6, atol=1e-12 * np.abs(numeric).max())
-
-
 def test_a_single_electrode_is_a_layout_too():
     layout = physics.Layout((physics.Electrode((60.0, 60.0, 0.0), 5.0),), "conductive", 4.0)
     domain = physics.Domain()

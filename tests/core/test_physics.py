@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from efiln import physics
+from efiln import layouts, physics
 from efiln.physics import EPSILON_0, Domain, Electrode, Layout
 
 K = 1 / (4 * np.pi * EPSILON_0)
@@ -51,8 +51,12 @@ def test_paper_layout_symmetries():
     assert abs(mid[0]) < 1e-9 * abs(mid[2]) and abs(mid[1]) < 1e-9 * abs(mid[2]) and mid[2] < 0
 
 
-def test_jacobian_matches_finite_differences():
-    layout = Layout((Electrode((0, 0, 100), 1.0), Electrode((0, 0, 0), -1.0), Electrode((50, -20, 5), 0.3)))
+@pytest.mark.parametrize("layout", [
+    Layout((Electrode((0, 0, 100), 1.0), Electrode((0, 0, 0), -1.0), Electrode((50, -20, 5), 0.3))),
+    layouts.load("paper-seawater")[0],
+    layouts.load("seabed-hub")[0],
+], ids=["three charges", "paper-seawater", "seabed-hub"])
+def test_jacobian_matches_finite_differences(layout):
     points = np.random.default_rng(1).uniform(10, 110, (40, 3))
     _, jac = physics.field_and_jacobian(layout, points)
     h = 1e-4
@@ -60,7 +64,7 @@ def test_jacobian_matches_finite_differences():
         step = np.zeros(3)
         step[j] = h
         fd = (physics.field(layout, points + step) - physics.field(layout, points - step)) / (2 * h)
-        np.testing.assert_allclose(jac[:, :, j], fd, rtol=1e-6, atol=1e-9 * np.abs(jac).max())
+        np.testing.assert_allclose(jac[:, :, j], fd, rtol=1e-6, atol=1e-12 * np.abs(fd).max())
     # E is a gradient field, so its Jacobian is symmetric.
     np.testing.assert_allclose(jac, np.swapaxes(jac, 1, 2), rtol=0, atol=1e-14 * np.abs(jac).max())
 
