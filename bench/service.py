@@ -1,12 +1,14 @@
 """The service over loopback, measured by wrk, baselines in the same run.
 
-    python bench/service.py [--duration 10] [--connections 8] [--models models]
+    python bench/service.py [--duration 8] [--rounds 3] [--connections 8] [--models models]
 
 Starts `efiln serve` (one uvicorn worker) on a free port, waits for /readyz,
 then drives it with wrk (Debian's `wrk` package): /healthz as the baseline,
 /v1/localize at batch 1, and at batch 10,000 with and without refinement.
-Prints requests/s, readings/s and latency percentiles per case, and the
-batch-1 throughput as a share of /healthz's.
+The cases run in turn, round after round, so a slow spell of the machine
+falls on every case alike; each round's batch-1 share of /healthz is taken
+from that round's own pair. Prints, per case, the median over rounds of
+requests/s, readings/s and latency percentiles, then the shares per round.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ from loadgen import POST_FILE_SCRIPT, serve, wrk  # noqa: E402
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=int, default=10)
+    parser.add_argument("--duration", type=int, default=8, help="seconds per case per round")
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--models", default=str(ROOT / "models"))
     args = parser.parse_args()
@@ -57,16 +60,22 @@ def main() -> None:
             ("localize batch 10,000, refine false", 10_000, f"{url}/v1/localize", script("big_raw", 10_000, refine=False)),
             ("localize batch 10,000, refined", 10_000, f"{url}/v1/localize", script("big", 10_000)),
         ]
-        results = {}
-        for name, rows, target, lua in cases:
-            results[name] = wrk(target, args.duration, args.connections, lua) | {"rows": rows}
-        print(f"one uvicorn worker, loopback, wrk -t2 -c{args.connections} -d{args.duration}s; ready after {ready_s:.1f} s")
-        print(f"{'case':38s} {'req/s':>9s} {'readings/s':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'errors':>7s}")
-        for name, r in results.items():
-            readings = f"{r['rps'] * r['rows']:,.0f}" if r["rows"] else "-"
-            print(f"{name:38s} {r['rps']:9,.0f} {readings:>11s} {r['p50'] * 1e3:8.2f} {r['p99'] * 1e3:8.2f} {r['non_2xx']:7d} {r['socket_errors']}")
-        share = results["localize batch 1"]["rps"] / results["GET /healthz"]["rps"]
-        print(f"batch-1 localize throughput / healthz throughput: {share:.0%}")
+        runs = {name: [] for name, *_ in cases}
+        for _ in range(args.rounds):
+            for name, rows, target, lua in cases:
+                runs[name].append(wrk(target, args.duration, args.connections, lua) | {"rows": rows})
+        print(f"one uvicorn worker, loopback, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds; ready after {ready_s:.1f} s")
+        print(f"{'case (median of rounds)':38s} {'req/s':>9s} {'readings/s':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'errors':>7s}")
+        for (name, rows, *_), rs in zip(cases, runs.values()):
+            rps, p50, p99 = (float(np.median([r[k] for r in rs])) for k in ("rps", "p50", "p99"))
+            readings = f"{rps * rows:,.0f}" if rows else "-"
+            errors = sum(r["non_2xx"] for r in rs)
+            print(f"{name:38s} {rps:9,.0f} {readings:>11s} {p50 * 1e3:8.2f} {p99 * 1e3:8.2f} {errors:7d} {' '.join(filter(None, (r['socket_errors'] for r in rs)))}")
+        shares = [one["rps"] / base["rps"] for one, base in zip(runs["localize batch 1"], runs["GET /healthz"])]
+        print("batch-1 localize throughput / healthz throughput, per round: " + ", ".join(f"{s:.0%}" for s in shares)
+              + f"; median {np.median(shares):.0%}")
+        for name in ("localize batch 10,000, refine false", "localize batch 10,000, refined"):
+            print(f"{name} readings/s per round: " + ", ".join(f"{r['rps'] * r['rows']:,.0f}" for r in runs[name]))
     shutil.rmtree(tmp, ignore_errors=True)
 
 

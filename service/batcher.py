@@ -1,11 +1,17 @@
 """Micro-batching: concurrent small requests share one Localizer call.
 
 A batch-1 request costs little to parse, but the solver's fixed cost per
-call (a few milliseconds of numpy dispatch at any small batch size) dwarfs
+call (under a millisecond of numpy dispatch at any small batch size) dwarfs
 its one row. Requests that arrive within `window` seconds of the first
 (same bundle, `refine` and `noise`) are queued, solved as one batch, and
-each handed its slice. A lone request waits the window once (1 ms by
-default, EFILN_BATCH_WINDOW_MS).
+each handed its slice.
+
+The default window is 0: the flush runs on the event loop's next turn, so a
+batch is every request that reached the solver in the current one. Under
+load that is most of the requests in flight, and a lone request waits for
+nothing. Measured (bench/service.py, 8 connections, batch 1): 1,967 req/s
+at 0 against 1,599 at 1 ms, because a timed window leaves the loop idle
+while the last requests of a burst wait out their timer.
 """
 
 from __future__ import annotations
@@ -16,6 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from efiln.solver import Fixes
+
+# Requests of up to this many rows join a batch on the event loop (under a
+# millisecond a call); larger ones are worth a worker thread of their own.
+INLINE_ROWS = 64
 
 
 @dataclass

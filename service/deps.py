@@ -1,7 +1,9 @@
 """Dependencies as Annotated aliases, so routes say what they need by type.
 
 They are `async def` on purpose: FastAPI runs a plain `def` dependency in a
-worker thread, a hop that costs more than a batch-1 localization.
+worker thread, a hop that costs more than a batch-1 localization. The one
+route that reads the app state directly is POST /v1/localize, where each
+dependency's resolution (~20 us) is a measurable share of a batch-1 request.
 """
 
 from __future__ import annotations

@@ -70,6 +70,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.registry = Registry(settings.default_model, settings.models_dir)  # empty until the lifespan has loaded
     app.state.store = Store(settings.database_url, settings.filter_params)  # connects on first use
     app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
+    app.state.localize_slots = asyncio.Semaphore(settings.localize_concurrency)
     errors.install(app)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"])

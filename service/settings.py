@@ -25,7 +25,7 @@ class Settings(BaseSettings):
     log_level: str = Field("info", description="uvicorn and service log level")
     workers: int = Field(1, gt=0, description="uvicorn worker processes")
     shutdown_timeout_s: float = Field(30.0, gt=0, description="on SIGTERM, how long requests in flight may take to finish")
-    batch_window_ms: float = Field(1.0, ge=0, le=100, description="how long small requests gather into one solver call")
+    batch_window_ms: float = Field(0.0, ge=0, le=100, description="how long small requests wait for others to share one solver call; 0: those that reach it in the same turn of the event loop")
     database_url: str = Field("sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db")
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated keys; when set, ingest needs one")
     admin_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated keys for the admin routes (reload, pin default); none: those routes are off")
@@ -35,6 +35,7 @@ class Settings(BaseSettings):
     track_gate: float = Field(16.27, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier")
     track_reset_after: int = Field(5, ge=1, description="tracking filter: outliers in a row that restart it")
     track_max_gap_s: float = Field(10.0, gt=0, description="tracking filter: a longer gap between fixes restarts it")
+    localize_concurrency: int = Field(2, ge=1, description="large localize requests (over 4 kB of body) parsed and solved at once; more wait their turn")
     ingest_concurrency: int = Field(2, ge=1, description="ingest batches computed at once; more wait their turn (oversubscribing the cores is slower)")
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
 

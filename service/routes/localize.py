@@ -2,23 +2,27 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.solver import check_readings
+from efiln.solver import Fixes, check_readings
 from service import body
 from service.body import ApiError, answer
-from service.deps import BatcherDep, RegistryDep, SettingsDep
 from service.registry import Served, UnknownModel
 from service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
 
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR)
 
-# Batches up to this size join the micro-batcher and are computed on the
-# event loop (about a millisecond a call); larger ones run in a worker thread,
-# so health checks stay prompt.
-INLINE_ROWS = 64
+# Bodies up to this size (a few dozen readings) join the micro-batcher and
+# are computed on the event loop (under a millisecond a call). Larger ones
+# are parsed, solved and serialized whole in a worker thread, a few at a
+# time (EFILN_LOCALIZE_CONCURRENCY): the event loop stays free for health
+# checks and small requests, and eight big bodies parsing at once would
+# only fight over the GIL with each other's solvers.
+INLINE_BYTES = 4096
 ALLOWED = {"fields", "model", "refine", "noise"}
 
 
@@ -35,38 +39,76 @@ def model_ref(served: Served) -> dict:
     return {"name": served.name, "version": str(served.version)}
 
 
+@dataclass
+class Job:
+    """A parsed request: what to localize, and how."""
+
+    served: Served
+    fields: np.ndarray
+    refine: bool
+    noise: float
+
+
+def parse(raw: bytes, registry, settings, request: Request) -> Job:
+    payload = body.parse_json_object(raw)
+    body.unknown_keys(payload, ALLOWED)
+    fields = body.vectors(payload, "fields", settings.max_rows)
+    refine = body.optional_bool(payload, "refine", True)
+    noise = body.optional_noise(payload, settings.default_noise)
+    return Job(resolve(registry, body.optional_model(payload), request), fields, refine, noise)
+
+
+def respond(job: Job, fixes: Fixes, request: Request) -> Response:
+    unanswerable = ~(np.isfinite(fixes.positions).all(axis=1) & np.isfinite(fixes.std).all(axis=1) & np.isfinite(fixes.residual))
+    if unanswerable.any():  # never answer null where the contract promises numbers
+        raise ApiError(422, f"'fields' row {int(np.argmax(unanswerable))} has no finite answer in float64")
+    request.scope["efiln.rows"] = len(job.fields)
+    return answer({
+        "model": model_ref(job.served),
+        "positions": fixes.positions,
+        "residual": fixes.residual,
+        "std": fixes.std,
+        "in_domain": fixes.in_domain,
+        "flags": fixes.flags,
+    })
+
+
+def readings_refused(exc: ValueError) -> ApiError:
+    return ApiError(422, f"'fields' {exc}")
+
+
+async def localize_small(raw: bytes, state, request: Request) -> Response:
+    job = parse(raw, state.registry, state.settings, request)
+    try:  # before batching: one bad request must not fail its batch-mates
+        check_readings(job.fields)
+    except ValueError as exc:
+        raise readings_refused(exc) from None
+    return respond(job, await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise), request)
+
+
+def localize_large(raw: bytes, state, request: Request) -> Response:
+    job = parse(raw, state.registry, state.settings, request)
+    try:  # the Localizer checks the readings itself
+        fixes = job.served.localizer.localize(job.fields, job.refine, job.noise)
+    except ValueError as exc:
+        raise readings_refused(exc) from None
+    return respond(job, fixes, request)
+
+
 @router.post(
     "/v1/localize",
     response_model=LocalizeResponse,
     responses=ERRORS,
     openapi_extra=request_body(LocalizeRequest),
 )
-async def localize(request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
+async def localize(request: Request):
     """Positions for a batch of readings; see the HTTP contract."""
-    payload = await body.read_json(request, settings.max_body_bytes)
-    body.unknown_keys(payload, ALLOWED)
-    fields = body.vectors(payload, "fields", settings.max_rows)
-    refine = body.optional_bool(payload, "refine", True)
-    noise = body.optional_noise(payload, settings.default_noise)
-    try:  # here, not in the batcher: one bad request must not fail its batch-mates
-        check_readings(fields)
-    except ValueError as exc:
-        raise ApiError(422, f"'fields' {exc}") from None
-    served = resolve(registry, body.optional_model(payload), request)
-    if len(fields) <= INLINE_ROWS:
-        fixes = await batcher.localize(served.localizer, fields, refine, noise)
-    else:
-        fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
-    unanswerable = ~(np.isfinite(fixes.positions).all(axis=1) & np.isfinite(fixes.std).all(axis=1) & np.isfinite(fixes.residual))
-    if unanswerable.any():  # never answer null where the contract promises numbers
-        raise ApiError(422, f"'fields' row {int(np.argmax(unanswerable))} has no finite answer in float64")
-    request.scope["efiln.rows"] = len(fields)
-    result = {
-        "model": model_ref(served),
-        "positions": fixes.positions,
-        "residual": fixes.residual,
-        "std": fixes.std,
-        "in_domain": fixes.in_domain,
-        "flags": fixes.flags,
-    }
-    return answer(result)
+    # The app's state directly, not through Depends: FastAPI resolves each
+    # dependency with a full pass over the request's parameters (~20 us
+    # apiece), and three of them cost a tenth of a batch-1 request here.
+    state = request.app.state
+    raw = await body.read_body(request, state.settings.max_body_bytes)
+    if len(raw) <= INLINE_BYTES:
+        return await localize_small(raw, state, request)
+    async with state.localize_slots:
+        return await run_in_threadpool(localize_large, raw, state, request)

@@ -24,10 +24,10 @@ from efiln import __version__
 from efiln.bundle import is_version
 from efiln.solver import check_readings
 from service import body
+from service.batcher import INLINE_ROWS
 from service.body import ApiError, V2Error
 from service.deps import BatcherDep, RegistryDep, SettingsDep
 from service.registry import Registry, Served, UnknownModel
-from service.routes.localize import INLINE_ROWS
 from service.schemas import (
     V2_ERRORS, VALIDATION_ERROR, V2InferRequest, V2InferResponse, V2Live, V2ModelMetadata, V2ModelReady, V2Ready, V2ServerMetadata,
     request_body,
