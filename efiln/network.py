@@ -7,7 +7,8 @@ network what the geometry depends on instead: log10 |E|, the direction E/|E|,
 the direction of the horizontal part (Ex, Ey)/|E_xy| (the azimuth, for
 layouts with a vertical axis) and its doubled angle.
 
-Feature computation runs in float64 (readings span many decades), the MLP in
+Features and scaling are numpy in float64 (readings span many decades; at a
+batch of 8 numpy does them in a third of torch's time), the MLP is torch in
 float32 (its answer is a first guess that the solver refines).
 """
 
@@ -24,20 +25,21 @@ INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU, "gelu": nn.GELU}
 
 
-def field_features(fields: torch.Tensor, transform: str) -> torch.Tensor:
-    """(N, 3) fields -> (N, F) un-normalized network features."""
+def field_features(fields: np.ndarray, transform: str) -> np.ndarray:
+    """(N, 3) float64 fields -> (N, F) un-normalized network features."""
     if transform == "raw":
         return fields
     if transform == "logdir":
-        magnitude = fields.norm(dim=-1, keepdim=True)
-        horizontal = fields[:, :2].norm(dim=-1, keepdim=True)
+        magnitude = np.sqrt(np.einsum("ni,ni->n", fields, fields))[:, None]
+        horizontal = np.sqrt(np.einsum("ni,ni->n", fields[:, :2], fields[:, :2]))[:, None]
         # On an axis of symmetry the horizontal part vanishes; keep it finite.
-        horizontal = torch.maximum(horizontal, magnitude * 1e-12)
-        hx, hy = (fields[:, :2] / horizontal).unbind(-1)
+        horizontal = np.maximum(horizontal, magnitude * 1e-12)
+        direction = fields[:, :2] / horizontal
+        hx, hy = direction[:, 0], direction[:, 1]
         # The doubled angle (cos 2phi, sin 2phi) does not jump where the
         # horizontal field reverses (the paper's midplane z = 50).
-        doubled = torch.stack([hx * hx - hy * hy, 2 * hx * hy], dim=-1)
-        return torch.cat([magnitude.log10(), fields / magnitude, hx[:, None], hy[:, None], doubled], dim=-1)
+        doubled = np.stack([hx * hx - hy * hy, 2 * hx * hy], axis=1)
+        return np.concatenate([np.log10(magnitude), fields / magnitude, direction, doubled], axis=1)
     raise ValueError(f"unknown input transform {transform!r}; expected one of {sorted(INPUT_TRANSFORMS)}")
 
 
@@ -52,27 +54,22 @@ class MinMax:
     symmetric: bool = False
 
     @classmethod
-    def fit(cls, values: np.ndarray | torch.Tensor, symmetric: bool = False) -> "MinMax":
-        values = torch.as_tensor(values)
-        return cls(tuple(values.amin(0).tolist()), tuple(values.amax(0).tolist()), symmetric)
+    def fit(cls, values: np.ndarray, symmetric: bool = False) -> "MinMax":
+        return cls(tuple(values.min(axis=0).tolist()), tuple(values.max(axis=0).tolist()), symmetric)
 
     @cached_property
-    def _float64_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
-        lo = torch.tensor(self.min, dtype=torch.float64)
-        span = torch.tensor(self.max, dtype=torch.float64) - lo
-        return lo, torch.where(span > 0, span, torch.ones_like(span))
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.array(self.min)  # built once: this runs on every request
+        span = np.array(self.max) - lo
+        return lo, np.where(span > 0, span, 1.0)
 
-    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        lo, span = self._float64_bounds  # built once: this runs on every request
-        return lo.to(like.device, like.dtype), span.to(like.device, like.dtype)
-
-    def forward(self, values: torch.Tensor) -> torch.Tensor:
-        lo, span = self._bounds(values)
+    def forward(self, values: np.ndarray) -> np.ndarray:
+        lo, span = self._bounds
         unit = (values - lo) / span
         return 2 * unit - 1 if self.symmetric else unit
 
-    def inverse(self, scaled: torch.Tensor) -> torch.Tensor:
-        lo, span = self._bounds(scaled)
+    def inverse(self, scaled: np.ndarray) -> np.ndarray:
+        lo, span = self._bounds
         unit = (scaled + 1) / 2 if self.symmetric else scaled
         return unit * span + lo
 
@@ -131,12 +128,11 @@ class Predictor:
         self.position_scale = position_scale
         self.dtype = next(net.parameters()).dtype
 
-    def normalized_features(self, fields: torch.Tensor) -> torch.Tensor:
-        features = field_features(fields.to(torch.float64), self.arch.input_transform)
-        return self.feature_scale.forward(features).to(self.dtype)
+    def normalized_features(self, fields: np.ndarray) -> np.ndarray:
+        return self.feature_scale.forward(field_features(fields, self.arch.input_transform))
 
     def predict(self, fields: np.ndarray) -> np.ndarray:
+        x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64))
         with torch.inference_mode():
-            x = self.normalized_features(torch.from_numpy(np.ascontiguousarray(fields, dtype=np.float64)))
-            scaled = self.net(x).to(torch.float64)
-            return self.position_scale.inverse(scaled).numpy()
+            scaled = self.net(torch.from_numpy(x).to(self.dtype)).to(torch.float64).numpy()
+        return self.position_scale.inverse(scaled)

@@ -17,6 +17,7 @@ is and the code uses `strength / constant`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -59,6 +60,11 @@ class Electrode:
     strength: float  # charge in C (electrostatic) or current in A (conductive)
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
+
+
 # medium kind -> (name of its constant, name of each electrode's strength)
 MEDIA = {
     "electrostatic": ("permittivity", "charge"),
@@ -74,15 +80,17 @@ class Layout:
     medium: Literal["electrostatic", "conductive"] = "electrostatic"
     constant: float = EPSILON_0  # permittivity (F/m) or conductivity (S/m)
 
-    @property
+    # Built once (the solver evaluates the field several times a request) and
+    # read-only, since every caller shares them.
+    @cached_property
     def positions(self) -> np.ndarray:
-        return np.array([e.position for e in self.electrodes], dtype=np.float64)
+        return _read_only(np.array([e.position for e in self.electrodes], dtype=np.float64))
 
-    @property
+    @cached_property
     def coefficients(self) -> np.ndarray:
         """s_i / (4 pi c): the factor in front of each source's r_hat / r^2."""
         strengths = np.array([e.strength for e in self.electrodes], dtype=np.float64)
-        return strengths / (4.0 * np.pi * self.constant)
+        return _read_only(strengths / (4.0 * np.pi * self.constant))
 
     def to_dict(self) -> dict:
         constant_key, strength_key = MEDIA[self.medium]

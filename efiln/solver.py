@@ -270,10 +270,15 @@ class Fixes:
     residual: np.ndarray  # (N,) |E(p) - m| / |m|
     in_domain: np.ndarray  # (N,) bool
     flags: list[tuple[str, ...]]  # shared, immutable tuples: one per combination
+    answerable: np.ndarray  # (N,) bool: position, std and residual all finite in float64
 
     def rows(self, start: int, end: int) -> "Fixes":
         return Fixes(self.positions[start:end], self.std[start:end], self.residual[start:end],
-                     self.in_domain[start:end], self.flags[start:end])
+                     self.in_domain[start:end], self.flags[start:end], self.answerable[start:end])
+
+    def first_unanswerable(self) -> int | None:
+        """The first row with no finite answer (readings at the edge of float64's range), or None."""
+        return None if self.answerable.all() else int(np.argmin(self.answerable))
 
 
 class Localizer:
@@ -322,7 +327,8 @@ class Localizer:
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=1e-9)
         flags = self._flags(p, unit_cov, converged, residual, in_domain, noise)
-        return Fixes(positions, np.ascontiguousarray(std.T), residual, in_domain, flags)
+        answerable = np.isfinite(p).all(axis=0) & np.isfinite(std).all(axis=0) & np.isfinite(residual)
+        return Fixes(positions, np.ascontiguousarray(std.T), residual, in_domain, flags, answerable)
 
     def misfit(self, positions: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """Relative misfit |E(p) - m| / |m| of (N, 3) positions against (N, 3) readings."""

@@ -54,16 +54,23 @@ class Batcher:
         self._scheduled = False
         pending, self._pending = self._pending, {}
         for (_, refine, noise), (localizer, group) in pending.items():
+            live = [w for w in group if not w.future.done()]  # a client that hung up has cancelled its future
+            if not live:
+                continue
             try:
-                fixes = localizer.localize(np.concatenate([w.fields for w in group]), refine=refine, noise=noise)
-            except Exception as exc:  # each waiter gets the error, the loop goes on
-                for w in group:
-                    if not w.future.done():
+                fixes = localizer.localize(np.concatenate([w.fields for w in live]), refine=refine, noise=noise)
+            except Exception:
+                # One bad request must not fail its batch-mates (nor cost each
+                # of them a check up front): each is solved alone, to its own
+                # answer or its own error.
+                for w in live:
+                    try:
+                        w.future.set_result(localizer.localize(w.fields, refine=refine, noise=noise))
+                    except Exception as exc:
                         w.future.set_exception(exc)
                 continue
             start = 0
-            for w in group:
+            for w in live:
                 end = start + len(w.fields)
-                if not w.future.done():  # a client that hung up has cancelled its future
-                    w.future.set_result(fixes.rows(start, end))
+                w.future.set_result(fixes.rows(start, end))
                 start = end

@@ -12,7 +12,6 @@ from itertools import chain
 import numpy as np
 import orjson
 from fastapi import Request, Response
-from starlette.requests import ClientDisconnect
 
 
 NUMBER_TYPES = {int, float}
@@ -44,19 +43,23 @@ def answer(content, status_code: int = 200, headers: dict[str, str] | None = Non
 
 async def read_body(request: Request, max_bytes: int) -> bytes:
     """The raw body; 413 past `max_bytes` without reading the rest."""
-    declared = request.headers.get("content-length")
+    # Straight from the ASGI scope and messages: request.headers and
+    # request.stream() cost ~10 us more a request, a twentieth of a batch-1 one.
+    declared = next((v.decode("latin-1") for k, v in request.scope["headers"] if k == b"content-length"), None)
     if declared is not None and declared.isascii() and declared.isdigit() and int(declared) > max_bytes:
         raise ApiError(413, f"body of {declared} bytes is over the limit of {max_bytes}")
     chunks, size = [], 0
-    try:
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > max_bytes:
-                raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
-            chunks.append(chunk)
-    except ClientDisconnect:  # nobody is left to answer; not a server error
-        raise ApiError(400, "client disconnected before sending the whole body") from None
-    return b"".join(chunks)
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":  # nobody is left to answer; not a server error
+            raise ApiError(400, "client disconnected before sending the whole body")
+        chunk = message.get("body", b"")
+        size += len(chunk)
+        if size > max_bytes:
+            raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
+        chunks.append(chunk)
+        if not message.get("more_body", False):
+            return b"".join(chunks)
 
 
 def parse_json_object(raw: bytes) -> dict:
@@ -128,9 +131,8 @@ def _as_vectors(value: list, key: str) -> np.ndarray:
         array = np.array(flat, dtype=np.float64).reshape(-1, 3)
     except OverflowError:
         raise ApiError(422, f"{key!r} holds an integer beyond float64") from None
-    finite = np.isfinite(array).all(axis=1)
-    if not finite.all():
-        raise ApiError(422, f"{key!r} row {int(np.argmin(finite))} is not finite")
+    if not np.isfinite(array).all():
+        raise ApiError(422, f"{key!r} row {int(np.argmin(np.isfinite(array).all(axis=1)))} is not finite")
     return array
 
 

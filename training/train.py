@@ -63,11 +63,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         log.warning("layout %s: %s", cfg.layout, warning)
 
     positions, fields = make_dataset(cfg, layout, domain, rng)
-    features = field_features(torch.from_numpy(fields), cfg.input_transform)
+    features = field_features(fields, cfg.input_transform)
     feature_scale = MinMax.fit(features, cfg.symmetric_scaling)
     position_scale = MinMax.fit(positions, cfg.symmetric_scaling)
-    x_all = feature_scale.forward(features).to(device, dtype)
-    y_all = position_scale.forward(torch.from_numpy(positions)).to(device, dtype)
+    x_all = torch.from_numpy(feature_scale.forward(features)).to(device, dtype)
+    y_all = torch.from_numpy(position_scale.forward(positions)).to(device, dtype)
     weights = torch.tensor(cfg.loss_weights, device=device, dtype=dtype)
 
     arch = Architecture(cfg.input_transform, cfg.width, cfg.hidden_layers, cfg.activation)

@@ -8,7 +8,7 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.solver import Fixes, check_readings
+from efiln.solver import Fixes
 from service import body
 from service.body import ApiError, answer
 from service.registry import Served, UnknownModel
@@ -59,9 +59,9 @@ def parse(raw: bytes, registry, settings, request: Request) -> Job:
 
 
 def respond(job: Job, fixes: Fixes, request: Request) -> Response:
-    unanswerable = ~(np.isfinite(fixes.positions).all(axis=1) & np.isfinite(fixes.std).all(axis=1) & np.isfinite(fixes.residual))
-    if unanswerable.any():  # never answer null where the contract promises numbers
-        raise ApiError(422, f"'fields' row {int(np.argmax(unanswerable))} has no finite answer in float64")
+    bad = fixes.first_unanswerable()
+    if bad is not None:  # never answer null where the contract promises numbers
+        raise ApiError(422, f"'fields' row {bad} has no finite answer in float64")
     request.scope["efiln.rows"] = len(job.fields)
     return answer({
         "model": model_ref(job.served),
@@ -79,16 +79,16 @@ def readings_refused(exc: ValueError) -> ApiError:
 
 async def localize_small(raw: bytes, state, request: Request) -> Response:
     job = parse(raw, state.registry, state.settings, request)
-    try:  # before batching: one bad request must not fail its batch-mates
-        check_readings(job.fields)
+    try:  # the Localizer checks the readings (for a batch of requests, the batcher retries each alone)
+        fixes = await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
     except ValueError as exc:
         raise readings_refused(exc) from None
-    return respond(job, await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise), request)
+    return respond(job, fixes, request)
 
 
 def localize_large(raw: bytes, state, request: Request) -> Response:
     job = parse(raw, state.registry, state.settings, request)
-    try:  # the Localizer checks the readings itself
+    try:  # the Localizer checks the readings
         fixes = job.served.localizer.localize(job.fields, job.refine, job.noise)
     except ValueError as exc:
         raise readings_refused(exc) from None

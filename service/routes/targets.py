@@ -71,9 +71,9 @@ async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, s
     # the GIL and torch's threads (measured: 4,750 vs 6,280 readings/s).
     async with request.app.state.ingest_slots:
         fixes = await run_in_threadpool(served.localizer.localize, m_sorted, True, noise)
-        finite = np.isfinite(fixes.positions).all(axis=1) & np.isfinite(fixes.std).all(axis=1) & np.isfinite(fixes.residual)
-        if not finite.all():
-            raise ApiError(422, f"'readings' item {int(order[np.argmin(finite)])} has no finite answer in float64")
+        bad = fixes.first_unanswerable()
+        if bad is not None:
+            raise ApiError(422, f"'readings' item {int(order[bad])} has no finite answer in float64")
         readings = [
             Reading(t, p, s, r, d, f) for t, p, s, r, d, f in zip(
                 t_sorted.tolist(), fixes.positions.tolist(), fixes.std.tolist(),

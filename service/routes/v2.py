@@ -250,8 +250,9 @@ async def _infer(request: Request, served: Served, settings, batcher) -> Respons
         fixes = await batcher.localize(served.localizer, fields, refine, noise)
     else:
         fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
-    if not (np.isfinite(fixes.positions).all() and np.isfinite(fixes.std).all() and np.isfinite(fixes.residual).all()):
-        raise V2Error(400, "a row of 'fields' has no finite answer in float64")
+    bad = fixes.first_unanswerable()
+    if bad is not None:
+        raise V2Error(400, f"row {bad} of 'fields' has no finite answer in float64")
     request.scope["efiln.rows"] = len(fields)
     values = {"positions": fixes.positions, "std": fixes.std, "residual": fixes.residual,
               "in_domain": fixes.in_domain, "flags": fixes.flags}

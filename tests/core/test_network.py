@@ -17,31 +17,42 @@ def test_paper_architecture_shape_and_init():
 
 
 def test_minmax_round_trip():
-    values = torch.from_numpy(np.random.default_rng(0).normal(5, 3, (1000, 4)))
+    values = np.random.default_rng(0).normal(5, 3, (1000, 4))
     scale = MinMax.fit(values)
     scaled = scale.forward(values)
-    assert torch.isclose(scaled.min(), torch.tensor(0.0, dtype=scaled.dtype))
-    assert torch.isclose(scaled.max(), torch.tensor(1.0, dtype=scaled.dtype))
-    torch.testing.assert_close(scale.inverse(scaled), values)
+    assert scaled.min() == pytest.approx(0.0, abs=1e-15) and scaled.max() == pytest.approx(1.0)
+    np.testing.assert_allclose(scale.inverse(scaled), values, rtol=1e-13, atol=1e-13)
     assert MinMax.from_dict(scale.to_dict()) == scale
 
 
 def test_logdir_features_are_scale_free_directions():
-    fields = torch.from_numpy(physics.field(physics.paper_layout(), np.array([[30.0, 40.0, 70.0], [20, 20, 50.0]])))
+    fields = physics.field(physics.paper_layout(), np.array([[30.0, 40.0, 70.0], [20, 20, 50.0]]))
     f = field_features(fields, "logdir")
     assert f.shape == (2, 8)
-    torch.testing.assert_close(f[:, 0], fields.norm(dim=1).log10())
-    torch.testing.assert_close(f[:, 1:4].norm(dim=1), torch.ones(2, dtype=f.dtype))
-    assert torch.isfinite(f).all()  # the midplane point has no horizontal field
+    np.testing.assert_allclose(f[:, 0], np.log10(np.linalg.norm(fields, axis=1)), rtol=1e-15)
+    np.testing.assert_allclose(np.linalg.norm(f[:, 1:4], axis=1), 1.0, rtol=1e-15)
+    assert np.isfinite(f).all()  # the midplane point has no horizontal field
     with pytest.raises(ValueError, match="unknown input transform"):
         field_features(fields, "fourier")
 
 
+def test_logdir_features_match_their_definition_elementwise():
+    """The numpy features against the formula written out with torch, row by row."""
+    fields = physics.field(physics.paper_layout(), np.random.default_rng(3).uniform(10, 110, (200, 3)))
+    t = torch.from_numpy(fields)
+    magnitude = t.norm(dim=1, keepdim=True)
+    horizontal = torch.maximum(t[:, :2].norm(dim=1, keepdim=True), magnitude * 1e-12)
+    hx, hy = (t[:, :2] / horizontal).unbind(-1)
+    expected = torch.cat([magnitude.log10(), t / magnitude, hx[:, None], hy[:, None],
+                          (hx * hx - hy * hy)[:, None], (2 * hx * hy)[:, None]], dim=1)
+    np.testing.assert_allclose(field_features(fields, "logdir"), expected.numpy(), rtol=1e-13, atol=1e-15)
+
+
 def test_symmetric_minmax_maps_to_minus_one_one_and_back():
-    values = torch.from_numpy(np.random.default_rng(1).uniform(-3, 7, (500, 3)))
+    values = np.random.default_rng(1).uniform(-3, 7, (500, 3))
     scale = MinMax.fit(values, symmetric=True)
     scaled = scale.forward(values)
-    torch.testing.assert_close(scaled.amin(0), -torch.ones(3, dtype=scaled.dtype))
-    torch.testing.assert_close(scaled.amax(0), torch.ones(3, dtype=scaled.dtype))
-    torch.testing.assert_close(scale.inverse(scaled), values)
+    np.testing.assert_allclose(scaled.min(axis=0), -1.0, rtol=1e-15)
+    np.testing.assert_allclose(scaled.max(axis=0), 1.0, rtol=1e-15)
+    np.testing.assert_allclose(scale.inverse(scaled), values, rtol=1e-13, atol=1e-13)
     assert MinMax.from_dict(scale.to_dict()) == scale
