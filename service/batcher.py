@@ -9,7 +9,7 @@ each handed its slice.
 The default window is 0: the flush runs on the event loop's next turn, so a
 batch is every request that reached the solver in the current one. Under
 load that is most of the requests in flight, and a lone request waits for
-nothing. Measured (bench/service.py, 8 connections, batch 1): 1,967 req/s
+nothing. Measured over HTTP (wrk, 8 connections, batch 1): 1,967 req/s
 at 0 against 1,599 at 1 ms, because a timed window leaves the loop idle
 while the last requests of a burst wait out their timer.
 """

@@ -20,3 +20,11 @@ def test_ci_runs_the_readme_test_command():
 
 def test_torch_is_pinned_to_the_cpu_wheel():
     assert '"torch==2.13.0"' in (ROOT / "pyproject.toml").read_text()
+
+
+def test_the_readme_lists_every_setting():
+    from service.settings import Settings
+
+    text = (ROOT / "README.md").read_text()
+    missing = [name for name in Settings.model_fields if f"| `EFILN_{name.upper()}` |" not in text]
+    assert not missing, f"settings missing from the README's table: {missing}"

@@ -49,13 +49,13 @@ class Job:
     noise: float
 
 
-def parse(raw: bytes, registry, settings, request: Request) -> Job:
+def parse(raw: bytes, state, request: Request) -> Job:
     payload = body.parse_json_object(raw)
     body.unknown_keys(payload, ALLOWED)
-    fields = body.vectors(payload, "fields", settings.max_rows)
+    fields = body.vectors(payload, "fields", state.settings.max_rows)
     refine = body.optional_bool(payload, "refine", True)
-    noise = body.optional_noise(payload, settings.default_noise)
-    return Job(resolve(registry, body.optional_model(payload), request), fields, refine, noise)
+    noise = body.optional_noise(payload, state.settings.default_noise)
+    return Job(resolve(state.registry, body.optional_model(payload), request), fields, refine, noise)
 
 
 def respond(job: Job, fixes: Fixes, request: Request) -> Response:
@@ -78,7 +78,7 @@ def readings_refused(exc: ValueError) -> ApiError:
 
 
 async def localize_small(raw: bytes, state, request: Request) -> Response:
-    job = parse(raw, state.registry, state.settings, request)
+    job = parse(raw, state, request)
     try:  # the Localizer checks the readings (for a batch of requests, the batcher retries each alone)
         fixes = await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
     except ValueError as exc:
@@ -87,7 +87,7 @@ async def localize_small(raw: bytes, state, request: Request) -> Response:
 
 
 def localize_large(raw: bytes, state, request: Request) -> Response:
-    job = parse(raw, state.registry, state.settings, request)
+    job = parse(raw, state, request)
     try:  # the Localizer checks the readings
         fixes = job.served.localizer.localize(job.fields, job.refine, job.noise)
     except ValueError as exc:

@@ -248,8 +248,9 @@ async def _infer(request: Request, served: Served, settings, batcher) -> Respons
     request.scope["efiln.model"] = f"{served.name}@{served.version}"
     if len(fields) <= INLINE_ROWS:
         fixes = await batcher.localize(served.localizer, fields, refine, noise)
-    else:
-        fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
+    else:  # sharing /v1/localize's slots: together they never compute more large batches at once
+        async with request.app.state.localize_slots:
+            fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
     bad = fixes.first_unanswerable()
     if bad is not None:
         raise V2Error(400, f"row {bad} of 'fields' has no finite answer in float64")

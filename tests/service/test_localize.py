@@ -3,6 +3,8 @@ import orjson
 import pytest
 
 from efiln import physics
+from efiln.solver import Localizer
+from service.routes.localize import INLINE_BYTES
 
 pytestmark = pytest.mark.anyio
 LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
@@ -78,7 +80,10 @@ async def test_large_batch_runs_off_the_event_loop_and_keeps_order(client):
         (b'{"fields": [[1, 2, 3]], "model": "efiln@x"}', 404, "no version"),
     ],
 )
-async def test_error_rules(client, payload, status, words):
+@pytest.mark.parametrize("path", ["batched", "worker thread"])
+async def test_error_rules(client, payload, status, words, path):
+    if path == "worker thread":  # trailing whitespace (valid JSON) takes the body past the inline size
+        payload += b" " * (INLINE_BYTES + 1)
     r = await client.post("/v1/localize", content=payload, headers={"content-type": "application/json"})
     assert r.status_code == status, r.text
     assert words in r.json()["detail"]
@@ -134,3 +139,73 @@ async def test_concurrent_small_requests_each_get_their_own_answer(client):
             np.testing.assert_allclose(body["positions"], alone["positions"], atol=1e-6)
             np.testing.assert_allclose(body["std"], alone["std"], rtol=1e-6)
             assert max(body["std"][0]) > 0
+
+
+async def test_a_bad_request_does_not_fail_its_batch_mates(client, monkeypatch):
+    import anyio
+
+    sizes = []
+    localize = Localizer.localize
+
+    def recording(self, readings, *args, **kwargs):
+        sizes.append(len(readings))
+        return localize(self, readings, *args, **kwargs)
+
+    monkeypatch.setattr(Localizer, "localize", recording)
+    truth = DOMAIN.sample(12, np.random.default_rng(7))
+    bad = {3, 8}  # a zero reading carries no position
+    answers = {}
+
+    async def one(i):
+        fields = [[0.0, 0.0, 0.0]] if i in bad else readings(truth[i : i + 1])
+        answers[i] = await client.post("/v1/localize", json={"fields": fields})
+
+    async with anyio.create_task_group() as tg:
+        for i in range(len(truth)):
+            tg.start_soon(one, i)
+    assert max(sizes) > 1, "the requests were never solved together"
+    for i, r in answers.items():
+        if i in bad:
+            assert r.status_code == 422 and "row 0 is a zero field" in r.json()["detail"]
+        else:
+            assert r.status_code == 200
+            np.testing.assert_allclose(r.json()["positions"][0], truth[i], atol=1e-6)
+
+
+async def test_large_requests_are_computed_a_few_at_a_time(make_client, monkeypatch):
+    import threading
+    import time
+
+    import anyio
+
+    active, most = 0, 0
+    lock = threading.Lock()
+    localize = Localizer.localize
+
+    def counting(self, *args, **kwargs):
+        nonlocal active, most
+        with lock:
+            active += 1
+            most = max(most, active)
+        time.sleep(0.05)  # long enough for the others to pile up
+        try:
+            return localize(self, *args, **kwargs)
+        finally:
+            with lock:
+                active -= 1
+
+    monkeypatch.setattr(Localizer, "localize", counting)
+    client = await make_client(localize_concurrency=2)
+    truth = DOMAIN.sample(200, np.random.default_rng(8))
+    body = orjson.dumps({"fields": readings(truth)})
+    assert len(body) > INLINE_BYTES
+    statuses = []
+
+    async def one():
+        statuses.append((await client.post("/v1/localize", content=body)).status_code)
+
+    async with anyio.create_task_group() as tg:
+        for _ in range(6):
+            tg.start_soon(one)
+    assert statuses == [200] * 6
+    assert most == 2
