@@ -86,9 +86,17 @@ def tune_malloc(arenas: int = 2, mmap_threshold: int = 4 << 20, trim_threshold: 
     default, so every request handed its heap top back to the kernel and
     faulted it in again: localize at batch 10,000 took 11.2 ms instead of
     6.7 (refined: 35.8 instead of 22.2). A 16 MiB trim threshold keeps that
-    much free at each arena's top; a 1 MiB mmap threshold cost 20-40 %."""
-    import ctypes
+    much free at each arena's top; a 1 MiB mmap threshold cost 20-40 %.
 
+    The same settings go into the environment too: with EFILN_WORKERS > 1
+    uvicorn spawns fresh worker processes, whose glibc reads them at start.
+    """
+    import ctypes
+    import os
+
+    os.environ.setdefault("MALLOC_ARENA_MAX", str(arenas))
+    os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", str(mmap_threshold))
+    os.environ.setdefault("MALLOC_TRIM_THRESHOLD_", str(trim_threshold))
     try:
         libc = ctypes.CDLL("libc.so.6")
         libc.mallopt(-8, arenas)  # M_ARENA_MAX

@@ -245,20 +245,24 @@ def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor
     return median, std, 1.0 / np.sum(w * w, axis=-1)
 
 
+class ReadingsError(ValueError):
+    """Readings that carry no answer: the caller's input, not a fault of the solver."""
+
+
 def check_readings(readings: np.ndarray) -> None:
-    """Raise ValueError, naming the first bad row, for readings that carry no answer."""
+    """Raise ReadingsError, naming the first bad row, for readings that carry no answer."""
     if readings.ndim != 2 or readings.shape[1] != 3:
-        raise ValueError(f"readings must be N x 3, got shape {readings.shape}")
+        raise ReadingsError(f"readings must be N x 3, got shape {readings.shape}")
     finite = np.isfinite(readings).all(axis=1)
     if not finite.all():
-        raise ValueError(f"row {int(np.argmin(finite))} is not finite")
+        raise ReadingsError(f"row {int(np.argmin(finite))} is not finite")
     squared = np.einsum("ni,ni->n", readings, readings)
     zero = ~(squared > 0)
     if zero.any():
-        raise ValueError(f"row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position")
+        raise ReadingsError(f"row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position")
     huge = ~np.isfinite(squared)
     if huge.any():
-        raise ValueError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
+        raise ReadingsError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
 
 
 @dataclass

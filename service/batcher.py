@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efiln.solver import Fixes
+from efiln.solver import Fixes, ReadingsError, check_readings
 
 # Requests of up to this many rows join a batch on the event loop (under a
 # millisecond a call); larger ones are worth a worker thread of their own.
@@ -55,22 +55,39 @@ class Batcher:
         pending, self._pending = self._pending, {}
         for (_, refine, noise), (localizer, group) in pending.items():
             live = [w for w in group if not w.future.done()]  # a client that hung up has cancelled its future
-            if not live:
-                continue
-            try:
-                fixes = localizer.localize(np.concatenate([w.fields for w in live]), refine=refine, noise=noise)
-            except Exception:
-                # One bad request must not fail its batch-mates (nor cost each
-                # of them a check up front): each is solved alone, to its own
-                # answer or its own error.
-                for w in live:
-                    try:
-                        w.future.set_result(localizer.localize(w.fields, refine=refine, noise=noise))
-                    except Exception as exc:
-                        w.future.set_exception(exc)
-                continue
-            start = 0
-            for w in live:
-                end = start + len(w.fields)
-                w.future.set_result(fixes.rows(start, end))
-                start = end
+            if live:
+                self._solve(localizer, live, refine, noise)
+
+    def _solve(self, localizer, group: list[_Waiting], refine: bool, noise: float) -> None:
+        try:
+            fixes = localizer.localize(np.concatenate([w.fields for w in group]), refine=refine, noise=noise)
+        except Exception:
+            # One bad request must not fail its batch-mates, nor cost each of
+            # them a check up front: only now are the readings checked per
+            # request; the refused get their error, the rest are solved
+            # together once more, and each alone only if that fails too.
+            good = []
+            for w in group:
+                try:
+                    check_readings(w.fields)
+                    good.append(w)
+                except ReadingsError as exc:
+                    w.future.set_exception(exc)
+            if len(good) == len(group):
+                for w in good:
+                    self._solve_alone(localizer, w, refine, noise)
+            elif good:
+                self._solve(localizer, good, refine, noise)
+            return
+        start = 0
+        for w in group:
+            end = start + len(w.fields)
+            w.future.set_result(fixes.rows(start, end))
+            start = end
+
+    @staticmethod
+    def _solve_alone(localizer, waiting: _Waiting, refine: bool, noise: float) -> None:
+        try:
+            waiting.future.set_result(localizer.localize(waiting.fields, refine=refine, noise=noise))
+        except Exception as exc:
+            waiting.future.set_exception(exc)

@@ -8,20 +8,22 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.solver import Fixes
+from efiln.solver import Fixes, ReadingsError
 from service import body
+from service.batcher import INLINE_ROWS
 from service.body import ApiError, answer
 from service.registry import Served, UnknownModel
 from service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
 
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR)
 
-# Bodies up to this size (a few dozen readings) join the micro-batcher and
-# are computed on the event loop (under a millisecond a call). Larger ones
-# are parsed, solved and serialized whole in a worker thread, a few at a
-# time (EFILN_LOCALIZE_CONCURRENCY): the event loop stays free for health
-# checks and small requests, and eight big bodies parsing at once would
-# only fight over the GIL with each other's solvers.
+# Bodies up to this size (a few dozen readings) are parsed on the event
+# loop, and up to INLINE_ROWS readings join the micro-batcher there (under a
+# millisecond a call). Larger ones are parsed, solved and serialized whole
+# in a worker thread, a few at a time (EFILN_LOCALIZE_CONCURRENCY): the event
+# loop stays free for health checks and small requests, and eight big
+# bodies parsing at once would only fight over the GIL with each other's
+# solvers.
 INLINE_BYTES = 4096
 ALLOWED = {"fields", "model", "refine", "noise"}
 
@@ -73,26 +75,17 @@ def respond(job: Job, fixes: Fixes, request: Request) -> Response:
     })
 
 
-def readings_refused(exc: ValueError) -> ApiError:
-    return ApiError(422, f"'fields' {exc}")
-
-
-async def localize_small(raw: bytes, state, request: Request) -> Response:
-    job = parse(raw, state, request)
-    try:  # the Localizer checks the readings (for a batch of requests, the batcher retries each alone)
-        fixes = await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
-    except ValueError as exc:
-        raise readings_refused(exc) from None
-    return respond(job, fixes, request)
-
-
-def localize_large(raw: bytes, state, request: Request) -> Response:
-    job = parse(raw, state, request)
-    try:  # the Localizer checks the readings
+def solve(job: Job, request: Request) -> Response:
+    """The whole answer in the calling thread: for requests too large to share the event loop."""
+    try:
         fixes = job.served.localizer.localize(job.fields, job.refine, job.noise)
-    except ValueError as exc:
-        raise readings_refused(exc) from None
+    except ReadingsError as exc:
+        raise ApiError(422, f"'fields' {exc}") from None
     return respond(job, fixes, request)
+
+
+def parse_and_solve(raw: bytes, state, request: Request) -> Response:
+    return solve(parse(raw, state, request), request)
 
 
 @router.post(
@@ -108,7 +101,15 @@ async def localize(request: Request):
     # apiece), and three of them cost a tenth of a batch-1 request here.
     state = request.app.state
     raw = await body.read_body(request, state.settings.max_body_bytes)
-    if len(raw) <= INLINE_BYTES:
-        return await localize_small(raw, state, request)
-    async with state.localize_slots:
-        return await run_in_threadpool(localize_large, raw, state, request)
+    if len(raw) > INLINE_BYTES:
+        async with state.localize_slots:
+            return await run_in_threadpool(parse_and_solve, raw, state, request)
+    job = parse(raw, state, request)
+    if len(job.fields) > INLINE_ROWS:  # a short body can still hold hundreds of terse rows
+        async with state.localize_slots:
+            return await run_in_threadpool(solve, job, request)
+    try:  # the Localizer checks the readings; if a batch fails, the batcher finds whose they were
+        fixes = await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
+    except ReadingsError as exc:
+        raise ApiError(422, f"'fields' {exc}") from None
+    return respond(job, fixes, request)

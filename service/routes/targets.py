@@ -15,7 +15,7 @@ import numpy as np
 from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.solver import check_readings
+from efiln.solver import ReadingsError, check_readings
 from service import body
 from service.auth import READ_KEY, WRITE_KEY
 from service.body import ApiError, answer
@@ -55,7 +55,7 @@ async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, s
     noise = body.optional_noise(payload, settings.ingest_noise)
     try:
         check_readings(fields)
-    except ValueError as exc:
+    except ReadingsError as exc:
         raise ApiError(422, f"'readings' {exc}") from None
     served = resolve(registry, body.optional_model(payload), request)
 

@@ -22,7 +22,7 @@ from starlette.concurrency import run_in_threadpool
 
 from efiln import __version__
 from efiln.bundle import is_version
-from efiln.solver import check_readings
+from efiln.solver import ReadingsError, check_readings
 from service import body
 from service.batcher import INLINE_ROWS
 from service.body import ApiError, V2Error
@@ -166,7 +166,7 @@ def _fields(request_json: dict, tail: bytes, max_rows: int) -> np.ndarray:
     fields = values.astype(np.float64).reshape(shape[0], 3)
     try:
         check_readings(fields)
-    except ValueError as exc:
+    except ReadingsError as exc:
         raise V2Error(400, f"'fields' {exc}") from None
     return fields
 

@@ -4,6 +4,7 @@ import pytest
 
 from efiln import physics
 from efiln.solver import Localizer
+from service.batcher import INLINE_ROWS, Batcher
 from service.routes.localize import INLINE_BYTES
 
 pytestmark = pytest.mark.anyio
@@ -163,7 +164,8 @@ async def test_a_bad_request_does_not_fail_its_batch_mates(client, monkeypatch):
     async with anyio.create_task_group() as tg:
         for i in range(len(truth)):
             tg.start_soon(one, i)
-    assert max(sizes) > 1, "the requests were never solved together"
+    # The batch of 12 fails; the 2 refused are told so and the 10 others are solved together again.
+    assert sizes == [12, 10]
     for i, r in answers.items():
         if i in bad:
             assert r.status_code == 422 and "row 0 is a zero field" in r.json()["detail"]
@@ -209,3 +211,29 @@ async def test_large_requests_are_computed_a_few_at_a_time(make_client, monkeypa
             tg.start_soon(one)
     assert statuses == [200] * 6
     assert most == 2
+
+
+async def test_a_short_body_of_many_readings_is_solved_off_the_event_loop(client, monkeypatch):
+    async def no_batcher(*args, **kwargs):
+        raise AssertionError("a request of more than INLINE_ROWS readings reached the batcher")
+
+    monkeypatch.setattr(Batcher, "localize", no_batcher)
+    truth = DOMAIN.sample(INLINE_ROWS + 1, np.random.default_rng(9))
+    terse = [[float(f"{v:.3g}") for v in row] for row in readings(truth)]
+    body = orjson.dumps({"fields": terse})
+    assert len(body) <= INLINE_BYTES
+    r = await client.post("/v1/localize", content=body)
+    assert r.status_code == 200 and len(r.json()["positions"]) == INLINE_ROWS + 1
+    np.testing.assert_allclose(r.json()["positions"], truth, atol=1.0)  # readings rounded to 3 digits
+
+
+@pytest.mark.parametrize("rows", [1, 2000])
+async def test_a_fault_in_the_solver_is_not_blamed_on_the_readings(client, monkeypatch, rows):
+    def broken(self, *args, **kwargs):
+        raise ValueError("a bug, not the caller's readings")
+
+    monkeypatch.setattr(Localizer, "localize", broken)
+    fields = readings(DOMAIN.sample(rows, np.random.default_rng(10)))
+    # The test client re-raises what the app did not handle; a 422 would have come back as an answer.
+    with pytest.raises(ValueError, match="a bug"):
+        await client.post("/v1/localize", content=orjson.dumps({"fields": fields}))
