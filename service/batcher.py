@@ -20,12 +20,23 @@ import asyncio
 from dataclasses import dataclass
 
 import numpy as np
+from starlette.concurrency import run_in_threadpool
 
 from efiln.solver import Fixes, ReadingsError, check_readings
 
 # Requests of up to this many rows join a batch on the event loop (under a
 # millisecond a call); larger ones are worth a worker thread of their own.
 INLINE_ROWS = 64
+
+
+async def solve(state, localizer, fields: np.ndarray, refine: bool, noise: float) -> Fixes:
+    """Fixes for one request: batched on the event loop when small; else in a
+    worker thread, a few at a time (state.localize_slots, shared by every
+    route that localizes)."""
+    if len(fields) <= INLINE_ROWS:
+        return await state.batcher.localize(localizer, fields, refine, noise)
+    async with state.localize_slots:
+        return await run_in_threadpool(localizer.localize, fields, refine, noise)
 
 
 @dataclass

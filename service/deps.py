@@ -12,7 +12,6 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from service.batcher import Batcher
 from service.registry import Registry
 from service.settings import Settings
 from service.store import Store
@@ -20,10 +19,6 @@ from service.store import Store
 
 async def get_registry(request: Request) -> Registry:
     return request.app.state.registry
-
-
-async def get_batcher(request: Request) -> Batcher:
-    return request.app.state.batcher
 
 
 async def get_app_settings(request: Request) -> Settings:
@@ -34,7 +29,6 @@ async def get_store(request: Request) -> Store:
     return request.app.state.store
 
 
-BatcherDep = Annotated[Batcher, Depends(get_batcher)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 StoreDep = Annotated[Store, Depends(get_store)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from efiln.solver import Fixes, ReadingsError
 from service import body
-from service.batcher import INLINE_ROWS
+from service.batcher import solve
 from service.body import ApiError, answer
 from service.registry import Served, UnknownModel
 from service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
@@ -18,10 +19,10 @@ from service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeR
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR)
 
 # Bodies up to this size (a few dozen readings) are parsed on the event
-# loop, and up to INLINE_ROWS readings join the micro-batcher there (under a
-# millisecond a call). Larger ones are parsed, solved and serialized whole
-# in a worker thread, a few at a time (EFILN_LOCALIZE_CONCURRENCY): the event
-# loop stays free for health checks and small requests, and eight big
+# loop and solved by batcher.solve (batched there, or in a worker thread
+# past INLINE_ROWS readings). Larger ones are parsed, solved and serialized
+# whole in a worker thread, a few at a time (EFILN_LOCALIZE_CONCURRENCY): the
+# event loop stays free for health checks and small requests, and eight big
 # bodies parsing at once would only fight over the GIL with each other's
 # solvers.
 INLINE_BYTES = 4096
@@ -75,17 +76,21 @@ def respond(job: Job, fixes: Fixes, request: Request) -> Response:
     })
 
 
-def solve(job: Job, request: Request) -> Response:
-    """The whole answer in the calling thread: for requests too large to share the event loop."""
+@contextmanager
+def readings_refused():
+    """The Localizer's ReadingsError as the contract's 422; any other fault stays a logged 500."""
     try:
-        fixes = job.served.localizer.localize(job.fields, job.refine, job.noise)
+        yield
     except ReadingsError as exc:
         raise ApiError(422, f"'fields' {exc}") from None
+
+
+def localize_whole(raw: bytes, state, request: Request) -> Response:
+    """Parse, solve and serialize in the calling thread: for bodies too large for the event loop."""
+    job = parse(raw, state, request)
+    with readings_refused():
+        fixes = job.served.localizer.localize(job.fields, job.refine, job.noise)
     return respond(job, fixes, request)
-
-
-def parse_and_solve(raw: bytes, state, request: Request) -> Response:
-    return solve(parse(raw, state, request), request)
 
 
 @router.post(
@@ -103,13 +108,8 @@ async def localize(request: Request):
     raw = await body.read_body(request, state.settings.max_body_bytes)
     if len(raw) > INLINE_BYTES:
         async with state.localize_slots:
-            return await run_in_threadpool(parse_and_solve, raw, state, request)
+            return await run_in_threadpool(localize_whole, raw, state, request)
     job = parse(raw, state, request)
-    if len(job.fields) > INLINE_ROWS:  # a short body can still hold hundreds of terse rows
-        async with state.localize_slots:
-            return await run_in_threadpool(solve, job, request)
-    try:  # the Localizer checks the readings; if a batch fails, the batcher finds whose they were
-        fixes = await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
-    except ReadingsError as exc:
-        raise ApiError(422, f"'fields' {exc}") from None
+    with readings_refused():  # if a batch fails, the batcher finds whose readings they were
+        fixes = await solve(state, job.served.localizer, job.fields, job.refine, job.noise)
     return respond(job, fixes, request)

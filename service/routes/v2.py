@@ -18,15 +18,14 @@ from __future__ import annotations
 import numpy as np
 import orjson
 from fastapi import APIRouter, Request, Response
-from starlette.concurrency import run_in_threadpool
 
 from efiln import __version__
 from efiln.bundle import is_version
 from efiln.solver import ReadingsError, check_readings
 from service import body
-from service.batcher import INLINE_ROWS
+from service.batcher import solve
 from service.body import ApiError, V2Error
-from service.deps import BatcherDep, RegistryDep, SettingsDep
+from service.deps import RegistryDep, SettingsDep
 from service.registry import Registry, Served, UnknownModel
 from service.schemas import (
     V2_ERRORS, VALIDATION_ERROR, V2InferRequest, V2InferResponse, V2Live, V2ModelMetadata, V2ModelReady, V2Ready, V2ServerMetadata,
@@ -108,16 +107,16 @@ async def model_version_ready(name: str, version: str, registry: RegistryDep):
     "/models/{name}/infer", response_model=V2InferResponse, responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
     openapi_extra=request_body(V2InferRequest),
 )
-async def infer(name: str, request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
-    return await _infer(request, _served(registry, name, None), settings, batcher)
+async def infer(name: str, request: Request, registry: RegistryDep, settings: SettingsDep):
+    return await _infer(request, _served(registry, name, None), settings)
 
 
 @router.post(
     "/models/{name}/versions/{version}/infer", response_model=V2InferResponse, responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
     openapi_extra=request_body(V2InferRequest),
 )
-async def infer_version(name: str, version: str, request: Request, registry: RegistryDep, settings: SettingsDep, batcher: BatcherDep):
-    return await _infer(request, _served(registry, name, version), settings, batcher)
+async def infer_version(name: str, version: str, request: Request, registry: RegistryDep, settings: SettingsDep):
+    return await _infer(request, _served(registry, name, version), settings)
 
 
 def _split_body(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
@@ -182,9 +181,7 @@ def _flatten(data: list) -> list:
 
 def _parameters(request_json: dict, default_noise: float) -> tuple[bool, float]:
     params = _object(request_json, "parameters", "'parameters'")
-    refine, noise = params.get("refine", True), params.get("noise", default_noise)
-    if not isinstance(refine, bool):
-        raise V2Error(400, "parameter 'refine' must be true or false")
+    refine, noise = _flag(params, "refine", True), params.get("noise", default_noise)
     if type(noise) not in body.NUMBER_TYPES or not 0 <= noise <= 1:
         raise V2Error(400, "parameter 'noise' must be a number from 0 to 1")
     return refine, float(noise)
@@ -239,18 +236,14 @@ def _tensor(name: str, values, rows: int, binary: bool) -> tuple[dict, bytes]:
     return out | {"parameters": {"binary_data_size": len(raw)}}, raw
 
 
-async def _infer(request: Request, served: Served, settings, batcher) -> Response:
+async def _infer(request: Request, served: Served, settings) -> Response:
     raw = await _read(request, settings.max_body_bytes)
     request_json, tail = _split_body(raw, request.headers.get(HEADER_LENGTH))
     fields = _fields(request_json, tail, settings.max_rows)
     refine, noise = _parameters(request_json, settings.default_noise)
     asked = _requested(request_json)
     request.scope["efiln.model"] = f"{served.name}@{served.version}"
-    if len(fields) <= INLINE_ROWS:
-        fixes = await batcher.localize(served.localizer, fields, refine, noise)
-    else:  # sharing /v1/localize's slots: together they never compute more large batches at once
-        async with request.app.state.localize_slots:
-            fixes = await run_in_threadpool(served.localizer.localize, fields, refine, noise)
+    fixes = await solve(request.app.state, served.localizer, fields, refine, noise)
     bad = fixes.first_unanswerable()
     if bad is not None:
         raise V2Error(400, f"row {bad} of 'fields' has no finite answer in float64")
