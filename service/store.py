@@ -288,8 +288,8 @@ class Store:
             ]
         return self._run(work)
 
-    def latest(self, target_id: str, kind: str) -> tuple[dict, int]:
-        """The newest fix of `kind` and the target's sequence number (for ETag)."""
+    def latest(self, target_id: str, kind: str) -> dict:
+        """The newest fix of `kind` (its seq makes the ETag)."""
         def work(conn):
             row = conn.execute(select(targets).where(targets.c.id == target_id)).first()
             if row is None:
@@ -297,7 +297,7 @@ class Store:
             text = row.last_filtered if kind == "filtered" else row.last_raw
             if text is None:
                 raise UnknownTarget(f"target {target_id!r} has no {kind} fix yet")
-            return orjson.loads(text), row.last_seq
+            return orjson.loads(text)
         return self._run(work)
 
     def track(self, target_id: str, kind: str, after: int, start: float | None, end: float | None, limit: int) -> tuple[list[dict], int]:

@@ -112,7 +112,7 @@ async def list_targets(store: StoreDep):
 )
 async def latest(target_id: TargetId, request: Request, store: StoreDep, kind: Kind = "filtered"):
     """The newest fix, with an ETag: a poller sending If-None-Match gets 304 until it changes."""
-    fix, _ = await in_store(store.latest, target_id, kind)
+    fix = await in_store(store.latest, target_id, kind)
     etag = f'"{kind}-{fix["seq"]}"'
     if etag in {tag.strip() for tag in request.headers.get("if-none-match", "").split(",")}:
         return Response(status_code=304, headers={"ETag": etag})
