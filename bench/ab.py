@@ -25,13 +25,12 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import orjson
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
-from loadgen import POST_FILE_SCRIPT, free_port, wait_ready, wrk  # noqa: E402
+from loadgen import free_port, post_script, wait_ready, wrk  # noqa: E402
 
 
 def main() -> None:
@@ -48,10 +47,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="efiln-ab-"))
     layout, domain = physics.paper_layout(), physics.Domain()
     fields = physics.field(layout, domain.sample(args.rows, np.random.default_rng(0)))
-    body = {"fields": fields, **({"refine": False} if args.no_refine else {})}
-    (tmp / "body.json").write_bytes(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY))
-    lua = tmp / "body.lua"
-    lua.write_text(POST_FILE_SCRIPT.format(body=tmp / "body.json"))
+    lua = post_script(tmp, "body", {"fields": fields, **({"refine": False} if args.no_refine else {})})
 
     servers = []
     try:  # every server is up before the first is measured

@@ -17,6 +17,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
+import orjson
+
+from efiln import physics
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,6 +30,21 @@ local f = io.open("{body}", "rb")
 wrk.body = f:read("*all")
 f:close()
 """
+
+
+def post_script(folder: Path, name: str, body: dict) -> Path:
+    """A wrk script that POSTs `body` as JSON (numpy arrays included); it and its body are written under `folder`."""
+    data = folder / f"{name}.json"
+    data.write_bytes(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY))
+    script = folder / f"{name}.lua"
+    script.write_text(POST_FILE_SCRIPT.format(body=data))
+    return script
+
+
+def default_model(url: str) -> tuple[physics.Layout, physics.Domain]:
+    """The layout and domain of the service's default bundle, as /v1/models tells them."""
+    info = next(m for m in httpx.get(f"{url}/v1/models").json()["models"] if m["default"])
+    return physics.Layout.from_dict(info["layout"]), physics.Domain.from_dict(info["domain"])
 
 
 def free_port() -> int:

@@ -20,13 +20,12 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-import orjson
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
-from loadgen import POST_FILE_SCRIPT, serve, wrk  # noqa: E402
+from loadgen import default_model, post_script, serve, wrk  # noqa: E402
 
 
 def add_version(root: Path, source: Path, version: int, tamper: bool = False) -> Path:
@@ -55,12 +54,8 @@ def main() -> None:
     newest = max((p for p in (models / "efiln").iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
     env = {"EFILN_MODELS_DIR": str(models), "EFILN_ADMIN_KEYS": "bench-admin", "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
     with serve(env) as (url, _):
-        info = next(m for m in httpx.get(f"{url}/v1/models").json()["models"] if m["default"])
-        layout, domain = physics.Layout.from_dict(info["layout"]), physics.Domain.from_dict(info["domain"])
-        body = tmp / "one.json"
-        body.write_bytes(orjson.dumps({"fields": physics.field(layout, domain.sample(1, np.random.default_rng(0)))}, option=orjson.OPT_SERIALIZE_NUMPY))
-        script = tmp / "one.lua"
-        script.write_text(POST_FILE_SCRIPT.format(body=body))
+        layout, domain = default_model(url)
+        script = post_script(tmp, "one", {"fields": physics.field(layout, domain.sample(1, np.random.default_rng(0)))})
 
         reloads, reports, stop = [], [], threading.Event()
 

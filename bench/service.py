@@ -19,15 +19,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-import httpx
 import numpy as np
-import orjson
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
-from loadgen import POST_FILE_SCRIPT, serve, wrk  # noqa: E402
+from loadgen import default_model, post_script, serve, wrk  # noqa: E402
 
 
 def main() -> None:
@@ -40,18 +38,11 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-bench-"))
     with serve({"EFILN_MODELS_DIR": args.models, "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}) as (url, ready_s):
-        info = httpx.get(f"{url}/v1/models").json()["models"]
-        default = next(m for m in info if m["default"])
-        layout = physics.Layout.from_dict(default["layout"])
-        domain = physics.Domain.from_dict(default["domain"])
+        layout, domain = default_model(url)
         rng = np.random.default_rng(0)
 
         def script(name: str, rows: int, **extra) -> Path:
-            fields = physics.field(layout, domain.sample(rows, rng))
-            (tmp / f"{name}.json").write_bytes(orjson.dumps({"fields": fields, **extra}, option=orjson.OPT_SERIALIZE_NUMPY))
-            path = tmp / f"{name}.lua"
-            path.write_text(POST_FILE_SCRIPT.format(body=tmp / f"{name}.json"))
-            return path
+            return post_script(tmp, name, {"fields": physics.field(layout, domain.sample(rows, rng)), **extra})
 
         cases = [
             ("GET /healthz", 0, f"{url}/healthz", None),

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
-from loadgen import serve, wrk  # noqa: E402
+from loadgen import default_model, serve, wrk  # noqa: E402
 from service.simulator import simulate  # noqa: E402
 
 BATCH = 100
@@ -81,8 +81,7 @@ def main() -> None:
             print(f"   seed {seed}: raw {r['raw_mae']}  filtered {r['filtered_mae']}")
         print(f"   worst filtered over {args.seeds} seeds: {np.max(maes, axis=0).round(3).tolist()}")
 
-        info = next(m for m in httpx.get(f"{url}/v1/models").json()["models"] if m["default"])
-        layout, domain = physics.Layout.from_dict(info["layout"]), physics.Domain.from_dict(info["domain"])
+        layout, domain = default_model(url)
         rng = np.random.default_rng(0)
         fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
         script = tmp / "ingest.lua"
