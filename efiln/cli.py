@@ -146,7 +146,7 @@ def run_layout(args) -> None:
     if args.action == "report":
         from training.layout_report import report
 
-        print(open(report(args.layout, args.noise, args.out, args.points)).read())
+        print(report(args.layout, args.noise, args.out, args.points).read_text())
         return
     layout, domain, warnings = layouts.load(args.layout)
     for warning in warnings:

@@ -35,7 +35,7 @@ class Settings(BaseSettings):
     track_gate: float = Field(16.27, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier")
     track_reset_after: int = Field(5, ge=1, description="tracking filter: outliers in a row that restart it")
     track_max_gap_s: float = Field(10.0, gt=0, description="tracking filter: a longer gap between fixes restarts it")
-    localize_concurrency: int = Field(2, ge=1, description="large localize requests (over 4 kB of body) parsed and solved at once; more wait their turn")
+    localize_concurrency: int = Field(2, ge=1, description="large localize or v2 infer requests (bodies over 4 kB, or over 64 readings) solved at once in worker threads; more wait their turn")
     ingest_concurrency: int = Field(2, ge=1, description="ingest batches computed at once; more wait their turn (oversubscribing the cores is slower)")
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
 
