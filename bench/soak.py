@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
-from loadgen import serve  # noqa: E402
+from loadgen import default_model, serve  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -56,8 +56,7 @@ def server_pid(port: int) -> int:
 
 
 async def run(url: str, minutes: float) -> dict:
-    info = next(m for m in httpx.get(f"{url}/v1/models").json()["models"] if m["default"])
-    layout, domain = physics.Layout.from_dict(info["layout"]), physics.Domain.from_dict(info["domain"])
+    layout, domain = default_model(url)
     rng = np.random.default_rng(0)
 
     def fields(n, noise=0.05):
