@@ -198,10 +198,10 @@ def _object(container: dict, key: str, what: str) -> dict:
 
 
 def _flag(params: dict, key: str, default: bool) -> bool:
-    value = params.get(key, default)
-    if not isinstance(value, bool):
-        raise V2Error(400, f"parameter {key!r} must be true or false")
-    return value
+    try:  # v1's check, in this protocol's error shape
+        return body.optional_bool(params, key, default)
+    except ApiError as exc:
+        raise V2Error(400, f"parameter {exc.detail}") from None
 
 
 def _requested(request_json: dict) -> list[tuple[str, bool]]:
