@@ -7,9 +7,9 @@ network what the geometry depends on instead: log10 |E|, the direction E/|E|,
 the direction of the horizontal part (Ex, Ey)/|E_xy| (the azimuth, for
 layouts with a vertical axis) and its doubled angle.
 
-Features and scaling are numpy in float64 (readings span many decades; at a
-batch of 8 numpy does them in a third of torch's time), the MLP is torch in
-float32 (its answer is a first guess that the solver refines).
+Features (compiled, row by row) and scaling are float64 numpy (readings span
+many decades), the MLP is torch in float32 (its answer is a first guess
+that the solver refines).
 """
 
 from __future__ import annotations
@@ -20,9 +20,13 @@ from functools import cached_property
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
+
+from efiln.physics import compiled
 
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU, "gelu": nn.GELU}
+ACTIVATION_FUNCTIONS = {"tanh": torch.tanh, "silu": F.silu, "gelu": F.gelu}
 
 
 def field_features(fields: np.ndarray, transform: str) -> np.ndarray:
@@ -30,17 +34,27 @@ def field_features(fields: np.ndarray, transform: str) -> np.ndarray:
     if transform == "raw":
         return fields
     if transform == "logdir":
-        magnitude = np.sqrt(np.einsum("ni,ni->n", fields, fields))[:, None]
-        horizontal = np.sqrt(np.einsum("ni,ni->n", fields[:, :2], fields[:, :2]))[:, None]
+        features = np.empty((len(fields), INPUT_TRANSFORMS["logdir"]))
+        _logdir_features(np.ascontiguousarray(fields, dtype=np.float64), features)
+        return features
+    raise ValueError(f"unknown input transform {transform!r}; expected one of {sorted(INPUT_TRANSFORMS)}")
+
+
+@compiled
+def _logdir_features(fields, features):
+    """log10 |E|, E / |E|, the horizontal direction and its doubled angle, row by row."""
+    for n in range(fields.shape[0]):
+        x, y, z = fields[n, 0], fields[n, 1], fields[n, 2]
+        magnitude = np.sqrt(x * x + y * y + z * z)
         # On an axis of symmetry the horizontal part vanishes; keep it finite.
-        horizontal = np.maximum(horizontal, magnitude * 1e-12)
-        direction = fields[:, :2] / horizontal
-        hx, hy = direction[:, 0], direction[:, 1]
+        horizontal = max(np.sqrt(x * x + y * y), magnitude * 1e-12)
+        hx, hy = x / horizontal, y / horizontal
+        features[n, 0] = np.log10(magnitude)
+        features[n, 1], features[n, 2], features[n, 3] = x / magnitude, y / magnitude, z / magnitude
+        features[n, 4], features[n, 5] = hx, hy
         # The doubled angle (cos 2phi, sin 2phi) does not jump where the
         # horizontal field reverses (the paper's midplane z = 50).
-        doubled = np.stack([hx * hx - hy * hy, 2 * hx * hy], axis=1)
-        return np.concatenate([np.log10(magnitude), fields / magnitude, direction, doubled], axis=1)
-    raise ValueError(f"unknown input transform {transform!r}; expected one of {sorted(INPUT_TRANSFORMS)}")
+        features[n, 6], features[n, 7] = hx * hx - hy * hy, 2 * hx * hy
 
 
 @dataclass(frozen=True)
@@ -108,14 +122,24 @@ class EFILN(nn.Module):
         for _ in range(arch.hidden_layers):
             layers += [nn.Linear(arch.width, arch.width), act()]
         layers.append(nn.Linear(arch.width, 3))
-        self.layers = nn.Sequential(*layers)
+        self.layers = nn.Sequential(*layers)  # the bundles' tensor names: layers.0.weight, layers.2.weight, ...
         for module in self.layers:
             if isinstance(module, nn.Linear):
                 nn.init.xavier_uniform_(module.weight)
                 nn.init.zeros_(module.bias)
+        # forward runs the layers as functions of their parameters: at a
+        # batch of 8 the module call machinery (hooks, attribute lookups)
+        # cost as much as the arithmetic (46 against 23 us a call). The
+        # parameters are the modules' own objects, which .to() and
+        # load_state_dict update in place.
+        self.weights = [(m.weight, m.bias) for m in self.layers if isinstance(m, nn.Linear)]
+        self.activation = ACTIVATION_FUNCTIONS[arch.activation]
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.layers(features)
+        *hidden, (weight, bias) = self.weights
+        for w, b in hidden:
+            features = self.activation(F.linear(features, w, b))
+        return F.linear(features, weight, bias)
 
 
 class Predictor:

@@ -1,8 +1,8 @@
 """The forward model: point sources to electric field, and its Jacobian.
 
 One implementation for training, evaluation and the service. Everything is
-float64 and vectorized over points; the only Python loop is over electrodes
-(a handful), never over points.
+float64; one compiled formula (`point_field`) serves every caller, from a
+single point inside the solver's loop to a training grid of millions.
 
 A point source of strength s in a medium with constant c gives
 
@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Literal
 
+import numba
 import numpy as np
 
 EPSILON_0 = 8.854e-12  # F/m, the value of the paper's Table II
@@ -130,37 +131,79 @@ def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator) -> np.
     return fields + level * np.abs(fields) * rng.standard_normal(fields.shape)
 
 
+# The formula is compiled (numba): the solver evaluates it at a handful of
+# points a step, where numpy would spend its time dispatching operations on
+# tiny arrays; compiled, a point costs nanoseconds and large grids need no
+# temporaries. error_model="numpy": division by zero gives inf/NaN (a point
+# on an electrode), as numpy does, rather than raising.
+compiled = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@compiled
+def point_field(x, y, z, positions, coefficients):
+    """E at one point and dE_i/dp_j there, summed over the sources.
+
+    For one source dE/dp = k (I / r^3 - 3 d d^T / r^5): symmetric, because
+    E is a gradient field. Returns ex, ey, ez and the Jacobian's six
+    entries xx, yy, zz, xy, xz, yz.
+    """
+    ex = ey = ez = xx = yy = zz = xy = xz = yz = 0.0
+    for s in range(positions.shape[0]):
+        dx, dy, dz = x - positions[s, 0], y - positions[s, 1], z - positions[s, 2]
+        r2 = dx * dx + dy * dy + dz * dz
+        k_r3 = coefficients[s] / (r2 * np.sqrt(r2))
+        ex += k_r3 * dx
+        ey += k_r3 * dy
+        ez += k_r3 * dz
+        c = 3.0 * k_r3 / r2
+        xx += k_r3 - c * dx * dx
+        yy += k_r3 - c * dy * dy
+        zz += k_r3 - c * dz * dz
+        xy -= c * dx * dy
+        xz -= c * dx * dz
+        yz -= c * dy * dz
+    return ex, ey, ez, xx, yy, zz, xy, xz, yz
+
+
+@compiled
+def store_field(e, jac, n, ex, ey, ez, xx, yy, zz, xy, xz, yz):
+    """point_field's answer into column n of e (3, M) and, if it has columns, jac (3, 3, M)."""
+    e[0, n], e[1, n], e[2, n] = ex, ey, ez
+    if jac.shape[2] > 0:
+        jac[0, 0, n], jac[1, 1, n], jac[2, 2, n] = xx, yy, zz
+        jac[0, 1, n] = jac[1, 0, n] = xy
+        jac[0, 2, n] = jac[2, 0, n] = xz
+        jac[1, 2, n] = jac[2, 1, n] = yz
+
+
+@compiled
+def _field_columns(p, positions, coefficients, e, jac):
+    for n in range(p.shape[1]):
+        store_field(e, jac, n, *point_field(p[0, n], p[1, n], p[2, n], positions, coefficients))
+
+
 def field_stacked(layout: Layout, p: np.ndarray, jacobian: bool = False):
     """The forward model on stacked coordinates p (3, ...), float64.
 
-    Returns E (3, ...) and, with `jacobian`, dE_i/dp_j (3, 3, ...), symmetric
-    because E is a gradient field: for one source dE/dp = k (I / r^3 -
-    3 d d^T / r^5). Electrodes are a leading axis, not a Python loop, so the
-    cost in numpy calls does not grow with them; keeping coordinates first
-    makes every operation contiguous, which is what the batched solver needs.
+    Returns E (3, ...) and, with `jacobian`, dE_i/dp_j (3, 3, ...).
+    Coordinates first is the layout the batched solver works in.
     """
-    extra = (1,) * (p.ndim - 1)
-    d = p[None] - layout.positions.reshape((-1, 3) + extra)  # (E, 3, ...)
-    r2 = np.einsum("ei...,ei...->e...", d, d)
-    k_r3 = layout.coefficients.reshape((-1,) + extra) / (r2 * np.sqrt(r2))
-    e = np.einsum("e...,ei...->i...", k_r3, d)
-    if not jacobian:
-        return e, None
-    jac = -np.einsum("e...,ei...,ej...->ij...", 3.0 * k_r3 / r2, d, d)
-    diagonal = k_r3.sum(axis=0)
-    for i in range(3):
-        jac[i, i] += diagonal
-    return e, jac
+    shape = np.shape(p)[1:]
+    columns = np.ascontiguousarray(np.reshape(p, (3, -1)), dtype=np.float64)
+    e = np.empty_like(columns)
+    jac = np.empty((3, 3, columns.shape[1] if jacobian else 0))
+    _field_columns(columns, layout.positions, layout.coefficients, e, jac)
+    return e.reshape((3,) + shape), (jac.reshape((3, 3) + shape) if jacobian else None)
 
 
 def field(layout: Layout, points: np.ndarray) -> np.ndarray:
     """E at each point: (N, 3) positions in m -> (N, 3) fields in V/m."""
     points = np.asarray(points, dtype=np.float64)
-    return np.moveaxis(field_stacked(layout, np.moveaxis(points, -1, 0))[0], 0, -1)
+    return np.ascontiguousarray(np.moveaxis(field_stacked(layout, np.moveaxis(points, -1, 0))[0], 0, -1))
 
 
 def field_and_jacobian(layout: Layout, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """E and dE_i/dp_j at each point: (N, 3) and (N, 3, 3)."""
     points = np.asarray(points, dtype=np.float64)
     e, jac = field_stacked(layout, np.moveaxis(points, -1, 0), jacobian=True)
-    return np.moveaxis(e, 0, -1), np.moveaxis(jac, (0, 1), (-2, -1))
+    return np.ascontiguousarray(np.moveaxis(e, 0, -1)), np.ascontiguousarray(np.moveaxis(jac, (0, 1), (-2, -1)))

@@ -21,9 +21,10 @@ solver finishes the job:
    converge, readings that Coulomb's law cannot produce.
 
 Internally coordinates are stacked (3, N) and 3x3 matrices (3, 3, N), batch
-axis last: every step is a handful of contiguous numpy operations whatever
-the batch size, so a batch of one costs little more than its fixed overhead
-and a batch of 10,000 runs at memory speed.
+axis last. The loops that step each row (root finding, flags) are compiled
+with numba, row by row; the rest is a handful of contiguous numpy operations
+whatever the batch size. A batch of 8 costs ~150 us in all, where numpy
+alone spent ~600 us dispatching operations on tiny arrays.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efiln.physics import Domain, Layout, field_stacked
+from efiln.physics import Domain, Layout, compiled, field_stacked, point_field, store_field
 
 NOISE_FLOOR = 1e-3  # sigma_i >= level * NOISE_FLOOR * |E|
 # A direction is unobservable where 5 % noise would leave more than a quarter
@@ -61,11 +62,6 @@ def inverse3(a: np.ndarray) -> np.ndarray:
         return cof.transpose(1, 0, 2) / np.einsum("jn,jn->n", a[0], cof[0])
 
 
-def apply3(a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """(3, 3, N) matrices times (3, N) vectors."""
-    return np.einsum("ijn,jn->in", a, v)
-
-
 def diagonal(a: np.ndarray) -> np.ndarray:
     return np.einsum("iin->in", a)
 
@@ -80,20 +76,63 @@ def sigma(e, level: float, floor: float = NOISE_FLOOR):
     return scale * np.maximum(np.abs(e), floor * magnitude)
 
 
-def _normal_equations(jac, weight, r):
-    """J^T W^2 J (3, 3, N) and J^T W r (3, N) for weighted residuals r."""
-    jw = jac * weight[:, None, :]
-    return np.einsum("kan,kbn->abn", jw, jw), np.einsum("kan,kn->an", jw, r)
+@compiled
+def _solve_symmetric(xx, yy, zz, xy, xz, yz, vx, vy, vz):
+    """x with A x = v for the symmetric 3x3 A given by its six entries, by
+    cofactors; inf/NaN where A is singular."""
+    c00, c11, c22 = yy * zz - yz * yz, xx * zz - xz * xz, xx * yy - xy * xy
+    c01, c02, c12 = xz * yz - xy * zz, xy * yz - yy * xz, xy * xz - xx * yz
+    det = xx * c00 + xy * c01 + xz * c02
+    return (
+        (c00 * vx + c01 * vy + c02 * vz) / det,
+        (c01 * vx + c11 * vy + c12 * vz) / det,
+        (c02 * vx + c12 * vy + c22 * vz) / det,
+    )
 
 
-def _capped(step: np.ndarray, max_step: float) -> tuple[np.ndarray, np.ndarray]:
-    with np.errstate(invalid="ignore", divide="ignore"):
-        size = np.sqrt(np.einsum("in,in->n", step, step))
-        return step * np.minimum(1.0, max_step / size), size
-
-
-def _relative_weight(readings: np.ndarray) -> np.ndarray:
-    return np.broadcast_to(1.0 / np.sqrt(np.einsum("in,in->n", readings, readings)), readings.shape)
+@compiled
+def _levenberg_marquardt_columns(readings, start, positions, coefficients, max_step, max_iter, tol, p, e, jac, converged):
+    for n in range(readings.shape[1]):
+        mx, my, mz = readings[0, n], readings[1, n], readings[2, n]
+        x, y, z = start[0, n], start[1, n], start[2, n]
+        ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(x, y, z, positions, coefficients)
+        cost = (ex - mx) ** 2 + (ey - my) ** 2 + (ez - mz) ** 2
+        exact_cost = 1e-30 * (mx * mx + my * my + mz * mz)
+        fitted = False
+        # Plain Newton first (lam 0): damping any direction is costly where
+        # one is weakly observed (near the paper's midplane the azimuth's
+        # curvature is ~1e-6 of the others'). A step that fails brings the
+        # damping in.
+        lam = 0.0
+        for _ in range(max_iter if np.isfinite(cost) else 0):
+            rx, ry, rz = ex - mx, ey - my, ez - mz
+            if lam > 0:  # Gauss-Newton on J^T J (= J J: J is symmetric), Marquardt-damped
+                d = 1.0 + lam
+                sx, sy, sz = _solve_symmetric(
+                    (xx * xx + xy * xy + xz * xz) * d, (xy * xy + yy * yy + yz * yz) * d, (xz * xz + yz * yz + zz * zz) * d,
+                    xx * xy + xy * yy + xz * yz, xx * xz + xy * yz + xz * zz, xy * xz + yy * yz + yz * zz,
+                    xx * rx + xy * ry + xz * rz, xy * rx + yy * ry + yz * rz, xz * rx + yz * ry + zz * rz,
+                )
+            else:  # the same step undamped, straight from the square Jacobian
+                sx, sy, sz = _solve_symmetric(xx, yy, zz, xy, xz, yz, rx, ry, rz)
+            size = np.sqrt(sx * sx + sy * sy + sz * sz)
+            scale = min(1.0, max_step / size)
+            tx, ty, tz = x - scale * sx, y - scale * sy, z - scale * sz
+            trial = point_field(tx, ty, tz, positions, coefficients)
+            trial_cost = (trial[0] - mx) ** 2 + (trial[1] - my) ** 2 + (trial[2] - mz) ** 2
+            better = trial_cost <= cost  # False for NaN; cost is finite, so inf is never better
+            if better:
+                x, y, z, cost = tx, ty, tz, trial_cost
+                ex, ey, ez, xx, yy, zz, xy, xz, yz = trial
+                lam /= 3
+            else:
+                lam = max(lam * 4, 1e-4)
+            fitted = (better and size <= tol * (1.0 + np.sqrt(tx * tx + ty * ty + tz * tz))) or cost <= exact_cost
+            if fitted or lam > 1e10:
+                break
+        p[0, n], p[1, n], p[2, n] = x, y, z
+        store_field(e, jac, n, ex, ey, ez, xx, yy, zz, xy, xz, yz)
+        converged[n] = fitted
 
 
 def levenberg_marquardt(
@@ -103,43 +142,53 @@ def levenberg_marquardt(
 
     readings, start: (3, N). Steps are capped at `max_step` metres, so a
     column cannot leap off into the far field, where the misfit flattens out.
-    The isotropic relative weighting has the same root as the noise model's
-    and a far better-conditioned path to it. Returns positions (3, N) and a
-    converged mask; only columns still moving are computed each iteration.
+    The relative weight 1/|m|^2 is one constant per column: it cancels from
+    the steps and from the comparison of a column's trials, so only the
+    test for an exact fit applies it. A column stops when its step is below
+    `tol` relative, its fit exact, or its damping past 1e10. Compiled, one
+    column at a time: at a batch of 8, numpy would spend ~40x longer
+    dispatching operations on tiny arrays than computing. Returns positions
+    (3, N), a converged mask, and the field (3, N) and Jacobian (3, 3, N) at
+    the positions.
     """
-    weight = _relative_weight(readings)
-    p = np.array(start, dtype=np.float64)
-    e, jac = field_stacked(layout, p, jacobian=True)
-    r = (e - readings) * weight
-    cost = np.einsum("in,in->n", r, r)
-    # Plain Gauss-Newton first (lam 0): damping any direction is costly where
-    # one is weakly observed (near the paper's midplane the azimuth's curvature
-    # is ~1e-6 of the others'). A step that fails brings the damping in.
-    lam = np.zeros(p.shape[1])
-    converged = np.zeros(p.shape[1], dtype=bool)
-    active = np.flatnonzero(np.isfinite(cost))
-    for _ in range(max_iter):
-        if active.size == 0:
-            break
-        w_a = weight[:, active]
-        info, grad = _normal_equations(jac[:, :, active], w_a, r[:, active])
-        step, step_size = _capped(-apply3(inverse3(info * (1.0 + lam[active] * _EYE)), grad), max_step)
-        trial = p[:, active] + step
-        e_t, jac_t = field_stacked(layout, trial, jacobian=True)
-        r_t = (e_t - readings[:, active]) * w_a
-        cost_t = np.einsum("in,in->n", r_t, r_t)
-        better = np.isfinite(cost_t) & (cost_t <= cost[active])
-        take = active[better]
-        p[:, take], r[:, take], cost[take] = trial[:, better], r_t[:, better], cost_t[better]
-        jac[:, :, take] = jac_t[:, :, better]
-        lam[take] /= 3
-        lam[active[~better]] = np.maximum(lam[active[~better]] * 4, 1e-4)
-        small = better & (step_size <= tol * (1.0 + np.sqrt(np.einsum("in,in->n", trial, trial))))
-        exact = cost[active] <= 1e-30
-        stuck = lam[active] > 1e10
-        converged[active[small | exact]] = True
-        active = active[~(small | exact | stuck)]
-    return p, converged
+    n = readings.shape[1]
+    p, e, jac, converged = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n)), np.empty(n, dtype=bool)
+    _levenberg_marquardt_columns(
+        _columns(readings), _columns(start), layout.positions, layout.coefficients,
+        float(max_step), int(max_iter), float(tol), p, e, jac, converged,
+    )
+    return p, converged, e, jac
+
+
+def _columns(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _squared(v: np.ndarray) -> np.ndarray:
+    """Squared length of each column of v (3, N)."""
+    return np.einsum("in,in->n", v, v)
+
+
+@compiled
+def _newton_columns(readings, start, positions, coefficients, max_step, iterations, best):
+    for n in range(readings.shape[1]):
+        mx, my, mz = readings[0, n], readings[1, n], readings[2, n]
+        x, y, z = start[0, n], start[1, n], start[2, n]
+        bx, by, bz, best_cost = x, y, z, np.inf
+        for _ in range(iterations):
+            ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(x, y, z, positions, coefficients)
+            rx, ry, rz = ex - mx, ey - my, ez - mz
+            cost = rx * rx + ry * ry + rz * rz
+            if cost < best_cost:
+                bx, by, bz, best_cost = x, y, z, cost
+            sx, sy, sz = _solve_symmetric(xx, yy, zz, xy, xz, yz, rx, ry, rz)
+            size = np.sqrt(sx * sx + sy * sy + sz * sz)
+            if np.isfinite(size):
+                scale = min(1.0, max_step / size)
+                x, y, z = x - scale * sx, y - scale * sy, z - scale * sz
+            else:  # a singular step: back to the best
+                x, y, z = bx, by, bz
+        best[0, n], best[1, n], best[2, n] = bx, by, bz
 
 
 def newton_best(layout: Layout, readings: np.ndarray, start: np.ndarray, max_step: float, iterations: int = 60):
@@ -148,21 +197,11 @@ def newton_best(layout: Layout, readings: np.ndarray, start: np.ndarray, max_ste
     The fallback for columns LM could not finish: near a weakly observed
     direction the Newton path is not monotone in the misfit (LM would reject
     its good steps and crawl), yet it lands on the root in a few steps.
-    Returns positions (3, N) and their misfits |E(p) - m|^2 / |m|^2.
+    Returns the best positions (3, N).
     """
-    weight = _relative_weight(readings)
-    p = np.array(start, dtype=np.float64)
-    best, best_cost = p.copy(), np.full(p.shape[1], np.inf)
-    for _ in range(iterations):
-        e, jac = field_stacked(layout, p, jacobian=True)
-        r = (e - readings) * weight
-        cost = np.einsum("in,in->n", r, r)
-        improved = np.isfinite(cost) & (cost < best_cost)
-        best[:, improved], best_cost[improved] = p[:, improved], cost[improved]
-        info, grad = _normal_equations(jac, weight, r)
-        step, _ = _capped(-apply3(inverse3(info), grad), max_step)
-        p = np.where(np.isfinite(step), p + step, best)  # a singular step: back to the best
-    return best, best_cost
+    best = np.empty((3, readings.shape[1]))
+    _newton_columns(_columns(readings), _columns(start), layout.positions, layout.coefficients, float(max_step), int(iterations), best)
+    return best
 
 
 def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float = NOISE_FLOOR) -> np.ndarray:
@@ -170,7 +209,11 @@ def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float 
 
     level 0 gives the covariance per unit relative noise (scale by level^2).
     """
-    e, jac = field_stacked(layout, p, jacobian=True)
+    return covariance_from_jacobian(*field_stacked(layout, p, jacobian=True), level, floor)
+
+
+def covariance_from_jacobian(e: np.ndarray, jac: np.ndarray, level: float, floor: float = NOISE_FLOOR) -> np.ndarray:
+    """fisher_covariance from the field (3, N) and Jacobian (3, 3, N) already known at the positions."""
     jw = jac / sigma(e, level, floor)[:, None, :]
     info = np.einsum("kan,kbn->abn", jw, jw)
     # A guard 1e-12 below the total information keeps singular rows finite and
@@ -245,6 +288,12 @@ def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor
     return median, std, 1.0 / np.sum(w * w, axis=-1)
 
 
+def relative_miss(e: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """|e - m| / |m| per column of (3, N) fields; inf where not finite."""
+    miss = np.sqrt(_squared(e - m) / _squared(m))
+    return np.where(np.isfinite(miss), miss, np.inf)
+
+
 class ReadingsError(ValueError):
     """Readings that carry no answer: the caller's input, not a fault of the solver."""
 
@@ -317,17 +366,17 @@ class Localizer:
     def _localize(self, readings, refine, noise) -> Fixes:
         m = np.ascontiguousarray(readings.T)
         guess = np.ascontiguousarray(self.predictor.predict(readings).T)
-        p, residual = guess, None
-        converged = np.ones(m.shape[1], dtype=bool)
         if refine:
-            p, converged, residual = self._root(m, guess)
-        unit_cov = fisher_covariance(self.layout, p, 0.0, self.floor)
+            p, converged, e, jac = self._root(m, guess)
+        else:
+            p, converged = guess, np.ones(m.shape[1], dtype=bool)
+            e, jac = field_stacked(self.layout, p, jacobian=True)
+        residual = relative_miss(e, m)
+        unit_cov = covariance_from_jacobian(e, jac, 0.0, self.floor)
         std = noise * np.sqrt(diagonal(unit_cov))
         if refine and noise > 0:
             p, std = self._posterior(m, p, std, unit_cov, noise, guess)
-            residual = None  # the answer moved off the root
-        if residual is None:
-            residual = self._misses(p, m)
+            residual = self._misses(p, m)  # the answer moved off the root
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=1e-9)
         flags = self._flags(p, unit_cov, converged, residual, in_domain, noise)
@@ -343,9 +392,7 @@ class Localizer:
 
     def _misses(self, p, m):
         """Relative misfit |E(p) - m| / |m| per column; inf where not finite."""
-        e, _ = field_stacked(self.layout, p)
-        miss = np.sqrt(np.sum((e - m) ** 2, axis=0) / np.sum(m * m, axis=0))
-        return np.where(np.isfinite(miss), miss, np.inf)
+        return relative_miss(field_stacked(self.layout, p)[0], m)
 
     def _root(self, m, start):
         """LM from the network; rows left unfitted are retried from more starts.
@@ -356,20 +403,20 @@ class Localizer:
         (x, y, z) and (-x, -y, 100 - z) read alike). The retry continues from
         where it stopped, with more iterations, and starts afresh from a grid
         across the domain; a row keeps the best fit, preferring roots inside.
-        Returns positions, the converged mask and the relative misfits.
+        Returns positions, the converged mask, and the field and Jacobian there.
         """
-        p, converged = levenberg_marquardt(self.layout, m, start, self.max_step)
-        miss = self._misses(p, m)
+        p, converged, e, jac = levenberg_marquardt(self.layout, m, start, self.max_step)
+        miss = relative_miss(e, m)
         # Far outside only: a noisy reading near a face may rightly root just outside.
         inside = self.domain.contains(p.T, tolerance=0.1 * self.span)
         retry = np.flatnonzero(~converged | (miss > RETRY_MISFIT) | ~inside)
         if retry.size == 0:
-            return p, converged, miss
+            return p, converged, e, jac
         starts = np.concatenate([p[:, retry, None], np.repeat(self.restarts[:, None, :], retry.size, axis=1)], axis=2)
         k = starts.shape[2]
         reps = np.repeat(m[:, retry], k, axis=1)
         # The first start is where LM stopped, so the best candidate is never worse.
-        cand, _ = newton_best(self.layout, reps, starts.reshape(3, -1), self.max_step)
+        cand = newton_best(self.layout, reps, starts.reshape(3, -1), self.max_step)
         cand_miss = self._misses(cand, reps)
         # Rank: a fitting root inside the domain, then any fitting root, then the misfit.
         fits = cand_miss <= RETRY_MISFIT
@@ -378,8 +425,8 @@ class Localizer:
         pick = np.arange(retry.size) * k + best
         p[:, retry] = cand[:, pick]
         converged[retry] = fits[pick]
-        miss[retry] = cand_miss[pick]
-        return p, converged, miss
+        e[:, retry], jac[:, :, retry] = field_stacked(self.layout, p[:, retry], jacobian=True)
+        return p, converged, e, jac
 
     def _posterior(self, m, root, std, unit_cov, noise, guess):
         """Posterior median and spread where the reading plausibly comes from the domain.
@@ -419,28 +466,33 @@ class Localizer:
         return p, std
 
     def _flags(self, p, unit_cov, converged, residual, in_domain, noise) -> list[tuple[str, ...]]:
-        """Per-row flags, built from vectorized masks.
+        """Per-row flags: each row gets the shared tuple of its combination."""
+        codes = np.empty(p.shape[1], dtype=np.int64)
+        _flag_codes(p, unit_cov, converged, residual, in_domain, noise, self.span, codes)
+        return list(map(FLAG_SETS.__getitem__, codes.tolist()))
 
-        Each row gets the shared tuple of its combination of flags, so a
-        batch of 10,000 costs a few array operations, not 10,000 lists.
-        """
-        total = np.einsum("iin->n", unit_cov)  # >= the largest eigenvalue
-        tangent = np.stack([-p[1], p[0], np.zeros_like(p[0])])
-        tangent /= np.maximum(np.sqrt(np.sum(tangent * tangent, axis=0)), 1e-300)
-        azimuth_var = np.einsum("in,ijn,jn->n", tangent, unit_cov, tangent)
-        with np.errstate(invalid="ignore"):
-            unobservable = ~(np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * self.span)
-            along_azimuth = azimuth_var >= AZIMUTH_SHARE * total
-        masks = (
-            ~converged,
-            unobservable & along_azimuth,
-            unobservable & ~along_azimuth,
-            ~in_domain,
-            ~(residual <= RESIDUAL_LIMIT + 5 * noise),
+
+# Every combination of flags, as one shared tuple, indexed by its bits.
+FLAG_SETS = tuple(
+    tuple(name for bit, name in enumerate(FLAG_NAMES) if code >> bit & 1) for code in range(1 << len(FLAG_NAMES))
+)
+
+
+@compiled
+def _flag_codes(p, unit_cov, converged, residual, in_domain, noise, span, codes):
+    """Each row's flags as bits, in FLAG_NAMES' order."""
+    for n in range(p.shape[1]):
+        total = unit_cov[0, 0, n] + unit_cov[1, 1, n] + unit_cov[2, 2, n]  # >= the largest eigenvalue
+        # The variance along the azimuth: the horizontal tangent (-y, x, 0).
+        norm = max(np.sqrt(p[0, n] ** 2 + p[1, n] ** 2), 1e-300)
+        tx, ty = -p[1, n] / norm, p[0, n] / norm
+        azimuth_var = tx * tx * unit_cov[0, 0, n] + tx * ty * (unit_cov[0, 1, n] + unit_cov[1, 0, n]) + ty * ty * unit_cov[1, 1, n]
+        unobservable = not (np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * span)  # NaN included
+        along_azimuth = azimuth_var >= AZIMUTH_SHARE * total
+        codes[n] = (
+            (not converged[n])
+            | (unobservable and along_azimuth) << 1
+            | (unobservable and not along_azimuth) << 2
+            | (not in_domain[n]) << 3
+            | (not (residual[n] <= RESIDUAL_LIMIT + 5 * noise)) << 4
         )
-        codes = sum(mask.astype(np.int64) << bit for bit, mask in enumerate(masks))
-        table = {
-            code: tuple(name for bit, name in enumerate(FLAG_NAMES) if code >> bit & 1)
-            for code in np.unique(codes).tolist()
-        }
-        return [table[code] for code in codes.tolist()]

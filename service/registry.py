@@ -152,10 +152,15 @@ class Registry:
         return self.default_name in self.models
 
     def warm(self) -> None:
-        """Run the default bundle once, so the first request pays no start-up cost."""
+        """Run the default bundle down every path of the solver, so no request
+        pays a start-up cost: its loops are compiled on first use (a second
+        or so, once; then loaded from numba's cache)."""
         served = self.resolve(None)
-        centre = (np.asarray(served.bundle.domain.min) + np.asarray(served.bundle.domain.max)) / 2
-        served.localizer.localize(physics.field(served.bundle.layout, centre[None]), refine=True, noise=0.05)
+        lo, hi = np.asarray(served.bundle.domain.min), np.asarray(served.bundle.domain.max)
+        # The centre, and a point far outside, whose root is retried from more starts.
+        fields = physics.field(served.bundle.layout, np.stack([(lo + hi) / 2, hi + (hi - lo)]))
+        served.localizer.localize(fields, refine=True, noise=0.05)
+        served.localizer.localize(fields, refine=False)
 
     def labels(self) -> set[str]:
         return {f"{name}@{v}" for name, versions in self.models.items() for v in versions}
