@@ -23,7 +23,7 @@ from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
 from efiln import __version__
-from efiln.network import EFILN, INPUT_TRANSFORMS, Architecture, MinMax, Predictor
+from efiln.network import ACTIVATIONS, EFILN, INPUT_TRANSFORMS, Architecture, MinMax, Predictor
 from efiln.physics import Domain, Layout
 
 MANIFEST = "manifest.json"
@@ -60,6 +60,13 @@ class ArchitectureModel(BaseModel):
     def known_transform(cls, value: str) -> str:
         if value not in INPUT_TRANSFORMS:
             raise ValueError(f"unknown input transform {value!r}")
+        return value
+
+    @field_validator("activation")
+    @classmethod
+    def known_activation(cls, value: str) -> str:
+        if value not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {value!r}; expected one of {sorted(ACTIVATIONS)}")
         return value
 
 

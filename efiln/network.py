@@ -8,8 +8,8 @@ the direction of the horizontal part (Ex, Ey)/|E_xy| (the azimuth, for
 layouts with a vertical axis) and its doubled angle.
 
 Features (compiled, row by row) and scaling are float64 numpy (readings span
-many decades), the MLP is torch in float32 (its answer is a first guess
-that the solver refines).
+many decades). The MLP is float32 (its answer is a first guess that the
+solver refines): one forward pass, mlp(), that torch trains and numpy serves.
 """
 
 from __future__ import annotations
@@ -25,8 +25,22 @@ from torch.nn import functional as F
 from efiln.physics import compiled
 
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
-ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU, "gelu": nn.GELU}
-ACTIVATION_FUNCTIONS = {"tanh": torch.tanh, "silu": F.silu, "gelu": F.gelu}
+ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU}
+# The same activations as functions of torch tensors and of numpy arrays, for mlp().
+TORCH_ACTIVATIONS = {"tanh": torch.tanh, "silu": F.silu}
+NUMPY_ACTIVATIONS = {"tanh": np.tanh, "silu": lambda x: x * (0.5 + 0.5 * np.tanh(0.5 * x))}  # x sigmoid(x), overflow-free
+
+
+def mlp(x, layers, activation):
+    """The network's forward pass, written once for torch tensors (training)
+    and numpy arrays (serving): `activation` after every layer but the last.
+
+    layers: [(weight (in, out), bias (out,)), ...].
+    """
+    *hidden, (weight, bias) = layers
+    for w, b in hidden:
+        x = activation(x @ w + b)
+    return x @ weight + bias
 
 
 def field_features(fields: np.ndarray, transform: str) -> np.ndarray:
@@ -122,41 +136,42 @@ class EFILN(nn.Module):
         for _ in range(arch.hidden_layers):
             layers += [nn.Linear(arch.width, arch.width), act()]
         layers.append(nn.Linear(arch.width, 3))
-        self.layers = nn.Sequential(*layers)  # the bundles' tensor names: layers.0.weight, layers.2.weight, ...
+        self.layers = nn.Sequential(*layers)  # its indices name the bundles' tensors: layers.0.weight, layers.2.weight, ...
         for module in self.layers:
             if isinstance(module, nn.Linear):
                 nn.init.xavier_uniform_(module.weight)
                 nn.init.zeros_(module.bias)
-        # forward runs the layers as functions of their parameters: at a
-        # batch of 8 the module call machinery (hooks, attribute lookups)
-        # cost as much as the arithmetic (46 against 23 us a call). The
-        # parameters are the modules' own objects, which .to() and
-        # load_state_dict update in place.
-        self.weights = [(m.weight, m.bias) for m in self.layers if isinstance(m, nn.Linear)]
-        self.activation = ACTIVATION_FUNCTIONS[arch.activation]
+        self.activation = arch.activation
+
+    def weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each linear layer's (weight (in, out), bias), as mlp() takes them."""
+        return [(m.weight.T, m.bias) for m in self.layers if isinstance(m, nn.Linear)]
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        *hidden, (weight, bias) = self.weights
-        for w, b in hidden:
-            features = self.activation(F.linear(features, w, b))
-        return F.linear(features, weight, bias)
+        return mlp(features, self.weights(), TORCH_ACTIVATIONS[self.activation])
 
 
 class Predictor:
-    """A trained network with its normalization: numpy fields -> numpy positions."""
+    """A trained network with its normalization: numpy fields -> numpy positions.
+
+    The network runs in numpy, on a copy of its weights taken here: the same
+    mlp() as training's, without torch's cost per call, which at a batch of
+    8 in a busy server is most of the network's time (batch-1 requests over
+    HTTP: 73 % of /healthz's throughput against 64 % with torch).
+    """
 
     def __init__(self, net: EFILN, arch: Architecture, feature_scale: MinMax, position_scale: MinMax):
-        self.net = net.eval()
         self.arch = arch
         self.feature_scale = feature_scale
         self.position_scale = position_scale
-        self.dtype = next(net.parameters()).dtype
+        with torch.no_grad():
+            self.layers = [(w.cpu().numpy().copy(), b.cpu().numpy().copy()) for w, b in net.weights()]
+        self.activation = NUMPY_ACTIVATIONS[arch.activation]
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:
         return self.feature_scale.forward(field_features(fields, self.arch.input_transform))
 
     def predict(self, fields: np.ndarray) -> np.ndarray:
         x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64))
-        with torch.inference_mode():
-            scaled = self.net(torch.from_numpy(x).to(self.dtype)).to(torch.float64).numpy()
-        return self.position_scale.inverse(scaled)
+        scaled = mlp(x.astype(self.layers[0][0].dtype), self.layers, self.activation)
+        return self.position_scale.inverse(scaled.astype(np.float64))

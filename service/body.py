@@ -12,6 +12,7 @@ from itertools import chain
 import numpy as np
 import orjson
 from fastapi import Request, Response
+from fastapi.routing import APIRoute
 
 
 NUMBER_TYPES = {int, float}
@@ -39,6 +40,21 @@ def answer(content, status_code: int = 200, headers: dict[str, str] | None = Non
         orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY),
         status_code=status_code, headers=headers, media_type="application/json",
     )
+
+
+class PlainRoute(APIRoute):
+    """A route whose endpoint is handed the Request and returns a Response,
+    as a Starlette endpoint is.
+
+    FastAPI's own handler (dependencies, body, response validation) still
+    costs ~30 us a request for an endpoint that takes only the Request: a
+    fifth of a batch-1 /v1/localize, measured in-process over ASGI. The
+    route's arguments (response_model, responses, openapi_extra) still
+    write the OpenAPI document; the endpoint must do its own parsing.
+    """
+
+    def get_route_handler(self):
+        return self.endpoint
 
 
 async def read_body(request: Request, max_bytes: int) -> bytes:

@@ -16,7 +16,7 @@ from service.body import ApiError, answer
 from service.registry import Served, UnknownModel
 from service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
 
-router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR)
+router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR, route_class=body.PlainRoute)
 
 # Bodies up to this size (a few dozen readings) are parsed on the event
 # loop and solved by batcher.solve (batched there, or in a worker thread
@@ -101,9 +101,7 @@ def localize_whole(raw: bytes, state, request: Request) -> Response:
 )
 async def localize(request: Request):
     """Positions for a batch of readings; see the HTTP contract."""
-    # The app's state directly, not through Depends: FastAPI resolves each
-    # dependency with a full pass over the request's parameters (~20 us
-    # apiece), and three of them cost a tenth of a batch-1 request here.
+    # A PlainRoute resolves no dependencies: the app's state directly.
     state = request.app.state
     raw = await body.read_body(request, state.settings.max_body_bytes)
     if len(raw) > INLINE_BYTES:

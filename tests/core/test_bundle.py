@@ -50,6 +50,11 @@ def test_manifest_schema_faults_are_named(tiny_bundle, tmp_path):
         load_bundle(path)
     assert "domain: Field required" in str(err.value)
     assert "architecture.width" in str(err.value)
+    manifest = json.loads((tiny_bundle / MANIFEST).read_text())
+    manifest["architecture"]["activation"] = "gelu"
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="unknown activation 'gelu'"):
+        load_bundle(path)
 
 
 def test_unparsable_or_missing_parts_are_named(tiny_bundle, tmp_path):

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from efiln import physics
-from efiln.network import EFILN, Architecture, MinMax, field_features
+from efiln.network import EFILN, Architecture, MinMax, Predictor, field_features
 
 
 def test_paper_architecture_shape_and_init():
@@ -56,3 +56,33 @@ def test_symmetric_minmax_maps_to_minus_one_one_and_back():
     np.testing.assert_allclose(scaled.max(axis=0), 1.0, rtol=1e-15)
     np.testing.assert_allclose(scale.inverse(scaled), values, rtol=1e-13, atol=1e-13)
     assert MinMax.from_dict(scale.to_dict()) == scale
+
+
+@pytest.mark.parametrize("activation", ["tanh", "silu"])
+def test_numpy_serving_matches_the_torch_network(activation):
+    """Predictor runs mlp() in numpy on a copy of the weights; torch trains the same mlp()."""
+    arch = Architecture("logdir", 32, 3, activation)
+    torch.manual_seed(0)
+    net = EFILN(arch)
+    with torch.no_grad():  # nonzero biases, so a wrong bias or transpose shows
+        for m in net.layers:
+            if isinstance(m, torch.nn.Linear):
+                m.bias.uniform_(-0.5, 0.5)
+    fields = physics.field(physics.paper_layout(), np.random.default_rng(4).uniform(10, 110, (300, 3)))
+    features = field_features(fields, "logdir")
+    scale = MinMax.fit(features, symmetric=True)
+    predictor = Predictor(net, arch, scale, MinMax((0.0,) * 3, (1.0,) * 3))
+    with torch.no_grad():
+        expected = net(torch.from_numpy(scale.forward(features)).float()).double().numpy()
+    np.testing.assert_allclose(predictor.predict(fields), expected, rtol=0, atol=2e-6)
+    assert np.abs(expected).max() > 0.1  # not a trivially small output
+    # A snapshot: training the module further does not change what was served.
+    served = predictor.predict(fields)
+    with torch.no_grad():
+        net.layers[0].weight.add_(1.0)
+    np.testing.assert_array_equal(predictor.predict(fields), served)
+
+
+def test_unknown_activation_is_refused():
+    with pytest.raises(ValueError, match="unknown activation 'relu6'"):
+        EFILN(Architecture("raw", 4, 1, "relu6"))

@@ -90,3 +90,17 @@ def test_grid_and_noise():
     rel = (noisy - fields) / np.abs(fields)
     assert abs(rel.std() - 0.05) < 0.002
     np.testing.assert_array_equal(physics.add_noise(fields, 0.0, rng), fields)
+
+
+def test_stacked_field_keeps_any_shape_of_points():
+    """field_stacked takes coordinates first, (3,) or (3, ...), and answers in the same shape."""
+    layout = physics.paper_layout()
+    points = np.random.default_rng(2).uniform(10, 110, (4, 5, 3))
+    e, jac = physics.field_stacked(layout, np.moveaxis(points, -1, 0), jacobian=True)
+    assert e.shape == (3, 4, 5) and jac.shape == (3, 3, 4, 5)
+    flat_e, flat_jac = physics.field_and_jacobian(layout, points.reshape(-1, 3))
+    np.testing.assert_array_equal(np.moveaxis(e, 0, -1).reshape(-1, 3), flat_e)
+    np.testing.assert_array_equal(np.moveaxis(jac, (0, 1), (-2, -1)).reshape(-1, 3, 3), flat_jac)
+    one, none = physics.field_stacked(layout, points[0, 0])
+    assert one.shape == (3,) and none is None
+    np.testing.assert_array_equal(one, flat_e[0])

@@ -99,20 +99,31 @@ async def test_pin_the_default_for_rollback_and_it_survives_a_restart(make_clien
 async def test_reload_under_load_loses_no_request(make_client, own_models):
     client = await make_client(models_dir=own_models, admin_keys="admin-1")
     statuses = []
+    reloaded = asyncio.Event()
+
+    async def localize():
+        r = await client.post("/v1/localize", json={"fields": FIELDS})
+        statuses.append((r.status_code, r.json()["model"]["version"]))
 
     async def traffic():
-        for _ in range(60):
-            r = await client.post("/v1/localize", json={"fields": FIELDS})
-            statuses.append((r.status_code, r.json()["model"]["version"]))
+        sent = 0
+        while sent < 60 or not reloaded.is_set():  # through every reload, however long they take
+            await localize()
+            sent += 1
+        for _ in range(5):  # and some after the last
+            await localize()
 
     async def reloads():
-        for version in (3, 4, 5):
-            add_version(own_models, version)
-            assert (await client.post("/v1/models/reload", headers=ADMIN)).status_code == 200
-            await asyncio.sleep(0.01)
+        try:
+            for version in (3, 4, 5):
+                add_version(own_models, version)
+                assert (await client.post("/v1/models/reload", headers=ADMIN)).status_code == 200
+                await asyncio.sleep(0.01)
+        finally:
+            reloaded.set()
 
     await asyncio.gather(*[traffic() for _ in range(4)], reloads())
-    assert len(statuses) == 240 and all(code == 200 for code, _ in statuses)
+    assert len(statuses) >= 4 * 65 and all(code == 200 for code, _ in statuses)
     assert {v for _, v in statuses} >= {"5"}
 
 
