@@ -9,7 +9,8 @@ layouts with a vertical axis) and its doubled angle.
 
 Features (compiled, row by row) and scaling are float64 numpy (readings span
 many decades). The MLP is float32 (its answer is a first guess that the
-solver refines): one forward pass, mlp(), that torch trains and numpy serves.
+solver refines): one forward pass, mlp(), that torch trains and that serves
+in numpy or torch, whichever is faster at the batch's size.
 """
 
 from __future__ import annotations
@@ -151,13 +152,21 @@ class EFILN(nn.Module):
         return mlp(features, self.weights(), TORCH_ACTIVATIONS[self.activation])
 
 
+# Below this many rows the network runs in numpy, above it in torch: per call
+# numpy costs less, torch's kernels are faster on large batches (measured,
+# the whole network: 64 rows 34 against 59 us, 1,000 rows 420 against 276 us).
+NUMPY_MAX_ROWS = 256
+
+
 class Predictor:
     """A trained network with its normalization: numpy fields -> numpy positions.
 
-    The network runs in numpy, on a copy of its weights taken here: the same
-    mlp() as training's, without torch's cost per call, which at a batch of
-    8 in a busy server is most of the network's time (batch-1 requests over
-    HTTP: 73 % of /healthz's throughput against 64 % with torch).
+    The network runs on a copy of its weights taken here, through the same
+    mlp() that training uses: in numpy for small batches (torch's cost per
+    call is most of the network's time at a batch of 8 in a busy server;
+    batch-1 requests over HTTP: 73 % of /healthz's throughput against 64 %),
+    in torch for large ones. The two agree to float32 rounding, and the
+    solver's refinement does not depend on it.
     """
 
     def __init__(self, net: EFILN, arch: Architecture, feature_scale: MinMax, position_scale: MinMax):
@@ -165,13 +174,18 @@ class Predictor:
         self.feature_scale = feature_scale
         self.position_scale = position_scale
         with torch.no_grad():
-            self.layers = [(w.cpu().numpy().copy(), b.cpu().numpy().copy()) for w, b in net.weights()]
-        self.activation = NUMPY_ACTIVATIONS[arch.activation]
+            self.torch_layers = [(w.detach().clone(), b.detach().clone()) for w, b in net.weights()]
+        self.numpy_layers = [(w.numpy().copy(), b.numpy().copy()) for w, b in self.torch_layers]
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:
         return self.feature_scale.forward(field_features(fields, self.arch.input_transform))
 
     def predict(self, fields: np.ndarray) -> np.ndarray:
         x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64))
-        scaled = mlp(x.astype(self.layers[0][0].dtype), self.layers, self.activation)
+        if len(x) <= NUMPY_MAX_ROWS:
+            scaled = mlp(x.astype(self.numpy_layers[0][0].dtype), self.numpy_layers, NUMPY_ACTIVATIONS[self.arch.activation])
+        else:
+            with torch.inference_mode():
+                x = torch.from_numpy(x).to(self.torch_layers[0][0].dtype)
+                scaled = mlp(x, self.torch_layers, TORCH_ACTIVATIONS[self.arch.activation]).numpy()
         return self.position_scale.inverse(scaled.astype(np.float64))

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from efiln import physics
-from efiln.network import EFILN, Architecture, MinMax, Predictor, field_features
+from efiln.network import EFILN, NUMPY_MAX_ROWS, Architecture, MinMax, Predictor, field_features
 
 
 def test_paper_architecture_shape_and_init():
@@ -59,8 +59,9 @@ def test_symmetric_minmax_maps_to_minus_one_one_and_back():
 
 
 @pytest.mark.parametrize("activation", ["tanh", "silu"])
-def test_numpy_serving_matches_the_torch_network(activation):
-    """Predictor runs mlp() in numpy on a copy of the weights; torch trains the same mlp()."""
+def test_serving_matches_the_training_network_in_numpy_and_in_torch(activation):
+    """Predictor runs mlp() on a copy of the weights, in numpy up to NUMPY_MAX_ROWS rows and
+    in torch beyond; the module trains the same mlp()."""
     arch = Architecture("logdir", 32, 3, activation)
     torch.manual_seed(0)
     net = EFILN(arch)
@@ -68,19 +69,21 @@ def test_numpy_serving_matches_the_torch_network(activation):
         for m in net.layers:
             if isinstance(m, torch.nn.Linear):
                 m.bias.uniform_(-0.5, 0.5)
-    fields = physics.field(physics.paper_layout(), np.random.default_rng(4).uniform(10, 110, (300, 3)))
+    fields = physics.field(physics.paper_layout(), np.random.default_rng(4).uniform(10, 110, (NUMPY_MAX_ROWS + 50, 3)))
     features = field_features(fields, "logdir")
     scale = MinMax.fit(features, symmetric=True)
     predictor = Predictor(net, arch, scale, MinMax((0.0,) * 3, (1.0,) * 3))
     with torch.no_grad():
         expected = net(torch.from_numpy(scale.forward(features)).float()).double().numpy()
-    np.testing.assert_allclose(predictor.predict(fields), expected, rtol=0, atol=2e-6)
     assert np.abs(expected).max() > 0.1  # not a trivially small output
-    # A snapshot: training the module further does not change what was served.
-    served = predictor.predict(fields)
+    in_torch, in_numpy = predictor.predict(fields), predictor.predict(fields[:100])
+    np.testing.assert_allclose(in_torch, expected, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(in_numpy, expected[:100], rtol=0, atol=2e-6)
+    # A snapshot: training the module further does not change what is served.
     with torch.no_grad():
         net.layers[0].weight.add_(1.0)
-    np.testing.assert_array_equal(predictor.predict(fields), served)
+    np.testing.assert_array_equal(predictor.predict(fields), in_torch)
+    np.testing.assert_array_equal(predictor.predict(fields[:100]), in_numpy)
 
 
 def test_unknown_activation_is_refused():
