@@ -135,8 +135,12 @@ def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator) -> np.
 # points a step, where numpy would spend its time dispatching operations on
 # tiny arrays; compiled, a point costs nanoseconds and large grids need no
 # temporaries. error_model="numpy": division by zero gives inf/NaN (a point
-# on an electrode), as numpy does, rather than raising.
-compiled = numba.njit(cache=True, nogil=True, error_model="numpy")
+# on an electrode), as numpy does, rather than raising. Compiled on first
+# use in each process (~2 s for all the loops; the service does it before
+# /readyz turns 200), not cached on disk: numba's cache keys a function by
+# its own file only, so a kernel in solver.py would keep a stale copy of an
+# edited point_field, and a read-only install would need a cache folder.
+compiled = numba.njit(nogil=True, error_model="numpy")
 
 
 @compiled
@@ -188,8 +192,10 @@ def field_stacked(layout: Layout, p: np.ndarray, jacobian: bool = False):
     Returns E (3, ...) and, with `jacobian`, dE_i/dp_j (3, 3, ...).
     Coordinates first is the layout the batched solver works in.
     """
+    if np.ndim(p) == 0 or np.shape(p)[0] != 3:
+        raise ValueError(f"positions must be stacked coordinates first, (3, ...); got shape {np.shape(p)}")
     shape = np.shape(p)[1:]
-    columns = np.ascontiguousarray(np.reshape(p, (3, -1)), dtype=np.float64)
+    columns = np.require(np.reshape(p, (3, -1)), np.float64, ["C", "W"])  # one compiled layout for every call
     e = np.empty_like(columns)
     jac = np.empty((3, 3, columns.shape[1] if jacobian else 0))
     _field_columns(columns, layout.positions, layout.coefficients, e, jac)

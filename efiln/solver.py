@@ -94,10 +94,10 @@ def _solve_symmetric(xx, yy, zz, xy, xz, yz, vx, vy, vz):
 def _levenberg_marquardt_columns(readings, start, positions, coefficients, max_step, max_iter, tol, p, e, jac, converged):
     for n in range(readings.shape[1]):
         mx, my, mz = readings[0, n], readings[1, n], readings[2, n]
+        w = 1.0 / np.sqrt(mx * mx + my * my + mz * mz)  # relative misfits: scale-free steps and costs
         x, y, z = start[0, n], start[1, n], start[2, n]
         ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(x, y, z, positions, coefficients)
-        cost = (ex - mx) ** 2 + (ey - my) ** 2 + (ez - mz) ** 2
-        exact_cost = 1e-30 * (mx * mx + my * my + mz * mz)
+        cost = ((ex - mx) * w) ** 2 + ((ey - my) * w) ** 2 + ((ez - mz) * w) ** 2
         fitted = False
         # Plain Newton first (lam 0): damping any direction is costly where
         # one is weakly observed (near the paper's midplane the azimuth's
@@ -105,21 +105,22 @@ def _levenberg_marquardt_columns(readings, start, positions, coefficients, max_s
         # damping in.
         lam = 0.0
         for _ in range(max_iter if np.isfinite(cost) else 0):
-            rx, ry, rz = ex - mx, ey - my, ez - mz
+            rx, ry, rz = (ex - mx) * w, (ey - my) * w, (ez - mz) * w
+            a, b, c, d, f, g = xx * w, yy * w, zz * w, xy * w, xz * w, yz * w  # the weighted Jacobian
             if lam > 0:  # Gauss-Newton on J^T J (= J J: J is symmetric), Marquardt-damped
-                d = 1.0 + lam
+                k = 1.0 + lam
                 sx, sy, sz = _solve_symmetric(
-                    (xx * xx + xy * xy + xz * xz) * d, (xy * xy + yy * yy + yz * yz) * d, (xz * xz + yz * yz + zz * zz) * d,
-                    xx * xy + xy * yy + xz * yz, xx * xz + xy * yz + xz * zz, xy * xz + yy * yz + yz * zz,
-                    xx * rx + xy * ry + xz * rz, xy * rx + yy * ry + yz * rz, xz * rx + yz * ry + zz * rz,
+                    (a * a + d * d + f * f) * k, (d * d + b * b + g * g) * k, (f * f + g * g + c * c) * k,
+                    a * d + d * b + f * g, a * f + d * g + f * c, d * f + b * g + g * c,
+                    a * rx + d * ry + f * rz, d * rx + b * ry + g * rz, f * rx + g * ry + c * rz,
                 )
             else:  # the same step undamped, straight from the square Jacobian
-                sx, sy, sz = _solve_symmetric(xx, yy, zz, xy, xz, yz, rx, ry, rz)
+                sx, sy, sz = _solve_symmetric(a, b, c, d, f, g, rx, ry, rz)
             size = np.sqrt(sx * sx + sy * sy + sz * sz)
             scale = min(1.0, max_step / size)
             tx, ty, tz = x - scale * sx, y - scale * sy, z - scale * sz
             trial = point_field(tx, ty, tz, positions, coefficients)
-            trial_cost = (trial[0] - mx) ** 2 + (trial[1] - my) ** 2 + (trial[2] - mz) ** 2
+            trial_cost = ((trial[0] - mx) * w) ** 2 + ((trial[1] - my) * w) ** 2 + ((trial[2] - mz) * w) ** 2
             better = trial_cost <= cost  # False for NaN; cost is finite, so inf is never better
             if better:
                 x, y, z, cost = tx, ty, tz, trial_cost
@@ -127,7 +128,7 @@ def _levenberg_marquardt_columns(readings, start, positions, coefficients, max_s
                 lam /= 3
             else:
                 lam = max(lam * 4, 1e-4)
-            fitted = (better and size <= tol * (1.0 + np.sqrt(tx * tx + ty * ty + tz * tz))) or cost <= exact_cost
+            fitted = (better and size <= tol * (1.0 + np.sqrt(tx * tx + ty * ty + tz * tz))) or cost <= 1e-30
             if fitted or lam > 1e10:
                 break
         p[0, n], p[1, n], p[2, n] = x, y, z
@@ -142,10 +143,10 @@ def levenberg_marquardt(
 
     readings, start: (3, N). Steps are capped at `max_step` metres, so a
     column cannot leap off into the far field, where the misfit flattens out.
-    The relative weight 1/|m|^2 is one constant per column: it cancels from
-    the steps and from the comparison of a column's trials, so only the
-    test for an exact fit applies it. A column stops when its step is below
-    `tol` relative, its fit exact, or its damping past 1e10. Compiled, one
+    The isotropic relative weighting has the same root as the noise
+    model's and a far better-conditioned path to it. A column stops when its
+    step is below `tol` relative, its fit exact, or its damping past 1e10.
+    Compiled, one
     column at a time: at a batch of 8, numpy would spend ~40x longer
     dispatching operations on tiny arrays than computing. Returns positions
     (3, N), a converged mask, and the field (3, N) and Jacobian (3, 3, N) at
@@ -161,7 +162,8 @@ def levenberg_marquardt(
 
 
 def _columns(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
+    """a as the compiled loops take it (float64, C order, writeable): one compilation serves every call."""
+    return np.require(a, np.float64, ["C", "W"])
 
 
 def _squared(v: np.ndarray) -> np.ndarray:
@@ -173,15 +175,16 @@ def _squared(v: np.ndarray) -> np.ndarray:
 def _newton_columns(readings, start, positions, coefficients, max_step, iterations, best):
     for n in range(readings.shape[1]):
         mx, my, mz = readings[0, n], readings[1, n], readings[2, n]
+        w = 1.0 / np.sqrt(mx * mx + my * my + mz * mz)  # relative, as in LM
         x, y, z = start[0, n], start[1, n], start[2, n]
         bx, by, bz, best_cost = x, y, z, np.inf
         for _ in range(iterations):
             ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(x, y, z, positions, coefficients)
-            rx, ry, rz = ex - mx, ey - my, ez - mz
+            rx, ry, rz = (ex - mx) * w, (ey - my) * w, (ez - mz) * w
             cost = rx * rx + ry * ry + rz * rz
             if cost < best_cost:
                 bx, by, bz, best_cost = x, y, z, cost
-            sx, sy, sz = _solve_symmetric(xx, yy, zz, xy, xz, yz, rx, ry, rz)
+            sx, sy, sz = _solve_symmetric(xx * w, yy * w, zz * w, xy * w, xz * w, yz * w, rx, ry, rz)
             size = np.sqrt(sx * sx + sy * sy + sz * sz)
             if np.isfinite(size):
                 scale = min(1.0, max_step / size)
@@ -468,7 +471,8 @@ class Localizer:
     def _flags(self, p, unit_cov, converged, residual, in_domain, noise) -> list[tuple[str, ...]]:
         """Per-row flags: each row gets the shared tuple of its combination."""
         codes = np.empty(p.shape[1], dtype=np.int64)
-        _flag_codes(p, unit_cov, converged, residual, in_domain, noise, self.span, codes)
+        # C order and float noise always: numba compiles once per argument layout and type.
+        _flag_codes(p, np.ascontiguousarray(unit_cov), converged, residual, in_domain, float(noise), self.span, codes)
         return list(map(FLAG_SETS.__getitem__, codes.tolist()))
 
 

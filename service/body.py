@@ -7,6 +7,7 @@ OpenAPI document still describes every body exactly: see schemas.py.
 
 from __future__ import annotations
 
+import inspect
 from itertools import chain
 
 import numpy as np
@@ -50,8 +51,14 @@ class PlainRoute(APIRoute):
     costs ~30 us a request for an endpoint that takes only the Request: a
     fifth of a batch-1 /v1/localize, measured in-process over ASGI. The
     route's arguments (response_model, responses, openapi_extra) still
-    write the OpenAPI document; the endpoint must do its own parsing.
+    write the OpenAPI document; the endpoint parses and answers itself, and
+    dependencies would be ignored, so the route refuses any.
     """
+
+    def __init__(self, path: str, endpoint, **kwargs):
+        super().__init__(path, endpoint, **kwargs)
+        if self.dependencies or len(inspect.signature(endpoint).parameters) != 1:
+            raise TypeError(f"{path}: a PlainRoute endpoint takes the Request alone, with no dependencies")
 
     def get_route_handler(self):
         return self.endpoint

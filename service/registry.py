@@ -153,14 +153,15 @@ class Registry:
 
     def warm(self) -> None:
         """Run the default bundle down every path of the solver, so no request
-        pays a start-up cost: its loops are compiled on first use (a second
-        or so, once; then loaded from numba's cache)."""
+        pays a start-up cost: its loops are compiled on first use (~2 s)."""
         served = self.resolve(None)
         lo, hi = np.asarray(served.bundle.domain.min), np.asarray(served.bundle.domain.max)
-        # The centre, and a point far outside, whose root is retried from more starts.
+        # The centre alone (a batch of one lays some arrays out otherwise), and
+        # with a point far outside, whose root is retried from more starts.
         fields = physics.field(served.bundle.layout, np.stack([(lo + hi) / 2, hi + (hi - lo)]))
-        served.localizer.localize(fields, refine=True, noise=0.05)
-        served.localizer.localize(fields, refine=False)
+        for batch in (fields[:1], fields):
+            served.localizer.localize(batch, refine=True, noise=0.05)
+            served.localizer.localize(batch, refine=False)
 
     def labels(self) -> set[str]:
         return {f"{name}@{v}" for name, versions in self.models.items() for v in versions}

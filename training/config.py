@@ -10,6 +10,8 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from efiln.network import ACTIVATIONS
+
 PRESETS_DIR = Path(__file__).parent / "presets"
 
 
@@ -65,6 +67,8 @@ class TrainConfig:
             raise ValueError(f"dtype must be 'float32' or 'float64', not {self.dtype!r}")
         if self.noise < 0:
             raise ValueError("noise must be >= 0")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, not {self.activation!r}")
         self.loss_weights = tuple(float(w) for w in self.loss_weights)
         if len(self.loss_weights) != 3:
             raise ValueError("loss_weights needs three numbers (alpha, beta, gamma)")

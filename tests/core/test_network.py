@@ -61,7 +61,7 @@ def test_symmetric_minmax_maps_to_minus_one_one_and_back():
 @pytest.mark.parametrize("activation", ["tanh", "silu"])
 def test_serving_matches_the_training_network_in_numpy_and_in_torch(activation):
     """Predictor runs mlp() on a copy of the weights, in numpy up to NUMPY_MAX_ROWS rows and
-    in torch beyond; the module trains the same mlp()."""
+    in torch beyond, against the layers run as the torch modules they are."""
     arch = Architecture("logdir", 32, 3, activation)
     torch.manual_seed(0)
     net = EFILN(arch)
@@ -74,7 +74,9 @@ def test_serving_matches_the_training_network_in_numpy_and_in_torch(activation):
     scale = MinMax.fit(features, symmetric=True)
     predictor = Predictor(net, arch, scale, MinMax((0.0,) * 3, (1.0,) * 3))
     with torch.no_grad():
-        expected = net(torch.from_numpy(scale.forward(features)).float()).double().numpy()
+        x = torch.from_numpy(scale.forward(features)).float()
+        expected = net.layers(x).double().numpy()  # nn.Linear and nn.Tanh / nn.SiLU modules, not mlp()
+        np.testing.assert_allclose(net(x).double().numpy(), expected, rtol=0, atol=2e-6)
     assert np.abs(expected).max() > 0.1  # not a trivially small output
     in_torch, in_numpy = predictor.predict(fields), predictor.predict(fields[:100])
     np.testing.assert_allclose(in_torch, expected, rtol=0, atol=2e-6)

@@ -237,3 +237,24 @@ async def test_a_fault_in_the_solver_is_not_blamed_on_the_readings(client, monke
     # The test client re-raises what the app did not handle; a 422 would have come back as an answer.
     with pytest.raises(ValueError, match="a bug"):
         await client.post("/v1/localize", content=orjson.dumps({"fields": fields}))
+
+
+def test_a_plain_route_refuses_dependencies_it_would_ignore():
+    from fastapi import APIRouter, Depends, Request
+
+    from service.body import PlainRoute
+
+    router = APIRouter(route_class=PlainRoute)
+
+    async def takes_request(request: Request):
+        return None
+
+    router.add_api_route("/fine", takes_request, methods=["POST"])
+    with pytest.raises(TypeError, match="takes the Request alone"):
+        router.add_api_route("/dependency", takes_request, methods=["POST"], dependencies=[Depends(lambda: None)])
+
+    async def takes_more(request: Request, limit: int = 3):
+        return None
+
+    with pytest.raises(TypeError, match="takes the Request alone"):
+        router.add_api_route("/parameter", takes_more, methods=["POST"])

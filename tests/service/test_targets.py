@@ -163,8 +163,7 @@ async def test_store_down_ingest_is_503_but_localization_serves(make_client):
 
 
 async def test_a_reading_without_finite_answers_is_refused_and_nothing_stored(client):
-    # found by fuzzing (then at ~1e-151 V/m): a residual of inf would be null in JSON. At
-    # ~1e-158 V/m the relative misfit overflows float64 wherever the solver can get to.
-    r = await client.post("/v1/targets/a/fixes", json={"readings": [{"field": [0.0, -3.8786867283955927e-208, -2.8086504273672695e-158], "t": 1.0}]})
+    # found by fuzzing: a reading of ~1e-150 V/m gave a filtered residual of inf (null in JSON)
+    r = await client.post("/v1/targets/a/fixes", json={"readings": [{"field": [0.0, -3.8786867283955927e-208, -2.8086504273672695e-151], "t": 1.0}]})
     assert r.status_code == 422 and "finite" in r.json()["detail"]
     assert (await client.get("/v1/targets")).json() == {"targets": []}

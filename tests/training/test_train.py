@@ -44,3 +44,5 @@ def test_bad_settings_are_refused():
         load_config("gpu-cluster")
     with pytest.raises(ValueError, match="sampling"):
         load_config("paper", {"sampling": "sobol"})
+    with pytest.raises(ValueError, match="activation must be one of"):
+        load_config("paper", {"activation": "gelu"})  # before a dataset is built, not inside the network
