@@ -27,9 +27,6 @@ RUN useradd --create-home --uid 10001 efiln \
     && mkdir -p /data \
     && chown -R efiln:efiln /app/models /data
 USER efiln
-# The solver's loops are compiled (numba) on first use: compile them once here,
-# into the user's numba cache, so each container starts on the cached code.
-RUN python -c "from service.registry import Registry; Registry.scan('/app/models', 'efiln').warm()"
 VOLUME ["/app/models", "/data"]
 
 EXPOSE 8000

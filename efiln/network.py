@@ -50,7 +50,7 @@ def field_features(fields: np.ndarray, transform: str) -> np.ndarray:
         return fields
     if transform == "logdir":
         features = np.empty((len(fields), INPUT_TRANSFORMS["logdir"]))
-        _logdir_features(np.ascontiguousarray(fields, dtype=np.float64), features)
+        _logdir_features(np.require(fields, np.float64, ["C", "W"]), features)  # one compiled layout
         return features
     raise ValueError(f"unknown input transform {transform!r}; expected one of {sorted(INPUT_TRANSFORMS)}")
 

@@ -147,3 +147,30 @@ async def test_odd_version_digits_and_an_unwritable_models_folder(make_client, o
     (own_models / "efiln" / "DEFAULT").write_text("²\n")  # an operator's typo: ignored and reported
     report = (await client.post("/v1/models/reload", headers=ADMIN)).json()
     assert report["defaults"] == {"efiln": "2"} and str(own_models / "efiln" / "DEFAULT") in report["refused"]
+
+
+def test_warm_compiles_every_loop_a_request_can_reach():
+    """The solver's loops compile on first use; after warm() no request may pay for one."""
+    import numba
+
+    from efiln import network, solver
+    from service.registry import Registry
+
+    def compiled_versions():
+        return {(module.__name__, name): len(f.signatures) for module in (physics, solver, network)
+                for name, f in vars(module).items() if isinstance(f, numba.core.registry.CPUDispatcher)}
+
+    registry = Registry.scan("models", "efiln")
+    registry.warm()
+    before = compiled_versions()
+    assert len(before) >= 6 and all(before.values())
+    served = registry.resolve(None)
+    rng = np.random.default_rng(0)
+    for rows in (1, 2, 8, 65, 300):
+        fields = physics.field(served.bundle.layout, served.bundle.domain.sample(rows, rng) * 3)  # some far outside
+        for options in ({}, {"refine": False}, {"noise": 0.05}, {"noise": 0}):
+            served.localizer.localize(fields, **options)
+    read_only = fields.copy()
+    read_only.flags.writeable = False
+    served.localizer.localize(read_only)
+    assert compiled_versions() == before
