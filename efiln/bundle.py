@@ -18,7 +18,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
@@ -55,18 +55,12 @@ class ArchitectureModel(BaseModel):
     hidden_layers: int = Field(ge=0)
     activation: str
 
-    @field_validator("input_transform")
+    @field_validator("input_transform", "activation")
     @classmethod
-    def known_transform(cls, value: str) -> str:
-        if value not in INPUT_TRANSFORMS:
-            raise ValueError(f"unknown input transform {value!r}")
-        return value
-
-    @field_validator("activation")
-    @classmethod
-    def known_activation(cls, value: str) -> str:
-        if value not in ACTIVATIONS:
-            raise ValueError(f"unknown activation {value!r}; expected one of {sorted(ACTIVATIONS)}")
+    def known_choice(cls, value: str, info: ValidationInfo) -> str:
+        choices = {"input_transform": INPUT_TRANSFORMS, "activation": ACTIVATIONS}[info.field_name]
+        if value not in choices:
+            raise ValueError(f"unknown {info.field_name.replace('_', ' ')} {value!r}; expected one of {sorted(choices)}")
         return value
 
 

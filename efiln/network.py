@@ -9,8 +9,7 @@ layouts with a vertical axis) and its doubled angle.
 
 Features (compiled, row by row) and scaling are float64 numpy (readings span
 many decades). The MLP is float32 (its answer is a first guess that the
-solver refines): one forward pass, mlp(), that torch trains and that serves
-in numpy or torch, whichever is faster at the batch's size.
+solver refines): one forward pass, mlp(), that torch trains and numpy serves.
 """
 
 from __future__ import annotations
@@ -152,21 +151,21 @@ class EFILN(nn.Module):
         return mlp(features, self.weights(), TORCH_ACTIVATIONS[self.activation])
 
 
-# Below this many rows the network runs in numpy, above it in torch: per call
-# numpy costs less, torch's kernels are faster on large batches (measured,
-# the whole network: 64 rows 34 against 59 us, 1,000 rows 420 against 276 us).
-NUMPY_MAX_ROWS = 256
+# Rows per pass of the network: a chunk's activations stay in cache
+# (10,000 rows: 3.4 ms in chunks of 2,048, 7.1 ms in one pass).
+CHUNK_ROWS = 2048
 
 
 class Predictor:
     """A trained network with its normalization: numpy fields -> numpy positions.
 
-    The network runs on a copy of its weights taken here, through the same
-    mlp() that training uses: in numpy for small batches (torch's cost per
-    call is most of the network's time at a batch of 8 in a busy server;
-    batch-1 requests over HTTP: 73 % of /healthz's throughput against 64 %),
-    in torch for large ones. The two agree to float32 rounding, and the
-    solver's refinement does not depend on it.
+    The network runs in numpy on a copy of its weights taken here, through
+    the same mlp() that torch trains. Torch's cost per call is most of the
+    network's time at a batch of 8 in a busy server (batch-1 requests over
+    HTTP: 73 % of /healthz's throughput against 64 % with torch), and torch
+    called from many worker threads keeps a pool of threads and buffers for
+    each (+900 MB resident, at batch 10,000 from 40 threads; numpy: flat).
+    The two agree to float32 rounding.
     """
 
     def __init__(self, net: EFILN, arch: Architecture, feature_scale: MinMax, position_scale: MinMax):
@@ -174,18 +173,13 @@ class Predictor:
         self.feature_scale = feature_scale
         self.position_scale = position_scale
         with torch.no_grad():
-            self.torch_layers = [(w.detach().clone(), b.detach().clone()) for w, b in net.weights()]
-        self.numpy_layers = [(w.numpy().copy(), b.numpy().copy()) for w, b in self.torch_layers]
+            self.layers = [(w.cpu().numpy().copy(), b.cpu().numpy().copy()) for w, b in net.weights()]
+        self.activation = NUMPY_ACTIVATIONS[arch.activation]
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:
         return self.feature_scale.forward(field_features(fields, self.arch.input_transform))
 
     def predict(self, fields: np.ndarray) -> np.ndarray:
-        x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64))
-        if len(x) <= NUMPY_MAX_ROWS:
-            scaled = mlp(x.astype(self.numpy_layers[0][0].dtype), self.numpy_layers, NUMPY_ACTIVATIONS[self.arch.activation])
-        else:
-            with torch.inference_mode():
-                x = torch.from_numpy(x).to(self.torch_layers[0][0].dtype)
-                scaled = mlp(x, self.torch_layers, TORCH_ACTIVATIONS[self.arch.activation]).numpy()
+        x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64)).astype(self.layers[0][0].dtype)
+        scaled = np.concatenate([mlp(x[i:i + CHUNK_ROWS], self.layers, self.activation) for i in range(0, len(x), CHUNK_ROWS)])
         return self.position_scale.inverse(scaled.astype(np.float64))

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from efiln import physics
-from efiln.network import EFILN, NUMPY_MAX_ROWS, Architecture, MinMax, Predictor, field_features
+from efiln.network import CHUNK_ROWS, EFILN, Architecture, MinMax, Predictor, field_features
 
 
 def test_paper_architecture_shape_and_init():
@@ -59,9 +59,9 @@ def test_symmetric_minmax_maps_to_minus_one_one_and_back():
 
 
 @pytest.mark.parametrize("activation", ["tanh", "silu"])
-def test_serving_matches_the_training_network_in_numpy_and_in_torch(activation):
-    """Predictor runs mlp() on a copy of the weights, in numpy up to NUMPY_MAX_ROWS rows and
-    in torch beyond, against the layers run as the torch modules they are."""
+def test_serving_in_numpy_matches_the_torch_network(activation):
+    """Predictor runs mlp() in numpy on a copy of the weights, chunk by chunk; checked
+    against the layers run as the torch modules they are."""
     arch = Architecture("logdir", 32, 3, activation)
     torch.manual_seed(0)
     net = EFILN(arch)
@@ -69,7 +69,7 @@ def test_serving_matches_the_training_network_in_numpy_and_in_torch(activation):
         for m in net.layers:
             if isinstance(m, torch.nn.Linear):
                 m.bias.uniform_(-0.5, 0.5)
-    fields = physics.field(physics.paper_layout(), np.random.default_rng(4).uniform(10, 110, (NUMPY_MAX_ROWS + 50, 3)))
+    fields = physics.field(physics.paper_layout(), np.random.default_rng(4).uniform(10, 110, (CHUNK_ROWS + 50, 3)))
     features = field_features(fields, "logdir")
     scale = MinMax.fit(features, symmetric=True)
     predictor = Predictor(net, arch, scale, MinMax((0.0,) * 3, (1.0,) * 3))
@@ -78,14 +78,13 @@ def test_serving_matches_the_training_network_in_numpy_and_in_torch(activation):
         expected = net.layers(x).double().numpy()  # nn.Linear and nn.Tanh / nn.SiLU modules, not mlp()
         np.testing.assert_allclose(net(x).double().numpy(), expected, rtol=0, atol=2e-6)
     assert np.abs(expected).max() > 0.1  # not a trivially small output
-    in_torch, in_numpy = predictor.predict(fields), predictor.predict(fields[:100])
-    np.testing.assert_allclose(in_torch, expected, rtol=0, atol=2e-6)
-    np.testing.assert_allclose(in_numpy, expected[:100], rtol=0, atol=2e-6)
+    served = predictor.predict(fields)  # two chunks
+    np.testing.assert_allclose(served, expected, rtol=0, atol=2e-6)
+    np.testing.assert_array_equal(predictor.predict(fields[-50:]), served[-50:])
     # A snapshot: training the module further does not change what is served.
     with torch.no_grad():
         net.layers[0].weight.add_(1.0)
-    np.testing.assert_array_equal(predictor.predict(fields), in_torch)
-    np.testing.assert_array_equal(predictor.predict(fields[:100]), in_numpy)
+    np.testing.assert_array_equal(predictor.predict(fields), served)
 
 
 def test_unknown_activation_is_refused():
