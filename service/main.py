@@ -11,6 +11,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
+from threadpoolctl import threadpool_limits
 
 from efiln import __version__
 from service import errors
@@ -37,6 +38,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        # One BLAS thread per call: large requests are solved two at a time in
+        # worker threads, and each ran faster on its own core than both on a
+        # shared pool of two (batch 10,000, "refine": false: 59.2 against
+        # 48.2 req/s).
+        threadpool_limits(1, user_api="blas")
         registry = Registry.scan(settings.models_dir, settings.default_model)
         if registry.ready:
             registry.warm()
