@@ -7,7 +7,7 @@ network what the geometry depends on instead: log10 |E|, the direction E/|E|,
 the direction of the horizontal part (Ex, Ey)/|E_xy| (the azimuth, for
 layouts with a vertical axis) and its doubled angle.
 
-Features (compiled, row by row) and scaling are float64 numpy (readings span
+Features (`logdir` compiled, row by row) and scaling are float64 numpy (readings span
 many decades). The MLP is float32 (its answer is a first guess that the
 solver refines): one forward pass, mlp(), that torch trains and numpy serves.
 """
@@ -164,7 +164,8 @@ class Predictor:
     network's time at a batch of 8 in a busy server (batch-1 requests over
     HTTP: 73 % of /healthz's throughput against 64 % with torch), and torch
     called from many worker threads keeps a pool of threads and buffers for
-    each (+900 MB resident, at batch 10,000 from 40 threads; numpy: flat).
+    each (batch 10,000 from 40 threads: 1,249 MB resident, against 390 MB,
+    flat after the first round, with numpy).
     The two agree to float32 rounding.
     """
 
@@ -173,7 +174,7 @@ class Predictor:
         self.feature_scale = feature_scale
         self.position_scale = position_scale
         with torch.no_grad():
-            self.layers = [(w.cpu().numpy().copy(), b.cpu().numpy().copy()) for w, b in net.weights()]
+            self.layers = [(w.detach().cpu().numpy().copy(), b.detach().cpu().numpy().copy()) for w, b in net.weights()]
         self.activation = NUMPY_ACTIVATIONS[arch.activation]
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:
@@ -181,5 +182,6 @@ class Predictor:
 
     def predict(self, fields: np.ndarray) -> np.ndarray:
         x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64)).astype(self.layers[0][0].dtype)
-        scaled = np.concatenate([mlp(x[i:i + CHUNK_ROWS], self.layers, self.activation) for i in range(0, len(x), CHUNK_ROWS)])
+        chunks = range(0, max(len(x), 1), CHUNK_ROWS)  # at least one, so no rows give (0, 3)
+        scaled = np.concatenate([mlp(x[i:i + CHUNK_ROWS], self.layers, self.activation) for i in chunks])
         return self.position_scale.inverse(scaled.astype(np.float64))

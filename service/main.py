@@ -42,7 +42,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # worker threads, and each ran faster on its own core than both on a
         # shared pool of two (batch 10,000, "refine": false: 59.2 against
         # 48.2 req/s).
-        threadpool_limits(1, user_api="blas")
+        blas_limit = threadpool_limits(1, user_api="blas")
         registry = Registry.scan(settings.models_dir, settings.default_model)
         if registry.ready:
             registry.warm()
@@ -67,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except (RuntimeError, ValueError, NotImplementedError):
             log.warning("SIGHUP reload unavailable here; POST /v1/models/reload still works")
         yield
+        blas_limit.restore_original_limits()
         loop.remove_signal_handler(signal.SIGHUP)
         app.state.store.dispose()
 

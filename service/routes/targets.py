@@ -68,7 +68,7 @@ async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, s
     t_sorted, m_sorted = times[order], fields[order]
 
     # A few batches at a time: eight concurrent ones on two cores fight over
-    # the GIL and torch's threads (measured: 4,750 vs 6,280 readings/s).
+    # the GIL (measured with the torch network then: 4,750 vs 6,280 readings/s).
     async with request.app.state.ingest_slots:
         fixes = await run_in_threadpool(served.localizer.localize, m_sorted, True, noise)
         bad = fixes.first_unanswerable()

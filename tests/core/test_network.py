@@ -72,14 +72,16 @@ def test_serving_in_numpy_matches_the_torch_network(activation):
     fields = physics.field(physics.paper_layout(), np.random.default_rng(4).uniform(10, 110, (CHUNK_ROWS + 50, 3)))
     features = field_features(fields, "logdir")
     scale = MinMax.fit(features, symmetric=True)
-    predictor = Predictor(net, arch, scale, MinMax((0.0,) * 3, (1.0,) * 3))
+    positions = MinMax((-50.0, 0.0, 10.0), (50.0, 100.0, 110.0), symmetric=True)
+    predictor = Predictor(net, arch, scale, positions)
     with torch.no_grad():
         x = torch.from_numpy(scale.forward(features)).float()
         expected = net.layers(x).double().numpy()  # nn.Linear and nn.Tanh / nn.SiLU modules, not mlp()
         np.testing.assert_allclose(net(x).double().numpy(), expected, rtol=0, atol=2e-6)
     assert np.abs(expected).max() > 0.1  # not a trivially small output
     served = predictor.predict(fields)  # two chunks
-    np.testing.assert_allclose(served, expected, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(served, positions.inverse(expected), rtol=0, atol=1e-4)
+    assert predictor.predict(fields[:0]).shape == (0, 3)
     np.testing.assert_array_equal(predictor.predict(fields[-50:]), served[-50:])
     # A snapshot: training the module further does not change what is served.
     with torch.no_grad():

@@ -174,3 +174,19 @@ def test_warm_compiles_every_loop_a_request_can_reach():
     read_only.flags.writeable = False
     served.localizer.localize(read_only)
     assert compiled_versions() == before
+
+
+async def test_the_app_runs_blas_on_one_thread_and_gives_the_setting_back(models_dir, tmp_path):
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    def blas_threads():
+        return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+    app = create_app(Settings(models_dir=models_dir, database_url=f"sqlite:///{tmp_path}/store.sqlite3"))
+    with threadpool_limits(2, user_api="blas"):
+        async with app.router.lifespan_context(app):
+            assert blas_threads() == {1}
+        assert blas_threads() == {2}
