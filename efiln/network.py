@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from efiln.physics import compiled
+from efiln.physics import compiled, loop_input
 
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU}
@@ -49,7 +49,7 @@ def field_features(fields: np.ndarray, transform: str) -> np.ndarray:
         return fields
     if transform == "logdir":
         features = np.empty((len(fields), INPUT_TRANSFORMS["logdir"]))
-        _logdir_features(np.require(fields, np.float64, ["C", "W"]), features)  # one compiled layout
+        _logdir_features(loop_input(fields), features)
         return features
     raise ValueError(f"unknown input transform {transform!r}; expected one of {sorted(INPUT_TRANSFORMS)}")
 
@@ -173,8 +173,7 @@ class Predictor:
         self.arch = arch
         self.feature_scale = feature_scale
         self.position_scale = position_scale
-        with torch.no_grad():
-            self.layers = [(w.detach().cpu().numpy().copy(), b.detach().cpu().numpy().copy()) for w, b in net.weights()]
+        self.layers = [(w.detach().cpu().numpy().copy(), b.detach().cpu().numpy().copy()) for w, b in net.weights()]
         self.activation = NUMPY_ACTIVATIONS[arch.activation]
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:

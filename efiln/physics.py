@@ -143,6 +143,13 @@ def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator) -> np.
 compiled = numba.njit(nogil=True, error_model="numpy")
 
 
+def loop_input(a) -> np.ndarray:
+    """a as the compiled loops take their arrays (float64, C order,
+    writeable), so one compilation serves every call: numba compiles anew
+    for each layout and for read-only arrays."""
+    return np.require(a, np.float64, ["C", "W"])
+
+
 @compiled
 def point_field(x, y, z, positions, coefficients):
     """E at one point and dE_i/dp_j there, summed over the sources.
@@ -195,7 +202,7 @@ def field_stacked(layout: Layout, p: np.ndarray, jacobian: bool = False):
     if np.ndim(p) == 0 or np.shape(p)[0] != 3:
         raise ValueError(f"positions must be stacked coordinates first, (3, ...); got shape {np.shape(p)}")
     shape = np.shape(p)[1:]
-    columns = np.require(np.reshape(p, (3, -1)), np.float64, ["C", "W"])  # one compiled layout for every call
+    columns = loop_input(np.reshape(p, (3, -1)))
     e = np.empty_like(columns)
     jac = np.empty((3, 3, columns.shape[1] if jacobian else 0))
     _field_columns(columns, layout.positions, layout.coefficients, e, jac)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efiln.physics import Domain, Layout, compiled, field_stacked, point_field, store_field
+from efiln.physics import Domain, Layout, compiled, field_stacked, loop_input, point_field, store_field
 
 NOISE_FLOOR = 1e-3  # sigma_i >= level * NOISE_FLOOR * |E|
 # A direction is unobservable where 5 % noise would leave more than a quarter
@@ -146,24 +146,18 @@ def levenberg_marquardt(
     The isotropic relative weighting has the same root as the noise
     model's and a far better-conditioned path to it. A column stops when its
     step is below `tol` relative, its fit exact, or its damping past 1e10.
-    Compiled, one
-    column at a time: at a batch of 8, numpy would spend ~40x longer
-    dispatching operations on tiny arrays than computing. Returns positions
-    (3, N), a converged mask, and the field (3, N) and Jacobian (3, 3, N) at
-    the positions.
+    Compiled, one column at a time: at a batch of 8, numpy would spend ~40x
+    longer dispatching operations on tiny arrays than computing. Returns
+    positions (3, N), a converged mask, and the field (3, N) and Jacobian
+    (3, 3, N) at the positions.
     """
     n = readings.shape[1]
     p, e, jac, converged = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n)), np.empty(n, dtype=bool)
     _levenberg_marquardt_columns(
-        _columns(readings), _columns(start), layout.positions, layout.coefficients,
+        loop_input(readings), loop_input(start), layout.positions, layout.coefficients,
         float(max_step), int(max_iter), float(tol), p, e, jac, converged,
     )
     return p, converged, e, jac
-
-
-def _columns(a: np.ndarray) -> np.ndarray:
-    """a as the compiled loops take it (float64, C order, writeable): one compilation serves every call."""
-    return np.require(a, np.float64, ["C", "W"])
 
 
 def _squared(v: np.ndarray) -> np.ndarray:
@@ -203,7 +197,7 @@ def newton_best(layout: Layout, readings: np.ndarray, start: np.ndarray, max_ste
     Returns the best positions (3, N).
     """
     best = np.empty((3, readings.shape[1]))
-    _newton_columns(_columns(readings), _columns(start), layout.positions, layout.coefficients, float(max_step), int(iterations), best)
+    _newton_columns(loop_input(readings), loop_input(start), layout.positions, layout.coefficients, float(max_step), int(iterations), best)
     return best
 
 
@@ -374,12 +368,13 @@ class Localizer:
         else:
             p, converged = guess, np.ones(m.shape[1], dtype=bool)
             e, jac = field_stacked(self.layout, p, jacobian=True)
-        residual = relative_miss(e, m)
         unit_cov = covariance_from_jacobian(e, jac, 0.0, self.floor)
         std = noise * np.sqrt(diagonal(unit_cov))
         if refine and noise > 0:
             p, std = self._posterior(m, p, std, unit_cov, noise, guess)
             residual = self._misses(p, m)  # the answer moved off the root
+        else:
+            residual = relative_miss(e, m)
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=1e-9)
         flags = self._flags(p, unit_cov, converged, residual, in_domain, noise)
@@ -471,8 +466,7 @@ class Localizer:
     def _flags(self, p, unit_cov, converged, residual, in_domain, noise) -> list[tuple[str, ...]]:
         """Per-row flags: each row gets the shared tuple of its combination."""
         codes = np.empty(p.shape[1], dtype=np.int64)
-        # C order and float noise always: numba compiles once per argument layout and type.
-        _flag_codes(p, np.ascontiguousarray(unit_cov), converged, residual, in_domain, float(noise), self.span, codes)
+        _flag_codes(p, loop_input(unit_cov), converged, residual, in_domain, float(noise), self.span, codes)
         return list(map(FLAG_SETS.__getitem__, codes.tolist()))
 
 

@@ -1,8 +1,7 @@
 """Micro-batching: concurrent small requests share one Localizer call.
 
 A batch-1 request costs little to parse, but the solver's fixed cost per
-call (under a millisecond of numpy dispatch at any small batch size) dwarfs
-its one row. Requests that arrive within `window` seconds of the first
+call (~0.1 ms, about the same at 1 reading as at 8) dwarfs its one row. Requests that arrive within `window` seconds of the first
 (same bundle, `refine` and `noise`) are queued, solved as one batch, and
 each handed its slice.
 
