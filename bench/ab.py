@@ -17,11 +17,10 @@ Prints each variant's median requests/s (and share of its own /healthz).
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import subprocess
 import sys
 import tempfile
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
-from loadgen import free_port, post_script, wait_ready, wrk  # noqa: E402
+from loadgen import post_script, serve, wrk  # noqa: E402
 
 
 def main() -> None:
@@ -49,29 +48,20 @@ def main() -> None:
     fields = physics.field(layout, domain.sample(args.rows, np.random.default_rng(0)))
     lua = post_script(tmp, "body", {"fields": fields, **({"refine": False} if args.no_refine else {})})
 
-    servers = []
-    try:  # every server is up before the first is measured
+    localize = {variant: [] for variant in args.variants}
+    healthz = {variant: [] for variant in args.variants}
+    with ExitStack() as servers:  # every server is up before the first is measured
+        urls = {}
         for i, variant in enumerate(args.variants):
-            env = {**os.environ, "EFILN_LOG_LEVEL": "warning", "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store{i}.sqlite3"}
+            env = {"EFILN_DATABASE_URL": f"sqlite:///{tmp}/store{i}.sqlite3"}
             env.update(pair.split("=", 1) for pair in variant.split())
-            checkout = env.pop("CHECKOUT", str(ROOT))
-            env["PYTHONPATH"] = checkout  # that checkout's packages, not the installed ones
-            port = free_port()
-            cmd = [sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)]
-            servers.append((variant, f"http://127.0.0.1:{port}", subprocess.Popen(cmd, env=env, cwd=checkout)))
-        for _, url, _ in servers:
-            wait_ready(url)
-        localize = {variant: [] for variant in args.variants}
-        healthz = {variant: [] for variant in args.variants}
+            checkout = Path(env.pop("CHECKOUT", ROOT))
+            urls[variant], _ = servers.enter_context(serve(env, checkout=checkout))
         for _ in range(args.rounds):
-            for variant, url, _ in servers:
+            for variant, url in urls.items():
                 if args.healthz:
                     healthz[variant].append(wrk(f"{url}/healthz", args.duration, args.connections)["rps"])
                 localize[variant].append(wrk(f"{url}/v1/localize", args.duration, args.connections, lua)["rps"])
-    finally:
-        for _, _, server in servers:
-            server.terminate()
-            server.wait(timeout=30)
 
     print(f"POST /v1/localize, {args.rows} reading(s) a request{', refine false' if args.no_refine else ''}, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds")
     for variant in args.variants:

@@ -66,14 +66,16 @@ def wait_ready(url: str, timeout: float = 60) -> float:
 
 
 @contextmanager
-def serve(env: dict[str, str], port: int | None = None):
-    """`efiln serve` (one uvicorn worker) with EFILN_* `env`; yields (url, seconds to ready)."""
+def serve(env: dict[str, str], port: int | None = None, checkout: Path = ROOT):
+    """`efiln serve` (one uvicorn worker) with EFILN_* `env`, running the code
+    of `checkout` (this one by default); yields (url, seconds to ready)."""
     if not shutil.which("wrk"):
         sys.exit("wrk not found: apt-get install wrk")
     port = port or free_port()
     url = f"http://127.0.0.1:{port}"
-    full_env = {**os.environ, "EFILN_LOG_LEVEL": "warning", **env}
-    server = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env, cwd=ROOT)
+    # PYTHONPATH: that checkout's packages, not the installed ones.
+    full_env = {**os.environ, "EFILN_LOG_LEVEL": "warning", **env, "PYTHONPATH": str(checkout)}
+    server = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env, cwd=checkout)
     try:
         yield url, wait_ready(url)
     finally:
