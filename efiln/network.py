@@ -20,14 +20,14 @@ from functools import cached_property
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from efiln.physics import compiled, loop_input
 
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU}
-# The same activations as functions of torch tensors and of numpy arrays, for mlp().
-TORCH_ACTIVATIONS = {"tanh": torch.tanh, "silu": F.silu}
+# The same activations as functions of torch tensors (the modules hold no
+# state) and of numpy arrays, for mlp().
+TORCH_ACTIVATIONS = {name: module() for name, module in ACTIVATIONS.items()}
 NUMPY_ACTIVATIONS = {"tanh": np.tanh, "silu": lambda x: x * (0.5 + 0.5 * np.tanh(0.5 * x))}  # x sigmoid(x), overflow-free
 
 

@@ -160,11 +160,6 @@ def levenberg_marquardt(
     return p, converged, e, jac
 
 
-def _squared(v: np.ndarray) -> np.ndarray:
-    """Squared length of each column of v (3, N)."""
-    return np.einsum("in,in->n", v, v)
-
-
 @compiled
 def _newton_columns(readings, start, positions, coefficients, max_step, iterations, best):
     for n in range(readings.shape[1]):
@@ -283,6 +278,11 @@ def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor
     mean = np.sum(w[None] * cand, axis=-1)
     std = np.sqrt(np.sum(w[None] * (cand - mean[:, :, None]) ** 2, axis=-1))
     return median, std, 1.0 / np.sum(w * w, axis=-1)
+
+
+def _squared(v: np.ndarray) -> np.ndarray:
+    """Squared length of each column of v (3, N)."""
+    return np.einsum("in,in->n", v, v)
 
 
 def relative_miss(e: np.ndarray, m: np.ndarray) -> np.ndarray:
