@@ -21,9 +21,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from efiln.bundle import load_bundle  # noqa: E402
-from training.config import load_config  # noqa: E402
-from training.evaluate import accuracy  # noqa: E402
-from training.train import train  # noqa: E402
+from efiln.training.config import load_config  # noqa: E402
+from efiln.training.evaluate import accuracy  # noqa: E402
+from efiln.training.train import train  # noqa: E402
 
 PAPER_TABLE_III = {0.0: (0.814, 0.908, 0.863), 0.05: (1.013, 1.266, 0.730), 0.10: (1.274, 0.970, 0.803)}
 PAPER_TABLE_IV = {0.5: (0.814, 0.908, 0.863), 0.75: (1.102, 1.345, 1.182), 1.0: (1.328, 1.651, 0.948)}

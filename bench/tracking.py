@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
 from loadgen import default_model, serve, wrk  # noqa: E402
-from service.simulator import simulate  # noqa: E402
+from efiln.service.simulator import simulate  # noqa: E402
 
 BATCH = 100
 

@@ -18,12 +18,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
-from safetensors.torch import load as load_safetensors
-from safetensors.torch import save as save_safetensors
+from safetensors.numpy import load as load_safetensors
+from safetensors.numpy import save as save_safetensors
 
 from efiln import __version__
-from efiln.network import ACTIVATIONS, EFILN, INPUT_TRANSFORMS, Architecture, MinMax, Predictor
+from efiln.network import ACTIVATIONS, INPUT_TRANSFORMS, Architecture, MinMax, Predictor, layer_names
 from efiln.physics import Domain, Layout
 
 MANIFEST = "manifest.json"
@@ -144,7 +145,7 @@ def existing_versions(name_dir: Path) -> list[int]:
 def save_bundle(
     models_root: Path,
     name: str,
-    net: EFILN,
+    tensors: dict[str, np.ndarray],
     arch: Architecture,
     feature_scale: MinMax,
     position_scale: MinMax,
@@ -162,7 +163,7 @@ def save_bundle(
     """
     name_dir = Path(models_root) / name
     name_dir.mkdir(parents=True, exist_ok=True)
-    weights = save_safetensors({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()})
+    weights = save_safetensors({k: np.ascontiguousarray(v) for k, v in tensors.items()})
     staging = name_dir / f".staging-{uuid.uuid4().hex}"
     staging.mkdir()
     (staging / WEIGHTS).write_bytes(weights)
@@ -229,11 +230,13 @@ def load_bundle(path: Path | str) -> Bundle:
             f"{manifest.sha256[:12]}... (truncated or tampered weights)"
         )
     arch = Architecture(**manifest.architecture.model_dump())
-    net = EFILN(arch)
     try:
-        net.load_state_dict(load_safetensors(weights))
-    except Exception as exc:  # safetensors and torch raise several types for bad tensors
-        raise BundleError(f"{path / WEIGHTS}: weights do not fit the architecture: {exc}") from None
+        tensors = load_safetensors(weights)
+    except Exception as exc:  # safetensors raises several types for a damaged file
+        raise BundleError(f"{path / WEIGHTS}: not readable safetensors: {exc}") from None
+    problem = misfit_tensors(tensors, arch)
+    if problem:
+        raise BundleError(f"{path / WEIGHTS}: weights do not fit the architecture: {problem}")
     feature_scale = MinMax.from_dict(manifest.normalization.features.model_dump())
     position_scale = MinMax.from_dict(manifest.normalization.positions.model_dump())
     if len(feature_scale.min) != arch.inputs or len(position_scale.min) != 3:
@@ -241,10 +244,27 @@ def load_bundle(path: Path | str) -> Bundle:
     return Bundle(
         path=path,
         manifest=manifest,
-        predictor=Predictor(net, arch, feature_scale, position_scale),
+        predictor=Predictor(tensors, arch, feature_scale, position_scale),
         layout=Layout.from_dict(manifest.layout),
         domain=Domain.from_dict(manifest.domain.model_dump()),
     )
+
+
+def misfit_tensors(tensors: dict[str, np.ndarray], arch: Architecture) -> str | None:
+    """What keeps `tensors` from being the network `arch` describes, or None."""
+    sizes = [arch.inputs] + [arch.width] * (arch.hidden_layers + 1) + [3]
+    expected = {}
+    for (weight, bias), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:]):
+        expected[weight], expected[bias] = (fan_out, fan_in), (fan_out,)
+    if set(tensors) != set(expected):
+        missing, unexpected = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+        return f"missing {missing}, unexpected {unexpected}"
+    for name, shape in expected.items():
+        if tensors[name].shape != shape:
+            return f"{name} has shape {tensors[name].shape}, the architecture needs {shape}"
+        if tensors[name].dtype.kind != "f":
+            return f"{name} is {tensors[name].dtype}, not floating point"
+    return None
 
 
 def update_metrics(path: Path, metrics: dict) -> Manifest:

@@ -40,9 +40,9 @@ def add_train(sub) -> None:
 
 
 def run_train(args) -> None:
-    from training.config import load_config
-    from training.evaluate import evaluate
-    from training.train import train
+    from efiln.training.config import load_config
+    from efiln.training.evaluate import evaluate
+    from efiln.training.train import train
 
     skip = {"command", "preset", "quiet", "no_evaluate"}
     overrides = {k: v for k, v in vars(args).items() if k not in skip}
@@ -62,7 +62,7 @@ def add_evaluate(sub) -> None:
 
 
 def run_evaluate(args) -> None:
-    from training.evaluate import evaluate
+    from efiln.training.evaluate import evaluate
 
     evaluate(args.bundle, points=args.points, seed=args.seed)
     print(open(f"{args.bundle}/report.md").read())
@@ -111,7 +111,7 @@ def run_serve(args) -> None:
 
     import uvicorn
 
-    from service.settings import get_settings
+    from efiln.service.settings import get_settings
 
     settings = get_settings()
     tune_malloc()
@@ -120,7 +120,7 @@ def run_serve(args) -> None:
     # graceful stop exits 0 (what orchestrators expect), not -15.
     signal.signal(signal.SIGTERM, lambda *_: None)
     uvicorn.run(
-        "service.main:create_app", factory=True, host=args.host, port=args.port,
+        "efiln.service.main:create_app", factory=True, host=args.host, port=args.port,
         workers=settings.workers, log_level=settings.log_level, access_log=False,
         timeout_graceful_shutdown=settings.shutdown_timeout_s,
     )
@@ -144,7 +144,7 @@ def run_layout(args) -> None:
     from efiln import layouts
 
     if args.action == "report":
-        from training.layout_report import report
+        from efiln.training.layout_report import report
 
         print(report(args.layout, args.noise, args.out, args.points).read_text())
         return
@@ -170,7 +170,7 @@ def add_simulate(sub) -> None:
 
 
 def run_simulate(args) -> None:
-    from service.simulator import simulate
+    from efiln.service.simulator import simulate
 
     simulate(
         args.url, args.target, args.trajectory, args.speed, args.rate, args.noise, args.batch,

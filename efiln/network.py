@@ -9,7 +9,9 @@ layouts with a vertical axis) and its doubled angle.
 
 Features (`logdir` compiled, row by row) and scaling are float64 numpy (readings span
 many decades). The MLP is float32 (its answer is a first guess that the
-solver refines): one forward pass, mlp(), that torch trains and numpy serves.
+solver refines): one forward pass, mlp(), that torch trains
+(efiln.training.model) and numpy serves (Predictor, here). This module
+imports no torch.
 """
 
 from __future__ import annotations
@@ -18,17 +20,13 @@ from dataclasses import asdict, dataclass
 from functools import cached_property
 
 import numpy as np
-import torch
-from torch import nn
 
 from efiln.physics import compiled, loop_input
 
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
-ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU}
-# The same activations as functions of torch tensors (the modules hold no
-# state) and of numpy arrays, for mlp().
-TORCH_ACTIVATIONS = {name: module() for name, module in ACTIVATIONS.items()}
-NUMPY_ACTIVATIONS = {"tanh": np.tanh, "silu": lambda x: x * (0.5 + 0.5 * np.tanh(0.5 * x))}  # x sigmoid(x), overflow-free
+# The activations as functions of numpy arrays, for mlp(); training holds the
+# torch modules of the same names.
+ACTIVATIONS = {"tanh": np.tanh, "silu": lambda x: x * (0.5 + 0.5 * np.tanh(0.5 * x))}  # x sigmoid(x), overflow-free
 
 
 def mlp(x, layers, activation):
@@ -121,60 +119,48 @@ class Architecture:
         return INPUT_TRANSFORMS[self.input_transform]
 
 
-class EFILN(nn.Module):
-    """inputs -> width (act) -> hidden_layers x [width (act)] -> 3.
+def layer_names(arch: Architecture) -> list[tuple[str, str]]:
+    """The bundle's tensor names of each linear layer, (weight, bias), in order.
 
-    Xavier-uniform weights and zero biases, as in the paper.
+    They are the torch module's (layers.0, layers.2, ...: an activation sits
+    between each pair of linear layers); weights are stored (out, in), as torch keeps them.
     """
+    return [(f"layers.{2 * i}.weight", f"layers.{2 * i}.bias") for i in range(arch.hidden_layers + 2)]
 
-    def __init__(self, arch: Architecture):
-        super().__init__()
-        if arch.activation not in ACTIVATIONS:
-            raise ValueError(f"unknown activation {arch.activation!r}; expected one of {sorted(ACTIVATIONS)}")
-        act = ACTIVATIONS[arch.activation]
-        layers: list[nn.Module] = [nn.Linear(arch.inputs, arch.width), act()]
-        for _ in range(arch.hidden_layers):
-            layers += [nn.Linear(arch.width, arch.width), act()]
-        layers.append(nn.Linear(arch.width, 3))
-        self.layers = nn.Sequential(*layers)  # its indices name the bundles' tensors: layers.0.weight, layers.2.weight, ...
-        for module in self.layers:
-            if isinstance(module, nn.Linear):
-                nn.init.xavier_uniform_(module.weight)
-                nn.init.zeros_(module.bias)
-        self.activation = arch.activation
 
-    def weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Each linear layer's (weight (in, out), bias), as mlp() takes them."""
-        return [(m.weight.T, m.bias) for m in self.layers if isinstance(m, nn.Linear)]
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return mlp(features, self.weights(), TORCH_ACTIVATIONS[self.activation])
+def check_architecture(arch: Architecture) -> None:
+    if arch.activation not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {arch.activation!r}; expected one of {sorted(ACTIVATIONS)}")
+    if arch.input_transform not in INPUT_TRANSFORMS:
+        raise ValueError(
+            f"unknown input transform {arch.input_transform!r}; expected one of {sorted(INPUT_TRANSFORMS)}"
+        )
 
 
 # Rows per pass of the network: a chunk's activations stay in cache
-# (10,000 rows: 3.4 ms in chunks of 2,048, 7.1 ms in one pass).
+# (twice as fast at 10,000 rows as one pass; docs/benchmarks.md).
 CHUNK_ROWS = 2048
 
 
 class Predictor:
     """A trained network with its normalization: numpy fields -> numpy positions.
 
-    The network runs in numpy on a copy of its weights taken here, through
-    the same mlp() that torch trains. Torch's cost per call is most of the
-    network's time at a batch of 8 in a busy server (batch-1 requests over
-    HTTP: 73 % of /healthz's throughput against 64 % with torch), and torch
-    called from many worker threads keeps a pool of threads and buffers for
-    each (batch 10,000 from 40 threads: 1,249 MB resident, against 390 MB,
-    flat after the first round, with numpy).
+    The network runs in numpy, through the same mlp() that torch trains:
+    torch's cost per call dominates at small batches, and torch called from
+    many worker threads keeps threads and buffers for each (docs/solver.md).
     The two agree to float32 rounding.
+
+    tensors: the bundle's, by name (layer_names), weights (out, in).
     """
 
-    def __init__(self, net: EFILN, arch: Architecture, feature_scale: MinMax, position_scale: MinMax):
+    def __init__(self, tensors: dict[str, np.ndarray], arch: Architecture, feature_scale: MinMax, position_scale: MinMax):
+        check_architecture(arch)
         self.arch = arch
         self.feature_scale = feature_scale
         self.position_scale = position_scale
-        self.layers = [(w.detach().cpu().numpy().copy(), b.detach().cpu().numpy().copy()) for w, b in net.weights()]
-        self.activation = NUMPY_ACTIVATIONS[arch.activation]
+        # C-contiguous (in, out) copies: the layout mlp()'s matmuls run fastest on.
+        self.layers = [(np.ascontiguousarray(tensors[w].T), np.array(tensors[b])) for w, b in layer_names(arch)]
+        self.activation = ACTIVATIONS[arch.activation]
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:
         return self.feature_scale.forward(field_features(fields, self.arch.input_transform))

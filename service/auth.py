@@ -12,8 +12,8 @@ import hmac
 
 from fastapi import Depends, Request
 
-from service.body import ApiError
-from service.settings import Settings
+from efiln.service.body import ApiError
+from efiln.service.settings import Settings
 
 
 def presented_key(request: Request) -> str | None:

@@ -12,9 +12,9 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from service.registry import Registry
-from service.settings import Settings
-from service.store import Store
+from efiln.service.registry import Registry
+from efiln.service.settings import Settings
+from efiln.service.store import Store
 
 
 async def get_registry(request: Request) -> Registry:

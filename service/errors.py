@@ -9,7 +9,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.body import ApiError, answer
+from efiln.service.body import ApiError, answer
 
 log = logging.getLogger("efiln.service")
 

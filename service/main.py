@@ -14,13 +14,13 @@ from fastapi.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
 from efiln import __version__
-from service import errors
-from service.batcher import Batcher
-from service.metrics import MetricsMiddleware
-from service.registry import Registry, ReloadRefused
-from service.routes import dashboard, forward, health, localize, models, targets, v2
-from service.settings import Settings, get_settings
-from service.store import Store, StoreUnavailable
+from efiln.service import errors
+from efiln.service.batcher import Batcher
+from efiln.service.metrics import MetricsMiddleware
+from efiln.service.registry import Registry, ReloadRefused
+from efiln.service.routes import dashboard, forward, health, localize, models, targets, v2
+from efiln.service.settings import Settings, get_settings
+from efiln.service.store import Store, StoreUnavailable
 
 log = logging.getLogger("efiln.service")
 

@@ -10,7 +10,7 @@ sys.path.insert(0, str(ROOT))
 @pytest.fixture(scope="session")
 def tiny_config():
     """A training run small enough for a unit test (seconds on a CPU)."""
-    from training.config import load_config
+    from efiln.training.config import load_config
 
     def make(out, **overrides):
         values = dict(
@@ -26,6 +26,6 @@ def tiny_config():
 
 @pytest.fixture(scope="session")
 def tiny_bundle(tmp_path_factory, tiny_config):
-    from training.train import train
+    from efiln.training.train import train
 
     return train(tiny_config(tmp_path_factory.mktemp("models")), progress=False)

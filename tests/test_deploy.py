@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from efiln import cli
-from service.settings import Settings
+from efiln.service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())

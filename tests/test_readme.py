@@ -23,7 +23,7 @@ def test_torch_is_pinned_to_the_cpu_wheel():
 
 
 def test_the_readme_lists_every_setting():
-    from service.settings import Settings
+    from efiln.service.settings import Settings
 
     text = (ROOT / "README.md").read_text()
     missing = [name for name in Settings.model_fields if f"| `EFILN_{name.upper()}` |" not in text]

@@ -20,7 +20,7 @@ import numpy as np
 from efiln import physics, trajectories
 from efiln.bundle import Bundle, load_bundle, update_metrics
 from efiln.solver import Localizer
-from training.bayes import bayes_bound
+from efiln.training.bayes import bayes_bound
 
 NOISE_LEVELS = (0.0, 0.05, 0.10)
 Estimator = Callable[[np.ndarray], np.ndarray]

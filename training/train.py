@@ -21,9 +21,10 @@ from tqdm import tqdm
 
 from efiln import layouts, physics
 from efiln.bundle import save_bundle
-from efiln.network import EFILN, Architecture, MinMax, Predictor, field_features
-from training.config import TrainConfig
-from training.evaluate import accuracy
+from efiln.network import Architecture, MinMax, field_features
+from efiln.training.config import TrainConfig
+from efiln.training.model import EFILN, predictor as make_predictor
+from efiln.training.evaluate import accuracy
 
 log = logging.getLogger("efiln.train")
 
@@ -116,7 +117,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     net.to(dtype)
     train_seconds = time.perf_counter() - started
 
-    predictor = Predictor(net.cpu(), arch, feature_scale, position_scale)
+    net.cpu()
+    predictor = make_predictor(net, arch, feature_scale, position_scale)
     eval_rng = np.random.default_rng(cfg.seed + 1_000_003)
     metrics = {"noise_free": accuracy(predictor.predict, layout, domain, cfg.eval_points, 0.0, eval_rng)}
     training = {
@@ -132,7 +134,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     }
     extra = {"loss_history.json": json.dumps(history).encode(), "loss.png": plot_history(history)}
     return save_bundle(
-        Path(cfg.out), cfg.name, net, arch, feature_scale, position_scale, layout, domain,
+        Path(cfg.out), cfg.name, net.tensors(), arch, feature_scale, position_scale, layout, domain,
         training=training, metrics=metrics, extra_files=extra,
     )
 

@@ -12,8 +12,8 @@ from pathlib import Path
 from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
 
-from service.deps import SettingsDep
-from service.schemas import VALIDATION_ERROR
+from efiln.service.deps import SettingsDep
+from efiln.service.schemas import VALIDATION_ERROR
 
 router = APIRouter(tags=["dashboard"], responses=VALIDATION_ERROR)
 

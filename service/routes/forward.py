@@ -6,11 +6,11 @@ import numpy as np
 from fastapi import APIRouter, Request
 
 from efiln import physics
-from service import body
-from service.body import ApiError, answer
-from service.deps import RegistryDep, SettingsDep
-from service.routes.localize import model_ref, resolve
-from service.schemas import ERRORS, VALIDATION_ERROR, ForwardRequest, ForwardResponse, request_body
+from efiln.service import body
+from efiln.service.body import ApiError, answer
+from efiln.service.deps import RegistryDep, SettingsDep
+from efiln.service.routes.localize import model_ref, resolve
+from efiln.service.schemas import ERRORS, VALIDATION_ERROR, ForwardRequest, ForwardResponse, request_body
 
 router = APIRouter(tags=["forward"], responses=VALIDATION_ERROR)
 

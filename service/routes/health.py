@@ -7,9 +7,9 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from starlette.concurrency import run_in_threadpool
 
-from service.body import answer
-from service.deps import RegistryDep, StoreDep
-from service.schemas import VALIDATION_ERROR, Readiness, Status
+from efiln.service.body import answer
+from efiln.service.deps import RegistryDep, StoreDep
+from efiln.service.schemas import VALIDATION_ERROR, Readiness, Status
 
 router = APIRouter(tags=["health"], responses=VALIDATION_ERROR)
 

@@ -10,11 +10,11 @@ from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from efiln.solver import Fixes, ReadingsError
-from service import body
-from service.batcher import solve
-from service.body import ApiError, answer
-from service.registry import Served, UnknownModel
-from service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
+from efiln.service import body
+from efiln.service.batcher import solve
+from efiln.service.body import ApiError, answer
+from efiln.service.registry import Served, UnknownModel
+from efiln.service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
 
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR, route_class=body.PlainRoute)
 

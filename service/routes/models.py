@@ -8,13 +8,13 @@ import logging
 from fastapi import APIRouter, FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
-from service import body
-from service.auth import ADMIN_KEY
-from service.body import ApiError, answer
-from service.deps import RegistryDep, SettingsDep
+from efiln.service import body
+from efiln.service.auth import ADMIN_KEY
+from efiln.service.body import ApiError, answer
+from efiln.service.deps import RegistryDep, SettingsDep
 from efiln.bundle import is_version
-from service.registry import PinFailed, Registry, ReloadRefused, Served, UnknownModel, reload
-from service.schemas import (
+from efiln.service.registry import PinFailed, Registry, ReloadRefused, Served, UnknownModel, reload
+from efiln.service.schemas import (
     ADMIN_ERRORS, ERRORS, VALIDATION_ERROR, ModelInfo, ModelList, ModelVersions, PinRequest, ReloadReport, request_body,
 )
 

@@ -16,15 +16,15 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from efiln.solver import ReadingsError, check_readings
-from service import body
-from service.auth import READ_KEY, WRITE_KEY
-from service.body import ApiError, answer
-from service.deps import RegistryDep, SettingsDep, StoreDep
-from service.routes.localize import resolve
-from service.schemas import (
+from efiln.service import body
+from efiln.service.auth import READ_KEY, WRITE_KEY
+from efiln.service.body import ApiError, answer
+from efiln.service.deps import RegistryDep, SettingsDep, StoreDep
+from efiln.service.routes.localize import resolve
+from efiln.service.schemas import (
     ERRORS, STORE_ERRORS, VALIDATION_ERROR, Fix, IngestRequest, IngestResponse, TargetList, Track, request_body,
 )
-from service.store import Reading, StoreUnavailable, UnknownTarget
+from efiln.service.store import Reading, StoreUnavailable, UnknownTarget
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 

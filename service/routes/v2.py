@@ -22,12 +22,12 @@ from fastapi import APIRouter, Request, Response
 from efiln import __version__
 from efiln.bundle import is_version
 from efiln.solver import ReadingsError, check_readings
-from service import body
-from service.batcher import solve
-from service.body import ApiError, V2Error
-from service.deps import RegistryDep, SettingsDep
-from service.registry import Registry, Served, UnknownModel
-from service.schemas import (
+from efiln.service import body
+from efiln.service.batcher import solve
+from efiln.service.body import ApiError, V2Error
+from efiln.service.deps import RegistryDep, SettingsDep
+from efiln.service.registry import Registry, Served, UnknownModel
+from efiln.service.schemas import (
     V2_ERRORS, VALIDATION_ERROR, V2InferRequest, V2InferResponse, V2Live, V2ModelMetadata, V2ModelReady, V2Ready, V2ServerMetadata,
     request_body,
 )

@@ -1,19 +1,8 @@
 import numpy as np
 import pytest
-import torch
 
 from efiln import physics
-from efiln.network import CHUNK_ROWS, EFILN, Architecture, MinMax, Predictor, field_features
-
-
-def test_paper_architecture_shape_and_init():
-    net = EFILN(Architecture("raw", 16, 8, "tanh"))
-    linears = [m for m in net.layers if isinstance(m, torch.nn.Linear)]
-    assert [(m.in_features, m.out_features) for m in linears] == [(3, 16)] + [(16, 16)] * 8 + [(16, 3)]
-    assert sum(isinstance(m, torch.nn.Tanh) for m in net.layers) == 9
-    assert all(torch.all(m.bias == 0) for m in linears)
-    bound = np.sqrt(6 / (16 + 16))  # Xavier-uniform bound for a 16 x 16 layer
-    assert linears[1].weight.abs().max() <= bound
+from efiln.network import CHUNK_ROWS, Architecture, MinMax, Predictor, field_features, layer_names
 
 
 def test_minmax_round_trip():
@@ -37,15 +26,14 @@ def test_logdir_features_are_scale_free_directions():
 
 
 def test_logdir_features_match_their_definition_elementwise():
-    """The numpy features against the formula written out with torch, row by row."""
+    """The compiled features against the formula written out in whole-array numpy."""
     fields = physics.field(physics.paper_layout(), np.random.default_rng(3).uniform(10, 110, (200, 3)))
-    t = torch.from_numpy(fields)
-    magnitude = t.norm(dim=1, keepdim=True)
-    horizontal = torch.maximum(t[:, :2].norm(dim=1, keepdim=True), magnitude * 1e-12)
-    hx, hy = (t[:, :2] / horizontal).unbind(-1)
-    expected = torch.cat([magnitude.log10(), t / magnitude, hx[:, None], hy[:, None],
-                          (hx * hx - hy * hy)[:, None], (2 * hx * hy)[:, None]], dim=1)
-    np.testing.assert_allclose(field_features(fields, "logdir"), expected.numpy(), rtol=1e-13, atol=1e-15)
+    magnitude = np.linalg.norm(fields, axis=1, keepdims=True)
+    horizontal = np.maximum(np.linalg.norm(fields[:, :2], axis=1, keepdims=True), magnitude * 1e-12)
+    hx, hy = (fields[:, :2] / horizontal).T
+    expected = np.concatenate([np.log10(magnitude), fields / magnitude, hx[:, None], hy[:, None],
+                               (hx * hx - hy * hy)[:, None], (2 * hx * hy)[:, None]], axis=1)
+    np.testing.assert_allclose(field_features(fields, "logdir"), expected, rtol=1e-13, atol=1e-15)
 
 
 def test_symmetric_minmax_maps_to_minus_one_one_and_back():
@@ -58,37 +46,29 @@ def test_symmetric_minmax_maps_to_minus_one_one_and_back():
     assert MinMax.from_dict(scale.to_dict()) == scale
 
 
-@pytest.mark.parametrize("activation", ["tanh", "silu"])
-def test_serving_in_numpy_matches_the_torch_network(activation):
-    """Predictor runs mlp() in numpy on a copy of the weights, chunk by chunk; checked
-    against the layers run as the torch modules they are."""
-    arch = Architecture("logdir", 32, 3, activation)
-    torch.manual_seed(0)
-    net = EFILN(arch)
-    with torch.no_grad():  # nonzero biases, so a wrong bias or transpose shows
-        for m in net.layers:
-            if isinstance(m, torch.nn.Linear):
-                m.bias.uniform_(-0.5, 0.5)
-    fields = physics.field(physics.paper_layout(), np.random.default_rng(4).uniform(10, 110, (CHUNK_ROWS + 50, 3)))
-    features = field_features(fields, "logdir")
-    scale = MinMax.fit(features, symmetric=True)
+
+
+def test_predictor_runs_the_stored_layers_in_order():
+    """Predictor against the layers applied by hand: weights stored (out, in) as
+    in a bundle, tanh between them, over more rows than one chunk."""
+    arch = Architecture("raw", 5, 1, "tanh")
+    rng = np.random.default_rng(7)
+    sizes = [3, 5, 5, 3]
+    tensors = {}
+    for (w, b), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:]):
+        tensors[w] = rng.uniform(-1, 1, (fan_out, fan_in)).astype(np.float32)
+        tensors[b] = rng.uniform(-0.5, 0.5, fan_out).astype(np.float32)
+    fields = physics.field(physics.paper_layout(), rng.uniform(10, 110, (CHUNK_ROWS + 7, 3)))
+    scale = MinMax.fit(fields, symmetric=True)
     positions = MinMax((-50.0, 0.0, 10.0), (50.0, 100.0, 110.0), symmetric=True)
-    predictor = Predictor(net, arch, scale, positions)
-    with torch.no_grad():
-        x = torch.from_numpy(scale.forward(features)).float()
-        expected = net.layers(x).double().numpy()  # nn.Linear and nn.Tanh / nn.SiLU modules, not mlp()
-        np.testing.assert_allclose(net(x).double().numpy(), expected, rtol=0, atol=2e-6)
-    assert np.abs(expected).max() > 0.1  # not a trivially small output
-    served = predictor.predict(fields)  # two chunks
-    np.testing.assert_allclose(served, positions.inverse(expected), rtol=0, atol=1e-4)
-    assert predictor.predict(fields[:0]).shape == (0, 3)
-    np.testing.assert_array_equal(predictor.predict(fields[-50:]), served[-50:])
-    # A snapshot: training the module further does not change what is served.
-    with torch.no_grad():
-        net.layers[0].weight.add_(1.0)
-    np.testing.assert_array_equal(predictor.predict(fields), served)
+    x = scale.forward(fields).astype(np.float32)
+    for i, (w, b) in enumerate(layer_names(arch)):
+        x = x @ tensors[w].T + tensors[b]
+        x = np.tanh(x) if i < arch.hidden_layers + 1 else x
+    served = Predictor(tensors, arch, scale, positions).predict(fields)
+    np.testing.assert_allclose(served, positions.inverse(x.astype(np.float64)), rtol=0, atol=1e-4)
 
 
-def test_unknown_activation_is_refused():
+def test_unknown_activation_is_refused_by_the_predictor():
     with pytest.raises(ValueError, match="unknown activation 'relu6'"):
-        EFILN(Architecture("raw", 4, 1, "relu6"))
+        Predictor({}, Architecture("raw", 4, 1, "relu6"), MinMax((0.0,) * 3, (1.0,) * 3), MinMax((0.0,) * 3, (1.0,) * 3))

@@ -12,8 +12,8 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
-from service.main import create_app
-from service.settings import Settings
+from efiln.service.main import create_app
+from efiln.service.settings import Settings
 
 
 @pytest.fixture

@@ -154,7 +154,7 @@ def test_postgres_away_at_start_and_later_then_back(models_dir, tmp_path):
 def test_a_corrupt_bundle_at_start_is_refused_and_logged(own_models, tmp_path, caplog):
     bad = add_version(own_models, 3)
     (bad / "weights.safetensors").write_bytes(b"not a tensor file")
-    from service.registry import Registry
+    from efiln.service.registry import Registry
 
     with caplog.at_level(logging.ERROR, logger="efiln.registry"):
         registry = Registry.scan(own_models, "efiln")

@@ -138,7 +138,7 @@ async def test_odd_version_digits_and_an_unwritable_models_folder(make_client, o
         raise PermissionError(13, "Read-only file system")
 
     with monkeypatch.context() as m:  # a read-only bind mount, say
-        m.setattr("service.registry.os.replace", read_only)
+        m.setattr("efiln.service.registry.os.replace", read_only)
         r = await client.put("/v1/models/efiln/default", json={"version": "1"}, headers=ADMIN)
     assert r.status_code == 409 and "cannot write" in r.json()["detail"]
     assert not list((own_models / "efiln").glob(".pin-*"))  # no temporary file left behind
@@ -154,7 +154,7 @@ def test_warm_compiles_every_loop_a_request_can_reach():
     import numba
 
     from efiln import network, solver
-    from service.registry import Registry
+    from efiln.service.registry import Registry
 
     def compiled_versions():
         return {(module.__name__, name): len(f.signatures) for module in (physics, solver, network)
@@ -179,8 +179,8 @@ def test_warm_compiles_every_loop_a_request_can_reach():
 async def test_the_app_runs_blas_on_one_thread_and_gives_the_setting_back(models_dir, tmp_path):
     from threadpoolctl import threadpool_info, threadpool_limits
 
-    from service.main import create_app
-    from service.settings import Settings
+    from efiln.service.main import create_app
+    from efiln.service.settings import Settings
 
     def blas_threads():
         return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}

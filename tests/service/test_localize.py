@@ -4,8 +4,8 @@ import pytest
 
 from efiln import physics
 from efiln.solver import Localizer
-from service.batcher import INLINE_ROWS, Batcher
-from service.routes.localize import INLINE_BYTES
+from efiln.service.batcher import INLINE_ROWS, Batcher
+from efiln.service.routes.localize import INLINE_BYTES
 
 pytestmark = pytest.mark.anyio
 LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
@@ -242,7 +242,7 @@ async def test_a_fault_in_the_solver_is_not_blamed_on_the_readings(client, monke
 def test_a_plain_route_refuses_dependencies_it_would_ignore():
     from fastapi import APIRouter, Depends, Request
 
-    from service.body import PlainRoute
+    from efiln.service.body import PlainRoute
 
     router = APIRouter(route_class=PlainRoute)
 

@@ -5,8 +5,8 @@ import numpy as np
 
 from efiln import physics
 from efiln.solver import Localizer
-from training.bayes import bayes_bound
-from training.evaluate import evaluate
+from efiln.training.bayes import bayes_bound
+from efiln.training.evaluate import evaluate
 
 
 def test_evaluate_writes_report_and_metrics(tiny_bundle, tmp_path):

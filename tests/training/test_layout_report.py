@@ -1,5 +1,5 @@
 from efiln import layouts
-from training.layout_report import analyse, report
+from efiln.training.layout_report import analyse, report
 
 
 def test_the_paper_layout_loses_the_azimuth_on_its_midplane():

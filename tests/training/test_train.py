@@ -4,8 +4,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from training.config import load_config
-from training.train import train
+from efiln.training.config import load_config
+from efiln.training.train import train
 
 
 def test_loss_falls_and_bundle_lands_in_next_version(tiny_config, tmp_path):
