@@ -28,8 +28,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from efiln import physics  # noqa: E402
 from loadgen import post_script, serve, wrk  # noqa: E402
+
+from efiln import physics  # noqa: E402
 
 
 def main() -> None:
@@ -40,7 +41,9 @@ def main() -> None:
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--rows", type=int, default=1, help="readings per localize request")
     parser.add_argument("--no-refine", action="store_true", help='send "refine": false')
-    parser.add_argument("--healthz", action="store_true", help="also measure /healthz and give each variant's share of it")
+    parser.add_argument(
+        "--healthz", action="store_true", help="also measure /healthz and give each variant's share of it"
+    )
     args = parser.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-ab-"))
@@ -63,13 +66,21 @@ def main() -> None:
                     healthz[variant].append(wrk(f"{url}/healthz", args.duration, args.connections)["rps"])
                 localize[variant].append(wrk(f"{url}/v1/localize", args.duration, args.connections, lua)["rps"])
 
-    print(f"POST /v1/localize, {args.rows} reading(s) a request{', refine false' if args.no_refine else ''}, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds")
+    print(
+        f"POST /v1/localize, {args.rows} reading(s) a request{', refine false' if args.no_refine else ''}, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds"
+    )
     for variant in args.variants:
         rps = localize[variant]
-        line = f"{variant or '(this checkout)':40s} median {statistics.median(rps):9,.1f} req/s  rounds: " + ", ".join(f"{x:,.1f}" for x in rps)
+        line = f"{variant or '(this checkout)':40s} median {statistics.median(rps):9,.1f} req/s  rounds: " + ", ".join(
+            f"{x:,.1f}" for x in rps
+        )
         if args.healthz:
-            shares = [a / b for a, b in zip(rps, healthz[variant])]
-            line += f"  | share of its /healthz: median {statistics.median(shares):.0%} (" + ", ".join(f"{x:.0%}" for x in shares) + ")"
+            shares = [a / b for a, b in zip(rps, healthz[variant], strict=False)]
+            line += (
+                f"  | share of its /healthz: median {statistics.median(shares):.0%} ("
+                + ", ".join(f"{x:.0%}" for x in shares)
+                + ")"
+            )
         print(line)
 
 

@@ -75,7 +75,9 @@ def serve(env: dict[str, str], port: int | None = None, checkout: Path = ROOT):
     url = f"http://127.0.0.1:{port}"
     # PYTHONPATH: that checkout's packages, not the installed ones.
     full_env = {**os.environ, "EFILN_LOG_LEVEL": "warning", **env, "PYTHONPATH": str(checkout)}
-    server = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env, cwd=checkout)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env, cwd=checkout
+    )
     try:
         yield url, wait_ready(url)
     finally:
@@ -93,8 +95,15 @@ def parse_wrk(output: str) -> dict:
     pct = {p: seconds(v) for p, v in re.findall(r"^\s+(50|90|99)%\s+(\S+)", output, flags=re.M)}
     errors = re.search(r"Non-2xx or 3xx responses: (\d+)", output)
     socket_errors = re.search(r"Socket errors: (.*)", output)
-    return {"rps": rps, "requests": total, "p50": pct.get("50"), "p90": pct.get("90"), "p99": pct.get("99"),
-            "non_2xx": int(errors.group(1)) if errors else 0, "socket_errors": socket_errors.group(1) if socket_errors else ""}
+    return {
+        "rps": rps,
+        "requests": total,
+        "p50": pct.get("50"),
+        "p90": pct.get("90"),
+        "p99": pct.get("99"),
+        "non_2xx": int(errors.group(1)) if errors else 0,
+        "socket_errors": socket_errors.group(1) if socket_errors else "",
+    }
 
 
 def wrk(url: str, duration: int, connections: int, script: Path | None = None) -> dict:

@@ -39,10 +39,16 @@ def cases():
                     key = f"{path.parent.name}-{path.name}-{label}-refine{int(refine)}-noise{noise}"
                     fixes = localizer.localize(readings, refine=refine, noise=noise)
                     flags = np.array(["|".join(f) for f in fixes.flags])
-                    yield key, {
-                        "positions": fixes.positions, "std": fixes.std, "residual": fixes.residual,
-                        "in_domain": fixes.in_domain, "flags": flags,
-                    }
+                    yield (
+                        key,
+                        {
+                            "positions": fixes.positions,
+                            "std": fixes.std,
+                            "residual": fixes.residual,
+                            "in_domain": fixes.in_domain,
+                            "flags": flags,
+                        },
+                    )
 
 
 def main() -> None:
@@ -54,9 +60,16 @@ def main() -> None:
         print(f"saved {len(arrays) // 5} cases, {readings} readings, to {target}")
         return
     saved = np.load(target)
-    bad = [k for k in saved.files if k not in arrays or not np.array_equal(saved[k], arrays[k], equal_nan=saved[k].dtype.kind == "f")]
+    bad = [
+        k
+        for k in saved.files
+        if k not in arrays or not np.array_equal(saved[k], arrays[k], equal_nan=saved[k].dtype.kind == "f")
+    ]
     bad += [k for k in arrays if k not in saved.files]
-    print(f"{len(arrays) // 5} cases, {readings} readings: " + ("bit-identical" if not bad else f"{len(bad)} arrays differ: {bad[:10]}"))
+    print(
+        f"{len(arrays) // 5} cases, {readings} readings: "
+        + ("bit-identical" if not bad else f"{len(bad)} arrays differ: {bad[:10]}")
+    )
     sys.exit(1 if bad else 0)
 
 

@@ -24,8 +24,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from efiln import physics  # noqa: E402
 from loadgen import default_model, post_script, serve, wrk  # noqa: E402
+
+from efiln import physics  # noqa: E402
 
 
 def add_version(root: Path, source: Path, version: int, tamper: bool = False) -> Path:
@@ -52,7 +53,11 @@ def main() -> None:
     models = tmp / "models"
     shutil.copytree(ROOT / "models", models)
     newest = max((p for p in (models / "efiln").iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
-    env = {"EFILN_MODELS_DIR": str(models), "EFILN_ADMIN_KEYS": "bench-admin", "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
+    env = {
+        "EFILN_MODELS_DIR": str(models),
+        "EFILN_ADMIN_KEYS": "bench-admin",
+        "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3",
+    }
     with serve(env) as (url, _):
         layout, domain = default_model(url)
         script = post_script(tmp, "one", {"fields": physics.field(layout, domain.sample(1, np.random.default_rng(0)))})
@@ -76,8 +81,12 @@ def main() -> None:
         final = httpx.get(f"{url}/v1/models/efiln").json()
     refused = sorted(Path(p).name for r in reports for p in r["refused"])
     print(f"wrk -t2 -c{args.connections} -d{args.duration}s on /v1/localize (batch 1) while reloading every 0.5 s:")
-    print(f"  {result['requests']:,} requests, {result['rps']:,.0f} req/s, non-2xx {result['non_2xx']}, socket errors: {result['socket_errors'] or 'none'}")
-    print(f"  {len(reloads)} reloads, statuses {sorted(set(reloads))}; tampered versions refused: {sorted(set(refused))}")
+    print(
+        f"  {result['requests']:,} requests, {result['rps']:,.0f} req/s, non-2xx {result['non_2xx']}, socket errors: {result['socket_errors'] or 'none'}"
+    )
+    print(
+        f"  {len(reloads)} reloads, statuses {sorted(set(reloads))}; tampered versions refused: {sorted(set(refused))}"
+    )
     print(f"  default after: {final['default']} (versions served: {[v['version'] for v in final['versions']]})")
     shutil.rmtree(tmp, ignore_errors=True)
 

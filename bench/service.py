@@ -24,8 +24,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from efiln import physics  # noqa: E402
 from loadgen import default_model, post_script, serve, wrk  # noqa: E402
+
+from efiln import physics  # noqa: E402
 
 
 def main() -> None:
@@ -37,7 +38,10 @@ def main() -> None:
     args = parser.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-bench-"))
-    with serve({"EFILN_MODELS_DIR": args.models, "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}) as (url, ready_s):
+    with serve({"EFILN_MODELS_DIR": args.models, "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}) as (
+        url,
+        ready_s,
+    ):
         layout, domain = default_model(url)
         rng = np.random.default_rng(0)
 
@@ -48,23 +52,37 @@ def main() -> None:
             ("GET /healthz", 0, f"{url}/healthz", None),
             ("localize batch 1", 1, f"{url}/v1/localize", script("one", 1)),
             ("localize batch 1, 5 % noise", 1, f"{url}/v1/localize", script("one_noisy", 1, noise=0.05)),
-            ("localize batch 10,000, refine false", 10_000, f"{url}/v1/localize", script("big_raw", 10_000, refine=False)),
+            (
+                "localize batch 10,000, refine false",
+                10_000,
+                f"{url}/v1/localize",
+                script("big_raw", 10_000, refine=False),
+            ),
             ("localize batch 10,000, refined", 10_000, f"{url}/v1/localize", script("big", 10_000)),
         ]
         runs = {name: [] for name, *_ in cases}
         for _ in range(args.rounds):
             for name, rows, target, lua in cases:
                 runs[name].append(wrk(target, args.duration, args.connections, lua) | {"rows": rows})
-        print(f"one uvicorn worker, loopback, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds; ready after {ready_s:.1f} s")
-        print(f"{'case (median of rounds)':38s} {'req/s':>9s} {'readings/s':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'errors':>7s}")
-        for (name, rows, *_), rs in zip(cases, runs.values()):
+        print(
+            f"one uvicorn worker, loopback, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds; ready after {ready_s:.1f} s"
+        )
+        print(
+            f"{'case (median of rounds)':38s} {'req/s':>9s} {'readings/s':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'errors':>7s}"
+        )
+        for (name, rows, *_), rs in zip(cases, runs.values(), strict=False):
             rps, p50, p99 = (float(np.median([r[k] for r in rs])) for k in ("rps", "p50", "p99"))
             readings = f"{rps * rows:,.0f}" if rows else "-"
             errors = sum(r["non_2xx"] for r in rs)
-            print(f"{name:38s} {rps:9,.0f} {readings:>11s} {p50 * 1e3:8.2f} {p99 * 1e3:8.2f} {errors:7d} {' '.join(filter(None, (r['socket_errors'] for r in rs)))}")
-        shares = [one["rps"] / base["rps"] for one, base in zip(runs["localize batch 1"], runs["GET /healthz"])]
-        print("batch-1 localize throughput / healthz throughput, per round: " + ", ".join(f"{s:.0%}" for s in shares)
-              + f"; median {np.median(shares):.0%}")
+            print(
+                f"{name:38s} {rps:9,.0f} {readings:>11s} {p50 * 1e3:8.2f} {p99 * 1e3:8.2f} {errors:7d} {' '.join(filter(None, (r['socket_errors'] for r in rs)))}"
+            )
+        shares = [one["rps"] / base["rps"] for one, base in zip(runs["localize batch 1"], runs["GET /healthz"], strict=False)]
+        print(
+            "batch-1 localize throughput / healthz throughput, per round: "
+            + ", ".join(f"{s:.0%}" for s in shares)
+            + f"; median {np.median(shares):.0%}"
+        )
         for name in ("localize batch 10,000, refine false", "localize batch 10,000, refined"):
             print(f"{name} readings/s per round: " + ", ".join(f"{r['rps'] * r['rows']:,.0f}" for r in runs[name]))
     shutil.rmtree(tmp, ignore_errors=True)

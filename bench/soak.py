@@ -32,8 +32,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from efiln import physics  # noqa: E402
 from loadgen import default_model, serve  # noqa: E402
+
+from efiln import physics  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -93,7 +94,9 @@ async def run(url: str, minutes: float) -> dict:
             if r is None or r.status_code != 200:
                 return
             for target in [t["id"] for t in r.json()["targets"]]:
-                page = await timed("GET track?after", "GET", f"/v1/targets/{target}/track", params={"after": cursors[target]})
+                page = await timed(
+                    "GET track?after", "GET", f"/v1/targets/{target}/track", params={"after": cursors[target]}
+                )
                 if page is not None and page.status_code == 200:
                     cursors[target] = page.json()["next"]
                 headers = {"If-None-Match": etags[target]} if target in etags else {}
@@ -104,7 +107,13 @@ async def run(url: str, minutes: float) -> dict:
         def localize(n):
             return lambda _: timed(f"localize batch {n:,}", "POST", "/v1/localize", json=bodies[n])
 
-        schedule = [(40.0, localize(1)), (5.0, localize(100)), (0.25, localize(10_000)), (10.0, ingest), (1.0, dashboard)]
+        schedule = [
+            (40.0, localize(1)),
+            (5.0, localize(100)),
+            (0.25, localize(10_000)),
+            (10.0, ingest),
+            (1.0, dashboard),
+        ]
         end = time.perf_counter() + 60 * minutes
         pending: set[asyncio.Task] = set()
 
@@ -128,7 +137,9 @@ async def run(url: str, minutes: float) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=5.0)
-    parser.add_argument("--warmup", type=float, default=60.0, help="seconds of the same traffic before the start is measured")
+    parser.add_argument(
+        "--warmup", type=float, default=60.0, help="seconds of the same traffic before the start is measured"
+    )
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="efiln-soak-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
@@ -149,7 +160,9 @@ def main() -> None:
         sampler.join()
         end_mb = rss_mb(pid)
     errors_warm = sum(1 for r in warm.values() for s, _ in r if not (200 <= s < 400))
-    print(f"soak: {args.minutes:g} min of mixed traffic after {args.warmup:g} s of warm-up, one uvicorn worker, SQLite (warm-up errors: {errors_warm})")
+    print(
+        f"soak: {args.minutes:g} min of mixed traffic after {args.warmup:g} s of warm-up, one uvicorn worker, SQLite (warm-up errors: {errors_warm})"
+    )
     print(f"{'route':24s} {'requests':>9s} {'errors':>7s} {'p50 ms':>8s} {'p99 ms':>9s}")
     total_errors = 0
     for name, rows in results.items():
@@ -157,9 +170,13 @@ def main() -> None:
         latency = np.array([t for _, t in rows]) * 1e3
         errors = int(np.sum((statuses < 200) | (statuses >= 400)))
         total_errors += errors
-        print(f"{name:24s} {len(rows):9,d} {errors:7d} {np.percentile(latency, 50):8.1f} {np.percentile(latency, 99):9.1f}")
+        print(
+            f"{name:24s} {len(rows):9,d} {errors:7d} {np.percentile(latency, 50):8.1f} {np.percentile(latency, 99):9.1f}"
+        )
     growth = (end_mb - start_mb) / start_mb
-    print(f"errors in all: {total_errors}; resident memory {start_mb:.0f} MB at the start, {end_mb:.0f} MB at the end ({growth:+.1%})")
+    print(
+        f"errors in all: {total_errors}; resident memory {start_mb:.0f} MB at the start, {end_mb:.0f} MB at the end ({growth:+.1%})"
+    )
     print("resident memory every 30 s (MB): " + ", ".join(f"{mb:.0f}" for mb in timeline))
     shutil.rmtree(tmp, ignore_errors=True)
 

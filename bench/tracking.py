@@ -26,8 +26,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from efiln import physics  # noqa: E402
 from loadgen import default_model, serve, wrk  # noqa: E402
+
+from efiln import physics  # noqa: E402
 from efiln.service.simulator import simulate  # noqa: E402
 
 BATCH = 100
@@ -76,7 +77,9 @@ def main() -> None:
         print("1. spiral, 1.5 m/s, 10 Hz, 5 % noise (per-axis MAE, m)")
         maes = []
         for seed in range(args.seeds):
-            r = simulate(url, f"spiral-{seed}", "spiral", 1.5, 10.0, 0.05, batch=BATCH, fast=True, seed=seed, log=lambda _: None)
+            r = simulate(
+                url, f"spiral-{seed}", "spiral", 1.5, 10.0, 0.05, batch=BATCH, fast=True, seed=seed, log=lambda _: None
+            )
             maes.append(r["filtered_mae"])
             print(f"   seed {seed}: raw {r['raw_mae']}  filtered {r['filtered_mae']}")
         print(f"   worst filtered over {args.seeds} seeds: {np.max(maes, axis=0).round(3).tolist()}")
@@ -85,16 +88,22 @@ def main() -> None:
         rng = np.random.default_rng(0)
         fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
         script = tmp / "ingest.lua"
-        script.write_text(INGEST_SCRIPT.format(fields=", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())))
+        script.write_text(
+            INGEST_SCRIPT.format(fields=", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist()))
+        )
         result = wrk(f"{url}/v1/targets", args.duration, args.connections, script)
         acknowledged = (result["requests"] - result["non_2xx"]) * BATCH
-        print(f"2. ingest, batches of {BATCH}, SQLite, wrk -t2 -c{args.connections} -d{args.duration}s: "
-              f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 {result['p50'] * 1e3:.1f} ms, "
-              f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}")
+        print(
+            f"2. ingest, batches of {BATCH}, SQLite, wrk -t2 -c{args.connections} -d{args.duration}s: "
+            f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 {result['p50'] * 1e3:.1f} ms, "
+            f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}"
+        )
         before = stored_raw(url)
     with serve(env) as (url, _):
         after = stored_raw(url)
-    print(f"3. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, {after:,} after")
+    print(
+        f"3. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, {after:,} after"
+    )
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -14,7 +14,7 @@ import os
 import subprocess
 import uuid
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +61,9 @@ class ArchitectureModel(BaseModel):
     def known_choice(cls, value: str, info: ValidationInfo) -> str:
         choices = {"input_transform": INPUT_TRANSFORMS, "activation": ACTIVATIONS}[info.field_name]
         if value not in choices:
-            raise ValueError(f"unknown {info.field_name.replace('_', ' ')} {value!r}; expected one of {sorted(choices)}")
+            raise ValueError(
+                f"unknown {info.field_name.replace('_', ' ')} {value!r}; expected one of {sorted(choices)}"
+            )
         return value
 
 
@@ -129,7 +131,10 @@ def code_version() -> str:
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).parent,
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         commit = ""
@@ -174,7 +179,7 @@ def save_bundle(
         manifest = Manifest(
             name=name,
             version=version,
-            created=datetime.now(timezone.utc).replace(microsecond=0),
+            created=datetime.now(UTC).replace(microsecond=0),
             layout=layout.to_dict(),
             domain=DomainModel(**domain.to_dict()),
             normalization=NormalizationModel(
@@ -207,9 +212,7 @@ def read_manifest(path: Path) -> Manifest:
     try:
         return Manifest.model_validate(raw)
     except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(map(str, e['loc'])) or 'manifest'}: {e['msg']}" for e in exc.errors()
-        )
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'manifest'}: {e['msg']}" for e in exc.errors())
         raise BundleError(f"{manifest_path}: schema check failed: {problems}") from None
 
 
@@ -254,7 +257,7 @@ def misfit_tensors(tensors: dict[str, np.ndarray], arch: Architecture) -> str | 
     """What keeps `tensors` from being the network `arch` describes, or None."""
     sizes = [arch.inputs] + [arch.width] * (arch.hidden_layers + 1) + [3]
     expected = {}
-    for (weight, bias), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:]):
+    for (weight, bias), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:], strict=False):
         expected[weight], expected[bias] = (fan_out, fan_in), (fan_out,)
     if set(tensors) != set(expected):
         missing, unexpected = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))

@@ -15,7 +15,9 @@ def add_train(sub) -> None:
     p.add_argument("--preset", default="cpu", help="preset file in training/presets (default: cpu)")
     p.add_argument("--name", help="bundle name (default: efiln)")
     p.add_argument("--out", help="models root; the bundle lands in OUT/NAME/<next version>/")
-    p.add_argument("--layout", help="electrode layout: a preset (paper, paper-seawater, seabed-hub) or a .toml/.json file")
+    p.add_argument(
+        "--layout", help="electrode layout: a preset (paper, paper-seawater, seabed-hub) or a .toml/.json file"
+    )
     p.add_argument("--step", type=float, help="grid step in m (grid sampling)")
     p.add_argument("--points", type=int, help="number of random training points (random sampling)")
     p.add_argument("--sampling", choices=["grid", "random"])
@@ -29,7 +31,11 @@ def add_train(sub) -> None:
     p.add_argument("--hidden-layers", type=int)
     p.add_argument("--activation")
     p.add_argument("--input-transform", choices=["raw", "logdir"])
-    p.add_argument("--symmetric-scaling", action=argparse.BooleanOptionalAction, help="min-max to [-1, 1] (default of preset cpu) or [0, 1] (the paper)")
+    p.add_argument(
+        "--symmetric-scaling",
+        action=argparse.BooleanOptionalAction,
+        help="min-max to [-1, 1] (default of preset cpu) or [0, 1] (the paper)",
+    )
     p.add_argument("--loss-weights", type=float, nargs=3, metavar=("ALPHA", "BETA", "GAMMA"))
     p.add_argument("--seed", type=int)
     p.add_argument("--device", help="auto (default), cpu, cuda, cuda:1 ...")
@@ -120,8 +126,13 @@ def run_serve(args) -> None:
     # graceful stop exits 0 (what orchestrators expect), not -15.
     signal.signal(signal.SIGTERM, lambda *_: None)
     uvicorn.run(
-        "efiln.service.main:create_app", factory=True, host=args.host, port=args.port,
-        workers=settings.workers, log_level=settings.log_level, access_log=False,
+        "efiln.service.main:create_app",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=settings.workers,
+        log_level=settings.log_level,
+        access_log=False,
         timeout_graceful_shutdown=settings.shutdown_timeout_s,
     )
 
@@ -173,8 +184,17 @@ def run_simulate(args) -> None:
     from efiln.service.simulator import simulate
 
     simulate(
-        args.url, args.target, args.trajectory, args.speed, args.rate, args.noise, args.batch,
-        args.key, args.fast, args.seed, args.model,
+        args.url,
+        args.target,
+        args.trajectory,
+        args.speed,
+        args.rate,
+        args.noise,
+        args.batch,
+        args.key,
+        args.fast,
+        args.seed,
+        args.model,
     )
 
 

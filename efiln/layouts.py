@@ -50,7 +50,9 @@ class _Medium(BaseModel):
 
     @model_validator(mode="after")
     def constant_matches_kind(self):
-        wanted, other = ("permittivity", "conductivity") if self.kind == "electrostatic" else ("conductivity", "permittivity")
+        wanted, other = (
+            ("permittivity", "conductivity") if self.kind == "electrostatic" else ("conductivity", "permittivity")
+        )
         if getattr(self, wanted) is None:
             raise ValueError(f"a {self.kind} medium needs '{wanted}'")
         if getattr(self, other) is not None:

@@ -80,7 +80,7 @@ class MinMax:
     symmetric: bool = False
 
     @classmethod
-    def fit(cls, values: np.ndarray, symmetric: bool = False) -> "MinMax":
+    def fit(cls, values: np.ndarray, symmetric: bool = False) -> MinMax:
         return cls(tuple(values.min(axis=0).tolist()), tuple(values.max(axis=0).tolist()), symmetric)
 
     @cached_property
@@ -103,7 +103,7 @@ class MinMax:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "MinMax":
+    def from_dict(cls, data: dict) -> MinMax:
         return cls(tuple(map(float, data["min"])), tuple(map(float, data["max"])), bool(data.get("symmetric", False)))
 
 
@@ -153,7 +153,9 @@ class Predictor:
     tensors: the bundle's, by name (layer_names), weights (out, in).
     """
 
-    def __init__(self, tensors: dict[str, np.ndarray], arch: Architecture, feature_scale: MinMax, position_scale: MinMax):
+    def __init__(
+        self, tensors: dict[str, np.ndarray], arch: Architecture, feature_scale: MinMax, position_scale: MinMax
+    ):
         check_architecture(arch)
         self.arch = arch
         self.feature_scale = feature_scale
@@ -168,5 +170,5 @@ class Predictor:
     def predict(self, fields: np.ndarray) -> np.ndarray:
         x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64)).astype(self.layers[0][0].dtype)
         chunks = range(0, max(len(x), 1), CHUNK_ROWS)  # at least one, so no rows give (0, 3)
-        scaled = np.concatenate([mlp(x[i:i + CHUNK_ROWS], self.layers, self.activation) for i in chunks])
+        scaled = np.concatenate([mlp(x[i : i + CHUNK_ROWS], self.layers, self.activation) for i in chunks])
         return self.position_scale.inverse(scaled.astype(np.float64))

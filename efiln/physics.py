@@ -44,14 +44,14 @@ class Domain:
 
     def grid(self, step: float) -> np.ndarray:
         """Every point of a regular grid at `step` (0.5 m: 201^3 = 8.1 M points)."""
-        axes = [np.arange(lo, hi + step / 2, step) for lo, hi in zip(self.min, self.max)]
+        axes = [np.arange(lo, hi + step / 2, step) for lo, hi in zip(self.min, self.max, strict=False)]
         return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
     def to_dict(self) -> dict:
         return {"min": list(self.min), "max": list(self.max)}
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Domain":
+    def from_dict(cls, data: dict) -> Domain:
         return cls(tuple(map(float, data["min"])), tuple(map(float, data["max"])))
 
 
@@ -97,20 +97,17 @@ class Layout:
         constant_key, strength_key = MEDIA[self.medium]
         return {
             "medium": {"kind": self.medium, constant_key: self.constant},
-            "electrodes": [
-                {"position": list(e.position), strength_key: e.strength} for e in self.electrodes
-            ],
+            "electrodes": [{"position": list(e.position), strength_key: e.strength} for e in self.electrodes],
         }
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Layout":
+    def from_dict(cls, data: dict) -> Layout:
         kind = data["medium"]["kind"]
         if kind not in MEDIA:
             raise ValueError(f"unknown medium kind {kind!r}; expected one of {sorted(MEDIA)}")
         constant_key, strength_key = MEDIA[kind]
         electrodes = tuple(
-            Electrode(tuple(map(float, e["position"])), float(e[strength_key]))
-            for e in data["electrodes"]
+            Electrode(tuple(map(float, e["position"])), float(e[strength_key])) for e in data["electrodes"]
         )
         return cls(electrodes, kind, float(data["medium"][constant_key]))
 

@@ -91,7 +91,9 @@ def _solve_symmetric(xx, yy, zz, xy, xz, yz, vx, vy, vz):
 
 
 @compiled
-def _levenberg_marquardt_columns(readings, start, positions, coefficients, max_step, max_iter, tol, p, e, jac, converged):
+def _levenberg_marquardt_columns(
+    readings, start, positions, coefficients, max_step, max_iter, tol, p, e, jac, converged
+):
     for n in range(readings.shape[1]):
         mx, my, mz = readings[0, n], readings[1, n], readings[2, n]
         w = 1.0 / np.sqrt(mx * mx + my * my + mz * mz)  # relative misfits: scale-free steps and costs
@@ -110,9 +112,15 @@ def _levenberg_marquardt_columns(readings, start, positions, coefficients, max_s
             if lam > 0:  # Gauss-Newton on J^T J (= J J: J is symmetric), Marquardt-damped
                 k = 1.0 + lam
                 sx, sy, sz = _solve_symmetric(
-                    (a * a + d * d + f * f) * k, (d * d + b * b + g * g) * k, (f * f + g * g + c * c) * k,
-                    a * d + d * b + f * g, a * f + d * g + f * c, d * f + b * g + g * c,
-                    a * rx + d * ry + f * rz, d * rx + b * ry + g * rz, f * rx + g * ry + c * rz,
+                    (a * a + d * d + f * f) * k,
+                    (d * d + b * b + g * g) * k,
+                    (f * f + g * g + c * c) * k,
+                    a * d + d * b + f * g,
+                    a * f + d * g + f * c,
+                    d * f + b * g + g * c,
+                    a * rx + d * ry + f * rz,
+                    d * rx + b * ry + g * rz,
+                    f * rx + g * ry + c * rz,
                 )
             else:  # the same step undamped, straight from the square Jacobian
                 sx, sy, sz = _solve_symmetric(a, b, c, d, f, g, rx, ry, rz)
@@ -154,8 +162,17 @@ def levenberg_marquardt(
     n = readings.shape[1]
     p, e, jac, converged = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n)), np.empty(n, dtype=bool)
     _levenberg_marquardt_columns(
-        loop_input(readings), loop_input(start), layout.positions, layout.coefficients,
-        float(max_step), int(max_iter), float(tol), p, e, jac, converged,
+        loop_input(readings),
+        loop_input(start),
+        layout.positions,
+        layout.coefficients,
+        float(max_step),
+        int(max_iter),
+        float(tol),
+        p,
+        e,
+        jac,
+        converged,
     )
     return p, converged, e, jac
 
@@ -192,7 +209,15 @@ def newton_best(layout: Layout, readings: np.ndarray, start: np.ndarray, max_ste
     Returns the best positions (3, N).
     """
     best = np.empty((3, readings.shape[1]))
-    _newton_columns(loop_input(readings), loop_input(start), layout.positions, layout.coefficients, float(max_step), int(iterations), best)
+    _newton_columns(
+        loop_input(readings),
+        loop_input(start),
+        layout.positions,
+        layout.coefficients,
+        float(max_step),
+        int(iterations),
+        best,
+    )
     return best
 
 
@@ -250,7 +275,9 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return np.take_along_axis(values, np.take_along_axis(order, idx[:, None], axis=-1), axis=-1)[:, 0]
 
 
-def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor=NOISE_FLOOR, samples=POSTERIOR_SAMPLES):
+def posterior_median(
+    layout, domain: Domain, readings, centre, cov, level, floor=NOISE_FLOOR, samples=POSTERIOR_SAMPLES
+):
     """Per-axis posterior median and std under a uniform prior on `domain`.
 
     readings, centre: (3, N); cov: (3, 3, N). Importance sampling from
@@ -259,10 +286,12 @@ def posterior_median(layout, domain: Domain, readings, centre, cov, level, floor
     """
     z = standard_samples(samples)
     chol = cholesky(cov)
-    cand = np.stack([
-        centre[i][:, None] + PROPOSAL_SCALE * sum(chol[i, j][:, None] * z[j][None, :] for j in range(i + 1))
-        for i in range(3)
-    ])  # (3, N, K)
+    cand = np.stack(
+        [
+            centre[i][:, None] + PROPOSAL_SCALE * sum(chol[i, j][:, None] * z[j][None, :] for j in range(i + 1))
+            for i in range(3)
+        ]
+    )  # (3, N, K)
     e, _ = field_stacked(layout, cand)
     s = sigma(e, level, floor)
     resid = (readings[:, :, None] - e) / s
@@ -305,7 +334,9 @@ def check_readings(readings: np.ndarray) -> None:
     squared = np.einsum("ni,ni->n", readings, readings)
     zero = ~(squared > 0)
     if zero.any():
-        raise ReadingsError(f"row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position")
+        raise ReadingsError(
+            f"row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position"
+        )
     huge = ~np.isfinite(squared)
     if huge.any():
         raise ReadingsError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
@@ -322,9 +353,15 @@ class Fixes:
     flags: list[tuple[str, ...]]  # shared, immutable tuples: one per combination
     answerable: np.ndarray  # (N,) bool: position, std and residual all finite in float64
 
-    def rows(self, start: int, end: int) -> "Fixes":
-        return Fixes(self.positions[start:end], self.std[start:end], self.residual[start:end],
-                     self.in_domain[start:end], self.flags[start:end], self.answerable[start:end])
+    def rows(self, start: int, end: int) -> Fixes:
+        return Fixes(
+            self.positions[start:end],
+            self.std[start:end],
+            self.residual[start:end],
+            self.in_domain[start:end],
+            self.flags[start:end],
+            self.answerable[start:end],
+        )
 
     def first_unanswerable(self) -> int | None:
         """The first row with no finite answer (readings at the edge of float64's range), or None."""
@@ -342,11 +379,11 @@ class Localizer:
         lo, hi = np.asarray(domain.min), np.asarray(domain.max)
         self.span = float(np.max(hi - lo))
         self.max_step = 0.1 * self.span
-        axes = [np.linspace(a + 0.15 * (b - a), b - 0.15 * (b - a), 3) for a, b in zip(lo, hi)]
+        axes = [np.linspace(a + 0.15 * (b - a), b - 0.15 * (b - a), 3) for a, b in zip(lo, hi, strict=False)]
         self.restarts = np.stack(np.meshgrid(*axes, indexing="ij")).reshape(3, -1)
 
     @classmethod
-    def from_bundle(cls, bundle, **kwargs) -> "Localizer":
+    def from_bundle(cls, bundle, **kwargs) -> Localizer:
         return cls(bundle.predictor, bundle.layout, bundle.domain, **kwargs)
 
     def localize(self, readings: np.ndarray, refine: bool = True, noise: float = 0.0) -> Fixes:
@@ -484,7 +521,11 @@ def _flag_codes(p, unit_cov, converged, residual, in_domain, noise, span, codes)
         # The variance along the azimuth: the horizontal tangent (-y, x, 0).
         norm = max(np.sqrt(p[0, n] ** 2 + p[1, n] ** 2), 1e-300)
         tx, ty = -p[1, n] / norm, p[0, n] / norm
-        azimuth_var = tx * tx * unit_cov[0, 0, n] + tx * ty * (unit_cov[0, 1, n] + unit_cov[1, 0, n]) + ty * ty * unit_cov[1, 1, n]
+        azimuth_var = (
+            tx * tx * unit_cov[0, 0, n]
+            + tx * ty * (unit_cov[0, 1, n] + unit_cov[1, 0, n])
+            + ty * ty * unit_cov[1, 1, n]
+        )
         unobservable = not (np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * span)  # NaN included
         along_azimuth = azimuth_var >= AZIMUTH_SHARE * total
         codes[n] = (

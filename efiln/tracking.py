@@ -33,7 +33,9 @@ class FilterParams(BaseModel):
     gate: float = Field(DEFAULT_GATE, gt=0, description="Mahalanobis d^2 above which a fix is rejected as an outlier")
     reset_after: int = Field(5, ge=1, description="consecutive rejected fixes that restart the filter")
     max_gap_s: float = Field(10.0, gt=0, description="a longer gap between fixes restarts the filter")
-    min_std: float = Field(1e-3, gt=0, description="floor on a fix's std, m (a noise-free fix is not infinitely precise)")
+    min_std: float = Field(
+        1e-3, gt=0, description="floor on a fix's std, m (a noise-free fix is not infinitely precise)"
+    )
 
 
 @dataclass
@@ -60,13 +62,23 @@ class TrackState:
     rejected: int = 0
 
     def to_dict(self) -> dict:
-        return {"t": self.t, "position": self.position, "velocity": self.velocity,
-                "covariance": self.covariance, "rejected": self.rejected}
+        return {
+            "t": self.t,
+            "position": self.position,
+            "velocity": self.velocity,
+            "covariance": self.covariance,
+            "rejected": self.rejected,
+        }
 
     @classmethod
-    def from_dict(cls, data: dict) -> "TrackState":
-        return cls(data["t"], list(data["position"]), list(data["velocity"]),
-                   [list(c) for c in data["covariance"]], int(data["rejected"]))
+    def from_dict(cls, data: dict) -> TrackState:
+        return cls(
+            data["t"],
+            list(data["position"]),
+            list(data["velocity"]),
+            [list(c) for c in data["covariance"]],
+            int(data["rejected"]),
+        )
 
 
 class ConstantVelocityFilter:
@@ -76,7 +88,7 @@ class ConstantVelocityFilter:
 
     def _restart(self, t: float, position, std) -> Estimate:
         s = self.state
-        v0 = self.params.initial_speed_std ** 2
+        v0 = self.params.initial_speed_std**2
         s.t, s.position, s.velocity, s.rejected = t, list(position), [0.0, 0.0, 0.0], 0
         s.covariance = [[sd * sd, 0.0, v0] for sd in std]
         return self._estimate(("reset",))
@@ -84,8 +96,12 @@ class ConstantVelocityFilter:
     def _estimate(self, flags: tuple[str, ...]) -> Estimate:
         s = self.state
         return Estimate(
-            s.t, list(s.position), list(s.velocity),
-            [math.sqrt(c[0]) for c in s.covariance], [math.sqrt(c[2]) for c in s.covariance], flags,
+            s.t,
+            list(s.position),
+            list(s.velocity),
+            [math.sqrt(c[0]) for c in s.covariance],
+            [math.sqrt(c[2]) for c in s.covariance],
+            flags,
         )
 
     def update(self, t: float, position, std) -> Estimate:
@@ -101,7 +117,7 @@ class ConstantVelocityFilter:
             return self._restart(t, position, std)
         dt = t - s.t
         q = prm.process_noise
-        q11, q12, q22 = q * dt ** 3 / 3, q * dt ** 2 / 2, q * dt
+        q11, q12, q22 = q * dt**3 / 3, q * dt**2 / 2, q * dt
         predicted = []
         d2 = 0.0
         for a in range(3):

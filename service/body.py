@@ -15,7 +15,6 @@ import orjson
 from fastapi import Request, Response
 from fastapi.routing import APIRoute
 
-
 NUMBER_TYPES = {int, float}
 
 
@@ -39,7 +38,9 @@ def answer(content, status_code: int = 200, headers: dict[str, str] | None = Non
     """A JSON response by orjson, numpy arrays included."""
     return Response(
         orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY),
-        status_code=status_code, headers=headers, media_type="application/json",
+        status_code=status_code,
+        headers=headers,
+        media_type="application/json",
     )
 
 
@@ -127,7 +128,10 @@ def timed_vectors(body: dict, key: str, max_rows: int, vector_key: str) -> tuple
     times = [item["t"] for item in value]
     kinds = set(map(type, times))
     if not kinds <= NUMBER_TYPES:
-        raise ApiError(422, f"every 't' in {key!r} must be a number (seconds); found {', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))}")
+        raise ApiError(
+            422,
+            f"every 't' in {key!r} must be a number (seconds); found {', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))}",
+        )
     try:
         t = np.array(times, dtype=np.float64)
     except OverflowError:
@@ -149,7 +153,9 @@ def _as_vectors(value: list, key: str) -> np.ndarray:
     flat = list(chain.from_iterable(value))
     kinds = set(map(type, flat))
     if not kinds <= NUMBER_TYPES:  # bool is not int here: type(True) is bool
-        raise ApiError(422, f"{key!r} holds non-numeric values ({', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))})")
+        raise ApiError(
+            422, f"{key!r} holds non-numeric values ({', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))})"
+        )
     try:
         array = np.array(flat, dtype=np.float64).reshape(-1, 3)
     except OverflowError:

@@ -52,7 +52,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:  # an unreachable store must not keep localization down: ingest retries it
             app.state.store.ensure_schema()
         except StoreUnavailable:
-            log.error("store %s unreachable at start; localization serves, ingest answers 503 until it returns", settings.database_url.split("@")[-1])
+            log.error(
+                "store %s unreachable at start; localization serves, ingest answers 503 until it returns",
+                settings.database_url.split("@")[-1],
+            )
         # Everything loaded so far lives as long as the process: keep the
         # cyclic collector from rescanning it on every full collection, and
         # let it run less often (a 10,000-row body parses into 40,000 lists
@@ -80,7 +83,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.localize_slots = asyncio.Semaphore(settings.localize_concurrency)
     errors.install(app)
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"])
+        app.add_middleware(
+            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"]
+        )
     app.add_middleware(MetricsMiddleware)
     for module in (localize, health, models, forward, targets, v2, dashboard):
         app.include_router(module.router)

@@ -12,7 +12,9 @@ from prometheus_client import Counter, Histogram
 
 REQUESTS = Counter("efiln_requests_total", "HTTP requests", ["route", "method", "status", "model"])
 LATENCY = Histogram(
-    "efiln_request_seconds", "HTTP request latency", ["route", "method"],
+    "efiln_request_seconds",
+    "HTTP request latency",
+    ["route", "method"],
     buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
 )
 ROWS = Counter("efiln_rows_total", "Readings localized or positions forwarded", ["route", "model"])

@@ -65,7 +65,7 @@ class Registry:
     pins: dict[str, int] = field(default_factory=dict)  # name -> pinned default version
 
     @classmethod
-    def scan(cls, models_dir: Path, default_name: str, previous: "Registry | None" = None) -> "Registry":
+    def scan(cls, models_dir: Path, default_name: str, previous: Registry | None = None) -> Registry:
         """Load and verify every bundle under `models_dir`; log and skip bad ones.
 
         With `previous`, a bundle whose manifest (and so its weights' hash) is
@@ -116,10 +116,12 @@ class Registry:
                 log.error("ignored pin %s: version %r is not served", pin_path, text)
         return pins
 
-    def pinned(self, name: str, version: int) -> "Registry":
+    def pinned(self, name: str, version: int) -> Registry:
         """Write `version` into models/<name>/DEFAULT; a registry with it as the default."""
         if version not in self.models.get(name, {}):
-            raise UnknownModel(f"model {name!r} has no version {version}; known: {sorted(self.models.get(name, {}), reverse=True)}")
+            raise UnknownModel(
+                f"model {name!r} has no version {version}; known: {sorted(self.models.get(name, {}), reverse=True)}"
+            )
         folder = Path(self.models[name][version].bundle.path).parent
         try:
             with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, prefix=".pin-") as tmp:
@@ -175,7 +177,9 @@ def reload(current: Registry) -> tuple[Registry, dict]:
     """
     fresh = Registry.scan(current.models_dir, current.default_name, previous=current)
     if current.ready and not fresh.ready:
-        raise ReloadRefused(f"reload refused: no servable version of the default model {current.default_name!r} would remain")
+        raise ReloadRefused(
+            f"reload refused: no servable version of the default model {current.default_name!r} would remain"
+        )
     if fresh.ready:
         fresh.warm()
     before, after = current.labels(), fresh.labels()
@@ -186,5 +190,7 @@ def reload(current: Registry) -> tuple[Registry, dict]:
         "refused": fresh.refused,
         "defaults": {name: str(fresh.default_version(name)) for name in sorted(fresh.models)},
     }
-    log.info("models reloaded: %s loaded, %s removed, %s refused", report["loaded"], report["removed"], sorted(fresh.refused))
+    log.info(
+        "models reloaded: %s loaded, %s removed, %s refused", report["loaded"], report["removed"], sorted(fresh.refused)
+    )
     return fresh, report

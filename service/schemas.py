@@ -98,7 +98,9 @@ class IngestRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     readings: list[TimedReading] = Field(min_length=1, description="any order; repeated times are skipped")
     model: str | None = Field(None, description="'name' or 'name@version'; the default bundle otherwise")
-    noise: float | None = Field(None, ge=0, le=1, description="relative noise of the readings; EFILN_INGEST_NOISE otherwise")
+    noise: float | None = Field(
+        None, ge=0, le=1, description="relative noise of the readings; EFILN_INGEST_NOISE otherwise"
+    )
 
 
 class Fix(BaseModel):
@@ -108,7 +110,9 @@ class Fix(BaseModel):
     std: Vector = Field(description="1-sigma per axis, m")
     residual: float = Field(description="|E(p) - E| / |E| of the position against its reading")
     in_domain: bool
-    flags: list[str] = Field(description="localizer flags; 'late' on a raw fix older than the filter; 'gated' or 'reset' on a filtered fix")
+    flags: list[str] = Field(
+        description="localizer flags; 'late' on a raw fix older than the filter; 'gated' or 'reset' on a filtered fix"
+    )
     model: str = Field(description="name@version of the bundle that localized it")
     velocity: Vector | None = Field(None, description="filtered fixes only: [vx, vy, vz] in m/s")
     velocity_std: Vector | None = Field(None, description="filtered fixes only: 1-sigma per axis, m/s")
@@ -146,13 +150,15 @@ class ReloadReport(BaseModel):
     loaded: list[str] = Field(description="name@version newly served")
     removed: list[str] = Field(description="name@version no longer on disk, no longer served")
     unchanged: list[str]
-    refused: dict[str, str] = Field(description="bundle path -> why it was refused (a served version refused on disk keeps serving from memory)")
+    refused: dict[str, str] = Field(
+        description="bundle path -> why it was refused (a served version refused on disk keeps serving from memory)"
+    )
     defaults: dict[str, str] = Field(description="name -> default version after the reload")
 
 
 class PinRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    version: str = Field(description="the version to make the default, e.g. \"2\"")
+    version: str = Field(description='the version to make the default, e.g. "2"')
 
 
 class V2ServerMetadata(BaseModel):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-
 from typing import Annotated
 
 from pydantic import Field, field_validator
@@ -21,22 +20,53 @@ class Settings(BaseSettings):
     max_rows: int = Field(100_000, gt=0, description="most readings in one request (413 beyond)")
     max_body_bytes: int = Field(32 * 1024 * 1024, gt=0, description="largest request body (413 beyond)")
     default_noise: float = Field(0.0, ge=0, description="relative noise assumed when a request states none")
-    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated allowed origins")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="comma-separated allowed origins"
+    )
     log_level: str = Field("info", description="uvicorn and service log level")
     workers: int = Field(1, gt=0, description="uvicorn worker processes")
-    shutdown_timeout_s: float = Field(30.0, gt=0, description="on SIGTERM, how long requests in flight may take to finish")
-    batch_window_ms: float = Field(0.0, ge=0, le=100, description="how long small requests wait for others to share one solver call; 0: those that reach it in the same turn of the event loop")
-    database_url: str = Field("sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db")
-    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated keys; when set, ingest needs one")
-    admin_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="comma-separated keys for the admin routes (reload, pin default); none: those routes are off")
+    shutdown_timeout_s: float = Field(
+        30.0, gt=0, description="on SIGTERM, how long requests in flight may take to finish"
+    )
+    batch_window_ms: float = Field(
+        0.0,
+        ge=0,
+        le=100,
+        description="how long small requests wait for others to share one solver call; 0: those that reach it in the same turn of the event loop",
+    )
+    database_url: str = Field(
+        "sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db"
+    )
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="comma-separated keys; when set, ingest needs one"
+    )
+    admin_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="comma-separated keys for the admin routes (reload, pin default); none: those routes are off",
+    )
     protect_reads: bool = Field(False, description="with api_keys set, reads of targets need a key too")
-    ingest_noise: float = Field(0.05, ge=0, le=1, description="relative noise ingest assumes when a batch states none (the filter needs an error bar)")
+    ingest_noise: float = Field(
+        0.05,
+        ge=0,
+        le=1,
+        description="relative noise ingest assumes when a batch states none (the filter needs an error bar)",
+    )
     track_process_noise: float = Field(0.02, gt=0, description="tracking filter: white-acceleration density, m^2/s^3")
-    track_gate: float = Field(16.27, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier")
+    track_gate: float = Field(
+        16.27, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier"
+    )
     track_reset_after: int = Field(5, ge=1, description="tracking filter: outliers in a row that restart it")
     track_max_gap_s: float = Field(10.0, gt=0, description="tracking filter: a longer gap between fixes restarts it")
-    localize_concurrency: int = Field(2, ge=1, description="large localize or v2 infer requests (bodies over 4 kB, or over 64 readings) solved at once in worker threads; more wait their turn")
-    ingest_concurrency: int = Field(2, ge=1, description="ingest batches computed at once; more wait their turn (oversubscribing the cores is slower)")
+    localize_concurrency: int = Field(
+        2,
+        ge=1,
+        description="large localize or v2 infer requests (bodies over 4 kB, or over 64 readings) solved at once in worker threads; more wait their turn",
+    )
+    ingest_concurrency: int = Field(
+        2,
+        ge=1,
+        description="ingest batches computed at once; more wait their turn (oversubscribing the cores is slower)",
+    )
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
 
     @field_validator("cors_origins", "api_keys", "admin_keys", mode="before")
@@ -49,8 +79,10 @@ class Settings(BaseSettings):
     @property
     def filter_params(self) -> FilterParams:
         return FilterParams(
-            process_noise=self.track_process_noise, gate=self.track_gate,
-            reset_after=self.track_reset_after, max_gap_s=self.track_max_gap_s,
+            process_noise=self.track_process_noise,
+            gate=self.track_gate,
+            reset_after=self.track_reset_after,
+            max_gap_s=self.track_max_gap_s,
         )
 
 

@@ -19,9 +19,18 @@ from efiln import physics, trajectories
 
 
 def simulate(
-    url: str, target: str, trajectory: str = "spiral", speed: float = 1.5, rate: float = 10.0,
-    noise: float = 0.05, batch: int = 10, key: str | None = None, fast: bool = False, seed: int = 0,
-    model: str | None = None, log=print,
+    url: str,
+    target: str,
+    trajectory: str = "spiral",
+    speed: float = 1.5,
+    rate: float = 10.0,
+    noise: float = 0.05,
+    batch: int = 10,
+    key: str | None = None,
+    fast: bool = False,
+    seed: int = 0,
+    model: str | None = None,
+    log=print,
 ) -> dict:
     if trajectory not in trajectories.TRAJECTORIES:
         raise ValueError(f"unknown trajectory {trajectory!r}; expected one of {sorted(trajectories.TRAJECTORIES)}")
@@ -36,13 +45,17 @@ def simulate(
         # Real time starts now; a fast replay is a flight that has just ended (no fix from the future).
         start = time.time() - (times[-1] if fast else 0.0)
         raw, filtered = {}, {}
-        log(f"{target}: flying {trajectory} at {speed} m/s, {len(times)} readings at {rate} Hz, {noise:.0%} noise -> {url}")
+        log(
+            f"{target}: flying {trajectory} at {speed} m/s, {len(times)} readings at {rate} Hz, {noise:.0%} noise -> {url}"
+        )
         for first in range(0, len(times), batch):
             chunk = slice(first, first + batch)
             if not fast:  # post each batch when its last reading has been taken
                 time.sleep(max(0.0, start + times[chunk][-1] - time.time()))
             body = {
-                "readings": [{"t": start + t, "field": f} for t, f in zip(times[chunk].tolist(), readings[chunk].tolist())],
+                "readings": [
+                    {"t": start + t, "field": f} for t, f in zip(times[chunk].tolist(), readings[chunk].tolist(), strict=False)
+                ],
                 "noise": noise,
             }
             if model:
@@ -56,5 +69,7 @@ def simulate(
         have = np.array([t in fixes for t in stamps.tolist()])
         got = np.array([fixes[t] for t in stamps[have].tolist()])
         summary[f"{name}_mae"] = np.abs(got - truth[have]).mean(axis=0).round(4).tolist() if have.any() else None
-    log(f"{target}: posted {len(times)} readings; per-axis MAE raw {summary['raw_mae']} m, filtered {summary['filtered_mae']} m")
+    log(
+        f"{target}: posted {len(times)} readings; per-axis MAE raw {summary['raw_mae']} m, filtered {summary['filtered_mae']} m"
+    )
     return summary

@@ -32,8 +32,22 @@ from dataclasses import dataclass
 
 import orjson
 from sqlalchemy import (
-    BigInteger, Boolean, Column, Float, ForeignKey, Integer, MetaData, String, Table, Text,
-    UniqueConstraint, create_engine, event, insert, select, update,
+    BigInteger,
+    Boolean,
+    Column,
+    Float,
+    ForeignKey,
+    Integer,
+    MetaData,
+    String,
+    Table,
+    Text,
+    UniqueConstraint,
+    create_engine,
+    event,
+    insert,
+    select,
+    update,
 )
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Connection, Engine
@@ -54,7 +68,8 @@ SCHEMA_VERSION = 1
 metadata = MetaData()
 
 targets = Table(
-    "efiln_targets", metadata,
+    "efiln_targets",
+    metadata,
     Column("id", String(128), primary_key=True),
     Column("raw_count", Integer, nullable=False),
     Column("filter_state", Text, nullable=True),  # TrackState as JSON
@@ -64,16 +79,25 @@ targets = Table(
 )
 
 fixes = Table(
-    "efiln_fixes", metadata,
+    "efiln_fixes",
+    metadata,
     # The key is also the track's index: a page is one range of (target, kind, seq).
     Column("target_id", String(128), ForeignKey(targets.c.id), primary_key=True),
     Column("kind", String(8), primary_key=True),  # raw | filtered
     Column("seq", BigInteger, primary_key=True, autoincrement=False),  # per target, across kinds: 1, 2, 3 ...
     Column("t", Float(53), nullable=False),
-    Column("x", Float(53), nullable=False), Column("y", Float(53), nullable=False), Column("z", Float(53), nullable=False),
-    Column("sx", Float(53), nullable=False), Column("sy", Float(53), nullable=False), Column("sz", Float(53), nullable=False),
-    Column("vx", Float(53)), Column("vy", Float(53)), Column("vz", Float(53)),
-    Column("svx", Float(53)), Column("svy", Float(53)), Column("svz", Float(53)),
+    Column("x", Float(53), nullable=False),
+    Column("y", Float(53), nullable=False),
+    Column("z", Float(53), nullable=False),
+    Column("sx", Float(53), nullable=False),
+    Column("sy", Float(53), nullable=False),
+    Column("sz", Float(53), nullable=False),
+    Column("vx", Float(53)),
+    Column("vy", Float(53)),
+    Column("vz", Float(53)),
+    Column("svx", Float(53)),
+    Column("svy", Float(53)),
+    Column("svz", Float(53)),
     Column("residual", Float(53), nullable=False),
     Column("in_domain", Boolean, nullable=False),
     Column("flags", Text, nullable=False),  # comma-separated
@@ -146,7 +170,9 @@ class Store:
         self.url = url
         self.filter_params = filter_params or FilterParams()
         self.is_sqlite = url.startswith("sqlite")
-        kwargs = {} if self.is_sqlite else {"pool_pre_ping": True, "pool_size": 8, "connect_args": {"connect_timeout": 3}}
+        kwargs = (
+            {} if self.is_sqlite else {"pool_pre_ping": True, "pool_size": 8, "connect_args": {"connect_timeout": 3}}
+        )
         self.engine = create_engine(url, **kwargs)
         if self.is_sqlite:
             _sqlite_pragmas(self.engine)
@@ -232,12 +258,15 @@ class Store:
         conn.execute(dialect.insert(targets).values(id=target_id, raw_count=0, last_seq=0).on_conflict_do_nothing())
         row = conn.execute(select(targets).where(targets.c.id == target_id).with_for_update()).one()
         # The batch is time-sorted: one range query finds any time already stored.
-        stored_times = set(conn.execute(
-            select(fixes.c.t).where(
-                fixes.c.target_id == target_id, fixes.c.kind == "raw",
-                fixes.c.t.between(readings[0].t, readings[-1].t),
-            )
-        ).scalars())
+        stored_times = set(
+            conn.execute(
+                select(fixes.c.t).where(
+                    fixes.c.target_id == target_id,
+                    fixes.c.kind == "raw",
+                    fixes.c.t.between(readings[0].t, readings[-1].t),
+                )
+            ).scalars()
+        )
         fresh = [i for i, r in enumerate(readings) if r.t not in stored_times]
         skipped = [{"t": r.t, "reason": "duplicate"} for r in readings if r.t in stored_times]
 
@@ -254,11 +283,23 @@ class Store:
                 estimates_at.append((i, track.update(r.t, r.position, r.std)))
         if estimates_at:
             residuals = misfit([i for i, _ in estimates_at], [e.position for _, e in estimates_at])
-            for (i, e), residual in zip(estimates_at, residuals):
-                filtered_rows.append(_row(
-                    target_id, "filtered", e.t, e.position, e.std, float(residual),
-                    readings[i].in_domain, e.flags, model, now, e.velocity, e.velocity_std,
-                ))
+            for (i, e), residual in zip(estimates_at, residuals, strict=False):
+                filtered_rows.append(
+                    _row(
+                        target_id,
+                        "filtered",
+                        e.t,
+                        e.position,
+                        e.std,
+                        float(residual),
+                        readings[i].in_domain,
+                        e.flags,
+                        model,
+                        now,
+                        e.velocity,
+                        e.velocity_std,
+                    )
+                )
         # Sequence numbers are the target's own, handed out under its row lock.
         for seq, values in enumerate(raw_rows + filtered_rows, start=row.last_seq + 1):
             values["seq"] = seq
@@ -280,16 +321,27 @@ class Store:
 
     def list_targets(self) -> list[dict]:
         def work(conn):
-            rows = conn.execute(select(targets.c.id, targets.c.raw_count, targets.c.last_filtered, targets.c.last_raw).order_by(targets.c.id))
+            rows = conn.execute(
+                select(targets.c.id, targets.c.raw_count, targets.c.last_filtered, targets.c.last_raw).order_by(
+                    targets.c.id
+                )
+            )
             return [
-                {"id": r.id, "count": r.raw_count,
-                 "last_fix": orjson.loads(r.last_filtered or r.last_raw) if (r.last_filtered or r.last_raw) else None}
+                {
+                    "id": r.id,
+                    "count": r.raw_count,
+                    "last_fix": orjson.loads(r.last_filtered or r.last_raw)
+                    if (r.last_filtered or r.last_raw)
+                    else None,
+                }
                 for r in rows
             ]
+
         return self._run(work)
 
     def latest(self, target_id: str, kind: str) -> dict:
         """The newest fix of `kind` (its seq makes the ETag)."""
+
         def work(conn):
             row = conn.execute(select(targets).where(targets.c.id == target_id)).first()
             if row is None:
@@ -298,10 +350,14 @@ class Store:
             if text is None:
                 raise UnknownTarget(f"target {target_id!r} has no {kind} fix yet")
             return orjson.loads(text)
+
         return self._run(work)
 
-    def track(self, target_id: str, kind: str, after: int, start: float | None, end: float | None, limit: int) -> tuple[list[dict], int]:
+    def track(
+        self, target_id: str, kind: str, after: int, start: float | None, end: float | None, limit: int
+    ) -> tuple[list[dict], int]:
         """Fixes of `kind` stored after cursor `after`, oldest first; and the next cursor."""
+
         def work(conn):
             if conn.execute(select(targets.c.id).where(targets.c.id == target_id)).first() is None:
                 raise UnknownTarget(f"no target {target_id!r}")
@@ -312,23 +368,39 @@ class Store:
                 query = query.where(fixes.c.t <= end)
             rows = conn.execute(query.order_by(fixes.c.seq).limit(limit)).mappings().all()
             return [fix_json(r) for r in rows], (rows[-1]["seq"] if rows else after)
+
         return self._run(work)
 
     def dispose(self) -> None:
         self.engine.dispose()
 
 
-def _row(target_id, kind, t, position, std, residual, in_domain, flags, model, now, velocity=None, velocity_std=None) -> dict:
+def _row(
+    target_id, kind, t, position, std, residual, in_domain, flags, model, now, velocity=None, velocity_std=None
+) -> dict:
     velocity = velocity or [None] * 3
     velocity_std = velocity_std or [None] * 3
     return {
-        "target_id": target_id, "kind": kind, "t": float(t),
-        "x": position[0], "y": position[1], "z": position[2],
-        "sx": std[0], "sy": std[1], "sz": std[2],
-        "vx": velocity[0], "vy": velocity[1], "vz": velocity[2],
-        "svx": velocity_std[0], "svy": velocity_std[1], "svz": velocity_std[2],
-        "residual": float(residual), "in_domain": bool(in_domain), "flags": ",".join(flags),
-        "model": model, "received": now,
+        "target_id": target_id,
+        "kind": kind,
+        "t": float(t),
+        "x": position[0],
+        "y": position[1],
+        "z": position[2],
+        "sx": std[0],
+        "sy": std[1],
+        "sz": std[2],
+        "vx": velocity[0],
+        "vy": velocity[1],
+        "vz": velocity[2],
+        "svx": velocity_std[0],
+        "svy": velocity_std[1],
+        "svz": velocity_std[2],
+        "residual": float(residual),
+        "in_domain": bool(in_domain),
+        "flags": ",".join(flags),
+        "model": model,
+        "received": now,
     }
 
 

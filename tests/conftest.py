@@ -14,9 +14,20 @@ def tiny_config():
 
     def make(out, **overrides):
         values = dict(
-            out=str(out), sampling="random", points=3000, input_transform="logdir", width=16,
-            hidden_layers=1, adam_steps=300, adam_lr=3e-3, batch_size=512, lbfgs_iters=20,
-            lbfgs_lr=1.0, lbfgs_points=1000, eval_points=500, seed=7,
+            out=str(out),
+            sampling="random",
+            points=3000,
+            input_transform="logdir",
+            width=16,
+            hidden_layers=1,
+            adam_steps=300,
+            adam_lr=3e-3,
+            batch_size=512,
+            lbfgs_iters=20,
+            lbfgs_lr=1.0,
+            lbfgs_points=1000,
+            eval_points=500,
+            seed=7,
         )
         values.update(overrides)
         return load_config("paper", values)

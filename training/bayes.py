@@ -40,11 +40,11 @@ def posterior_estimates(layout, domain, truth, reading, level, half_width=8.0):
     half = np.full(3, half_width)
     while True:
         lo, hi = np.maximum(truth - half, lo_d), np.minimum(truth + half, hi_d)
-        axes = [np.linspace(a, b, GRID) for a, b in zip(lo, hi)]
+        axes = [np.linspace(a, b, GRID) for a, b in zip(lo, hi, strict=False)]
         gx, gy, gz = np.meshgrid(*axes, indexing="ij")
         e, _ = physics.field_stacked(layout, np.stack([gx, gy, gz]))
         logp = np.zeros_like(gx)
-        for comp, measured in zip(e, reading):
+        for comp, measured in zip(e, reading, strict=False):
             s = level * np.abs(comp)
             logp += -0.5 * ((measured - comp) / s) ** 2 - np.log(s)
         post = np.exp(logp - logp.max())
@@ -68,7 +68,7 @@ def posterior_estimates(layout, domain, truth, reading, level, half_width=8.0):
 
 def bayes_bound(layout, domain, truth: np.ndarray, readings: np.ndarray, level: float) -> dict:
     """Per-axis MAE of the posterior median and RMSE of the posterior mean."""
-    medians, means = zip(*(posterior_estimates(layout, domain, t, r, level) for t, r in zip(truth, readings)))
+    medians, means = zip(*(posterior_estimates(layout, domain, t, r, level) for t, r in zip(truth, readings, strict=False)), strict=False)
     medians, means = np.array(medians), np.array(means)
     return {
         "points": int(len(truth)),

@@ -12,8 +12,8 @@ report.md with PNGs beside the bundle.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -109,7 +109,9 @@ def calibration(truth: np.ndarray, fixes) -> dict:
     return {"within_1sigma": float(np.mean(ratio <= 1)), "within_2sigma": float(np.mean(ratio <= 2))}
 
 
-def evaluate(path: Path | str, points: int = 20000, seed: int = 12345, tail_points: int = 100_000, bayes_points: int = 1000) -> dict:
+def evaluate(
+    path: Path | str, points: int = 20000, seed: int = 12345, tail_points: int = 100_000, bayes_points: int = 1000
+) -> dict:
     """Evaluate a bundle, write report.md and PNGs beside it, update its manifest."""
     path = Path(path)
     bundle = load_bundle(path)
@@ -157,10 +159,17 @@ def evaluate(path: Path | str, points: int = 20000, seed: int = 12345, tail_poin
     out_of_domain = {"points": int(len(outside)), "flagged_out": float(np.mean(~out_fixes.in_domain))}
 
     paths = trajectory_plot(bundle, network, 0.0, rng, path / "trajectories.png")
-    metrics = {"evaluation": {
-        "seed": seed, "points": points, "by_noise": table, "noise_free_tail": tail,
-        "bayes": bayes, "out_of_domain": out_of_domain, "trajectories": paths,
-    }}
+    metrics = {
+        "evaluation": {
+            "seed": seed,
+            "points": points,
+            "by_noise": table,
+            "noise_free_tail": tail,
+            "bayes": bayes,
+            "out_of_domain": out_of_domain,
+            "trajectories": paths,
+        }
+    }
     update_metrics(path, metrics)
     write_report(bundle, metrics["evaluation"], path / "report.md")
     return metrics
@@ -184,19 +193,27 @@ def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
         lines += [fmt_row(label, metrics) for label, metrics in rows.items()]
         if "calibration" in rows["refined"]:
             c = rows["refined"]["calibration"]
-            lines += ["", f"Reported std: {c['within_1sigma']:.1%} of per-axis errors within 1 sigma, "
-                      f"{c['within_2sigma']:.1%} within 2 sigma (Gaussian: 68.3 %, 95.4 %)."]
+            lines += [
+                "",
+                f"Reported std: {c['within_1sigma']:.1%} of per-axis errors within 1 sigma, "
+                f"{c['within_2sigma']:.1%} within 2 sigma (Gaussian: 68.3 %, 95.4 %).",
+            ]
         lines.append("")
     t = ev["noise_free_tail"]
     lines += [
-        f"## Noise-free refined tail ({t['points']} points)", "",
+        f"## Noise-free refined tail ({t['points']} points)",
+        "",
         f"3-D error: p50 {t['error_3d']['p50']:.2e} m, p99 {t['error_3d']['p99']:.2e} m, "
         f"p99.9 {t['error_3d']['p99.9']:.2e} m, max {t['error_3d']['max']:.2e} m; "
-        f"{t['not_converged']} rows not converged.", "",
-        "## The Bayes bound (same readings for every row)", "",
+        f"{t['not_converged']} rows not converged.",
+        "",
+        "## The Bayes bound (same readings for every row)",
+        "",
         "Per-axis MAE of the posterior median under a uniform prior on the domain, summed on a fine grid "
-        "(training/bayes.py): no estimator can do better from one reading on average.", "",
-        "| noise | estimator | MAE x / y / z (m) | vs bound |", "|---|---|---|---|",
+        "(training/bayes.py): no estimator can do better from one reading on average.",
+        "",
+        "| noise | estimator | MAE x / y / z (m) | vs bound |",
+        "|---|---|---|---|",
     ]
     for noise, rows in ev["bayes"].items():
         bound = np.array(rows["bayes"]["mae"])
@@ -208,8 +225,12 @@ def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
             ratio = " / ".join(f"{r:.3f}" for r in mae / bound)
             lines.append(f"| {float(noise):.0%} | {label} | {mae[0]:.3f} / {mae[1]:.3f} / {mae[2]:.3f} | {ratio} |")
     o = ev["out_of_domain"]
-    lines += ["", f"Readings from {o['points']} points 15-40 m outside the domain: "
-              f"{o['flagged_out']:.1%} answered `in_domain: false`.", ""]
+    lines += [
+        "",
+        f"Readings from {o['points']} points 15-40 m outside the domain: "
+        f"{o['flagged_out']:.1%} answered `in_domain: false`.",
+        "",
+    ]
     lines += ["## Trajectories (noise-free, network)", "", header, rule]
     lines += [fmt_row(label, metrics) for label, metrics in ev["trajectories"].items()]
     lines += ["", "![trajectories](trajectories.png)", "", "## Training loss", "", "![loss](loss.png)", ""]

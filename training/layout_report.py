@@ -33,7 +33,7 @@ UNOBSERVABLE_SHARE_OF_SPAN = 0.25  # a 1-sigma spread beyond a quarter of the do
 
 
 def grid_axes(domain: Domain, points_per_axis: int) -> list[np.ndarray]:
-    return [np.linspace(lo, hi, points_per_axis) for lo, hi in zip(domain.min, domain.max)]
+    return [np.linspace(lo, hi, points_per_axis) for lo, hi in zip(domain.min, domain.max, strict=False)]
 
 
 def analyse(layout: Layout, domain: Domain, noise: float, points_per_axis: int = 41) -> dict:
@@ -80,7 +80,7 @@ def plot(result: dict, domain: Domain, layout: Layout, path: Path, title: str) -
     error = np.clip(result["error_3d"], 1e-3, 1e4)
     norm = LogNorm(vmin=max(error.min(), 1e-2), vmax=max(min(error.max(), 1e3), 1.0))
     fig, panels = plt.subplots(1, 4, figsize=(18, 4.6), constrained_layout=True)
-    for ax, k in zip(panels[:3], levels):
+    for ax, k in zip(panels[:3], levels, strict=False):
         image = ax.pcolormesh(x, y, error[:, :, k].T, norm=norm, cmap="viridis", shading="auto")
         ax.contour(x, y, result["unobservable"][:, :, k].T.astype(float), levels=[0.5], colors="red", linewidths=1.5)
         ax.set_title(f"plan at z = {z[k]:.1f} m")
@@ -121,15 +121,21 @@ def report(layout_name: str, noise: float, out: Path | str, points_per_axis: int
         "",
         "| electrode | position (m) | strength |",
         "| --- | --- | --- |",
-        *[f"| {i} | {list(e.position)} | {e.strength:g} {'A' if layout.medium == 'conductive' else 'C'} |" for i, e in enumerate(layout.electrodes)],
+        *[
+            f"| {i} | {list(e.position)} | {e.strength:g} {'A' if layout.medium == 'conductive' else 'C'} |"
+            for i, e in enumerate(layout.electrodes)
+        ],
         "",
         "Cramer-Rao 1-sigma 3-D error over the domain:",
         "",
         "| p50 | p90 | p95 | p99 | max |",
         "| --- | --- | --- | --- | --- |",
-        "| " + " | ".join(f"{result['percentiles'][p]:.3g} m" for p in (50, 90, 95, 99)) + f" | {result['max']:.3g} m |",
+        "| "
+        + " | ".join(f"{result['percentiles'][p]:.3g} m" for p in (50, 90, 95, 99))
+        + f" | {result['max']:.3g} m |",
         "",
-        "Share of the domain where it is under: " + ", ".join(f"{t} m: {100 * s:.1f} %" for t, s in result["shares"].items()),
+        "Share of the domain where it is under: "
+        + ", ".join(f"{t} m: {100 * s:.1f} %" for t, s in result["shares"].items()),
         "",
     ]
     if regions:
@@ -142,8 +148,12 @@ def report(layout_name: str, noise: float, out: Path | str, points_per_axis: int
         lines += ["**No unobservable region** on the grid."]
     lines += [
         "",
-        "The Jacobian's determinant " + ("**changes sign** inside the domain: a surface where it is singular crosses it."
-                                          if result["jacobian_sign_changes"] else "keeps one sign over the domain: no singular surface crosses it."),
+        "The Jacobian's determinant "
+        + (
+            "**changes sign** inside the domain: a surface where it is singular crosses it."
+            if result["jacobian_sign_changes"]
+            else "keeps one sign over the domain: no singular surface crosses it."
+        ),
         "",
         *([f"Warnings: {'; '.join(warnings)}", ""] if warnings else []),
         "![bound maps](bound.png)",

@@ -23,8 +23,9 @@ from efiln import layouts, physics
 from efiln.bundle import save_bundle
 from efiln.network import Architecture, MinMax, field_features
 from efiln.training.config import TrainConfig
-from efiln.training.model import EFILN, predictor as make_predictor
 from efiln.training.evaluate import accuracy
+from efiln.training.model import EFILN
+from efiln.training.model import predictor as make_predictor
 
 log = logging.getLogger("efiln.train")
 
@@ -78,7 +79,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     def record(phase: str, step: int, axis_loss: torch.Tensor) -> None:
         history["phase"].append(phase)
         history["step"].append(step)
-        for axis, value in zip(AXES, axis_loss.tolist()):
+        for axis, value in zip(AXES, axis_loss.tolist(), strict=False):
             history[axis].append(value)
 
     # Phase 1: Adam, full batch (the paper) or minibatches drawn at random.
@@ -134,8 +135,17 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     }
     extra = {"loss_history.json": json.dumps(history).encode(), "loss.png": plot_history(history)}
     return save_bundle(
-        Path(cfg.out), cfg.name, net.tensors(), arch, feature_scale, position_scale, layout, domain,
-        training=training, metrics=metrics, extra_files=extra,
+        Path(cfg.out),
+        cfg.name,
+        net.tensors(),
+        arch,
+        feature_scale,
+        position_scale,
+        layout,
+        domain,
+        training=training,
+        metrics=metrics,
+        extra_files=extra,
     )
 
 
@@ -150,9 +160,14 @@ def run_lbfgs(cfg, net, x, y, weights, record, progress) -> int:
         return 0
     chunk = min(10, cfg.lbfgs_iters)
     lbfgs = torch.optim.LBFGS(
-        net.parameters(), lr=cfg.lbfgs_lr, max_iter=chunk, max_eval=chunk * 5 // 4 + 1,
-        history_size=cfg.lbfgs_history, tolerance_grad=cfg.lbfgs_tolerance_grad,
-        tolerance_change=cfg.lbfgs_tolerance_change, line_search_fn="strong_wolfe",
+        net.parameters(),
+        lr=cfg.lbfgs_lr,
+        max_iter=chunk,
+        max_eval=chunk * 5 // 4 + 1,
+        history_size=cfg.lbfgs_history,
+        tolerance_grad=cfg.lbfgs_tolerance_grad,
+        tolerance_change=cfg.lbfgs_tolerance_change,
+        line_search_fn="strong_wolfe",
     )
     last_axis_loss = torch.zeros(3)
 
@@ -190,8 +205,8 @@ def plot_history(history: dict) -> bytes:
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), sharey=True)
     steps = np.array(history["step"])
-    adam_end = max((s for s, p in zip(history["step"], history["phase"]) if p == "adam"), default=None)
-    for ax, axis in zip(axes, AXES):
+    adam_end = max((s for s, p in zip(history["step"], history["phase"], strict=False) if p == "adam"), default=None)
+    for ax, axis in zip(axes, AXES, strict=False):
         ax.semilogy(steps, np.maximum(history[axis], 1e-16), lw=1)
         if adam_end is not None:
             ax.axvline(adam_end, color="grey", ls=":", lw=1, label="Adam -> L-BFGS")

@@ -31,7 +31,9 @@ async def forward(request: Request, registry: RegistryDep, settings: SettingsDep
         fields = physics.field(served.bundle.layout, positions)
     finite = np.isfinite(fields).all(axis=1)
     if not finite.all():
-        raise ApiError(422, f"'positions' row {int(np.argmin(finite))} lies on an electrode: the field is infinite there")
+        raise ApiError(
+            422, f"'positions' row {int(np.argmin(finite))} lies on an electrode: the field is infinite there"
+        )
     request.scope["efiln.rows"] = len(positions)
     result = {"model": model_ref(served), "fields": fields}
     return answer(result)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-
 from starlette.concurrency import run_in_threadpool
 
 from efiln.service.body import answer
@@ -27,7 +26,8 @@ async def readyz(registry: RegistryDep, store: StoreDep):
     The store is reported, not required: localization is ready without it."""
     store_up = await run_in_threadpool(store.healthy)
     body = {
-        "default_model": registry.default_name, "refused_bundles": registry.refused,
+        "default_model": registry.default_name,
+        "refused_bundles": registry.refused,
         "store": "up" if store_up else f"down: {store.last_error}",
     }
     if registry.ready:

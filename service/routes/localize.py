@@ -9,12 +9,12 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.solver import Fixes, ReadingsError
 from efiln.service import body
 from efiln.service.batcher import solve
 from efiln.service.body import ApiError, answer
 from efiln.service.registry import Served, UnknownModel
 from efiln.service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
+from efiln.solver import Fixes, ReadingsError
 
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR, route_class=body.PlainRoute)
 
@@ -66,14 +66,16 @@ def respond(job: Job, fixes: Fixes, request: Request) -> Response:
     if bad is not None:  # never answer null where the contract promises numbers
         raise ApiError(422, f"'fields' row {bad} has no finite answer in float64")
     request.scope["efiln.rows"] = len(job.fields)
-    return answer({
-        "model": model_ref(job.served),
-        "positions": fixes.positions,
-        "residual": fixes.residual,
-        "std": fixes.std,
-        "in_domain": fixes.in_domain,
-        "flags": fixes.flags,
-    })
+    return answer(
+        {
+            "model": model_ref(job.served),
+            "positions": fixes.positions,
+            "residual": fixes.residual,
+            "std": fixes.std,
+            "in_domain": fixes.in_domain,
+            "flags": fixes.flags,
+        }
+    )
 
 
 @contextmanager

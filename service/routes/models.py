@@ -8,14 +8,22 @@ import logging
 from fastapi import APIRouter, FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
+from efiln.bundle import is_version
 from efiln.service import body
 from efiln.service.auth import ADMIN_KEY
 from efiln.service.body import ApiError, answer
 from efiln.service.deps import RegistryDep, SettingsDep
-from efiln.bundle import is_version
 from efiln.service.registry import PinFailed, Registry, ReloadRefused, Served, UnknownModel, reload
 from efiln.service.schemas import (
-    ADMIN_ERRORS, ERRORS, VALIDATION_ERROR, ModelInfo, ModelList, ModelVersions, PinRequest, ReloadReport, request_body,
+    ADMIN_ERRORS,
+    ERRORS,
+    VALIDATION_ERROR,
+    ModelInfo,
+    ModelList,
+    ModelVersions,
+    PinRequest,
+    ReloadReport,
+    request_body,
 )
 
 log = logging.getLogger("efiln.registry")
@@ -107,8 +115,11 @@ async def reload_route(request: Request):
 
 
 @router.put(
-    "/v1/models/{name}/default", response_model=ModelVersions, responses=ADMIN_ERRORS | ERRORS,
-    openapi_extra=request_body(PinRequest), dependencies=[ADMIN_KEY],
+    "/v1/models/{name}/default",
+    response_model=ModelVersions,
+    responses=ADMIN_ERRORS | ERRORS,
+    openapi_extra=request_body(PinRequest),
+    dependencies=[ADMIN_KEY],
 )
 async def pin_default(name: str, request: Request, settings: SettingsDep):
     """Pin the default version of a model (kept in models/<name>/DEFAULT): rollback is one call."""

@@ -15,16 +15,24 @@ import numpy as np
 from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.solver import ReadingsError, check_readings
 from efiln.service import body
 from efiln.service.auth import READ_KEY, WRITE_KEY
 from efiln.service.body import ApiError, answer
 from efiln.service.deps import RegistryDep, SettingsDep, StoreDep
 from efiln.service.routes.localize import resolve
 from efiln.service.schemas import (
-    ERRORS, STORE_ERRORS, VALIDATION_ERROR, Fix, IngestRequest, IngestResponse, TargetList, Track, request_body,
+    ERRORS,
+    STORE_ERRORS,
+    VALIDATION_ERROR,
+    Fix,
+    IngestRequest,
+    IngestResponse,
+    TargetList,
+    Track,
+    request_body,
 )
 from efiln.service.store import Reading, StoreUnavailable, UnknownTarget
+from efiln.solver import ReadingsError, check_readings
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
@@ -44,8 +52,12 @@ async def in_store(work, *args):
 
 
 @router.post(
-    "/v1/targets/{target_id}/fixes", status_code=201, response_model=IngestResponse,
-    responses=ERRORS | STORE_ERRORS, openapi_extra=request_body(IngestRequest), dependencies=[WRITE_KEY],
+    "/v1/targets/{target_id}/fixes",
+    status_code=201,
+    response_model=IngestResponse,
+    responses=ERRORS | STORE_ERRORS,
+    openapi_extra=request_body(IngestRequest),
+    dependencies=[WRITE_KEY],
 )
 async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, settings: SettingsDep, store: StoreDep):
     """Localize and store a batch of one target's readings, and advance its track."""
@@ -75,9 +87,14 @@ async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, s
         if bad is not None:
             raise ApiError(422, f"'readings' item {int(order[bad])} has no finite answer in float64")
         readings = [
-            Reading(t, p, s, r, d, f) for t, p, s, r, d, f in zip(
-                t_sorted.tolist(), fixes.positions.tolist(), fixes.std.tolist(),
-                fixes.residual.tolist(), fixes.in_domain.tolist(), fixes.flags,
+            Reading(t, p, s, r, d, f)
+            for t, p, s, r, d, f in zip(
+                t_sorted.tolist(),
+                fixes.positions.tolist(),
+                fixes.std.tolist(),
+                fixes.residual.tolist(),
+                fixes.in_domain.tolist(),
+                fixes.flags, strict=False,
             )
         ]
 
@@ -106,8 +123,10 @@ async def list_targets(store: StoreDep):
 
 
 @router.get(
-    "/v1/targets/{target_id}/latest", response_model=Fix,
-    responses={304: {"description": "unchanged since the ETag given in If-None-Match"}, 404: ERRORS[404]} | STORE_ERRORS,
+    "/v1/targets/{target_id}/latest",
+    response_model=Fix,
+    responses={304: {"description": "unchanged since the ETag given in If-None-Match"}, 404: ERRORS[404]}
+    | STORE_ERRORS,
     dependencies=[READ_KEY],
 )
 async def latest(target_id: TargetId, request: Request, store: StoreDep, kind: Kind = "filtered"):
@@ -119,12 +138,19 @@ async def latest(target_id: TargetId, request: Request, store: StoreDep, kind: K
     return answer(fix, headers={"ETag": etag, "Cache-Control": "no-cache"})
 
 
-@router.get("/v1/targets/{target_id}/track", response_model=Track, responses={404: ERRORS[404]} | STORE_ERRORS, dependencies=[READ_KEY])
+@router.get(
+    "/v1/targets/{target_id}/track",
+    response_model=Track,
+    responses={404: ERRORS[404]} | STORE_ERRORS,
+    dependencies=[READ_KEY],
+)
 async def track(
     target_id: TargetId,
     store: StoreDep,
     kind: Kind = "filtered",
-    after: Annotated[int, Query(ge=0, le=2**63 - 1, description="cursor from a previous answer's next: only newer fixes")] = 0,
+    after: Annotated[
+        int, Query(ge=0, le=2**63 - 1, description="cursor from a previous answer's next: only newer fixes")
+    ] = 0,
     start: Annotated[float | None, Query(alias="from", allow_inf_nan=False, description="earliest t, s")] = None,
     end: Annotated[float | None, Query(alias="to", allow_inf_nan=False, description="latest t, s")] = None,
     limit: Annotated[int, Query(ge=1, le=10_000, description="most fixes in one answer")] = 1000,

@@ -21,16 +21,24 @@ from fastapi import APIRouter, Request, Response
 
 from efiln import __version__
 from efiln.bundle import is_version
-from efiln.solver import ReadingsError, check_readings
 from efiln.service import body
 from efiln.service.batcher import solve
 from efiln.service.body import ApiError, V2Error
 from efiln.service.deps import RegistryDep, SettingsDep
 from efiln.service.registry import Registry, Served, UnknownModel
 from efiln.service.schemas import (
-    V2_ERRORS, VALIDATION_ERROR, V2InferRequest, V2InferResponse, V2Live, V2ModelMetadata, V2ModelReady, V2Ready, V2ServerMetadata,
+    V2_ERRORS,
+    VALIDATION_ERROR,
+    V2InferRequest,
+    V2InferResponse,
+    V2Live,
+    V2ModelMetadata,
+    V2ModelReady,
+    V2Ready,
+    V2ServerMetadata,
     request_body,
 )
+from efiln.solver import ReadingsError, check_readings
 
 router = APIRouter(prefix="/v2", tags=["open inference protocol (v2)"], responses=VALIDATION_ERROR)
 
@@ -104,7 +112,9 @@ async def model_version_ready(name: str, version: str, registry: RegistryDep):
 
 
 @router.post(
-    "/models/{name}/infer", response_model=V2InferResponse, responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
+    "/models/{name}/infer",
+    response_model=V2InferResponse,
+    responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
     openapi_extra=request_body(V2InferRequest),
 )
 async def infer(name: str, request: Request, registry: RegistryDep, settings: SettingsDep):
@@ -112,7 +122,9 @@ async def infer(name: str, request: Request, registry: RegistryDep, settings: Se
 
 
 @router.post(
-    "/models/{name}/versions/{version}/infer", response_model=V2InferResponse, responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
+    "/models/{name}/versions/{version}/infer",
+    response_model=V2InferResponse,
+    responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
     openapi_extra=request_body(V2InferRequest),
 )
 async def infer_version(name: str, version: str, request: Request, registry: RegistryDep, settings: SettingsDep):
@@ -143,7 +155,13 @@ def _fields(request_json: dict, tail: bytes, max_rows: int) -> np.ndarray:
     datatype, shape = tensor.get("datatype"), tensor.get("shape")
     if datatype not in INPUT_DTYPES:
         raise V2Error(400, f"'fields' datatype must be FP32 or FP64, not {datatype!r}")
-    if not (isinstance(shape, list) and len(shape) == 2 and all(type(d) is int for d in shape) and shape[1] == 3 and shape[0] >= 1):
+    if not (
+        isinstance(shape, list)
+        and len(shape) == 2
+        and all(type(d) is int for d in shape)
+        and shape[1] == 3
+        and shape[0] >= 1
+    ):
         raise V2Error(400, f"'fields' shape must be [N, 3] with N >= 1, not {shape!r}")
     if shape[0] > max_rows:
         raise V2Error(413, f"{shape[0]} rows is over the limit of {max_rows}")
@@ -216,7 +234,12 @@ def _requested(request_json: dict) -> list[tuple[str, bool]]:
     for output in outputs:
         if output.get("name") not in OUTPUTS:
             raise V2Error(400, f"unknown output {output.get('name')!r}; known: {sorted(OUTPUTS)}")
-        asked.append((output["name"], _flag(_object(output, "parameters", "an output's parameters"), "binary_data", binary_default)))
+        asked.append(
+            (
+                output["name"],
+                _flag(_object(output, "parameters", "an output's parameters"), "binary_data", binary_default),
+            )
+        )
     return asked
 
 
@@ -248,8 +271,13 @@ async def _infer(request: Request, served: Served, settings) -> Response:
     if bad is not None:
         raise V2Error(400, f"row {bad} of 'fields' has no finite answer in float64")
     request.scope["efiln.rows"] = len(fields)
-    values = {"positions": fixes.positions, "std": fixes.std, "residual": fixes.residual,
-              "in_domain": fixes.in_domain, "flags": fixes.flags}
+    values = {
+        "positions": fixes.positions,
+        "std": fixes.std,
+        "residual": fixes.residual,
+        "in_domain": fixes.in_domain,
+        "flags": fixes.flags,
+    }
     tensors = [_tensor(name, values[name], len(fields), binary) for name, binary in asked]
     header = {"model_name": served.name, "model_version": str(served.version), "outputs": [t for t, _ in tensors]}
     if isinstance(request_json.get("id"), str):
@@ -258,7 +286,11 @@ async def _infer(request: Request, served: Served, settings) -> Response:
     tail_out = b"".join(raw for _, raw in tensors)
     if not tail_out:
         return Response(head, media_type="application/json")
-    return Response(head + tail_out, media_type="application/octet-stream", headers={"Inference-Header-Content-Length": str(len(head))})
+    return Response(
+        head + tail_out,
+        media_type="application/octet-stream",
+        headers={"Inference-Header-Content-Length": str(len(head))},
+    )
 
 
 async def _read(request: Request, max_bytes: int) -> bytes:

@@ -29,7 +29,9 @@ def test_the_non_collinear_preset_breaks_the_paper_symmetry():
 def test_a_single_electrode_is_a_layout_too():
     layout = physics.Layout((physics.Electrode((60.0, 60.0, 0.0), 5.0),), "conductive", 4.0)
     domain = physics.Domain()
-    assert layouts.check(layout, domain) == ["the currents sum to 5 A, not 0: a real array returns every ampere it drives (the model puts the missing return electrode at infinity)"]
+    assert layouts.check(layout, domain) == [
+        "the currents sum to 5 A, not 0: a real array returns every ampere it drives (the model puts the missing return electrode at infinity)"
+    ]
     truth = domain.sample(500, np.random.default_rng(2))
     fixes = Localizer(Offset(truth, 3.0), layout, domain).localize(physics.field(layout, truth))
     assert np.abs(fixes.positions - truth).max() < 1e-6
@@ -70,17 +72,20 @@ def test_a_toml_file_and_its_json_twin_load_alike(tmp_path):
     assert layouts.load(write(tmp_path, json.dumps(layouts.to_file_dict(*preset[:2])), ".json"))[:2] == preset[:2]
 
 
-@pytest.mark.parametrize("change, message", [
-    (("position = [-90, -45, 0]", "position = [60, 60, 0]"), "at the same place"),
-    (("position = [-90, -45, 0]", "position = [50, 50, 50]"), "inside the domain"),
-    (("current = 20.0", "current = 0.0"), None),  # one zero electrode: a warning, not an error
-    (("conductivity = 4.0", "permittivity = 4.0"), "needs 'conductivity'"),
-    (("current = 20.0", "charge = 20.0"), "gives each electrode a 'current'"),
-    (("max = [110, 110, 110]", "max = [110, 110]"), "domain.max"),
-    (("[medium]", "[medium\n"), "not valid TOML"),
-    (("kind = \"conductive\"", "kind = \"plasma\""), "medium.kind"),
-    (("current = 20.0", "current = 20.0\ncolour = \"red\""), "colour"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (("position = [-90, -45, 0]", "position = [60, 60, 0]"), "at the same place"),
+        (("position = [-90, -45, 0]", "position = [50, 50, 50]"), "inside the domain"),
+        (("current = 20.0", "current = 0.0"), None),  # one zero electrode: a warning, not an error
+        (("conductivity = 4.0", "permittivity = 4.0"), "needs 'conductivity'"),
+        (("current = 20.0", "charge = 20.0"), "gives each electrode a 'current'"),
+        (("max = [110, 110, 110]", "max = [110, 110]"), "domain.max"),
+        (("[medium]", "[medium\n"), "not valid TOML"),
+        (('kind = "conductive"', 'kind = "plasma"'), "medium.kind"),
+        (("current = 20.0", 'current = 20.0\ncolour = "red"'), "colour"),
+    ],
+)
 def test_bad_files_are_refused_with_what_is_wrong(tmp_path, change, message):
     path = write(tmp_path, GOOD.replace(*change, 1))
     if message is None:
@@ -93,6 +98,8 @@ def test_bad_files_are_refused_with_what_is_wrong(tmp_path, change, message):
 
 def test_all_zero_strengths_and_unknown_names_are_refused(tmp_path):
     with pytest.raises(LayoutError, match="no field"):
-        layouts.load(write(tmp_path, GOOD.replace("current = 20.0", "current = 0.0").replace("current = -20.0", "current = 0.0")))
+        layouts.load(
+            write(tmp_path, GOOD.replace("current = 20.0", "current = 0.0").replace("current = -20.0", "current = 0.0"))
+        )
     with pytest.raises(LayoutError, match="neither a layout preset"):
         layouts.load("no-such-layout")

@@ -31,8 +31,17 @@ def test_logdir_features_match_their_definition_elementwise():
     magnitude = np.linalg.norm(fields, axis=1, keepdims=True)
     horizontal = np.maximum(np.linalg.norm(fields[:, :2], axis=1, keepdims=True), magnitude * 1e-12)
     hx, hy = (fields[:, :2] / horizontal).T
-    expected = np.concatenate([np.log10(magnitude), fields / magnitude, hx[:, None], hy[:, None],
-                               (hx * hx - hy * hy)[:, None], (2 * hx * hy)[:, None]], axis=1)
+    expected = np.concatenate(
+        [
+            np.log10(magnitude),
+            fields / magnitude,
+            hx[:, None],
+            hy[:, None],
+            (hx * hx - hy * hy)[:, None],
+            (2 * hx * hy)[:, None],
+        ],
+        axis=1,
+    )
     np.testing.assert_allclose(field_features(fields, "logdir"), expected, rtol=1e-13, atol=1e-15)
 
 
@@ -46,8 +55,6 @@ def test_symmetric_minmax_maps_to_minus_one_one_and_back():
     assert MinMax.from_dict(scale.to_dict()) == scale
 
 
-
-
 def test_predictor_runs_the_stored_layers_in_order():
     """Predictor against the layers applied by hand: weights stored (out, in) as
     in a bundle, tanh between them, over more rows than one chunk."""
@@ -55,7 +62,7 @@ def test_predictor_runs_the_stored_layers_in_order():
     rng = np.random.default_rng(7)
     sizes = [3, 5, 5, 3]
     tensors = {}
-    for (w, b), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:]):
+    for (w, b), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:], strict=False):
         tensors[w] = rng.uniform(-1, 1, (fan_out, fan_in)).astype(np.float32)
         tensors[b] = rng.uniform(-0.5, 0.5, fan_out).astype(np.float32)
     fields = physics.field(physics.paper_layout(), rng.uniform(10, 110, (CHUNK_ROWS + 7, 3)))
@@ -71,4 +78,6 @@ def test_predictor_runs_the_stored_layers_in_order():
 
 def test_unknown_activation_is_refused_by_the_predictor():
     with pytest.raises(ValueError, match="unknown activation 'relu6'"):
-        Predictor({}, Architecture("raw", 4, 1, "relu6"), MinMax((0.0,) * 3, (1.0,) * 3), MinMax((0.0,) * 3, (1.0,) * 3))
+        Predictor(
+            {}, Architecture("raw", 4, 1, "relu6"), MinMax((0.0,) * 3, (1.0,) * 3), MinMax((0.0,) * 3, (1.0,) * 3)
+        )

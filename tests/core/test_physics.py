@@ -51,11 +51,15 @@ def test_paper_layout_symmetries():
     assert abs(mid[0]) < 1e-9 * abs(mid[2]) and abs(mid[1]) < 1e-9 * abs(mid[2]) and mid[2] < 0
 
 
-@pytest.mark.parametrize("layout", [
-    Layout((Electrode((0, 0, 100), 1.0), Electrode((0, 0, 0), -1.0), Electrode((50, -20, 5), 0.3))),
-    layouts.load("paper-seawater")[0],
-    layouts.load("seabed-hub")[0],
-], ids=["three charges", "paper-seawater", "seabed-hub"])
+@pytest.mark.parametrize(
+    "layout",
+    [
+        Layout((Electrode((0, 0, 100), 1.0), Electrode((0, 0, 0), -1.0), Electrode((50, -20, 5), 0.3))),
+        layouts.load("paper-seawater")[0],
+        layouts.load("seabed-hub")[0],
+    ],
+    ids=["three charges", "paper-seawater", "seabed-hub"],
+)
 def test_jacobian_matches_finite_differences(layout):
     points = np.random.default_rng(1).uniform(10, 110, (40, 3))
     _, jac = physics.field_and_jacobian(layout, points)

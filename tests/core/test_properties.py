@@ -31,7 +31,7 @@ def layouts(draw):
     return physics.Layout(tuple(electrodes), medium, constant)
 
 
-points = st.tuples(*[st.floats(lo, hi) for lo, hi in zip(DOMAIN.min, DOMAIN.max)])
+points = st.tuples(*[st.floats(lo, hi) for lo, hi in zip(DOMAIN.min, DOMAIN.max, strict=False)])
 offsets = st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0))
 
 

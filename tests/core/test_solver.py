@@ -109,4 +109,6 @@ def test_batched_inverse_matches_numpy():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(50, 3, 3))
     spd = a @ a.transpose(0, 2, 1) + np.eye(3)
-    np.testing.assert_allclose(solver.inverse3(np.moveaxis(spd, 0, -1)), np.moveaxis(np.linalg.inv(spd), 0, -1), rtol=1e-10)
+    np.testing.assert_allclose(
+        solver.inverse3(np.moveaxis(spd, 0, -1)), np.moveaxis(np.linalg.inv(spd), 0, -1), rtol=1e-10
+    )

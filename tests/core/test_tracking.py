@@ -12,7 +12,7 @@ def straight_run(n=600, rate=10.0, speed=1.5, sigma=2.0, seed=0):
 
 
 def run(f, t, fixes, std):
-    return [f.update(ti, p, s) for ti, p, s in zip(t.tolist(), fixes.tolist(), std.tolist())]
+    return [f.update(ti, p, s) for ti, p, s in zip(t.tolist(), fixes.tolist(), std.tolist(), strict=False)]
 
 
 def test_filter_beats_single_fixes_and_learns_velocity():

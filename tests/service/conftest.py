@@ -4,9 +4,8 @@ import socket
 import subprocess
 import sys
 import time
-from contextlib import AsyncExitStack, contextmanager
-
 import uuid
+from contextlib import AsyncExitStack, contextmanager
 
 import httpx
 import pytest
@@ -64,8 +63,13 @@ def free_port() -> int:
 def running_service(models_dir, tmp_path, **env):
     """`efiln serve` in a subprocess on a free port, ready; yields (url, process)."""
     port = free_port()
-    full_env = {**os.environ, "EFILN_MODELS_DIR": str(models_dir), "EFILN_LOG_LEVEL": "warning",
-                "EFILN_DATABASE_URL": f"sqlite:///{tmp_path}/store.sqlite3", **env}
+    full_env = {
+        **os.environ,
+        "EFILN_MODELS_DIR": str(models_dir),
+        "EFILN_LOG_LEVEL": "warning",
+        "EFILN_DATABASE_URL": f"sqlite:///{tmp_path}/store.sqlite3",
+        **env,
+    }
     proc = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env)
     url = f"http://127.0.0.1:{port}"
     try:

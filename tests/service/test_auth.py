@@ -19,7 +19,9 @@ async def test_ingest_needs_a_valid_key_reads_stay_open(make_client):
     assert wrong.status_code == 401 and "k-three" not in wrong.text
     assert (await client.get("/v1/targets")).status_code == 200  # rows are unchanged: nothing stored
     assert (await client.get("/v1/targets")).json() == {"targets": []}
-    assert (await client.post("/v1/targets/a/fixes", json=BODY, headers={"Authorization": "Bearer k-two"})).status_code == 201
+    assert (
+        await client.post("/v1/targets/a/fixes", json=BODY, headers={"Authorization": "Bearer k-two"})
+    ).status_code == 201
     assert (await client.post("/v1/targets/b/fixes", json=BODY, headers={"X-API-Key": "k-one"})).status_code == 201
     assert (await client.get("/v1/targets/a/latest")).status_code == 200
 
@@ -29,4 +31,6 @@ async def test_protected_reads(make_client):
     assert (await client.get("/v1/targets")).status_code == 401
     assert (await client.get("/v1/targets", headers={"X-API-Key": "k-one"})).status_code == 200
     fields = [BODY["readings"][0]["field"]]
-    assert (await client.post("/v1/localize", json={"fields": fields})).status_code == 200  # localization is not a target read
+    assert (
+        await client.post("/v1/localize", json={"fields": fields})
+    ).status_code == 200  # localization is not a target read

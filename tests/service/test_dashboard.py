@@ -13,7 +13,9 @@ from efiln import physics, trajectories
 from tests.service.conftest import running_service
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (apt-get install chromium)")
+pytestmark = pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (apt-get install chromium)"
+)
 
 
 @pytest.fixture
@@ -26,8 +28,13 @@ def post_track(url, target, start, n=150, noise=0.05):
     domain = physics.Domain()
     times, truth = trajectories.fly(trajectories.spiral, domain, 1.5, 10.0)
     fields = physics.add_noise(physics.field(physics.paper_layout(), truth[:n]), noise, np.random.default_rng(0))
-    readings = [{"t": start + t, "field": f} for t, f in zip(times[:n].tolist(), fields.tolist())]
-    assert httpx.post(f"{url}/v1/targets/{target}/fixes", json={"readings": readings, "noise": noise}, timeout=30).status_code == 201
+    readings = [{"t": start + t, "field": f} for t, f in zip(times[:n].tolist(), fields.tolist(), strict=False)]
+    assert (
+        httpx.post(
+            f"{url}/v1/targets/{target}/fixes", json={"readings": readings, "noise": noise}, timeout=30
+        ).status_code
+        == 201
+    )
 
 
 def test_dashboard_draws_live_and_stale_targets(server):
@@ -46,7 +53,9 @@ def test_dashboard_draws_live_and_stale_targets(server):
         response = page.goto(server)
         assert "frame-ancestors 'none'" in response.headers["content-security-policy"]
         page.wait_for_selector('tr[data-target="auv-live"]', timeout=15_000)
-        page.wait_for_function("window.efilnDrawn && window.efilnDrawn['auv-old'] && window.efilnDrawn['auv-old'].filtered > 0")
+        page.wait_for_function(
+            "window.efilnDrawn && window.efilnDrawn['auv-old'] && window.efilnDrawn['auv-old'].filtered > 0"
+        )
         drawn = page.evaluate("window.efilnDrawn")
         assert drawn["auv-live"] == {"raw": 150, "filtered": 150}
         assert page.get_attribute('tr[data-target="auv-live"]', "class") == "live"

@@ -24,7 +24,9 @@ def batch(t0, n=20):
 def raw_times(url, target):
     times, cursor = [], 0
     while True:
-        page = httpx.get(f"{url}/v1/targets/{target}/track", params={"kind": "raw", "after": cursor, "limit": 10000}).json()
+        page = httpx.get(
+            f"{url}/v1/targets/{target}/track", params={"kind": "raw", "after": cursor, "limit": 10000}
+        ).json()
         times += [f["t"] for f in page["fixes"]]
         if not page["fixes"]:
             return times
@@ -181,12 +183,16 @@ def test_oversized_bodies_get_413_before_they_are_read(models_dir, tmp_path):
     with running_service(models_dir, tmp_path, EFILN_MAX_BODY_BYTES="100000") as (url, _):
         port = int(url.rsplit(":", 1)[1])
         with socket.create_connection(("127.0.0.1", port)) as sock:  # declares 1 GB, sends 1 kB
-            sock.sendall(b"POST /v1/localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                         b"Content-Length: 1000000000\r\n\r\n" + b"[" * 1000)
+            sock.sendall(
+                b"POST /v1/localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                b"Content-Length: 1000000000\r\n\r\n" + b"[" * 1000
+            )
             assert read_response(sock).startswith(b"HTTP/1.1 413")
         with socket.create_connection(("127.0.0.1", port)) as sock:  # chunked, no length: cut off at the limit
-            sock.sendall(b"POST /v1/localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                         b"Transfer-Encoding: chunked\r\n\r\n")
+            sock.sendall(
+                b"POST /v1/localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                b"Transfer-Encoding: chunked\r\n\r\n"
+            )
             for _ in range(30):  # 30 x 8 kB = 240 kB, never finished
                 sock.sendall(b"2000\r\n" + b" " * 0x2000 + b"\r\n")
             assert read_response(sock).startswith(b"HTTP/1.1 413")
@@ -196,7 +202,9 @@ def test_a_slow_client_does_not_hold_up_the_others(models_dir, tmp_path):
     with running_service(models_dir, tmp_path) as (url, _):
         port = int(url.rsplit(":", 1)[1])
         slow = socket.create_connection(("127.0.0.1", port))
-        slow.sendall(b"POST /v1/localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n{")
+        slow.sendall(
+            b"POST /v1/localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n{"
+        )
         trickle = threading.Event()
 
         def drip():

@@ -25,9 +25,26 @@ def test_no_5xx_and_every_answer_matches_the_schema(own_models, tmp_path):
     env = {"EFILN_ADMIN_KEYS": "fuzz-admin", "EFILN_MAX_ROWS": "2000"}
     with running_service(own_models, tmp_path, **env) as (url, _):
         run = subprocess.run(
-            [cli, "run", f"{url}/openapi.json", "--checks", CHECKS, "--max-examples", EXAMPLES,
-             "--request-timeout", "60", "--header", "X-API-Key: fuzz-admin", "--generation-deterministic", "--report-dir", str(tmp_path / "report")],
-            capture_output=True, text=True, timeout=900, cwd=tmp_path,  # its cache lands there, not in the checkout
+            [
+                cli,
+                "run",
+                f"{url}/openapi.json",
+                "--checks",
+                CHECKS,
+                "--max-examples",
+                EXAMPLES,
+                "--request-timeout",
+                "60",
+                "--header",
+                "X-API-Key: fuzz-admin",
+                "--generation-deterministic",
+                "--report-dir",
+                str(tmp_path / "report"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=900,
+            cwd=tmp_path,  # its cache lands there, not in the checkout
         )
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     assert "operations" in run.stdout.lower() or "api operations" in run.stdout.lower(), run.stdout[-2000:]

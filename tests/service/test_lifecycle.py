@@ -25,8 +25,12 @@ async def test_admin_routes_are_off_without_keys_and_need_the_right_key(make_cli
     assert r.status_code == 403 and "EFILN_ADMIN_KEYS" in r.json()["detail"]
     on = await make_client(models_dir=own_models, admin_keys="admin-1", api_keys="ingest-1")
     assert (await on.post("/v1/models/reload")).status_code == 401
-    assert (await on.post("/v1/models/reload", headers={"X-API-Key": "ingest-1"})).status_code == 401  # not an admin key
-    assert (await on.put("/v1/models/efiln/default", json={"version": "1"}, headers={"Authorization": "Bearer nope"})).status_code == 401
+    assert (
+        await on.post("/v1/models/reload", headers={"X-API-Key": "ingest-1"})
+    ).status_code == 401  # not an admin key
+    assert (
+        await on.put("/v1/models/efiln/default", json={"version": "1"}, headers={"Authorization": "Bearer nope"})
+    ).status_code == 401
     assert (await on.post("/v1/models/reload", headers=ADMIN)).status_code == 200
 
 
@@ -41,7 +45,9 @@ async def test_reload_serves_a_bundle_added_at_run_time(make_client, own_models)
 
 
 @pytest.mark.parametrize("damage", ["tampered weights", "truncated manifest", "no weights"])
-async def test_a_bad_bundle_added_at_run_time_is_refused_and_the_default_keeps_answering(make_client, own_models, damage):
+async def test_a_bad_bundle_added_at_run_time_is_refused_and_the_default_keeps_answering(
+    make_client, own_models, damage
+):
     client = await make_client(models_dir=own_models, admin_keys="admin-1")
     bad = add_version(own_models, 3)
     if damage == "tampered weights":
@@ -91,8 +97,16 @@ async def test_pin_the_default_for_rollback_and_it_survives_a_restart(make_clien
     restarted = await make_client(models_dir=own_models)
     assert await version_answering(restarted) == "1"
     assert (await client.put("/v1/models/efiln/default", json={"version": "3"}, headers=ADMIN)).json()["default"] == "3"
-    for payload, status in (({"version": "9"}, 404), ({"version": "x"}, 422), ({"version": True}, 422), ({}, 422), ({"v": 1}, 422)):
-        assert (await client.put("/v1/models/efiln/default", json=payload, headers=ADMIN)).status_code == status, payload
+    for payload, status in (
+        ({"version": "9"}, 404),
+        ({"version": "x"}, 422),
+        ({"version": True}, 422),
+        ({}, 422),
+        ({"v": 1}, 422),
+    ):
+        assert (await client.put("/v1/models/efiln/default", json=payload, headers=ADMIN)).status_code == status, (
+            payload
+        )
     assert (await client.put("/v1/models/nope/default", json={"version": "1"}, headers=ADMIN)).status_code == 404
 
 
@@ -157,8 +171,12 @@ def test_warm_compiles_every_loop_a_request_can_reach():
     from efiln.service.registry import Registry
 
     def compiled_versions():
-        return {(module.__name__, name): len(f.signatures) for module in (physics, solver, network)
-                for name, f in vars(module).items() if isinstance(f, numba.core.registry.CPUDispatcher)}
+        return {
+            (module.__name__, name): len(f.signatures)
+            for module in (physics, solver, network)
+            for name, f in vars(module).items()
+            if isinstance(f, numba.core.registry.CPUDispatcher)
+        }
 
     registry = Registry.scan("models", "efiln")
     registry.warm()

@@ -3,9 +3,9 @@ import orjson
 import pytest
 
 from efiln import physics
-from efiln.solver import Localizer
 from efiln.service.batcher import INLINE_ROWS, Batcher
 from efiln.service.routes.localize import INLINE_BYTES
+from efiln.solver import Localizer
 
 pytestmark = pytest.mark.anyio
 LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
@@ -136,7 +136,9 @@ async def test_concurrent_small_requests_each_get_their_own_answer(client):
             np.testing.assert_allclose(body["positions"][0], truth[i], atol=1e-6)
             assert max(body["std"][0]) == 0
         else:  # noise stated: the posterior median, the same as asked alone
-            alone = (await client.post("/v1/localize", json={"fields": readings(truth[i : i + 1]), "noise": 0.05})).json()
+            alone = (
+                await client.post("/v1/localize", json={"fields": readings(truth[i : i + 1]), "noise": 0.05})
+            ).json()
             np.testing.assert_allclose(body["positions"], alone["positions"], atol=1e-6)
             np.testing.assert_allclose(body["std"], alone["std"], rtol=1e-6)
             assert max(body["std"][0]) > 0

@@ -24,7 +24,10 @@ async def test_not_ready_without_the_default_model(make_client):
 
 async def test_model_listing(client):
     listing = (await client.get("/v1/models")).json()["models"]
-    assert sorted((m["name"], m["version"], m["default"]) for m in listing) == [("efiln", "1", False), ("efiln", "2", True)]
+    assert sorted((m["name"], m["version"], m["default"]) for m in listing) == [
+        ("efiln", "1", False),
+        ("efiln", "2", True),
+    ]
     info = listing[0]
     for key in ("created", "layout", "domain", "training", "metrics", "sha256"):
         assert key in info

@@ -15,11 +15,17 @@ BODY = {"readings": [{"t": 1.0, "field": physics.field(physics.paper_layout(), [
 async def test_keys_are_never_logged_or_echoed(make_client, caplog):
     client = await make_client(api_keys="secret-ingest-key", admin_keys="secret-admin-key")
     with caplog.at_level(logging.DEBUG):
-        for headers in ({"X-API-Key": "guess-1234"}, {"Authorization": "Bearer guess-5678"}, {"X-API-Key": "secret-ingest-key"}):
+        for headers in (
+            {"X-API-Key": "guess-1234"},
+            {"Authorization": "Bearer guess-5678"},
+            {"X-API-Key": "secret-ingest-key"},
+        ):
             r = await client.post("/v1/targets/a/fixes", json=BODY, headers=headers)
             assert "guess" not in r.text and "secret" not in r.text
         await client.post("/v1/models/reload", headers={"X-API-Key": "secret-admin-key"})
-    assert not any(word in caplog.text for word in ("secret-ingest-key", "secret-admin-key", "guess-1234", "guess-5678"))
+    assert not any(
+        word in caplog.text for word in ("secret-ingest-key", "secret-admin-key", "guess-1234", "guess-5678")
+    )
 
 
 async def test_cors_answers_only_allowed_origins(make_client):

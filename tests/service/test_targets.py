@@ -12,8 +12,10 @@ LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
 
 
 def batch(t, points, noise=0.05, seed=0):
-    fields = physics.add_noise(physics.field(LAYOUT, np.asarray(points, dtype=float)), noise, np.random.default_rng(seed))
-    return {"readings": [{"t": float(ti), "field": f} for ti, f in zip(t, fields.tolist())], "noise": noise}
+    fields = physics.add_noise(
+        physics.field(LAYOUT, np.asarray(points, dtype=float)), noise, np.random.default_rng(seed)
+    )
+    return {"readings": [{"t": float(ti), "field": f} for ti, f in zip(t, fields.tolist(), strict=False)], "noise": noise}
 
 
 def flight(n=200, rate=10.0):
@@ -93,7 +95,9 @@ async def test_duplicates_are_skipped_and_late_readings_stored_unfiltered(make_c
     assert [f["t"] for f in answer["filtered"]] == [t[11], t[12]]
     listing = (await client.get("/v1/targets")).json()["targets"][0]
     assert listing["count"] == 13 and listing["last_fix"]["t"] == t[12]
-    raw = (await client.get("/v1/targets/auv-1/track", params={"kind": "raw", "after": first["filtered"][-1]["seq"]})).json()
+    raw = (
+        await client.get("/v1/targets/auv-1/track", params={"kind": "raw", "after": first["filtered"][-1]["seq"]})
+    ).json()
     assert [f["t"] for f in raw["fixes"]] == [t[5] + 0.05, t[11], t[12]]  # the late fix is new to a poller too
 
 
@@ -112,9 +116,12 @@ async def test_acknowledged_fixes_and_the_filter_survive_a_restart(make_client, 
 async def test_concurrent_batches_of_one_target_are_serialized(make_client, store_url):
     client = await make_client(database_url=store_url)
     t, truth = flight(80)
-    answers = await asyncio.gather(*[
-        client.post("/v1/targets/auv-1/fixes", json=batch(t[i:i + 10], truth[i:i + 10], seed=i)) for i in range(0, 80, 10)
-    ])
+    answers = await asyncio.gather(
+        *[
+            client.post("/v1/targets/auv-1/fixes", json=batch(t[i : i + 10], truth[i : i + 10], seed=i))
+            for i in range(0, 80, 10)
+        ]
+    )
     assert all(a.status_code == 201 for a in answers)
     raw = (await client.get("/v1/targets/auv-1/track", params={"kind": "raw", "limit": 1000})).json()["fixes"]
     assert sorted(f["t"] for f in raw) == t.tolist()
@@ -122,16 +129,19 @@ async def test_concurrent_batches_of_one_target_are_serialized(make_client, stor
     assert len(set(seqs)) == len(seqs) == 80 + sum(len(a.json()["filtered"]) for a in answers)
 
 
-@pytest.mark.parametrize("payload, status, message", [
-    ({"readings": []}, 422, "non-empty"),
-    ({"readings": [{"t": 1.0}]}, 422, "exactly the keys"),
-    ({"readings": [{"t": "now", "field": [1, 2, 3]}]}, 422, "must be a number"),
-    ({"readings": [{"t": 1.0, "field": [1, 2]}]}, 422, "3 numbers"),
-    ({"readings": [{"t": 1.0, "field": [0, 0, 0]}]}, 422, "zero field"),
-    ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "noise": 2}, 422, "noise"),
-    ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "extra": 1}, 422, "unknown fields"),
-    ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "model": "nope"}, 404, "no model"),
-])
+@pytest.mark.parametrize(
+    "payload, status, message",
+    [
+        ({"readings": []}, 422, "non-empty"),
+        ({"readings": [{"t": 1.0}]}, 422, "exactly the keys"),
+        ({"readings": [{"t": "now", "field": [1, 2, 3]}]}, 422, "must be a number"),
+        ({"readings": [{"t": 1.0, "field": [1, 2]}]}, 422, "3 numbers"),
+        ({"readings": [{"t": 1.0, "field": [0, 0, 0]}]}, 422, "zero field"),
+        ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "noise": 2}, 422, "noise"),
+        ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "extra": 1}, 422, "unknown fields"),
+        ({"readings": [{"t": 1.0, "field": [1, 2, 3]}], "model": "nope"}, 404, "no model"),
+    ],
+)
 async def test_bad_ingest_is_refused_and_stores_nothing(client, payload, status, message):
     r = await client.post("/v1/targets/auv-1/fixes", json=payload)
     assert r.status_code == status and message in r.json()["detail"]
@@ -157,13 +167,18 @@ async def test_store_down_ingest_is_503_but_localization_serves(make_client):
     r = await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))
     assert r.status_code == 503 and r.headers["retry-after"] == "5" and "unavailable" in r.json()["detail"]
     assert (await client.get("/v1/targets")).status_code == 503
-    assert (await client.post("/v1/localize", json={"fields": physics.field(LAYOUT, truth).tolist()})).status_code == 200
+    assert (
+        await client.post("/v1/localize", json={"fields": physics.field(LAYOUT, truth).tolist()})
+    ).status_code == 200
     ready = await client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["store"].startswith("down")
 
 
 async def test_a_reading_without_finite_answers_is_refused_and_nothing_stored(client):
     # found by fuzzing: a reading of ~1e-150 V/m gave a filtered residual of inf (null in JSON)
-    r = await client.post("/v1/targets/a/fixes", json={"readings": [{"field": [0.0, -3.8786867283955927e-208, -2.8086504273672695e-151], "t": 1.0}]})
+    r = await client.post(
+        "/v1/targets/a/fixes",
+        json={"readings": [{"field": [0.0, -3.8786867283955927e-208, -2.8086504273672695e-151], "t": 1.0}]},
+    )
     assert r.status_code == 422 and "finite" in r.json()["detail"]
     assert (await client.get("/v1/targets")).json() == {"targets": []}

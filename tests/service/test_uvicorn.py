@@ -28,8 +28,11 @@ def test_sigterm_finishes_what_is_in_flight_then_exits_0(models_dir, tmp_path):
     fields = physics.add_noise(physics.field(physics.paper_layout(), truth), 0.05, np.random.default_rng(1)).tolist()
     with running_service(models_dir, tmp_path) as (url, server):
         answers = []
-        slow = threading.Thread(target=lambda: answers.append(
-            httpx.post(f"{url}/v1/localize", json={"fields": fields, "noise": 0.05}, timeout=120)))
+        slow = threading.Thread(
+            target=lambda: answers.append(
+                httpx.post(f"{url}/v1/localize", json={"fields": fields, "noise": 0.05}, timeout=120)
+            )
+        )
         slow.start()
         time.sleep(1.5)  # the body is sent and being solved (seconds of posterior sampling)
         server.send_signal(signal.SIGTERM)

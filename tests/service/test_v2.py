@@ -40,8 +40,13 @@ def test_health_and_metadata(service):
 @pytest.mark.parametrize("datatype", ["FP64", "FP32"])
 def test_infer_gives_what_v1_localize_gives(service, binary, datatype):
     client = triton.InferenceServerClient(service.removeprefix("http://"))
-    outputs = [triton.InferRequestedOutput(name, binary_data=binary) for name in ("positions", "std", "residual", "in_domain", "flags")]
-    result = client.infer("efiln", [fields_input(FIELDS, datatype, binary)], outputs=outputs, parameters={"noise": 0.05})
+    outputs = [
+        triton.InferRequestedOutput(name, binary_data=binary)
+        for name in ("positions", "std", "residual", "in_domain", "flags")
+    ]
+    result = client.infer(
+        "efiln", [fields_input(FIELDS, datatype, binary)], outputs=outputs, parameters={"noise": 0.05}
+    )
     sent = FIELDS.astype(np.float32).astype(np.float64) if datatype == "FP32" else FIELDS
     v1 = httpx.post(f"{service}/v1/localize", json={"fields": sent.tolist(), "noise": 0.05}).json()
     np.testing.assert_array_equal(result.as_numpy("positions"), np.array(v1["positions"]))
@@ -70,17 +75,45 @@ def test_errors_are_v2_errors(service):
         client.infer("efiln", [fields_input(np.zeros((1, 3)))])
     raw = httpx.post(f"{service}/v2/models/efiln/infer", content=b"{not json")
     assert raw.status_code == 400 and "error" in raw.json()
-    bad = httpx.post(f"{service}/v2/models/efiln/infer", json={"inputs": [{"name": "fields", "datatype": "INT8", "shape": [1, 3], "data": [1, 2, 3]}]})
+    bad = httpx.post(
+        f"{service}/v2/models/efiln/infer",
+        json={"inputs": [{"name": "fields", "datatype": "INT8", "shape": [1, 3], "data": [1, 2, 3]}]},
+    )
     assert bad.status_code == 400 and "FP32 or FP64" in bad.json()["error"]
 
 
-@pytest.mark.parametrize("body, headers", [
-    # found in review: each of these was a 500
-    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0], "parameters": [1]}]}, {}),
-    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}], "outputs": [{"name": "std", "parameters": [1]}]}, {}),
-    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}], "parameters": {"binary_data_output": "false"}}, {}),
-    ({"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}]}, {"Inference-Header-Content-Length": "9" * 5000}),
-])
+@pytest.mark.parametrize(
+    "body, headers",
+    [
+        # found in review: each of these was a 500
+        (
+            {
+                "inputs": [
+                    {"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0], "parameters": [1]}
+                ]
+            },
+            {},
+        ),
+        (
+            {
+                "inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}],
+                "outputs": [{"name": "std", "parameters": [1]}],
+            },
+            {},
+        ),
+        (
+            {
+                "inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}],
+                "parameters": {"binary_data_output": "false"},
+            },
+            {},
+        ),
+        (
+            {"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": [1.0, 2.0, 3.0]}]},
+            {"Inference-Header-Content-Length": "9" * 5000},
+        ),
+    ],
+)
 def test_malformed_v2_requests_are_400(service, body, headers):
     r = httpx.post(f"{service}/v2/models/efiln/infer", json=body, headers=headers)
     assert r.status_code == 400 and "error" in r.json()
@@ -89,7 +122,9 @@ def test_malformed_v2_requests_are_400(service, body, headers):
 def test_a_float_binary_size_and_odd_version_digits_are_refused(service):
     header = b'{"inputs":[{"name":"fields","datatype":"FP64","shape":[1,3],"parameters":{"binary_data_size":24.0}}]}'
     raw = header + np.array([1.0, 2.0, 3.0]).tobytes()
-    r = httpx.post(f"{service}/v2/models/efiln/infer", content=raw, headers={"Inference-Header-Content-Length": str(len(header))})
+    r = httpx.post(
+        f"{service}/v2/models/efiln/infer", content=raw, headers={"Inference-Header-Content-Length": str(len(header))}
+    )
     assert r.status_code == 400
     for path in ("/v2/models/efiln/versions/²/ready", "/v2/models/efiln/versions/" + "9" * 5000):
         assert httpx.get(f"{service}{path}").status_code == 404
