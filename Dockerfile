@@ -1,7 +1,7 @@
-# EFILN localization service: python:3.11-slim, the CPU-only torch wheel, a non-root user.
-# Not built on the development machines (they have no Docker engine): tests/test_deploy.py
-# checks by hand what a build would (paths, entry point, versions).
-FROM python:3.11-slim
+# EFILN: two images from one file.
+#   docker build -t efiln:latest .                          the service (default target): no torch
+#   docker build --target trainer -t efiln-trainer:latest . the trainer: the service's image plus torch (CPU)
+FROM python:3.11-slim AS serve
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -11,14 +11,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /app
 
-# torch first, from PyTorch's CPU index: the CUDA build from PyPI would make the image ~5 GB.
-RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
-
 COPY pyproject.toml README.md ./
 COPY efiln ./efiln
 COPY training ./training
 COPY service ./service
-RUN pip install .
+# Serving runs the network in numpy: the serve extra carries no torch.
+RUN pip install '.[serve]'
 
 # The default bundle is baked in; mount a volume on /app/models to serve others.
 COPY models ./models
@@ -34,3 +32,15 @@ HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
     CMD ["python", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status != 200)"]
 
 CMD ["efiln", "serve", "--host", "0.0.0.0", "--port", "8000"]
+
+FROM serve AS trainer
+USER root
+# torch from PyTorch's CPU index, with the default index kept for its own
+# dependencies: the CUDA build from PyPI would make the image ~5 GB.
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+RUN pip install ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} torch==2.13.0 && pip install '.[train]'
+USER efiln
+CMD ["efiln", "train", "--preset", "cpu", "--out", "/app/models"]
+
+# The default target is the last stage: the service.
+FROM serve

@@ -50,7 +50,10 @@ services:
     restart: unless-stopped
 
   trainer:
-    image: efiln:latest
+    build:
+      context: .
+      target: trainer
+    image: efiln-trainer:latest
     profiles: ["train"]
     command: ["efiln", "train", "--preset", "cpu", "--out", "/app/models"]
     volumes:

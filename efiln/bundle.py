@@ -59,11 +59,11 @@ class ArchitectureModel(BaseModel):
     @field_validator("input_transform", "activation")
     @classmethod
     def known_choice(cls, value: str, info: ValidationInfo) -> str:
-        choices = {"input_transform": INPUT_TRANSFORMS, "activation": ACTIVATIONS}[info.field_name]
+        name = info.field_name or ""
+        options: dict[str, dict] = {"input_transform": INPUT_TRANSFORMS, "activation": ACTIVATIONS}
+        choices = options[name]
         if value not in choices:
-            raise ValueError(
-                f"unknown {info.field_name.replace('_', ' ')} {value!r}; expected one of {sorted(choices)}"
-            )
+            raise ValueError(f"unknown {name.replace('_', ' ')} {value!r}; expected one of {sorted(choices)}")
         return value
 
 
@@ -256,7 +256,7 @@ def load_bundle(path: Path | str) -> Bundle:
 def misfit_tensors(tensors: dict[str, np.ndarray], arch: Architecture) -> str | None:
     """What keeps `tensors` from being the network `arch` describes, or None."""
     sizes = [arch.inputs] + [arch.width] * (arch.hidden_layers + 1) + [3]
-    expected = {}
+    expected: dict[str, tuple[int, ...]] = {}
     for (weight, bias), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:], strict=False):
         expected[weight], expected[bias] = (fan_out, fan_in), (fan_out,)
     if set(tensors) != set(expected):

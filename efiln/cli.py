@@ -45,7 +45,16 @@ def add_train(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def need(extra: str, module: str) -> None:
+    """Exit with the install line when an optional half of the project is missing."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        sys.exit(f"efiln: this command needs the {extra!r} extra ({module} is not installed): pip install 'efiln[{extra}]'")
+
+
 def run_train(args) -> None:
+    need("train", "torch")
     from efiln.training.config import load_config
     from efiln.training.evaluate import evaluate
     from efiln.training.train import train
@@ -68,6 +77,7 @@ def add_evaluate(sub) -> None:
 
 
 def run_evaluate(args) -> None:
+    need("train", "matplotlib")
     from efiln.training.evaluate import evaluate
 
     evaluate(args.bundle, points=args.points, seed=args.seed)
@@ -113,6 +123,7 @@ def tune_malloc(arenas: int = 2, mmap_threshold: int = 4 << 20, trim_threshold: 
 
 
 def run_serve(args) -> None:
+    need("serve", "fastapi")
     import signal
 
     import uvicorn
@@ -155,6 +166,7 @@ def run_layout(args) -> None:
     from efiln import layouts
 
     if args.action == "report":
+        need("train", "matplotlib")
         from efiln.training.layout_report import report
 
         print(report(args.layout, args.noise, args.out, args.points).read_text())
@@ -181,6 +193,7 @@ def add_simulate(sub) -> None:
 
 
 def run_simulate(args) -> None:
+    need("serve", "httpx")
     from efiln.service.simulator import simulate
 
     simulate(

@@ -26,6 +26,12 @@ import numpy as np
 EPSILON_0 = 8.854e-12  # F/m, the value of the paper's Table II
 
 
+def vector3(values) -> tuple[float, float, float]:
+    """Three floats from any sequence of three numbers (ValueError otherwise)."""
+    x, y, z = map(float, values)
+    return (x, y, z)
+
+
 @dataclass(frozen=True)
 class Domain:
     """Axis-aligned box the bundle is trained on and answers inside."""
@@ -52,7 +58,7 @@ class Domain:
 
     @classmethod
     def from_dict(cls, data: dict) -> Domain:
-        return cls(tuple(map(float, data["min"])), tuple(map(float, data["max"])))
+        return cls(vector3(data["min"]), vector3(data["max"]))
 
 
 @dataclass(frozen=True)
@@ -106,9 +112,7 @@ class Layout:
         if kind not in MEDIA:
             raise ValueError(f"unknown medium kind {kind!r}; expected one of {sorted(MEDIA)}")
         constant_key, strength_key = MEDIA[kind]
-        electrodes = tuple(
-            Electrode(tuple(map(float, e["position"])), float(e[strength_key])) for e in data["electrodes"]
-        )
+        electrodes = tuple(Electrode(vector3(e["position"]), float(e[strength_key])) for e in data["electrodes"])
         return cls(electrodes, kind, float(data["medium"][constant_key]))
 
 

@@ -50,14 +50,33 @@ def dockerignored(path: str) -> bool:
     return any(fnmatch.fnmatch(path, p.rstrip("/")) or path.startswith(p.rstrip("/") + "/") for p in patterns)
 
 
+def stage(name: str) -> list[tuple[str, str]]:
+    """The instructions of one build stage (FROM ... AS name up to the next FROM)."""
+    out: list[tuple[str, str]] = []
+    inside = False
+    for inst, args in dockerfile():
+        if inst == "FROM":
+            inside = args.split()[-1] == name
+        elif inside:
+            out.append((inst, args))
+    return out
+
+
 def test_python_and_torch_match_the_project():
-    base = instructions("FROM")[0]
+    base = instructions("FROM")[0].split()[0]
     assert base == "python:3.11-slim"
     assert PYPROJECT["project"]["requires-python"] == ">=3.11"
-    torch_pins = [d for d in PYPROJECT["project"]["dependencies"] if d.startswith("torch")]
+    assert not any(d.startswith("torch") for d in PYPROJECT["project"]["dependencies"])  # the core needs no torch
+    torch_pins = [d for d in PYPROJECT["project"]["optional-dependencies"]["train"] if d.startswith("torch")]
     assert torch_pins == ["torch==2.13.0"]
-    torch_install = next(run for run in instructions("RUN") if "torch" in run)
-    assert "torch==2.13.0" in torch_install and "download.pytorch.org/whl/cpu" in torch_install  # the CPU wheel
+    serve_runs = [args for inst, args in stage("serve") if inst == "RUN"]
+    assert not any("torch" in run for run in serve_runs)  # the serving image carries no torch
+    assert any(".[serve]" in run for run in serve_runs)
+    trainer = stage("trainer")
+    torch_install = next(args for inst, args in trainer if inst == "RUN" and "torch" in args)
+    assert "torch==2.13.0" in torch_install and "TORCH_INDEX_URL" in torch_install
+    assert any(inst == "ARG" and "download.pytorch.org/whl/cpu" in args for inst, args in trainer)  # the CPU wheel
+    assert instructions("FROM")[-1] == "serve"  # the default target serves
 
 
 def test_every_copied_path_exists_and_is_not_ignored():
@@ -74,7 +93,7 @@ def test_every_copied_path_exists_and_is_not_ignored():
 
 
 def test_command_is_a_real_entry_point_and_runs_as_non_root():
-    command = yaml.safe_load(instructions("CMD")[-1])
+    command = yaml.safe_load([args for inst, args in stage("serve") if inst == "CMD"][-1])
     assert PYPROJECT["project"]["scripts"][command[0]] == "efiln.cli:main"
     assert command[1] in cli.COMMANDS
     parser = argparse.ArgumentParser()

@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from efiln.network import ACTIVATIONS
+from efiln.physics import vector3
 
 PRESETS_DIR = Path(__file__).parent / "presets"
 
@@ -69,9 +70,9 @@ class TrainConfig:
             raise ValueError("noise must be >= 0")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, not {self.activation!r}")
-        self.loss_weights = tuple(float(w) for w in self.loss_weights)
         if len(self.loss_weights) != 3:
             raise ValueError("loss_weights needs three numbers (alpha, beta, gamma)")
+        self.loss_weights = vector3(self.loss_weights)
 
 
 def preset_names() -> list[str]:
