@@ -1,4 +1,5 @@
-"""The README's commands are the ones CI and newcomers run: keep them in step."""
+"""The README's commands are the ones CI and newcomers run, and docs/configuration.md
+names every setting: keep them in step."""
 
 import re
 from pathlib import Path
@@ -22,9 +23,9 @@ def test_torch_is_pinned_to_the_cpu_wheel():
     assert '"torch==2.13.0"' in (ROOT / "pyproject.toml").read_text()
 
 
-def test_the_readme_lists_every_setting():
+def test_the_configuration_page_lists_every_setting():
     from efiln.service.settings import Settings
 
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "configuration.md").read_text()
     missing = [name for name in Settings.model_fields if f"| `EFILN_{name.upper()}` |" not in text]
-    assert not missing, f"settings missing from the README's table: {missing}"
+    assert not missing, f"settings missing from docs/configuration.md's tables: {missing}"
