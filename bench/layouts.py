@@ -51,7 +51,8 @@ def main() -> None:
     unit = np.random.default_rng(args.seed + 1).standard_normal(truth.shape)  # the same draws for every layout
 
     print(
-        f"{args.points:,} fresh points in {list(domain.min)}..{list(domain.max)} m, {args.noise:.0%} noise, seed {args.seed}"
+        f"{args.points:,} fresh points in {list(domain.min)}..{list(domain.max)} m, "
+        f"{args.noise:.0%} noise, seed {args.seed}"
     )
     print(
         f"{'bundle':24s} {'electrodes':>10s} {'3-D p50':>8s} {'p95':>7s} {'p99':>7s} {'bound p95':>10s} "
@@ -72,7 +73,8 @@ def main() -> None:
         name = f"{bundle.name}@{bundle.version}"
         print(
             f"{name:24s} {len(layout.electrodes):10d} {np.percentile(err, 50):8.2f} {np.percentile(err, 95):7.2f} "
-            f"{np.percentile(err, 99):7.2f} {np.percentile(bound, 95):10.2f} {' / '.join(f'{v:.3f}' for v in mae):>22s} "
+            f"{np.percentile(err, 99):7.2f} {np.percentile(bound, 95):10.2f} "
+            f"{' / '.join(f'{v:.3f}' for v in mae):>22s} "
             f"{unobservable:7.2%} {np.percentile(exact_err, 99.9):17.2e} {exact_err.max():9.2e}"
         )
 

@@ -30,7 +30,8 @@ def test_a_single_electrode_is_a_layout_too():
     layout = physics.Layout((physics.Electrode((60.0, 60.0, 0.0), 5.0),), "conductive", 4.0)
     domain = physics.Domain()
     assert layouts.check(layout, domain) == [
-        "the currents sum to 5 A, not 0: a real array returns every ampere it drives (the model puts the missing return electrode at infinity)"
+        "the currents sum to 5 A, not 0: a real array returns every ampere it drives "
+        "(the model puts the missing return electrode at infinity)"
     ]
     truth = domain.sample(500, np.random.default_rng(2))
     fixes = Localizer(Offset(truth, 3.0), layout, domain).localize(physics.field(layout, truth))
