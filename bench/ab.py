@@ -67,7 +67,8 @@ def main() -> None:
                 localize[variant].append(wrk(f"{url}/v1/localize", args.duration, args.connections, lua)["rps"])
 
     print(
-        f"POST /v1/localize, {args.rows} reading(s) a request{', refine false' if args.no_refine else ''}, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds"
+        f"POST /v1/localize, {args.rows} reading(s) a request{', refine false' if args.no_refine else ''}, wrk "
+        f"-t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds"
     )
     for variant in args.variants:
         rps = localize[variant]

@@ -82,7 +82,8 @@ def main() -> None:
     refused = sorted(Path(p).name for r in reports for p in r["refused"])
     print(f"wrk -t2 -c{args.connections} -d{args.duration}s on /v1/localize (batch 1) while reloading every 0.5 s:")
     print(
-        f"  {result['requests']:,} requests, {result['rps']:,.0f} req/s, non-2xx {result['non_2xx']}, socket errors: {result['socket_errors'] or 'none'}"
+        f"  {result['requests']:,} requests, {result['rps']:,.0f} req/s, non-2xx {result['non_2xx']}, socket "
+        f"errors: {result['socket_errors'] or 'none'}"
     )
     print(
         f"  {len(reloads)} reloads, statuses {sorted(set(reloads))}; tampered versions refused: {sorted(set(refused))}"

@@ -65,19 +65,23 @@ def main() -> None:
             for name, rows, target, lua in cases:
                 runs[name].append(wrk(target, args.duration, args.connections, lua) | {"rows": rows})
         print(
-            f"one uvicorn worker, loopback, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} rounds; ready after {ready_s:.1f} s"
+            f"one uvicorn worker, loopback, wrk -t2 -c{args.connections} -d{args.duration}s x {args.rounds} "
+            f"rounds; ready after {ready_s:.1f} s"
         )
         print(
-            f"{'case (median of rounds)':38s} {'req/s':>9s} {'readings/s':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'errors':>7s}"
+            f"{'case (median of rounds)':38s} {'req/s':>9s} {'readings/s':>11s} {'p50 ms':>8s} {'p99 ms':>8s} "
+            f"{'errors':>7s}"
         )
         for (name, rows, *_), rs in zip(cases, runs.values(), strict=False):
             rps, p50, p99 = (float(np.median([r[k] for r in rs])) for k in ("rps", "p50", "p99"))
             readings = f"{rps * rows:,.0f}" if rows else "-"
             errors = sum(r["non_2xx"] for r in rs)
             print(
-                f"{name:38s} {rps:9,.0f} {readings:>11s} {p50 * 1e3:8.2f} {p99 * 1e3:8.2f} {errors:7d} {' '.join(filter(None, (r['socket_errors'] for r in rs)))}"
+                f"{name:38s} {rps:9,.0f} {readings:>11s} {p50 * 1e3:8.2f} {p99 * 1e3:8.2f} {errors:7d} "
+                f"{' '.join(filter(None, (r['socket_errors'] for r in rs)))}"
             )
-        shares = [one["rps"] / base["rps"] for one, base in zip(runs["localize batch 1"], runs["GET /healthz"], strict=False)]
+        pairs = zip(runs["localize batch 1"], runs["GET /healthz"], strict=False)
+        shares = [one["rps"] / base["rps"] for one, base in pairs]
         print(
             "batch-1 localize throughput / healthz throughput, per round: "
             + ", ".join(f"{s:.0%}" for s in shares)

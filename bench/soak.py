@@ -161,7 +161,8 @@ def main() -> None:
         end_mb = rss_mb(pid)
     errors_warm = sum(1 for r in warm.values() for s, _ in r if not (200 <= s < 400))
     print(
-        f"soak: {args.minutes:g} min of mixed traffic after {args.warmup:g} s of warm-up, one uvicorn worker, SQLite (warm-up errors: {errors_warm})"
+        f"soak: {args.minutes:g} min of mixed traffic after {args.warmup:g} s of warm-up, one uvicorn worker, "
+        f"SQLite (warm-up errors: {errors_warm})"
     )
     print(f"{'route':24s} {'requests':>9s} {'errors':>7s} {'p50 ms':>8s} {'p99 ms':>9s}")
     total_errors = 0
@@ -171,11 +172,13 @@ def main() -> None:
         errors = int(np.sum((statuses < 200) | (statuses >= 400)))
         total_errors += errors
         print(
-            f"{name:24s} {len(rows):9,d} {errors:7d} {np.percentile(latency, 50):8.1f} {np.percentile(latency, 99):9.1f}"
+            f"{name:24s} {len(rows):9,d} {errors:7d} {np.percentile(latency, 50):8.1f} "
+            f"{np.percentile(latency, 99):9.1f}"
         )
     growth = (end_mb - start_mb) / start_mb
     print(
-        f"errors in all: {total_errors}; resident memory {start_mb:.0f} MB at the start, {end_mb:.0f} MB at the end ({growth:+.1%})"
+        f"errors in all: {total_errors}; resident memory {start_mb:.0f} MB at the start, {end_mb:.0f} MB at the "
+        f"end ({growth:+.1%})"
     )
     print("resident memory every 30 s (MB): " + ", ".join(f"{mb:.0f}" for mb in timeline))
     shutil.rmtree(tmp, ignore_errors=True)

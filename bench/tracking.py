@@ -95,14 +95,16 @@ def main() -> None:
         acknowledged = (result["requests"] - result["non_2xx"]) * BATCH
         print(
             f"2. ingest, batches of {BATCH}, SQLite, wrk -t2 -c{args.connections} -d{args.duration}s: "
-            f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 {result['p50'] * 1e3:.1f} ms, "
+            f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 "
+            f"{result['p50'] * 1e3:.1f} ms, "
             f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}"
         )
         before = stored_raw(url)
     with serve(env) as (url, _):
         after = stored_raw(url)
     print(
-        f"3. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, {after:,} after"
+        f"3. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, "
+        f"{after:,} after"
     )
     shutil.rmtree(tmp, ignore_errors=True)
 

@@ -1,15 +1,14 @@
 """Micro-batching: concurrent small requests share one Localizer call.
 
-A batch-1 request costs little to parse, but the solver's fixed cost per
-call (~0.1 ms, about the same at 1 reading as at 8) dwarfs its one row. Requests that arrive within `window` seconds of the first
-(same bundle, `refine` and `noise`) are queued, solved as one batch, and
-each handed its slice.
+A small request costs little to parse, but the solver's fixed cost per call
+is about the same at 1 reading as at 8, and dwarfs its one row. Requests
+that arrive within `window` seconds of the first (same bundle, `refine` and
+`noise`) are queued, solved as one batch, and each handed its slice.
 
-The default window is 0: the flush runs on the event loop's next turn, so a
-batch is every request that reached the solver in the current one. Under
-load that is most of the requests in flight, and a lone request waits for
-nothing. Measured over HTTP (wrk, 8 connections, batch 1): 1,967 req/s
-at 0 against 1,599 at 1 ms, because a timed window leaves the loop idle
+The default window (the setting batch_window_ms) is 0: the flush runs on the
+event loop's next turn, so a batch is every request that reached the solver
+in the current one. Under load that is most of the requests in flight, and a
+lone request waits for nothing; a timed window would leave the loop idle
 while the last requests of a burst wait out their timer.
 """
 
@@ -19,23 +18,8 @@ import asyncio
 from dataclasses import dataclass
 
 import numpy as np
-from starlette.concurrency import run_in_threadpool
 
 from efiln.solver import Fixes, ReadingsError, check_readings
-
-# Requests of up to this many rows join a batch on the event loop (under a
-# millisecond a call); larger ones are worth a worker thread of their own.
-INLINE_ROWS = 64
-
-
-async def solve(state, localizer, fields: np.ndarray, refine: bool, noise: float) -> Fixes:
-    """Fixes for one request: batched on the event loop when small; else in a
-    worker thread, a few at a time (state.localize_slots, shared by every
-    route that localizes)."""
-    if len(fields) <= INLINE_ROWS:
-        return await state.batcher.localize(localizer, fields, refine, noise)
-    async with state.localize_slots:
-        return await run_in_threadpool(localizer.localize, fields, refine, noise)
 
 
 @dataclass

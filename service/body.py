@@ -1,8 +1,8 @@
 """Fast, strict request bodies: one orjson parse, vectorized checks, numpy out.
 
-Large batches must not pay per-element pydantic validation (a plain
-list[list[float]] model manages ~76,000 readings/s at batch 1,000). The
-OpenAPI document still describes every body exactly: see schemas.py.
+Large batches must not pay per-element pydantic validation (see
+docs/benchmarks.md). The OpenAPI document still describes every body
+exactly: see schemas.py.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import numpy as np
 import orjson
 from fastapi import Request, Response
 from fastapi.routing import APIRoute
+from starlette.requests import ClientDisconnect
 
 NUMBER_TYPES = {int, float}
 
@@ -48,12 +49,13 @@ class PlainRoute(APIRoute):
     """A route whose endpoint is handed the Request and returns a Response,
     as a Starlette endpoint is.
 
-    FastAPI's own handler (dependencies, body, response validation) still
-    costs ~30 us a request for an endpoint that takes only the Request: a
-    fifth of a batch-1 /v1/localize, measured in-process over ASGI. The
-    route's arguments (response_model, responses, openapi_extra) still
-    write the OpenAPI document; the endpoint parses and answers itself, and
-    dependencies would be ignored, so the route refuses any.
+    FastAPI's own handler (dependencies, body, response validation) costs a
+    measurable share of a small request to an endpoint that takes only the
+    Request. The route's arguments (response_model, responses, openapi_extra)
+    still write the OpenAPI document; the endpoint parses and answers itself,
+    and dependencies would be ignored, so the route refuses any. With the
+    setting `plain_route` off, requests go through FastAPI's handler instead,
+    to the same endpoint and the same answers.
     """
 
     def __init__(self, path: str, endpoint, **kwargs):
@@ -62,28 +64,46 @@ class PlainRoute(APIRoute):
             raise TypeError(f"{path}: a PlainRoute endpoint takes the Request alone, with no dependencies")
 
     def get_route_handler(self):
-        return self.endpoint
+        plain, full = self.endpoint, super().get_route_handler()
+
+        async def handler(request: Request) -> Response:
+            settings = getattr(request.app.state, "settings", None)
+            return await (plain if settings is None or settings.plain_route else full)(request)
+
+        return handler
 
 
-async def read_body(request: Request, max_bytes: int) -> bytes:
-    """The raw body; 413 past `max_bytes` without reading the rest."""
-    # Straight from the ASGI scope and messages: request.headers and
-    # request.stream() cost ~10 us more a request, a twentieth of a batch-1 one.
-    declared = next((v.decode("latin-1") for k, v in request.scope["headers"] if k == b"content-length"), None)
+async def read_body(request: Request, max_bytes: int, raw: bool = True) -> bytes:
+    """The body; 413 past `max_bytes` without reading the rest.
+
+    `raw` (the setting `raw_body`) reads the ASGI scope and messages directly,
+    which costs less a request than request.headers and request.stream()."""
+    if raw:
+        declared = next((v.decode("latin-1") for k, v in request.scope["headers"] if k == b"content-length"), None)
+    else:
+        declared = request.headers.get("content-length")
     if declared is not None and declared.isascii() and declared.isdigit() and int(declared) > max_bytes:
         raise ApiError(413, f"body of {declared} bytes is over the limit of {max_bytes}")
     chunks, size = [], 0
+    try:
+        async for chunk in _messages(request) if raw else request.stream():
+            size += len(chunk)
+            if size > max_bytes:
+                raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
+            chunks.append(chunk)
+    except ClientDisconnect:  # nobody is left to answer; not a server error
+        raise ApiError(400, "client disconnected before sending the whole body") from None
+    return b"".join(chunks)
+
+
+async def _messages(request: Request):
     while True:
         message = await request.receive()
-        if message["type"] == "http.disconnect":  # nobody is left to answer; not a server error
-            raise ApiError(400, "client disconnected before sending the whole body")
-        chunk = message.get("body", b"")
-        size += len(chunk)
-        if size > max_bytes:
-            raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
-        chunks.append(chunk)
+        if message["type"] == "http.disconnect":
+            raise ClientDisconnect()
+        yield message.get("body", b"")
         if not message.get("more_body", False):
-            return b"".join(chunks)
+            return
 
 
 def parse_json_object(raw: bytes) -> dict:
@@ -98,9 +118,9 @@ def parse_json_object(raw: bytes) -> dict:
     return body
 
 
-async def read_json(request: Request, max_bytes: int) -> dict:
+async def read_json(request: Request, max_bytes: int, raw: bool = True) -> dict:
     """The body as a JSON object; 413 past `max_bytes` without reading the rest."""
-    return parse_json_object(await read_body(request, max_bytes))
+    return parse_json_object(await read_body(request, max_bytes, raw))
 
 
 def _rows(body: dict, key: str, max_rows: int, what: str) -> list:
@@ -130,7 +150,8 @@ def timed_vectors(body: dict, key: str, max_rows: int, vector_key: str) -> tuple
     if not kinds <= NUMBER_TYPES:
         raise ApiError(
             422,
-            f"every 't' in {key!r} must be a number (seconds); found {', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))}",
+            f"every 't' in {key!r} must be a number (seconds); found "
+            f"{', '.join(sorted(k.__name__ for k in kinds - NUMBER_TYPES))}",
         )
     try:
         t = np.array(times, dtype=np.float64)
@@ -148,8 +169,8 @@ def _as_vectors(value: list, key: str) -> np.ndarray:
     if set(map(len, value)) != {3}:
         bad = next(i for i, row in enumerate(value) if len(row) != 3)
         raise ApiError(422, f"every row of {key!r} must have 3 numbers; row {bad} does not")
-    # Flattened first: numpy converts a flat list of floats ~3x faster than
-    # nested rows (10,000 rows: 1.8 ms for all of this function, against 2.5).
+    # Flattened first: numpy converts a flat list of floats several times
+    # faster than nested rows.
     flat = list(chain.from_iterable(value))
     kinds = set(map(type, flat))
     if not kinds <= NUMBER_TYPES:  # bool is not int here: type(True) is bool
@@ -166,10 +187,18 @@ def _as_vectors(value: list, key: str) -> np.ndarray:
 
 
 def optional_model(body: dict) -> str | None:
+    """The request's model as a registry selector: "name", "name@version", or
+    the {"name", "version"} object that answers carry; None for the default."""
     model = body.get("model")
-    if model is not None and not isinstance(model, str):
-        raise ApiError(422, "'model' must be a string: 'name' or 'name@version'")
-    return model
+    if model is None or isinstance(model, str):
+        return model
+    if isinstance(model, dict) and isinstance(model.get("name"), str) and set(model) <= {"name", "version"}:
+        version = model.get("version")
+        if version is None:
+            return model["name"]
+        if isinstance(version, str) or type(version) is int:
+            return f"{model['name']}@{version}"
+    raise ApiError(422, "'model' must be 'name', 'name@version' or an object {\"name\": ..., \"version\": ...}")
 
 
 def optional_bool(body: dict, key: str, default: bool) -> bool:

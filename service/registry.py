@@ -103,7 +103,9 @@ class Registry:
         return None
 
     def _read_pins(self) -> dict[str, int]:
-        pins = {}
+        pins: dict[str, int] = {}
+        if self.models_dir is None:  # a registry built in memory has no pin files
+            return pins
         for name, versions in self.models.items():
             pin_path = self.models_dir / name / PIN_FILE
             if not pin_path.is_file():
@@ -175,6 +177,8 @@ def reload(current: Registry) -> tuple[Registry, dict]:
     Raises ReloadRefused, changing nothing, when the default model would have
     no version left to serve.
     """
+    if current.models_dir is None:
+        raise ReloadRefused("this registry was not loaded from a models directory: nothing to rescan")
     fresh = Registry.scan(current.models_dir, current.default_name, previous=current)
     if current.ready and not fresh.ready:
         raise ReloadRefused(

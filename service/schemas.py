@@ -8,22 +8,38 @@ OpenAPI document, which therefore still describes every body exactly.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic.config import JsonDict
 
 Vector = Annotated[list[float], Field(min_length=3, max_length=3)]
 
+# Marks a batch: the app's OpenAPI document states its maxItems as the setting max_rows (see openapi_limits).
+MAX_ROWS: JsonDict = {"x-efiln-max-rows": True}
+
 
 class ModelRef(BaseModel):
+    model_config = ConfigDict(extra="forbid")
     name: str
     version: str
 
 
+ModelSelector = Annotated[
+    str | ModelRef | None,
+    Field(
+        description="'name', 'name@version', or {\"name\", \"version\"} as answers carry it; "
+        "the default bundle otherwise"
+    ),
+]
+
+
 class LocalizeRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    fields: list[Vector] = Field(min_length=1, description="readings [Ex, Ey, Ez] in V/m, finite numbers")
-    model: str | None = Field(None, description="'name' or 'name@version'; the default bundle otherwise")
+    fields: list[Vector] = Field(
+        min_length=1, description="readings [Ex, Ey, Ez] in V/m, finite numbers", json_schema_extra=MAX_ROWS
+    )
+    model: ModelSelector = None
     refine: bool = Field(True, description="physics refinement on the forward model; false: the network's own answer")
     noise: float | None = Field(None, ge=0, le=1, description="relative noise of the readings (0.05 = 5 %), for std")
 
@@ -39,8 +55,8 @@ class LocalizeResponse(BaseModel):
 
 class ForwardRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    positions: list[Vector] = Field(min_length=1, description="[x, y, z] in m")
-    model: str | None = None
+    positions: list[Vector] = Field(min_length=1, description="[x, y, z] in m", json_schema_extra=MAX_ROWS)
+    model: ModelSelector = None
 
 
 class ForwardResponse(BaseModel):
@@ -96,8 +112,10 @@ class TimedReading(BaseModel):
 
 class IngestRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    readings: list[TimedReading] = Field(min_length=1, description="any order; repeated times are skipped")
-    model: str | None = Field(None, description="'name' or 'name@version'; the default bundle otherwise")
+    readings: list[TimedReading] = Field(
+        min_length=1, description="any order; repeated times are skipped", json_schema_extra=MAX_ROWS
+    )
+    model: ModelSelector = None
     noise: float | None = Field(
         None, ge=0, le=1, description="relative noise of the readings; EFILN_INGEST_NOISE otherwise"
     )
@@ -195,22 +213,53 @@ class V2ModelMetadata(BaseModel):
     outputs: list[V2TensorMetadata]
 
 
+V2Datatype = Literal["FP32", "FP64"]
+V2_DATATYPES = get_args(V2Datatype)
+
+
+class V2InputParameters(BaseModel):
+    binary_data_size: int | None = Field(None, ge=0, description="bytes of this tensor in the binary tail")
+
+
 class V2InputTensor(BaseModel):
-    name: str = Field(description="'fields'")
-    shape: list[int] = Field(description="[N, 3]")
-    datatype: str = Field(description="FP32 or FP64")
-    parameters: dict[str, Any] | None = Field(None, description="binary_data_size with the binary extension")
-    data: list[Any] | None = Field(None, description="row-major numbers, flat or nested (absent with binary data)")
+    name: Literal["fields"] = Field(description="the one input")
+    shape: Annotated[
+        list[int],
+        Field(
+            min_length=2,
+            max_length=2,
+            description="[N, 3]",
+            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}, {"const": 3}]},
+        ),
+    ]
+    datatype: V2Datatype = Field(description="FP32 or FP64")
+    parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
+    data: list[float] | list[Vector] | None = Field(
+        None, description="row-major numbers, flat or as [N][3] rows (absent with binary data)"
+    )
+
+
+V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags"]
+
+
+class V2OutputParameters(BaseModel):
+    binary_data: bool = Field(False, description="this output as binary tensor data")
 
 
 class V2RequestedOutput(BaseModel):
-    name: str
-    parameters: dict[str, Any] | None = None
+    name: V2OutputName
+    parameters: V2OutputParameters | None = None
+
+
+class V2Parameters(BaseModel):
+    refine: bool = Field(True, description="as on /v1/localize")
+    noise: float | None = Field(None, ge=0, le=1, description="as on /v1/localize; EFILN_DEFAULT_NOISE when absent")
+    binary_data_output: bool = Field(False, description="every output as binary tensor data")
 
 
 class V2InferRequest(BaseModel):
     id: str | None = None
-    parameters: dict[str, Any] | None = Field(None, description="refine (bool), noise (0-1), binary_data_output (bool)")
+    parameters: V2Parameters | None = None
     inputs: list[V2InputTensor] = Field(min_length=1, max_length=1)
     outputs: list[V2RequestedOutput] | None = None
 
@@ -245,6 +294,30 @@ class ErrorBody(BaseModel):
 ERRORS = {code: {"model": ErrorBody} for code in (400, 404, 413, 422)}
 STORE_ERRORS = {code: {"model": ErrorBody} for code in (401, 503)}
 ADMIN_ERRORS = {code: {"model": ErrorBody} for code in (401, 403, 409, 422)}
+
+
+def openapi_limits(node: Any, max_rows: int) -> Any:
+    """The OpenAPI document with every batch marked MAX_ROWS bounded by the setting max_rows."""
+    if isinstance(node, list):
+        return [openapi_limits(v, max_rows) for v in node]
+    if not isinstance(node, dict):
+        return node
+    out = {k: openapi_limits(v, max_rows) for k, v in node.items() if k != "x-efiln-max-rows"}
+    if node.get("x-efiln-max-rows"):
+        out["maxItems" if node.get("type") == "array" else "maximum"] = max_rows
+    return out
+
+
+def bound_batches(app, max_rows: int) -> None:
+    """Have `app` serve its OpenAPI document with every batch bounded by max_rows."""
+    build, cache = app.openapi, {}
+
+    def openapi() -> dict:
+        if "document" not in cache:
+            cache["document"] = app.openapi_schema = openapi_limits(build(), max_rows)
+        return cache["document"]
+
+    app.openapi = openapi
 
 
 def request_body(model: type[BaseModel]) -> dict:

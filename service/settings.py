@@ -9,7 +9,7 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from efiln.tracking import FilterParams
+from efiln.tracking import DEFAULT_GATE, FilterParams
 
 
 class Settings(BaseSettings):
@@ -32,7 +32,31 @@ class Settings(BaseSettings):
         0.0,
         ge=0,
         le=100,
-        description="how long small requests wait for others to share one solver call; 0: those that reach it in the same turn of the event loop",
+        description="how long small requests wait for others to share one solver call; 0: those that reach it in "
+        "the same turn of the event loop (a timed window leaves the loop idle while a burst's last requests wait)",
+    )
+    inline_rows: int = Field(
+        64,
+        ge=0,
+        description="requests of up to this many readings are batched and solved on the event loop (under a "
+        "millisecond each); larger ones are solved in a worker thread of their own",
+    )
+    inline_bytes: int = Field(
+        4096,
+        ge=0,
+        description="bodies up to this size are parsed on the event loop; larger ones are parsed, solved and "
+        "encoded whole in a worker thread (see localize_concurrency), so the loop stays free for small requests",
+    )
+    raw_body: bool = Field(
+        True,
+        description="read request bodies straight from the ASGI messages, skipping Starlette's request stream "
+        "(cheaper per request); false: through request.stream(), same answers",
+    )
+    plain_route: bool = Field(
+        True,
+        description="POST /v1/localize skips FastAPI's request handling (dependencies, body and response "
+        "validation) and parses and answers itself, a measurable share of a small request; false: through "
+        "FastAPI's handler, same answers",
     )
     database_url: str = Field(
         "sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db"
@@ -53,19 +77,21 @@ class Settings(BaseSettings):
     )
     track_process_noise: float = Field(0.02, gt=0, description="tracking filter: white-acceleration density, m^2/s^3")
     track_gate: float = Field(
-        16.27, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier"
+        DEFAULT_GATE, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier"
     )
     track_reset_after: int = Field(5, ge=1, description="tracking filter: outliers in a row that restart it")
     track_max_gap_s: float = Field(10.0, gt=0, description="tracking filter: a longer gap between fixes restarts it")
     localize_concurrency: int = Field(
         2,
         ge=1,
-        description="large localize or v2 infer requests (bodies over 4 kB, or over 64 readings) solved at once in worker threads; more wait their turn",
+        description="large localize or v2 infer requests (bodies over inline_bytes, or over inline_rows readings) "
+        "solved at once in worker threads; more wait their turn",
     )
     ingest_concurrency: int = Field(
         2,
         ge=1,
-        description="ingest batches computed at once; more wait their turn (oversubscribing the cores is slower)",
+        description="ingest batches computed at once; more wait their turn (concurrent batches on few cores fight "
+        "over the GIL)",
     )
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
 

@@ -11,6 +11,7 @@ answered: the tracking figure end to end.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import httpx
 import numpy as np
@@ -44,9 +45,11 @@ def simulate(
         readings = physics.add_noise(physics.field(layout, truth), noise, np.random.default_rng(seed))
         # Real time starts now; a fast replay is a flight that has just ended (no fix from the future).
         start = time.time() - (times[-1] if fast else 0.0)
-        raw, filtered = {}, {}
+        raw: dict[float, list[float]] = {}
+        filtered: dict[float, list[float]] = {}
         log(
-            f"{target}: flying {trajectory} at {speed} m/s, {len(times)} readings at {rate} Hz, {noise:.0%} noise -> {url}"
+            f"{target}: flying {trajectory} at {speed} m/s, {len(times)} readings at {rate} Hz, {noise:.0%} "
+            f"noise -> {url}"
         )
         for first in range(0, len(times), batch):
             chunk = slice(first, first + batch)
@@ -54,7 +57,8 @@ def simulate(
                 time.sleep(max(0.0, start + times[chunk][-1] - time.time()))
             body = {
                 "readings": [
-                    {"t": start + t, "field": f} for t, f in zip(times[chunk].tolist(), readings[chunk].tolist(), strict=False)
+                    {"t": start + t, "field": f}
+                    for t, f in zip(times[chunk].tolist(), readings[chunk].tolist(), strict=False)
                 ],
                 "noise": noise,
             }
@@ -64,12 +68,13 @@ def simulate(
             raw.update((f["t"], f["position"]) for f in answer["fixes"])
             filtered.update((f["t"], f["position"]) for f in answer["filtered"])
     stamps = start + times
-    summary = {"readings": len(times)}
+    summary: dict[str, Any] = {"readings": len(times)}
     for name, fixes in (("raw", raw), ("filtered", filtered)):
         have = np.array([t in fixes for t in stamps.tolist()])
         got = np.array([fixes[t] for t in stamps[have].tolist()])
         summary[f"{name}_mae"] = np.abs(got - truth[have]).mean(axis=0).round(4).tolist() if have.any() else None
     log(
-        f"{target}: posted {len(times)} readings; per-axis MAE raw {summary['raw_mae']} m, filtered {summary['filtered_mae']} m"
+        f"{target}: posted {len(times)} readings; per-axis MAE raw {summary['raw_mae']} m, filtered "
+        f"{summary['filtered_mae']} m"
     )
     return summary

@@ -4,9 +4,11 @@ SQLite (a file, WAL journal, fsync on every commit) is the embedded default;
 PostgreSQL (psycopg 3) is for deployments that share one store between
 replicas. The schema is created on first contact and its version recorded.
 
-One ingest is one transaction: the raw fixes, the filtered fixes and the
-target's filter state are written together, and the caller answers 201 only
-after the commit returns, so an acknowledged fix is on disk. Writers to one
+The store reads and writes rows; what goes into them is decided elsewhere
+(tracks.py). One ingest is one transaction: the raw fixes, the filtered
+fixes and the target's filter state are written together, and the caller
+answers 201 only after the commit returns, so an acknowledged fix is on
+disk. Writers to one
 target are serialized by a row lock (PostgreSQL: SELECT ... FOR UPDATE;
 SQLite: BEGIN IMMEDIATE, one writer at a time), so two concurrent batches
 for the same vehicle cannot both advance its filter from the same state.
@@ -28,7 +30,9 @@ import logging
 import operator
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import orjson
 from sqlalchemy import (
@@ -54,12 +58,12 @@ from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError, InterfaceError, InternalError, OperationalError, ProgrammingError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
+from efiln.service.fixes import Fix
+
 # Faults of the database or the way to it, not of the request: 503, retry later.
 # (InternalError: e.g. a read-only standby after a failover; PoolTimeout: every
 # connection busy.)
 UNAVAILABLE = (OperationalError, InterfaceError, InternalError, PoolTimeout)
-
-from efiln.tracking import ConstantVelocityFilter, FilterParams, TrackState
 
 log = logging.getLogger("efiln.store")
 
@@ -118,33 +122,18 @@ class UnknownTarget(LookupError):
 
 
 @dataclass
-class Reading:
-    """One localized reading on its way into the store."""
+class Batch:
+    """What one ingest writes: its raw and filtered fixes (seq still 0) and the target's new filter state."""
 
-    t: float
-    position: list[float]
-    std: list[float]
-    residual: float
-    in_domain: bool
-    flags: tuple[str, ...]
+    raw: list[Fix]
+    filtered: list[Fix]
+    filter_state: dict[str, Any]
 
 
-def fix_json(row) -> dict:
-    """A stored row (a mapping of its columns) as the contract's Fix."""
-    fix = {
-        "seq": row["seq"],
-        "t": row["t"],
-        "position": [row["x"], row["y"], row["z"]],
-        "std": [row["sx"], row["sy"], row["sz"]],
-        "residual": row["residual"],
-        "in_domain": bool(row["in_domain"]),
-        "flags": row["flags"].split(",") if row["flags"] else [],
-        "model": row["model"],
-    }
-    if row["kind"] == "filtered":
-        fix["velocity"] = [row["vx"], row["vy"], row["vz"]]
-        fix["velocity_std"] = [row["svx"], row["svy"], row["svz"]]
-    return fix
+# Given the target's filter state (None before its first batch) and which of
+# the batch's times are already stored, the batch to write. It runs inside the
+# write transaction, under the target's lock: whatever it raises stores nothing.
+Plan = Callable[[dict[str, Any] | None, set[float]], Batch]
 
 
 def _sqlite_pragmas(engine: Engine) -> None:
@@ -166,9 +155,8 @@ def _sqlite_pragmas(engine: Engine) -> None:
 
 
 class Store:
-    def __init__(self, url: str, filter_params: FilterParams | None = None):
+    def __init__(self, url: str):
         self.url = url
-        self.filter_params = filter_params or FilterParams()
         self.is_sqlite = url.startswith("sqlite")
         kwargs = (
             {} if self.is_sqlite else {"pool_pre_ping": True, "pool_size": 8, "connect_args": {"connect_timeout": 3}}
@@ -243,103 +231,60 @@ class Store:
 
     # -- writes -----------------------------------------------------------
 
-    def ingest(self, target_id: str, model: str, readings: list[Reading], misfit) -> dict:
-        """Store one batch (sorted by t, no repeated t) and its filtered fixes, atomically.
+    def ingest(self, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
+        """Write the batch that `plan` makes for one target, atomically; the fixes come back with their seq."""
+        return self._run(lambda conn: self._ingest(conn, target_id, first_t, last_t, plan), write=True)
 
-        `misfit(positions)` gives the relative misfit of filtered positions
-        against the batch's readings, in batch order (computed by the caller,
-        which holds the physics). Returns what was stored and what was skipped.
-        """
-        return self._run(lambda conn: self._ingest(conn, target_id, model, readings, misfit), write=True)
-
-    def _ingest(self, conn: Connection, target_id, model, readings, misfit) -> dict:
+    def _ingest(self, conn: Connection, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
         dialect = postgresql if conn.dialect.name == "postgresql" else sqlite
         # Two first batches of a new target may race: whoever inserts second does nothing.
         conn.execute(dialect.insert(targets).values(id=target_id, raw_count=0, last_seq=0).on_conflict_do_nothing())
         row = conn.execute(select(targets).where(targets.c.id == target_id).with_for_update()).one()
-        # The batch is time-sorted: one range query finds any time already stored.
+        # One range query finds any time of the batch already stored.
         stored_times = set(
             conn.execute(
                 select(fixes.c.t).where(
-                    fixes.c.target_id == target_id,
-                    fixes.c.kind == "raw",
-                    fixes.c.t.between(readings[0].t, readings[-1].t),
+                    fixes.c.target_id == target_id, fixes.c.kind == "raw", fixes.c.t.between(first_t, last_t)
                 )
             ).scalars()
         )
-        fresh = [i for i, r in enumerate(readings) if r.t not in stored_times]
-        skipped = [{"t": r.t, "reason": "duplicate"} for r in readings if r.t in stored_times]
-
-        state = TrackState.from_dict(json.loads(row.filter_state)) if row.filter_state else TrackState()
-        track = ConstantVelocityFilter(self.filter_params, state)
+        batch = plan(json.loads(row.filter_state) if row.filter_state else None, stored_times)
         now = time.time()
-        raw_rows, filtered_rows, estimates_at = [], [], []
-        for i in fresh:
-            r = readings[i]
-            late = state.t is not None and r.t <= state.t
-            flags = r.flags + ("late",) if late else r.flags
-            raw_rows.append(_row(target_id, "raw", r.t, r.position, r.std, r.residual, r.in_domain, flags, model, now))
-            if not late:
-                estimates_at.append((i, track.update(r.t, r.position, r.std)))
-        if estimates_at:
-            residuals = misfit([i for i, _ in estimates_at], [e.position for _, e in estimates_at])
-            for (i, e), residual in zip(estimates_at, residuals, strict=False):
-                filtered_rows.append(
-                    _row(
-                        target_id,
-                        "filtered",
-                        e.t,
-                        e.position,
-                        e.std,
-                        float(residual),
-                        readings[i].in_domain,
-                        e.flags,
-                        model,
-                        now,
-                        e.velocity,
-                        e.velocity_std,
-                    )
-                )
         # Sequence numbers are the target's own, handed out under its row lock.
-        for seq, values in enumerate(raw_rows + filtered_rows, start=row.last_seq + 1):
-            values["seq"] = seq
-        _insert_fixes(conn, raw_rows + filtered_rows)
-        stored = {"raw": [fix_json(r) for r in raw_rows], "filtered": [fix_json(r) for r in filtered_rows]}
+        for seq, fix in enumerate(batch.raw + batch.filtered, start=row.last_seq + 1):
+            fix.seq = seq
+        _insert_fixes(conn, [_row(target_id, fix, now) for fix in batch.raw + batch.filtered])
 
-        values = {"raw_count": row.raw_count + len(raw_rows), "filter_state": json.dumps(track.state.to_dict())}
-        if stored["filtered"]:
-            values["last_filtered"] = orjson.dumps(stored["filtered"][-1]).decode()
-        newest_raw = max(stored["raw"], key=lambda f: f["t"], default=None)
+        values: dict[str, Any] = {
+            "raw_count": row.raw_count + len(batch.raw),
+            "filter_state": json.dumps(batch.filter_state),
+        }
+        if batch.filtered:
+            values["last_filtered"] = orjson.dumps(batch.filtered[-1].to_json()).decode()
+        newest_raw = max(batch.raw, key=lambda f: f.t, default=None)
         previous_raw = json.loads(row.last_raw) if row.last_raw else None
-        if newest_raw and (previous_raw is None or newest_raw["t"] > previous_raw["t"]):
-            values["last_raw"] = orjson.dumps(newest_raw).decode()
-        values["last_seq"] = row.last_seq + len(raw_rows) + len(filtered_rows)
+        if newest_raw and (previous_raw is None or newest_raw.t > previous_raw["t"]):
+            values["last_raw"] = orjson.dumps(newest_raw.to_json()).decode()
+        values["last_seq"] = row.last_seq + len(batch.raw) + len(batch.filtered)
         conn.execute(update(targets).where(targets.c.id == target_id).values(**values))
-        return {"target_id": target_id, "fixes": stored["raw"], "filtered": stored["filtered"], "skipped": skipped}
+        return batch
 
     # -- reads ------------------------------------------------------------
 
-    def list_targets(self) -> list[dict]:
+    def list_targets(self) -> list[tuple[str, int, Fix | None]]:
+        """(id, raw fixes stored, newest fix: the filtered one, the raw one before any is filtered) by id."""
+
         def work(conn):
             rows = conn.execute(
                 select(targets.c.id, targets.c.raw_count, targets.c.last_filtered, targets.c.last_raw).order_by(
                     targets.c.id
                 )
             )
-            return [
-                {
-                    "id": r.id,
-                    "count": r.raw_count,
-                    "last_fix": orjson.loads(r.last_filtered or r.last_raw)
-                    if (r.last_filtered or r.last_raw)
-                    else None,
-                }
-                for r in rows
-            ]
+            return [(r.id, r.raw_count, _stored_fix(r.last_filtered or r.last_raw)) for r in rows]
 
         return self._run(work)
 
-    def latest(self, target_id: str, kind: str) -> dict:
+    def latest(self, target_id: str, kind: str) -> Fix:
         """The newest fix of `kind` (its seq makes the ETag)."""
 
         def work(conn):
@@ -349,13 +294,13 @@ class Store:
             text = row.last_filtered if kind == "filtered" else row.last_raw
             if text is None:
                 raise UnknownTarget(f"target {target_id!r} has no {kind} fix yet")
-            return orjson.loads(text)
+            return Fix.from_json(orjson.loads(text))
 
         return self._run(work)
 
     def track(
         self, target_id: str, kind: str, after: int, start: float | None, end: float | None, limit: int
-    ) -> tuple[list[dict], int]:
+    ) -> tuple[list[Fix], int]:
         """Fixes of `kind` stored after cursor `after`, oldest first; and the next cursor."""
 
         def work(conn):
@@ -367,7 +312,7 @@ class Store:
             if end is not None:
                 query = query.where(fixes.c.t <= end)
             rows = conn.execute(query.order_by(fixes.c.seq).limit(limit)).mappings().all()
-            return [fix_json(r) for r in rows], (rows[-1]["seq"] if rows else after)
+            return [_fix(r) for r in rows], (rows[-1]["seq"] if rows else after)
 
         return self._run(work)
 
@@ -375,33 +320,54 @@ class Store:
         self.engine.dispose()
 
 
-def _row(
-    target_id, kind, t, position, std, residual, in_domain, flags, model, now, velocity=None, velocity_std=None
-) -> dict:
-    velocity = velocity or [None] * 3
-    velocity_std = velocity_std or [None] * 3
+def _stored_fix(text: str | None) -> Fix | None:
+    return Fix.from_json(orjson.loads(text)) if text else None
+
+
+def _row(target_id: str, fix: Fix, now: float) -> dict:
+    velocity = fix.velocity or [None] * 3
+    velocity_std = fix.velocity_std or [None] * 3
     return {
         "target_id": target_id,
-        "kind": kind,
-        "t": float(t),
-        "x": position[0],
-        "y": position[1],
-        "z": position[2],
-        "sx": std[0],
-        "sy": std[1],
-        "sz": std[2],
+        "kind": fix.kind,
+        "seq": fix.seq,
+        "t": fix.t,
+        "x": fix.position[0],
+        "y": fix.position[1],
+        "z": fix.position[2],
+        "sx": fix.std[0],
+        "sy": fix.std[1],
+        "sz": fix.std[2],
         "vx": velocity[0],
         "vy": velocity[1],
         "vz": velocity[2],
         "svx": velocity_std[0],
         "svy": velocity_std[1],
         "svz": velocity_std[2],
-        "residual": float(residual),
-        "in_domain": bool(in_domain),
-        "flags": ",".join(flags),
-        "model": model,
+        "residual": fix.residual,
+        "in_domain": fix.in_domain,
+        "flags": ",".join(fix.flags),
+        "model": fix.model,
         "received": now,
     }
+
+
+def _fix(row) -> Fix:
+    """A stored row (a mapping of its columns) as a Fix."""
+    filtered = row["kind"] == "filtered"
+    return Fix(
+        kind=row["kind"],
+        seq=row["seq"],
+        t=row["t"],
+        position=[row["x"], row["y"], row["z"]],
+        std=[row["sx"], row["sy"], row["sz"]],
+        residual=row["residual"],
+        in_domain=bool(row["in_domain"]),
+        flags=tuple(row["flags"].split(",")) if row["flags"] else (),
+        model=row["model"],
+        velocity=[row["vx"], row["vy"], row["vz"]] if filtered else None,
+        velocity_std=[row["svx"], row["svy"], row["svz"]] if filtered else None,
+    )
 
 
 FIX_COLUMNS = [column.name for column in fixes.columns]
@@ -409,11 +375,8 @@ _fix_tuple = operator.itemgetter(*FIX_COLUMNS)
 
 
 def _insert_fixes(conn: Connection, rows: list[dict]) -> None:
-    """One executemany at the driver with plain tuples.
-
-    Measured: SQLAlchemy's per-row parameter processing of a compiled insert
-    cost 6 ms of a 14 ms batch of 200 fixes, more than SQLite's own insert.
-    """
+    """One executemany at the driver with plain tuples: SQLAlchemy's per-row
+    parameter processing of a compiled insert costs more than SQLite's own insert."""
     if not rows:
         return
     marker = "?" if conn.dialect.paramstyle == "qmark" else "%s"

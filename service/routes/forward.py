@@ -6,10 +6,9 @@ import numpy as np
 from fastapi import APIRouter, Request
 
 from efiln import physics
-from efiln.service import body
+from efiln.service import body, pipeline
 from efiln.service.body import ApiError, answer
-from efiln.service.deps import RegistryDep, SettingsDep
-from efiln.service.routes.localize import model_ref, resolve
+from efiln.service.deps import ResolverDep, SettingsDep
 from efiln.service.schemas import ERRORS, VALIDATION_ERROR, ForwardRequest, ForwardResponse, request_body
 
 router = APIRouter(tags=["forward"], responses=VALIDATION_ERROR)
@@ -21,12 +20,12 @@ router = APIRouter(tags=["forward"], responses=VALIDATION_ERROR)
     responses=ERRORS,
     openapi_extra=request_body(ForwardRequest),
 )
-async def forward(request: Request, registry: RegistryDep, settings: SettingsDep):
+async def forward(request: Request, resolve: ResolverDep, settings: SettingsDep):
     """The field at each position by Coulomb's law (paper eq. 11-13)."""
-    payload = await body.read_json(request, settings.max_body_bytes)
+    payload = await pipeline.read_json(request)
     body.unknown_keys(payload, {"positions", "model"})
     positions = body.vectors(payload, "positions", settings.max_rows)
-    served = resolve(registry, body.optional_model(payload), request)
+    served = resolve(body.optional_model(payload))
     with np.errstate(all="ignore"):
         fields = physics.field(served.bundle.layout, positions)
     finite = np.isfinite(fields).all(axis=1)
@@ -35,5 +34,4 @@ async def forward(request: Request, registry: RegistryDep, settings: SettingsDep
             422, f"'positions' row {int(np.argmin(finite))} lies on an electrode: the field is infinite there"
         )
     request.scope["efiln.rows"] = len(positions)
-    result = {"model": model_ref(served), "fields": fields}
-    return answer(result)
+    return answer({"model": pipeline.model_ref(served), "fields": fields})

@@ -9,10 +9,10 @@ from fastapi import APIRouter, FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
 from efiln.bundle import is_version
-from efiln.service import body
+from efiln.service import body, pipeline
 from efiln.service.auth import ADMIN_KEY
 from efiln.service.body import ApiError, answer
-from efiln.service.deps import RegistryDep, SettingsDep
+from efiln.service.deps import RegistryDep
 from efiln.service.registry import PinFailed, Registry, ReloadRefused, Served, UnknownModel, reload
 from efiln.service.schemas import (
     ADMIN_ERRORS,
@@ -121,9 +121,9 @@ async def reload_route(request: Request):
     openapi_extra=request_body(PinRequest),
     dependencies=[ADMIN_KEY],
 )
-async def pin_default(name: str, request: Request, settings: SettingsDep):
+async def pin_default(name: str, request: Request):
     """Pin the default version of a model (kept in models/<name>/DEFAULT): rollback is one call."""
-    payload = await body.read_json(request, settings.max_body_bytes)
+    payload = await pipeline.read_json(request)
     body.unknown_keys(payload, {"version"})
     version = payload.get("version")
     if isinstance(version, bool) or not isinstance(version, (str, int)) or not is_version(str(version)):

@@ -1,8 +1,8 @@
 """Targets and tracks: vehicles post timestamped readings, ground stations poll.
 
-Ingest localizes with the core, then hands the store one batch to write in a
-single transaction (raw fixes, filtered fixes, filter state); 201 comes only
-after the commit. Polling is cheap: the latest fix and the target list are
+Ingest (tracks.py) localizes with the core, then has the store write one
+batch in a single transaction (raw fixes, filtered fixes, filter state); 201
+comes only after the commit. Polling is cheap: the latest fix and the target list are
 kept on the target's row, tracks are read by cursor.
 """
 
@@ -15,11 +15,11 @@ import numpy as np
 from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.service import body
+from efiln.service import body, pipeline, tracks
 from efiln.service.auth import READ_KEY, WRITE_KEY
 from efiln.service.body import ApiError, answer
-from efiln.service.deps import RegistryDep, SettingsDep, StoreDep
-from efiln.service.routes.localize import resolve
+from efiln.service.deps import ResolverDep, SettingsDep, StoreDep
+from efiln.service.registry import Served
 from efiln.service.schemas import (
     ERRORS,
     STORE_ERRORS,
@@ -31,8 +31,8 @@ from efiln.service.schemas import (
     Track,
     request_body,
 )
-from efiln.service.store import Reading, StoreUnavailable, UnknownTarget
-from efiln.solver import ReadingsError, check_readings
+from efiln.service.store import StoreUnavailable, UnknownTarget
+from efiln.solver import check_readings
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
@@ -49,6 +49,8 @@ async def in_store(work, *args):
         raise ApiError(503, f"the store is unavailable: {exc}", {"Retry-After": RETRY_AFTER_S}) from None
     except UnknownTarget as exc:
         raise ApiError(404, str(exc)) from None
+    except tracks.Unanswerable as exc:
+        raise ApiError(422, str(exc)) from None
 
 
 @router.post(
@@ -59,57 +61,28 @@ async def in_store(work, *args):
     openapi_extra=request_body(IngestRequest),
     dependencies=[WRITE_KEY],
 )
-async def ingest(target_id: TargetId, request: Request, registry: RegistryDep, settings: SettingsDep, store: StoreDep):
+async def ingest(target_id: TargetId, request: Request, resolve: ResolverDep, settings: SettingsDep, store: StoreDep):
     """Localize and store a batch of one target's readings, and advance its track."""
-    payload = await body.read_json(request, settings.max_body_bytes)
-    body.unknown_keys(payload, {"readings", "model", "noise"})
-    times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field")
-    noise = body.optional_noise(payload, settings.ingest_noise)
-    try:
-        check_readings(fields)
-    except ReadingsError as exc:
-        raise ApiError(422, f"'readings' {exc}") from None
-    served = resolve(registry, body.optional_model(payload), request)
+    raw = await pipeline.read_body(request)
 
-    # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
-    order = np.argsort(times, kind="stable")
-    keep = np.ones(len(order), dtype=bool)
-    keep[1:] = times[order][1:] != times[order][:-1]
-    repeats = [{"t": float(t), "reason": "duplicate"} for t in times[order][~keep]]
-    order = order[keep]
-    t_sorted, m_sorted = times[order], fields[order]
+    def decode(raw: bytes) -> tuple[Served, np.ndarray, np.ndarray, float]:
+        payload = body.parse_json_object(raw)
+        body.unknown_keys(payload, {"readings", "model", "noise"})
+        times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field")
+        noise = body.optional_noise(payload, settings.ingest_noise)
+        with pipeline.refused("readings", 422):
+            check_readings(fields)
+        return resolve(body.optional_model(payload)), times, fields, noise
 
-    # A few batches at a time: eight concurrent ones on two cores fight over
-    # the GIL (measured with the torch network then: 4,750 vs 6,280 readings/s).
+    # A large body is decoded in a worker thread too. A few batches at a time
+    # (EFILN_INGEST_CONCURRENCY): more would only fight over the GIL.
+    decoded = None if pipeline.is_large(raw, request) else decode(raw)
     async with request.app.state.ingest_slots:
-        fixes = await run_in_threadpool(served.localizer.localize, m_sorted, True, noise)
-        bad = fixes.first_unanswerable()
-        if bad is not None:
-            raise ApiError(422, f"'readings' item {int(order[bad])} has no finite answer in float64")
-        readings = [
-            Reading(t, p, s, r, d, f)
-            for t, p, s, r, d, f in zip(
-                t_sorted.tolist(),
-                fixes.positions.tolist(),
-                fixes.std.tolist(),
-                fixes.residual.tolist(),
-                fixes.in_domain.tolist(),
-                fixes.flags, strict=False,
-            )
-        ]
-
-        def misfit(indices, positions):
-            # Runs inside the store's transaction: raising here stores nothing.
-            values = served.localizer.misfit(np.asarray(positions), m_sorted[indices])
-            if not np.isfinite(values).all():  # found by fuzzing: a reading of ~1e-150 V/m
-                bad = int(order[indices[int(np.argmin(np.isfinite(values)))]])
-                raise ApiError(422, f"'readings' item {bad} has no finite residual in float64 at its filtered position")
-            return values.tolist()
-
-        result = await in_store(store.ingest, target_id, f"{served.name}@{served.version}", readings, misfit)
-    result["skipped"] = repeats + result["skipped"]
-    request.scope["efiln.rows"] = len(readings)
-    return answer(result, status_code=201)
+        if decoded is None:
+            decoded = await run_in_threadpool(decode, raw)
+        result = await in_store(tracks.ingest, store, settings.filter_params, target_id, *decoded)
+    request.scope["efiln.rows"] = result.readings
+    return answer(result.to_json(), status_code=201)
 
 
 @router.get("/v1/targets", response_model=TargetList, responses=STORE_ERRORS, dependencies=[READ_KEY])
@@ -117,9 +90,11 @@ async def list_targets(store: StoreDep):
     """Every target with its newest fix and how old it is."""
     rows = await in_store(store.list_targets)
     now = time.time()
-    for row in rows:
-        row["age_s"] = now - row["last_fix"]["t"] if row["last_fix"] else None
-    return answer({"targets": rows})
+    summaries = [
+        {"id": id_, "count": count, "last_fix": fix.to_json() if fix else None, "age_s": now - fix.t if fix else None}
+        for id_, count, fix in rows
+    ]
+    return answer({"targets": summaries})
 
 
 @router.get(
@@ -132,10 +107,10 @@ async def list_targets(store: StoreDep):
 async def latest(target_id: TargetId, request: Request, store: StoreDep, kind: Kind = "filtered"):
     """The newest fix, with an ETag: a poller sending If-None-Match gets 304 until it changes."""
     fix = await in_store(store.latest, target_id, kind)
-    etag = f'"{kind}-{fix["seq"]}"'
+    etag = f'"{kind}-{fix.seq}"'
     if etag in {tag.strip() for tag in request.headers.get("if-none-match", "").split(",")}:
         return Response(status_code=304, headers={"ETag": etag})
-    return answer(fix, headers={"ETag": etag, "Cache-Control": "no-cache"})
+    return answer(fix.to_json(), headers={"ETag": etag, "Cache-Control": "no-cache"})
 
 
 @router.get(
@@ -157,4 +132,4 @@ async def track(
 ):
     """A page of the track, oldest first; poll with after=next to get only what is new."""
     fixes, cursor = await in_store(store.track, target_id, kind, after, start, end, limit)
-    return answer({"fixes": fixes, "next": cursor})
+    return answer({"fixes": [fix.to_json() for fix in fixes], "next": cursor})

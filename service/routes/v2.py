@@ -18,15 +18,16 @@ from __future__ import annotations
 import numpy as np
 import orjson
 from fastapi import APIRouter, Request, Response
+from fastapi.routing import APIRoute
 
 from efiln import __version__
 from efiln.bundle import is_version
-from efiln.service import body
-from efiln.service.batcher import solve
+from efiln.service import body, pipeline
 from efiln.service.body import ApiError, V2Error
-from efiln.service.deps import RegistryDep, SettingsDep
-from efiln.service.registry import Registry, Served, UnknownModel
+from efiln.service.deps import ModelByName, ModelByVersion, RegistryDep, SettingsDep
+from efiln.service.registry import Registry, Served
 from efiln.service.schemas import (
+    V2_DATATYPES,
     V2_ERRORS,
     VALIDATION_ERROR,
     V2InferRequest,
@@ -38,26 +39,42 @@ from efiln.service.schemas import (
     V2ServerMetadata,
     request_body,
 )
-from efiln.solver import ReadingsError, check_readings
+from efiln.solver import Fixes
 
-router = APIRouter(prefix="/v2", tags=["open inference protocol (v2)"], responses=VALIDATION_ERROR)
+
+class V2Route(APIRoute):
+    """A route of this protocol: every ApiError, wherever raised (shared decoders,
+    model resolution, body limits), answers in the protocol's shape, {"error": ...}."""
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+
+        async def v2_handler(request: Request) -> Response:
+            try:
+                return await handler(request)
+            except V2Error:
+                raise
+            except ApiError as exc:
+                raise V2Error(exc.status, exc.detail, exc.headers) from None
+
+        return v2_handler
+
+
+router = APIRouter(prefix="/v2", tags=["open inference protocol (v2)"], responses=VALIDATION_ERROR, route_class=V2Route)
 
 HEADER_LENGTH = "inference-header-content-length"
 INPUT_DTYPES = {"FP32": np.float32, "FP64": np.float64}
-OUTPUTS = {  # name -> (datatype, per-row shape)
+assert set(INPUT_DTYPES) == set(V2_DATATYPES)
+# name -> (datatype, per-row shape), in the order the protocol's metadata lists them
+OUTPUTS = {
     "positions": ("FP64", [3]),
     "std": ("FP64", [3]),
     "residual": ("FP64", []),
     "in_domain": ("BOOL", []),
     "flags": ("BYTES", []),
 }
-
-
-def _served(registry: Registry, name: str, version: str | None) -> Served:
-    try:
-        return registry.resolve(f"{name}@{version}" if version else name)
-    except UnknownModel as exc:
-        raise V2Error(404, str(exc)) from None
+assert set(OUTPUTS) == set(pipeline.OUTPUT_FIELDS)
+INVALID = 400  # this protocol answers every refused request 400
 
 
 @router.get("", response_model=V2ServerMetadata)
@@ -90,45 +107,69 @@ def _metadata(registry: Registry, served: Served) -> dict:
 
 
 @router.get("/models/{name}", response_model=V2ModelMetadata, responses=V2_ERRORS)
-async def model_metadata(name: str, registry: RegistryDep):
-    return _metadata(registry, _served(registry, name, None))
+async def model_metadata(served: ModelByName, registry: RegistryDep):
+    return _metadata(registry, served)
 
 
 @router.get("/models/{name}/versions/{version}", response_model=V2ModelMetadata, responses=V2_ERRORS)
-async def model_version_metadata(name: str, version: str, registry: RegistryDep):
-    return _metadata(registry, _served(registry, name, version))
+async def model_version_metadata(served: ModelByVersion, registry: RegistryDep):
+    return _metadata(registry, served)
 
 
 @router.get("/models/{name}/ready", response_model=V2ModelReady, responses=V2_ERRORS)
-async def model_ready(name: str, registry: RegistryDep):
-    _served(registry, name, None)
+async def model_ready(name: str, served: ModelByName):
     return {"name": name, "ready": True}
 
 
 @router.get("/models/{name}/versions/{version}/ready", response_model=V2ModelReady, responses=V2_ERRORS)
-async def model_version_ready(name: str, version: str, registry: RegistryDep):
-    _served(registry, name, version)
+async def model_version_ready(name: str, version: str, served: ModelByVersion):
     return {"name": name, "version": version, "ready": True}
 
 
-@router.post(
-    "/models/{name}/infer",
-    response_model=V2InferResponse,
-    responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
-    openapi_extra=request_body(V2InferRequest),
-)
-async def infer(name: str, request: Request, registry: RegistryDep, settings: SettingsDep):
-    return await _infer(request, _served(registry, name, None), settings)
+INFER = {
+    "response_model": V2InferResponse,
+    "responses": V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
+    "openapi_extra": request_body(V2InferRequest),
+}
 
 
-@router.post(
-    "/models/{name}/versions/{version}/infer",
-    response_model=V2InferResponse,
-    responses=V2_ERRORS | {200: {"content": {"application/octet-stream": {}}}},
-    openapi_extra=request_body(V2InferRequest),
-)
-async def infer_version(name: str, version: str, request: Request, registry: RegistryDep, settings: SettingsDep):
-    return await _infer(request, _served(registry, name, version), settings)
+@router.post("/models/{name}/infer", **INFER)
+async def infer(request: Request, served: ModelByName, settings: SettingsDep):
+    return await _infer(request, served, settings)
+
+
+@router.post("/models/{name}/versions/{version}/infer", **INFER)
+async def infer_version(request: Request, served: ModelByVersion, settings: SettingsDep):
+    return await _infer(request, served, settings)
+
+
+async def _infer(request: Request, served: Served, settings) -> Response:
+    header_length = request.headers.get(HEADER_LENGTH)
+
+    def decode(raw: bytes) -> pipeline.Job:
+        request_json, tail = _split_body(raw, header_length)
+        fields = _fields(request_json, tail, settings.max_rows)
+        refine, noise = _parameters(request_json, settings.default_noise)
+        asked = _requested(request_json)
+        return pipeline.Job(served, fields, refine, noise, {"asked": asked, "id": request_json.get("id")})
+
+    def encode(job: pipeline.Job, fixes: Fixes) -> Response:
+        values, rows = pipeline.outputs(fixes), len(job.fields)
+        tensors = [_tensor(name, values[name], rows, binary) for name, binary in job.extra["asked"]]
+        header = {"model_name": served.name, "model_version": str(served.version), "outputs": [t for t, _ in tensors]}
+        if isinstance(job.extra["id"], str):
+            header["id"] = job.extra["id"]
+        head = orjson.dumps(header)
+        tail_out = b"".join(raw for _, raw in tensors)
+        if not tail_out:
+            return Response(head, media_type="application/json")
+        return Response(
+            head + tail_out,
+            media_type="application/octet-stream",
+            headers={"Inference-Header-Content-Length": str(len(head))},
+        )
+
+    return await pipeline.localize(request, await pipeline.read_body(request), decode, encode, status=INVALID)
 
 
 def _split_body(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
@@ -139,10 +180,7 @@ def _split_body(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
         size = int(header_length)
     else:
         raise V2Error(400, f"Inference-Header-Content-Length {header_length!r} is not a length within the body")
-    try:
-        return body.parse_json_object(raw[:size]), raw[size:]
-    except ApiError as exc:
-        raise V2Error(exc.status, exc.detail) from None
+    return body.parse_json_object(raw[:size]), raw[size:]
 
 
 def _fields(request_json: dict, tail: bytes, max_rows: int) -> np.ndarray:
@@ -180,12 +218,7 @@ def _fields(request_json: dict, tail: bytes, max_rows: int) -> np.ndarray:
         if len(flat) != count:
             raise V2Error(400, f"'fields' data has {len(flat)} numbers; shape {shape} needs {count}")
         values = np.array(flat, dtype=np.float64)
-    fields = values.astype(np.float64).reshape(shape[0], 3)
-    try:
-        check_readings(fields)
-    except ReadingsError as exc:
-        raise V2Error(400, f"'fields' {exc}") from None
-    return fields
+    return values.astype(np.float64).reshape(shape[0], 3)
 
 
 def _flatten(data: list) -> list:
@@ -199,7 +232,8 @@ def _flatten(data: list) -> list:
 
 def _parameters(request_json: dict, default_noise: float) -> tuple[bool, float]:
     params = _object(request_json, "parameters", "'parameters'")
-    refine, noise = _flag(params, "refine", True), params.get("noise", default_noise)
+    refine, noise = _flag(params, "refine", True), params.get("noise")
+    noise = default_noise if noise is None else noise
     if type(noise) not in body.NUMBER_TYPES or not 0 <= noise <= 1:
         raise V2Error(400, "parameter 'noise' must be a number from 0 to 1")
     return refine, float(noise)
@@ -216,10 +250,10 @@ def _object(container: dict, key: str, what: str) -> dict:
 
 
 def _flag(params: dict, key: str, default: bool) -> bool:
-    try:  # v1's check, in this protocol's error shape
-        return body.optional_bool(params, key, default)
-    except ApiError as exc:
-        raise V2Error(400, f"parameter {exc.detail}") from None
+    value = params.get(key, default)
+    if not isinstance(value, bool):
+        raise V2Error(400, f"parameter {key!r} must be true or false")
+    return value
 
 
 def _requested(request_json: dict) -> list[tuple[str, bool]]:
@@ -257,44 +291,3 @@ def _tensor(name: str, values, rows: int, binary: bool) -> tuple[dict, bytes]:
             return out | {"data": array.reshape(-1).tolist()}, b""
         raw = array.astype(array.dtype.newbyteorder("<"), copy=False).tobytes()
     return out | {"parameters": {"binary_data_size": len(raw)}}, raw
-
-
-async def _infer(request: Request, served: Served, settings) -> Response:
-    raw = await _read(request, settings.max_body_bytes)
-    request_json, tail = _split_body(raw, request.headers.get(HEADER_LENGTH))
-    fields = _fields(request_json, tail, settings.max_rows)
-    refine, noise = _parameters(request_json, settings.default_noise)
-    asked = _requested(request_json)
-    request.scope["efiln.model"] = f"{served.name}@{served.version}"
-    fixes = await solve(request.app.state, served.localizer, fields, refine, noise)
-    bad = fixes.first_unanswerable()
-    if bad is not None:
-        raise V2Error(400, f"row {bad} of 'fields' has no finite answer in float64")
-    request.scope["efiln.rows"] = len(fields)
-    values = {
-        "positions": fixes.positions,
-        "std": fixes.std,
-        "residual": fixes.residual,
-        "in_domain": fixes.in_domain,
-        "flags": fixes.flags,
-    }
-    tensors = [_tensor(name, values[name], len(fields), binary) for name, binary in asked]
-    header = {"model_name": served.name, "model_version": str(served.version), "outputs": [t for t, _ in tensors]}
-    if isinstance(request_json.get("id"), str):
-        header["id"] = request_json["id"]
-    head = orjson.dumps(header)
-    tail_out = b"".join(raw for _, raw in tensors)
-    if not tail_out:
-        return Response(head, media_type="application/json")
-    return Response(
-        head + tail_out,
-        media_type="application/octet-stream",
-        headers={"Inference-Header-Content-Length": str(len(head))},
-    )
-
-
-async def _read(request: Request, max_bytes: int) -> bytes:
-    try:
-        return await body.read_body(request, max_bytes)
-    except ApiError as exc:
-        raise V2Error(exc.status, exc.detail) from None

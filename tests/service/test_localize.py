@@ -3,12 +3,14 @@ import orjson
 import pytest
 
 from efiln import physics
-from efiln.service.batcher import INLINE_ROWS, Batcher
-from efiln.service.routes.localize import INLINE_BYTES
+from efiln.service.batcher import Batcher
+from efiln.service.settings import Settings
 from efiln.solver import Localizer
 
 pytestmark = pytest.mark.anyio
 LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
+INLINE_ROWS = Settings.model_fields["inline_rows"].default
+INLINE_BYTES = Settings.model_fields["inline_bytes"].default
 
 
 def readings(points):

@@ -15,7 +15,10 @@ def batch(t, points, noise=0.05, seed=0):
     fields = physics.add_noise(
         physics.field(LAYOUT, np.asarray(points, dtype=float)), noise, np.random.default_rng(seed)
     )
-    return {"readings": [{"t": float(ti), "field": f} for ti, f in zip(t, fields.tolist(), strict=False)], "noise": noise}
+    return {
+        "readings": [{"t": float(ti), "field": f} for ti, f in zip(t, fields.tolist(), strict=False)],
+        "noise": noise,
+    }
 
 
 def flight(n=200, rate=10.0):
