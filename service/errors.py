@@ -8,7 +8,6 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
 
 from efiln.service.body import ApiError, answer
 
@@ -20,12 +19,14 @@ def _location(loc) -> str:
 
 
 def allowed_methods(app: FastAPI, request: Request) -> list[str]:
-    """Every method some route answers on this path."""
+    """Every method some route answers on this path (an included router's routes are looked into)."""
+    path = request.scope["path"]
     methods: set[str] = set()
     for route in app.router.routes:
-        match, _ = route.matches({**request.scope, "method": "GET"})
-        if match != Match.NONE:
-            methods |= getattr(route, "methods", None) or set()
+        for candidate in getattr(route, "_effective_candidates", None) or [route]:
+            regex = getattr(candidate, "path_regex", None)
+            if regex is not None and regex.match(path):
+                methods |= getattr(candidate, "methods", None) or set()
     return sorted(methods)
 
 

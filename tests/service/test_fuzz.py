@@ -48,3 +48,33 @@ def test_no_5xx_and_every_answer_matches_the_schema(own_models, tmp_path):
         )
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     assert "operations" in run.stdout.lower() or "api operations" in run.stdout.lower(), run.stdout[-2000:]
+
+
+def test_schema_valid_requests_are_never_answered_5xx(own_models, tmp_path):
+    """Positive mode only: every request the document calls valid; none may be a server error."""
+    cli = shutil.which("schemathesis") or str(Path(sys.executable).parent / "schemathesis")
+    env = {"EFILN_ADMIN_KEYS": "fuzz-admin", "EFILN_MAX_ROWS": "2000"}
+    with running_service(own_models, tmp_path, **env) as (url, _):
+        run = subprocess.run(
+            [
+                cli,
+                "run",
+                f"{url}/openapi.json",
+                "--mode",
+                "positive",
+                "--checks",
+                "not_a_server_error,status_code_conformance,content_type_conformance",
+                "--max-examples",
+                EXAMPLES,
+                "--request-timeout",
+                "60",
+                "--header",
+                "X-API-Key: fuzz-admin",
+                "--generation-deterministic",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=900,
+            cwd=tmp_path,
+        )
+    assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]

@@ -1,0 +1,197 @@
+"""The contract details of issue 15: the model object form, 405 Allow, schema-level refusals,
+the fast-path settings, the one Fix record, and no HTTP error inside a store transaction."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from efiln import physics
+from efiln.service import schemas, tracks
+from efiln.service.fixes import Fix
+from efiln.service.settings import Settings
+from efiln.tracking import DEFAULT_GATE
+
+pytestmark = pytest.mark.anyio
+LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
+
+
+def fields(n, seed=0):
+    return physics.field(LAYOUT, DOMAIN.sample(n, np.random.default_rng(seed))).tolist()
+
+
+async def test_the_model_of_an_answer_may_be_posted_as_it_is(client):
+    forward = (await client.post("/v1/forward", json={"positions": [[10.0, 5.0, 50.0]], "model": "efiln@1"})).json()
+    assert forward["model"] == {"name": "efiln", "version": "1"}
+    r = await client.post("/v1/localize", json={"fields": forward["fields"], "model": forward["model"]})
+    assert r.status_code == 200 and r.json()["model"] == forward["model"]
+    by_string = await client.post("/v1/localize", json={"fields": forward["fields"], "model": "efiln@1"})
+    assert by_string.content == r.content
+    named = await client.post("/v1/localize", json={"fields": forward["fields"], "model": {"name": "efiln"}})
+    assert named.status_code == 200 and named.json()["model"]["version"] == "2"  # that name's default
+
+
+@pytest.mark.parametrize(
+    "model, status",
+    [({"name": "efiln", "version": "9"}, 404), ({"name": "efiln", "extra": 1}, 422), ({"version": "1"}, 422), (3, 422)],
+)
+async def test_a_bad_model_object_is_refused_clearly(client, model, status):
+    r = await client.post("/v1/localize", json={"fields": fields(1), "model": model})
+    assert r.status_code == status and "detail" in r.json()
+
+
+async def test_a_405_lists_every_method_of_the_path(client):
+    r = await client.options("/v1/models/reload")
+    assert r.status_code == 405
+    assert set(r.headers["allow"].replace(" ", "").split(",")) == {"GET", "POST"}
+    r = await client.delete("/v1/localize")
+    assert r.status_code == 405 and r.headers["allow"] == "POST"
+
+
+async def test_v2_input_name_and_datatype_are_enums_in_the_schema(client):
+    document = (await client.get("/openapi.json")).json()
+    body = document["paths"]["/v2/models/{name}/infer"]["post"]["requestBody"]["content"]["application/json"]
+    tensor = body["schema"]["properties"]["inputs"]["items"]
+    assert tensor["properties"]["name"]["const"] == "fields"
+    assert tensor["properties"]["datatype"]["enum"] == ["FP32", "FP64"]
+    shape = tensor["properties"]["shape"]
+    assert shape["minItems"] == shape["maxItems"] == 2 and shape["prefixItems"][1] == {"const": 3}
+    # what the schema leaves out, the service refuses
+    for tensor_fields in ({"name": "x"}, {"datatype": "INT8"}, {"shape": [1, 4]}):
+        tensor = {"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": fields(1)[0]} | tensor_fields
+        r = await client.post("/v2/models/efiln/infer", json={"inputs": [tensor]})
+        assert r.status_code == 400 and "error" in r.json()
+
+
+async def test_batches_are_bounded_by_max_rows_in_the_schema(make_client):
+    client = await make_client(max_rows=7)
+    document = (await client.get("/openapi.json")).json()
+    for path, key in (
+        ("/v1/localize", "fields"),
+        ("/v1/forward", "positions"),
+        ("/v1/targets/{target_id}/fixes", "readings"),
+    ):
+        schema = document["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"]
+        assert schema["properties"][key]["maxItems"] == 7, path
+    r = await client.post("/v1/localize", json={"fields": fields(8)})
+    assert r.status_code == 413
+
+
+def test_the_fast_path_seams_are_settings_with_todays_defaults(monkeypatch):
+    settings = Settings()
+    assert (settings.inline_rows, settings.inline_bytes, settings.raw_body, settings.plain_route) == (
+        64,
+        4096,
+        True,
+        True,
+    )
+    assert settings.batch_window_ms == 0 and settings.track_gate == DEFAULT_GATE
+    monkeypatch.setenv("EFILN_INLINE_ROWS", "0")
+    monkeypatch.setenv("EFILN_INLINE_BYTES", "10")
+    monkeypatch.setenv("EFILN_PLAIN_ROUTE", "false")
+    monkeypatch.setenv("EFILN_RAW_BODY", "false")
+    settings = Settings()
+    assert (settings.inline_rows, settings.inline_bytes, settings.raw_body, settings.plain_route) == (
+        0,
+        10,
+        False,
+        False,
+    )
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"inline_rows": 0},
+        {"inline_bytes": 0},
+        {"inline_rows": 100_000, "inline_bytes": 10_000_000},
+        {"plain_route": False, "raw_body": False},
+        {"batch_window_ms": 1.0},
+    ],
+)
+async def test_the_fast_path_settings_change_no_answer(make_client, client, overrides):
+    other = await make_client(**overrides)
+    for n in (1, 100):
+        payload = {"fields": fields(n, seed=n), "noise": 0.05}
+        assert (await other.post("/v1/localize", json=payload)).content == (
+            await client.post("/v1/localize", json=payload)
+        ).content
+        v2 = {"inputs": [{"name": "fields", "datatype": "FP64", "shape": [n, 3], "data": payload["fields"]}]}
+        assert (await other.post("/v2/models/efiln/infer", json=v2)).content == (
+            await client.post("/v2/models/efiln/infer", json=v2)
+        ).content
+    bad = await other.post("/v1/localize", json={"fields": [[0, 0, 0]]})
+    assert bad.status_code == 422 and "zero field" in bad.json()["detail"]
+
+
+async def test_inline_thresholds_decide_where_a_request_is_solved(make_client, monkeypatch):
+    from efiln.service.batcher import Batcher
+
+    batched = []
+    original = Batcher.localize
+
+    async def spy(self, localizer, rows, *args):
+        batched.append(len(rows))
+        return await original(self, localizer, rows, *args)
+
+    monkeypatch.setattr(Batcher, "localize", spy)
+    client = await make_client(inline_rows=2)
+    assert (await client.post("/v1/localize", json={"fields": fields(2)})).status_code == 200
+    assert (await client.post("/v1/localize", json={"fields": fields(3)})).status_code == 200
+    assert batched == [2]
+    client = await make_client(inline_bytes=0)  # every body decoded and solved whole in a worker thread
+    assert (
+        await client.post(
+            "/v2/models/efiln/infer",
+            json={"inputs": [{"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": fields(1)[0]}]},
+        )
+    ).status_code == 200
+    assert batched == [2]
+
+
+def test_the_openapi_fix_describes_the_one_fix_record():
+    record = {f.name for f in dataclasses.fields(Fix)} - {"kind"}
+    assert record == set(schemas.Fix.model_fields)
+
+
+async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_transaction(
+    make_client, store_url, monkeypatch
+):
+    from efiln.service.body import ApiError
+    from efiln.service.store import Store
+
+    client = await make_client(database_url=store_url)
+    good = {"readings": [{"t": 1.0, "field": fields(1)[0]}]}
+    assert (await client.post("/v1/targets/v1/fixes", json=good)).status_code == 201
+    before = (await client.get("/v1/targets/v1/track", params={"kind": "raw"})).json()
+
+    raised_inside = []
+    original = Store._ingest
+
+    def watching(self, *args):
+        try:
+            return original(self, *args)
+        except Exception as exc:
+            raised_inside.append(exc)
+            raise
+
+    monkeypatch.setattr(Store, "_ingest", watching)
+    monkeypatch.setattr(
+        tracks.ConstantVelocityFilter, "update", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer"))
+    )
+    later = {"readings": [{"t": 2.0, "field": fields(1, seed=3)[0]}]}
+    r = await client.post("/v1/targets/v1/fixes", json=later)
+    assert r.status_code == 422 and "'readings' item 0" in r.json()["detail"]
+    assert raised_inside and not any(isinstance(e, ApiError) for e in raised_inside)
+    monkeypatch.undo()
+
+    for bad in (
+        {"readings": [{"t": 3.0, "field": fields(1)[0]}], "model": "nope"},
+        {"readings": [{"t": 3.0, "field": fields(1)[0]}], "model": {"name": "efiln", "version": "9"}},
+        {"readings": [{"t": 3.0, "field": [0, 0, 0]}]},
+    ):
+        r = await client.post("/v1/targets/v1/fixes", json=bad)
+        assert r.status_code in (404, 422) and "detail" in r.json()
+    assert (await client.get("/v1/targets/v1/track", params={"kind": "raw"})).json() == before
+    assert (await client.get("/v1/targets")).json()["targets"][0]["count"] == 1
+    assert (await client.get("/v1/targets/nope/latest")).status_code == 404
