@@ -50,7 +50,9 @@ def need(extra: str, module: str) -> None:
     import importlib.util
 
     if importlib.util.find_spec(module) is None:
-        sys.exit(f"efiln: this command needs the {extra!r} extra ({module} is not installed): pip install 'efiln[{extra}]'")
+        sys.exit(
+            f"efiln: this command needs the {extra!r} extra ({module} is not installed): pip install 'efiln[{extra}]'"
+        )
 
 
 def run_train(args) -> None:
@@ -90,38 +92,6 @@ def add_serve(sub) -> None:
     p.add_argument("--port", type=int, default=8000)
 
 
-def tune_malloc(arenas: int = 2, mmap_threshold: int = 4 << 20, trim_threshold: int = 16 << 20) -> None:
-    """Keep resident memory flat under mixed load, without paying for it in page faults (glibc only; elsewhere a no-op).
-
-    glibc gives each allocating thread its own arena, and raises its mmap
-    threshold every time a large block is freed, so the worker threads'
-    large numpy temporaries stayed resident: bench/soak.py climbed from 449
-    to 561 MB in 5 minutes. Two arenas and a fixed 4 MiB mmap threshold
-    (larger blocks are mapped and returned on free) held it at 298 -> 303 MB.
-    Fixing the mmap threshold also freezes the trim threshold at its 128 kB
-    default, so every request handed its heap top back to the kernel and
-    faulted it in again: localize at batch 10,000 took 11.2 ms instead of
-    6.7 (refined: 35.8 instead of 22.2). A 16 MiB trim threshold keeps that
-    much free at each arena's top; a 1 MiB mmap threshold cost 20-40 %.
-
-    The same settings go into the environment too: with EFILN_WORKERS > 1
-    uvicorn spawns fresh worker processes, whose glibc reads them at start.
-    """
-    import ctypes
-    import os
-
-    os.environ.setdefault("MALLOC_ARENA_MAX", str(arenas))
-    os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", str(mmap_threshold))
-    os.environ.setdefault("MALLOC_TRIM_THRESHOLD_", str(trim_threshold))
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-8, arenas)  # M_ARENA_MAX
-        libc.mallopt(-3, mmap_threshold)  # M_MMAP_THRESHOLD (fixing it also stops the adjustment)
-        libc.mallopt(-1, trim_threshold)  # M_TRIM_THRESHOLD
-    except (OSError, AttributeError):
-        pass
-
-
 def run_serve(args) -> None:
     need("serve", "fastapi")
     import signal
@@ -129,6 +99,7 @@ def run_serve(args) -> None:
     import uvicorn
 
     from efiln.service.settings import get_settings
+    from efiln.service.tuning import tune_malloc
 
     settings = get_settings()
     tune_malloc()
