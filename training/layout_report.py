@@ -26,7 +26,7 @@ from matplotlib.colors import LogNorm  # noqa: E402
 
 from efiln import layouts  # noqa: E402
 from efiln.physics import Domain, Layout, field_stacked  # noqa: E402
-from efiln.solver import fisher_covariance  # noqa: E402
+from efiln.uncertainty import fisher_covariance  # noqa: E402
 
 THRESHOLDS = (0.5, 1.0, 2.0)
 UNOBSERVABLE_SHARE_OF_SPAN = 0.25  # a 1-sigma spread beyond a quarter of the domain: no position

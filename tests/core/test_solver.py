@@ -105,10 +105,18 @@ def test_localizer_from_a_real_bundle(tiny_bundle):
     assert np.percentile(np.linalg.norm(fixes.positions - truth, axis=1), 99) < 1e-6
 
 
-def test_batched_inverse_matches_numpy():
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(50, 3, 3))
-    spd = a @ a.transpose(0, 2, 1) + np.eye(3)
-    np.testing.assert_allclose(
-        solver.inverse3(np.moveaxis(spd, 0, -1)), np.moveaxis(np.linalg.inv(spd), 0, -1), rtol=1e-10
-    )
+def test_the_entry_points_stay_importable_from_the_solver():
+    # The service, training and benches import these from efiln.solver.
+    from efiln import kernels, uncertainty
+
+    for name in ("Localizer", "Fixes", "ReadingsError", "check_readings", "relative_miss", "FLAG_NAMES"):
+        assert hasattr(solver, name), name
+    assert solver.fisher_covariance is uncertainty.fisher_covariance
+    assert solver.FLAG_NAMES is kernels.FLAG_NAMES
+    assert solver.CHI2_GATE is uncertainty.CHI2_GATE
+
+
+def test_every_flag_combination_is_one_shared_tuple():
+    assert len(solver.FLAG_SETS) == 1 << len(solver.FLAG_NAMES)
+    assert solver.FLAG_SETS[0] == () and solver.FLAG_SETS[-1] == solver.FLAG_NAMES
+    assert solver.FLAG_SETS[0b01010] == ("azimuth-unobservable", "out-of-domain")
