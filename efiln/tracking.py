@@ -23,8 +23,10 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel, Field
 
-# chi-square with 3 degrees of freedom: P(d^2 > 16.27) = 0.1 %
-DEFAULT_GATE = 16.27
+from efiln.uncertainty import CHI2_GATE
+
+# The project's one chi-square gate (3 degrees of freedom, p = 0.001), shared with the solver.
+DEFAULT_GATE = CHI2_GATE
 
 
 class FilterParams(BaseModel):

@@ -1,0 +1,122 @@
+"""The noise model, the Cramer-Rao covariance and the posterior, against plain computations."""
+
+import math
+
+import numpy as np
+import pytest
+
+from efiln import layouts, physics, tracking, uncertainty
+
+LAYOUTS = {name: make() for name, make in layouts.PRESETS.items()}
+
+
+def chi2_3_survival(x):
+    """P(X > x) for chi-square with 3 degrees of freedom, in closed form."""
+    return math.erfc(math.sqrt(x / 2)) + math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
+
+
+def test_one_gate_for_the_solver_and_the_tracking_filter():
+    assert tracking.DEFAULT_GATE is uncertainty.CHI2_GATE
+    assert tracking.FilterParams().gate == uncertainty.CHI2_GATE
+    assert abs(chi2_3_survival(uncertainty.CHI2_GATE) - 0.001) < 2e-5
+    assert abs(chi2_3_survival(16.266) - 0.001) < 1e-6  # the exact quantile, for the record
+
+
+def test_sigma_is_relative_and_floored():
+    e = np.array([[3.0, 1e-9], [-4.0, 2.0], [0.0, -1.0]])
+    magnitude = np.linalg.norm(e, axis=0)
+    s = uncertainty.sigma(e, 0.05)
+    expected = 0.05 * np.maximum(np.abs(e), uncertainty.NOISE_FLOOR * magnitude)
+    np.testing.assert_array_equal(s, expected)
+    assert s[2, 0] == 0.05 * uncertainty.NOISE_FLOOR * 5.0  # a zero component is not a perfect one
+    np.testing.assert_allclose(uncertainty.sigma(e, 0.0), s / 0.05, rtol=1e-15)  # level 0: per unit noise
+
+
+def points_in(domain, count, seed):
+    lo, hi = np.asarray(domain.min), np.asarray(domain.max)
+    return np.random.default_rng(seed).uniform(lo, hi, (count, 3)).T
+
+
+@pytest.mark.parametrize("name", LAYOUTS)
+def test_fisher_covariance_is_the_inverse_information(name):
+    layout, domain = LAYOUTS[name]
+    p = points_in(domain, 40, 0)
+    p = p[:, np.abs(p[2] - 50) > 5]  # off the paper's midplane, where its information is singular
+    cov = uncertainty.fisher_covariance(layout, p, 0.05)
+    e, jac = physics.field_stacked(layout, p, jacobian=True)
+    for n in range(p.shape[1]):
+        s = 0.05 * np.maximum(np.abs(e[:, n]), uncertainty.NOISE_FLOOR * np.linalg.norm(e[:, n]))
+        information = jac[:, :, n].T @ np.diag(1 / s**2) @ jac[:, :, n]
+        np.testing.assert_allclose(cov[:, :, n], np.linalg.inv(information), rtol=1e-6, atol=1e-9)
+    unit = uncertainty.fisher_covariance(layout, p, 0.0)
+    np.testing.assert_allclose(cov, 0.05**2 * unit, rtol=1e-12)
+    np.testing.assert_array_equal(uncertainty.covariance_from_jacobian(e, jac, 0.05), cov)
+
+
+def test_singular_information_stays_finite_and_says_so():
+    # The paper's midplane: the azimuth is not observed at all.
+    p = np.array([[40.0], [30.0], [50.0]])
+    cov = uncertainty.fisher_covariance(physics.paper_layout(), p, 0.0)
+    assert np.isfinite(cov).all()
+    variances = np.linalg.eigvalsh(cov[:, :, 0])
+    assert variances.min() > 0 and variances.max() > 1e6 * variances.min()
+
+
+def test_standard_samples_are_fixed_and_antithetic():
+    z = uncertainty.standard_samples(64)
+    assert z.shape == (3, 64) and z is uncertainty.standard_samples(64)
+    np.testing.assert_array_equal(z[:, :32], -z[:, 32:])
+    fresh = np.random.default_rng(uncertainty.SAMPLE_SEED).standard_normal((3, 32))
+    np.testing.assert_array_equal(z[:, :32], fresh)
+
+
+def test_weighted_median_matches_a_plain_one():
+    rng = np.random.default_rng(1)
+    values = rng.normal(size=(30, 11))
+    weights = rng.random((30, 11))
+    weights /= weights.sum(axis=1, keepdims=True)
+    medians = uncertainty.weighted_median(values, weights)
+    for row in range(30):
+        pairs = sorted(zip(values[row], weights[row], strict=True))
+        cumulative = np.cumsum([weight for _, weight in pairs])
+        first_past_half = next(i for i, c in enumerate(cumulative) if c >= 0.5)
+        assert medians[row] == pairs[first_past_half][0]
+
+
+def test_chi_square_matches_a_plain_sum():
+    layout, domain = LAYOUTS["paper-seawater"]
+    p = points_in(domain, 20, 2)
+    readings = physics.field_stacked(layout, p)[0] * (1 + 0.05 * np.random.default_rng(3).standard_normal((3, 20)))
+    chi2 = uncertainty.chi_square(layout, p, readings, 0.05)
+    e = physics.field_stacked(layout, p)[0]
+    for n in range(20):
+        s = 0.05 * np.maximum(np.abs(e[:, n]), uncertainty.NOISE_FLOOR * np.linalg.norm(e[:, n]))
+        np.testing.assert_allclose(chi2[n], np.sum(((e[:, n] - readings[:, n]) / s) ** 2), rtol=1e-12)
+
+
+def test_posterior_median_of_a_precise_reading_is_the_root_and_its_spread_the_bound():
+    # At 0.1 % noise the posterior is the Laplace Gaussian: its median is the
+    # root to a small share of the std, its std the Cramer-Rao std.
+    layout, domain = LAYOUTS["seabed-hub"]
+    p = points_in(domain, 50, 4)
+    readings = physics.field_stacked(layout, p)[0]
+    cov = uncertainty.fisher_covariance(layout, p, 0.001)
+    median, std, ess = uncertainty.posterior_median(layout, domain, readings, p, cov, 0.001)
+    bound = np.sqrt(np.einsum("iin->in", cov))
+    inside = np.all(
+        (p - 3 * bound > np.asarray(domain.min)[:, None]) & (p + 3 * bound < np.asarray(domain.max)[:, None]), axis=0
+    )
+    assert inside.sum() > 40
+    assert np.all(np.abs(median - p)[:, inside] < 0.2 * bound[:, inside])
+    np.testing.assert_allclose(std[:, inside], bound[:, inside], rtol=0.25)
+    assert np.all((ess > uncertainty.MIN_EFFECTIVE_SAMPLES) & (ess <= uncertainty.POSTERIOR_SAMPLES))
+
+
+def test_posterior_median_stays_in_the_domain():
+    # Centred on a face, half the proposal falls outside: it gets no weight.
+    layout, domain = LAYOUTS["paper"]
+    p = np.array([[110.0, 60.0], [60.0, 10.0], [80.0, 80.0]])
+    readings = physics.field_stacked(layout, p)[0]
+    cov = uncertainty.fisher_covariance(layout, p, 0.05)
+    median, _, ess = uncertainty.posterior_median(layout, domain, readings, p, cov, 0.05)
+    assert domain.contains(median.T).all() and np.all(ess < uncertainty.POSTERIOR_SAMPLES / 2)
