@@ -24,7 +24,8 @@ sys.path.insert(0, str(ROOT))
 
 from efiln import physics  # noqa: E402
 from efiln.bundle import find_bundles, load_bundle  # noqa: E402
-from efiln.solver import Localizer, fisher_covariance  # noqa: E402
+from efiln.solver import Localizer  # noqa: E402
+from efiln.uncertainty import fisher_covariance  # noqa: E402
 
 
 def newest_of_each(models: Path) -> list[Path]:

@@ -137,10 +137,10 @@ def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator) -> np.
 # tiny arrays; compiled, a point costs nanoseconds and large grids need no
 # temporaries. error_model="numpy": division by zero gives inf/NaN (a point
 # on an electrode), as numpy does, rather than raising. Compiled on first
-# use in each process (~2 s for all the loops; the service does it before
-# /readyz turns 200), not cached on disk: numba's cache keys a function by
-# its own file only, so a kernel in solver.py would keep a stale copy of an
-# edited point_field, and a read-only install would need a cache folder.
+# use in each process (the service does it before /readyz turns 200), not
+# cached on disk: numba's cache keys a function by its own file only, so a
+# kernel in kernels.py would keep a stale copy of an edited point_field, and
+# a read-only install would need a cache folder.
 compiled = numba.njit(nogil=True, error_model="numpy")
 
 

@@ -44,18 +44,9 @@ from efiln.uncertainty import (
     NOISE_FLOOR,
     chi_square,
     covariance_from_jacobian,
+    fisher_covariance,
     posterior_median,
 )
-
-# Re-exported: bench/layouts.py imports fisher_covariance from here.
-from efiln.uncertainty import fisher_covariance as fisher_covariance  # isort: skip
-
-# Re-exported: tests/service/test_lifecycle.py finds the compiled loops a
-# request can reach by looking for numba dispatchers in this module.
-from efiln.kernels import _flag_codes as _flag_codes  # isort: skip
-from efiln.kernels import _levenberg_marquardt_columns as _levenberg_marquardt_columns  # isort: skip
-from efiln.kernels import _newton_columns as _newton_columns  # isort: skip
-from efiln.kernels import _solve_symmetric as _solve_symmetric  # isort: skip
 
 # --- Tuning constants (the solver's own; the kernels' and the uncertainty's are in theirs) ---
 MAX_STEP_SHARE = 0.1  # root-finding steps are capped at this share of the domain's span

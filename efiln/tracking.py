@@ -97,6 +97,7 @@ class ConstantVelocityFilter:
 
     def _estimate(self, flags: tuple[str, ...]) -> Estimate:
         s = self.state
+        assert s.t is not None, "an estimate exists only once a fix has started the track"
         return Estimate(
             s.t,
             list(s.position),

@@ -68,8 +68,9 @@ def posterior_estimates(layout, domain, truth, reading, level, half_width=8.0):
 
 def bayes_bound(layout, domain, truth: np.ndarray, readings: np.ndarray, level: float) -> dict:
     """Per-axis MAE of the posterior median and RMSE of the posterior mean."""
-    medians, means = zip(*(posterior_estimates(layout, domain, t, r, level) for t, r in zip(truth, readings, strict=False)), strict=False)
-    medians, means = np.array(medians), np.array(means)
+    estimates = [posterior_estimates(layout, domain, t, r, level) for t, r in zip(truth, readings, strict=True)]
+    medians = np.array([median for median, _ in estimates])
+    means = np.array([mean for _, mean in estimates])
     return {
         "points": int(len(truth)),
         "mae": np.abs(medians - truth).mean(0).tolist(),

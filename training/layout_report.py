@@ -116,7 +116,8 @@ def report(layout_name: str, noise: float, out: Path | str, points_per_axis: int
     lines = [
         f"# Layout report: {layout_name}",
         "",
-        f"{len(layout.electrodes)} electrodes, {layout.medium} medium, domain {list(domain.min)} .. {list(domain.max)} m;",
+        f"{len(layout.electrodes)} electrodes, {layout.medium} medium, "
+        f"domain {list(domain.min)} .. {list(domain.max)} m;",
         f"relative noise {noise:.1%} per component (sigma_i = noise x |E_i|); grid of {points_per_axis}^3 points.",
         "",
         "| electrode | position (m) | strength |",
@@ -141,7 +142,8 @@ def report(layout_name: str, noise: float, out: Path | str, points_per_axis: int
     if regions:
         lines += [
             f"**Unobservable regions** (1-sigma beyond {UNOBSERVABLE_SHARE_OF_SPAN:.0%} of the domain's span): "
-            f"{100 * regions['share']:.2f} % of the grid, inside {regions['bounding_box']['min']} .. {regions['bounding_box']['max']}, "
+            f"{100 * regions['share']:.2f} % of the grid, "
+            f"inside {regions['bounding_box']['min']} .. {regions['bounding_box']['max']}, "
             f"at z levels {regions['z_levels']}; the lost direction is mostly along {regions['mostly_along']}.",
         ]
     else:

@@ -167,13 +167,13 @@ def test_warm_compiles_every_loop_a_request_can_reach():
     """The solver's loops compile on first use; after warm() no request may pay for one."""
     import numba
 
-    from efiln import network, solver
+    from efiln import kernels, network
     from efiln.service.registry import Registry
 
     def compiled_versions():
         return {
             (module.__name__, name): len(f.signatures)
-            for module in (physics, solver, network)
+            for module in (physics, kernels, network)
             for name, f in vars(module).items()
             if isinstance(f, numba.core.registry.CPUDispatcher)
         }
