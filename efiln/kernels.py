@@ -197,14 +197,7 @@ def levenberg_marquardt(
 
 
 @np.errstate(all="ignore")  # singular and far-field steps give inf/NaN, as in the compiled loop
-def levenberg_marquardt_reference(
-    layout: Layout,
-    readings: np.ndarray,
-    start: np.ndarray,
-    max_step: float,
-    max_iter: int = LM_MAX_ITER,
-    tol: float = LM_TOL,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def levenberg_marquardt_reference(layout: Layout, readings, start, max_step, max_iter=LM_MAX_ITER, tol=LM_TOL):
     """levenberg_marquardt, one column at a time with 3x3 matrices and np.linalg."""
     count = readings.shape[1]
     positions = np.empty((3, count))
@@ -371,15 +364,7 @@ def flag_codes(
 
 
 @np.errstate(invalid="ignore")  # NaN and inf covariances are flagged, not warned about
-def flag_codes_reference(
-    p: np.ndarray,
-    unit_cov: np.ndarray,
-    converged: np.ndarray,
-    residual: np.ndarray,
-    in_domain: np.ndarray,
-    noise: float,
-    span: float,
-) -> np.ndarray:
+def flag_codes_reference(p, unit_cov, converged, residual, in_domain, noise: float, span: float) -> np.ndarray:
     """flag_codes, one row at a time, naming each flag before packing the bits."""
     codes = np.zeros(p.shape[1], dtype=np.int64)
     for row in range(p.shape[1]):

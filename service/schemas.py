@@ -176,7 +176,7 @@ class ReloadReport(BaseModel):
 
 class PinRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    version: str = Field(description='the version to make the default, e.g. "2"')
+    version: str = Field(pattern=r"^[0-9]{1,18}$", description='the version to make the default, e.g. "2"')
 
 
 class V2ServerMetadata(BaseModel):
@@ -222,6 +222,18 @@ class V2InputParameters(BaseModel):
 
 
 class V2InputTensor(BaseModel):
+    # The numbers come inline (data) or in the binary tail (parameters.binary_data_size): one of the two.
+    model_config = ConfigDict(
+        json_schema_extra={
+            "anyOf": [
+                {"required": ["data"], "properties": {"data": {"type": "array"}}},
+                {
+                    "required": ["parameters"],
+                    "properties": {"parameters": {"type": "object", "required": ["binary_data_size"]}},
+                },
+            ]
+        }
+    )
     name: Literal["fields"] = Field(description="the one input")
     shape: Annotated[
         list[int],

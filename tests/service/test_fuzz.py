@@ -19,62 +19,39 @@ EXAMPLES = os.environ.get("EFILN_FUZZ_EXAMPLES", "30")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
 
 
-def test_no_5xx_and_every_answer_matches_the_schema(own_models, tmp_path):
-    # its own copy of the models: the fuzzer pins defaults with the admin key
+def schemathesis(models, tmp_path, *options: str) -> subprocess.CompletedProcess:
+    """The schemathesis CLI against a real server on its own copy of the models
+    (the fuzzer pins defaults with the admin key); its cache lands in tmp_path."""
     cli = shutil.which("schemathesis") or str(Path(sys.executable).parent / "schemathesis")
     env = {"EFILN_ADMIN_KEYS": "fuzz-admin", "EFILN_MAX_ROWS": "2000"}
-    with running_service(own_models, tmp_path, **env) as (url, _):
-        run = subprocess.run(
-            [
-                cli,
-                "run",
-                f"{url}/openapi.json",
-                "--checks",
-                CHECKS,
-                "--max-examples",
-                EXAMPLES,
-                "--request-timeout",
-                "60",
-                "--header",
-                "X-API-Key: fuzz-admin",
-                "--generation-deterministic",
-                "--report-dir",
-                str(tmp_path / "report"),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=900,
-            cwd=tmp_path,  # its cache lands there, not in the checkout
-        )
+    with running_service(models, tmp_path, **env) as (url, _):
+        command = [cli, "run", f"{url}/openapi.json", *options, "--max-examples", EXAMPLES]
+        command += ["--request-timeout", "60", "--header", "X-API-Key: fuzz-admin", "--generation-deterministic"]
+        return subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+
+
+def test_no_5xx_and_every_answer_matches_the_schema(own_models, tmp_path):
+    run = schemathesis(own_models, tmp_path, "--checks", CHECKS, "--report-dir", str(tmp_path / "report"))
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     assert "operations" in run.stdout.lower() or "api operations" in run.stdout.lower(), run.stdout[-2000:]
 
 
 def test_schema_valid_requests_are_never_answered_5xx(own_models, tmp_path):
     """Positive mode only: every request the document calls valid; none may be a server error."""
-    cli = shutil.which("schemathesis") or str(Path(sys.executable).parent / "schemathesis")
-    env = {"EFILN_ADMIN_KEYS": "fuzz-admin", "EFILN_MAX_ROWS": "2000"}
-    with running_service(own_models, tmp_path, **env) as (url, _):
-        run = subprocess.run(
-            [
-                cli,
-                "run",
-                f"{url}/openapi.json",
-                "--mode",
-                "positive",
-                "--checks",
-                "not_a_server_error,status_code_conformance,content_type_conformance",
-                "--max-examples",
-                EXAMPLES,
-                "--request-timeout",
-                "60",
-                "--header",
-                "X-API-Key: fuzz-admin",
-                "--generation-deterministic",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=900,
-            cwd=tmp_path,
-        )
+    checks = "not_a_server_error,status_code_conformance,content_type_conformance"
+    run = schemathesis(own_models, tmp_path, "--mode", "positive", "--checks", checks)
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
+
+
+def test_schema_valid_requests_are_accepted(own_models, tmp_path):
+    """Positive mode, and every schema-valid request answered 2xx (or 404 for names that do not exist).
+
+    Left out: the four operations that take readings or positions, where the
+    physics refuses what JSON Schema cannot state (a zero field, a point on an
+    electrode, a v2 data count that does not match its shape; docs/http-api.md).
+    """
+    physics = "(localize|forward|fixes|infer)$"
+    options = ["--mode", "positive", "--checks", "positive_data_acceptance", "--exclude-path-regex", physics]
+    run = schemathesis(own_models, tmp_path, *options)
+    assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
+    assert " passed" in run.stdout, run.stdout[-2000:]
