@@ -1,17 +1,27 @@
-# EFILN with docker compose: the API (several replicas) on a shared PostgreSQL,
-# and a trainer under the "train" profile that writes bundles into the shared
-# models volume (then: POST /v1/models/reload with an admin key, or SIGHUP).
+# EFILN with docker compose: one address (nginx on port 8000) in front of the
+# API replicas, which share one PostgreSQL; a trainer under the "train" profile
+# writes bundles into the shared models volume.
 #
 #   cp .env.example .env             # and set real secrets
-#   docker compose up -d --scale api=3
+#   docker compose up -d             # http://localhost:8000: the API and the dashboard
 #   docker compose --profile train run --rm trainer
+#   docker compose kill -s HUP api   # every replica rescans the models volume
 #
-# The replicas publish host ports 8000-8003 (one each); put a load balancer in
-# front for one address. Ingest and admin routes need keys by default.
-# Reloads and pinned defaults act on the replica that got the call: after
-# `PUT /v1/models/{name}/default` or new bundles, reload them all with
-#   docker compose kill -s HUP api
+# Ingest and admin routes need keys by default. Reloads and pinned defaults act
+# on the replica that got the call: after `PUT /v1/models/{name}/default` or
+# new bundles, reload them all with the SIGHUP above.
 services:
+  proxy:
+    image: nginx:1.27
+    ports:
+      - "8000:8000"
+    volumes:
+      # rendered by the image's entrypoint into /etc/nginx/conf.d/
+      - ./deploy/nginx/templates:/etc/nginx/templates:ro
+    depends_on:
+      - api
+    restart: unless-stopped
+
   api:
     build: .
     image: efiln:latest
@@ -22,14 +32,19 @@ services:
       EFILN_API_KEYS: ${EFILN_API_KEYS:?set EFILN_API_KEYS in .env}
       EFILN_ADMIN_KEYS: ${EFILN_ADMIN_KEYS:?set EFILN_ADMIN_KEYS in .env}
       EFILN_LOG_LEVEL: info
-    ports:
-      - "8000-8003:8000"
+    expose:
+      - "8000"  # reached through the proxy only
     volumes:
       - models:/app/models
+    read_only: true
+    tmpfs:  # the only writable paths; /data holds the SQLite store, unused with PostgreSQL
+      - /tmp
+      - /data
     depends_on:
       postgres:
         condition: service_healthy
     deploy:
+      mode: replicated
       replicas: 2
     restart: unless-stopped
     stop_grace_period: 35s  # EFILN_SHUTDOWN_TIMEOUT_S (30 s) to drain, and a margin
@@ -58,6 +73,8 @@ services:
     command: ["efiln", "train", "--preset", "cpu", "--out", "/app/models"]
     volumes:
       - models:/app/models
+    tmpfs:
+      - /data
 
 volumes:
   models:

@@ -1,9 +1,10 @@
-"""The Dockerfile and docker-compose.yml, checked by hand: no Docker engine here.
+"""The Dockerfile, docker-compose.yml and the nginx template, checked statically.
 
-What a build or `docker compose config` would catch, checked statically: paths
+What a build or `docker compose config` would catch, without an engine: paths
 copied exist and are not docker-ignored, the command is a real entry point,
 Python and torch match pyproject.toml, every service, volume, variable and
-port named exists.
+port named exists, and the one address (nginx on 8000) reaches the replicas.
+deploy/smoke.py builds and runs all of it for real (tests/deploy/).
 """
 
 import argparse
@@ -62,19 +63,34 @@ def stage(name: str) -> list[tuple[str, str]]:
     return out
 
 
+def stages() -> list[str]:
+    return [args.split()[-1] for inst, args in dockerfile() if inst == "FROM" and " AS " in args.upper()]
+
+
 def test_python_and_torch_match_the_project():
     base = instructions("FROM")[0].split()[0]
     assert base == "python:3.11-slim"
+    # every stage starts from that base or from an earlier stage
+    assert all(args.split()[0] in {base, *stages()} for args in instructions("FROM"))
     assert PYPROJECT["project"]["requires-python"] == ">=3.11"
     assert not any(d.startswith("torch") for d in PYPROJECT["project"]["dependencies"])  # the core needs no torch
     torch_pins = [d for d in PYPROJECT["project"]["optional-dependencies"]["train"] if d.startswith("torch")]
     assert torch_pins == ["torch==2.13.0"]
-    serve_runs = [args for inst, args in stage("serve") if inst == "RUN"]
-    assert not any("torch" in run for run in serve_runs)  # the serving image carries no torch
+    serve_runs = [args for name in ("build", "serve") for inst, args in stage(name) if inst == "RUN"]
+    assert not any("torch" in run or "[train]" in run for run in serve_runs)  # the serving image carries no torch
     assert any(".[serve]" in run for run in serve_runs)
+    # multi-stage: the serving stage takes the installed venv, not the build's leftovers
+    assert ("COPY", "--from=build /opt/venv /opt/venv") in stage("serve")
+    assert not any(inst == "RUN" and "pip install" in args for inst, args in stage("serve"))
+    assert instructions("FROM")[stages().index("trainer")].split()[0] == "serve"  # the trainer adds to the service
     trainer = stage("trainer")
     torch_install = next(args for inst, args in trainer if inst == "RUN" and "torch" in args)
     assert "torch==2.13.0" in torch_install and "TORCH_INDEX_URL" in torch_install
+    # an extra index, never one that replaces the default (torch's own dependencies live there);
+    # an empty TORCH_INDEX_URL means the default index alone
+    assert "--index-url" not in torch_install.replace("--extra-index-url", "")
+    assert "${TORCH_INDEX_URL:+" in torch_install
+    assert "[train]" in torch_install
     assert any(inst == "ARG" and "download.pytorch.org/whl/cpu" in args for inst, args in trainer)  # the CPU wheel
     assert instructions("FROM")[-1] == "serve"  # the default target serves
 
@@ -82,13 +98,17 @@ def test_python_and_torch_match_the_project():
 def test_every_copied_path_exists_and_is_not_ignored():
     copies = instructions("COPY")
     assert copies
-    for args in copies:
+    from_context = [args for args in copies if not args.startswith("--from=")]
+    for args in from_context:
         *sources, _ = shlex.split(args)
         for source in sources:
             assert (ROOT / source).exists(), source
             assert not dockerignored(source), f"{source} is docker-ignored but copied"
+    for args in copies:  # copies between stages name a stage defined above
+        if args.startswith("--from="):
+            assert args.split()[0].removeprefix("--from=") in stages(), args
     # what the service needs at run time is in the image
-    copied = {s for args in copies for s in shlex.split(args)[:-1]}
+    copied = {s for args in from_context for s in shlex.split(args)[:-1]}
     assert {"efiln", "service", "models", "pyproject.toml"} <= copied
 
 
@@ -102,27 +122,77 @@ def test_command_is_a_real_entry_point_and_runs_as_non_root():
     assert args.host == "0.0.0.0" and str(args.port) in instructions("EXPOSE")
     user = instructions("USER")[-1]
     assert user not in {"root", "0"}
+    assert [args for inst, args in stage("serve") if inst == "USER"][-1] not in {"root", "0"}
     assert "/healthz" in instructions("HEALTHCHECK")[0]
+
+
+def named_volumes(service: dict) -> set[str]:
+    return {v.split(":")[0] for v in service.get("volumes", []) if not v.startswith((".", "/"))}
 
 
 def test_compose_services_volumes_and_ports():
     spec = compose()
     services, volumes = spec["services"], set(spec["volumes"])
-    assert set(services) == {"api", "postgres", "trainer"}
-    used = {v.split(":")[0] for s in services.values() for v in s.get("volumes", [])}
+    assert set(services) == {"proxy", "api", "postgres", "trainer"}
+    used = set().union(*(named_volumes(s) for s in services.values()))
     assert used == volumes  # every named volume is declared, every declared one used
+    for service in services.values():  # bind mounts name files in the repository
+        for v in service.get("volumes", []):
+            if v.startswith("."):
+                assert (ROOT / v.split(":")[0]).exists(), v
     api = services["api"]
+    assert api["deploy"] == {"mode": "replicated", "replicas": api["deploy"]["replicas"]}  # mode written out
     assert api["deploy"]["replicas"] >= 2
     assert api["depends_on"]["postgres"]["condition"] == "service_healthy"
     assert "healthcheck" in services["postgres"]
-    container_ports = {p.split(":")[-1] for p in api["ports"]}
-    assert container_ports == set(instructions("EXPOSE"))
+    assert "ports" not in api  # one address: only the proxy publishes
+    assert set(api["expose"]) == set(instructions("EXPOSE"))
+    assert api["read_only"] is True and {"/tmp", "/data"} <= set(api["tmpfs"])
+    assert services["proxy"]["ports"] == ["8000:8000"]
     assert services["trainer"]["profiles"] == ["train"]
     trainer = services["trainer"]["command"]
     parser = argparse.ArgumentParser()
     cli.COMMANDS[trainer[1]][0](parser.add_subparsers(dest="command"))
     parser.parse_args(trainer[1:])  # a real subcommand with real options
     assert any(v.startswith("models:") for v in services["trainer"]["volumes"]) and "--out" in trainer
+    assert "models:/app/models" in api["volumes"] and "/app/models" in instructions("VOLUME")[0]
+
+
+def nginx_template() -> str:
+    mount = next(v for v in compose()["services"]["proxy"]["volumes"] if v.split(":")[1] == "/etc/nginx/templates")
+    templates = list((ROOT / mount.split(":")[0]).glob("*.template"))
+    assert len(templates) == 1
+    return templates[0].read_text()
+
+
+def test_the_proxy_reaches_every_replica_and_re_resolves_them():
+    conf = "\n".join(line.split("#")[0] for line in nginx_template().splitlines())
+    published = compose()["services"]["proxy"]["ports"][0].split(":")[-1]
+    assert re.search(rf"\blisten\s+{published}\s*;", conf)
+    # the replicas by their service name and the port the image exposes, through a variable:
+    # re-resolved while running (resolver from the image's entrypoint), not once at start
+    (target,) = re.findall(r"set\s+\$(\w+)\s+http://([\w.-]+):(\d+)\s*;", conf)
+    assert target[1] == "api" and target[1] in compose()["services"] and target[2] in instructions("EXPOSE")
+    assert re.search(r"resolver\s+\$\{NGINX_LOCAL_RESOLVERS\}", conf)
+    assert set(re.findall(r"proxy_pass\s+([^;]+);", conf)) == {f"${target[0]}"}
+    next_upstream = re.search(r"proxy_next_upstream\s+([^;]+);", conf).group(1).split()
+    assert {"error", "timeout", "http_502"} <= set(next_upstream)
+    assert "non_idempotent" not in conf  # a POST that reached a replica is never resent (ingest stores it)
+    # the body limit is the service's to enforce
+    limit = re.search(r"client_max_body_size\s+(\d+)m", conf)
+    assert limit and int(limit.group(1)) * 2**20 >= Settings.model_fields["max_body_bytes"].default
+
+
+def test_the_stand_ins_are_named_as_the_product_names_them():
+    """deploy/standins/ builds the images compose and the Dockerfile pull, under their names."""
+    build = (ROOT / "deploy/standins/build.sh").read_text()
+    defaults = dict(re.findall(r'(\w+_IMAGE)="\$\{\w+:-([^}]+)\}"', build))
+    pulled = {instructions("FROM")[0].split()[0]} | {
+        s["image"] for s in compose()["services"].values() if "build" not in s
+    }
+    assert set(defaults.values()) == pulled
+    for name in ("postgres", "nginx"):
+        assert (ROOT / "deploy/standins" / name / "Containerfile").exists()
 
 
 def test_every_variable_is_a_setting_or_comes_from_the_env_file():
