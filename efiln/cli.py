@@ -182,12 +182,36 @@ def run_simulate(args) -> None:
     )
 
 
+def add_db(sub) -> None:
+    p = sub.add_parser("db", help="the store's schema: upgrade it (once per deployment) or show its revision")
+    p.add_argument("action", choices=["upgrade", "current"])
+    p.add_argument("--url", help="database URL (default: EFILN_DATABASE_URL)")
+
+
+def run_db(args) -> None:
+    need("serve", "alembic")
+    from efiln.service import migrate
+    from efiln.service.settings import get_settings
+    from efiln.service.store import Store
+
+    engine = Store(args.url or get_settings().database_url).engine  # with the store's SQLite settings and locks
+    try:
+        if args.action == "upgrade":
+            print(f"store at revision {migrate.upgrade(engine)} (head {migrate.head()})")
+        else:
+            with engine.connect() as connection:
+                print(f"store at revision {migrate.current(connection)} (head {migrate.head()})")
+    finally:
+        engine.dispose()
+
+
 COMMANDS = {
     "train": (add_train, run_train),
     "evaluate": (add_evaluate, run_evaluate),
     "serve": (add_serve, run_serve),
     "simulate": (add_simulate, run_simulate),
     "layout": (add_layout, run_layout),
+    "db": (add_db, run_db),
 }
 
 

@@ -28,6 +28,11 @@ class Settings(BaseSettings):
     shutdown_timeout_s: float = Field(
         30.0, gt=0, description="on SIGTERM, how long requests in flight may take to finish"
     )
+    migrate_on_start: bool = Field(
+        True,
+        description="bring the store's schema to this code's revision on first contact, under a lock; false: "
+        "only check it, and answer ingest 503 until `efiln db upgrade` has run (a one-shot job per deployment)",
+    )
     batch_window_ms: float = Field(
         0.0,
         ge=0,

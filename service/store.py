@@ -2,7 +2,8 @@
 
 SQLite (a file, WAL journal, fsync on every commit) is the embedded default;
 PostgreSQL (psycopg 3) is for deployments that share one store between
-replicas. The schema is created on first contact and its version recorded.
+replicas. The schema is Alembic's (migrate.py): brought up to date on first
+contact, or by `efiln db upgrade` once per deployment.
 
 The store reads and writes rows; what goes into them is decided elsewhere
 (tracks.py). One ingest is one transaction: the raw fixes, the filtered
@@ -49,7 +50,6 @@ from sqlalchemy import (
     UniqueConstraint,
     create_engine,
     event,
-    insert,
     select,
     update,
 )
@@ -58,6 +58,7 @@ from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError, InterfaceError, InternalError, OperationalError, ProgrammingError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
+from efiln.service import migrate
 from efiln.service.fixes import Fix
 
 # Faults of the database or the way to it, not of the request: 503, retry later.
@@ -66,8 +67,6 @@ from efiln.service.fixes import Fix
 UNAVAILABLE = (OperationalError, InterfaceError, InternalError, PoolTimeout)
 
 log = logging.getLogger("efiln.store")
-
-SCHEMA_VERSION = 1
 
 metadata = MetaData()
 
@@ -110,6 +109,7 @@ fixes = Table(
     UniqueConstraint("target_id", "kind", "t", name="uq_efiln_fix_time"),
 )
 
+# Written once by the first migration; services from before migrations read it.
 schema_info = Table("efiln_schema", metadata, Column("version", Integer, nullable=False))
 
 
@@ -155,8 +155,9 @@ def _sqlite_pragmas(engine: Engine) -> None:
 
 
 class Store:
-    def __init__(self, url: str):
+    def __init__(self, url: str, migrate: bool = True):
         self.url = url
+        self.migrate = migrate
         self.is_sqlite = url.startswith("sqlite")
         kwargs = (
             {} if self.is_sqlite else {"pool_pre_ping": True, "pool_size": 8, "connect_args": {"connect_timeout": 3}}
@@ -175,31 +176,30 @@ class Store:
     # -- schema and health ------------------------------------------------
 
     def ensure_schema(self) -> None:
-        """Create the tables on first contact; raise StoreUnavailable when unreachable."""
+        """Bring the schema to this code's revision on first contact (or, with
+        `migrate` off, check that `efiln db upgrade` has); raise StoreUnavailable
+        when unreachable or behind."""
         if self.schema_ready:
             return
-        with self._schema_lock:  # one thread creates; the others find it done
+        with self._schema_lock:  # one thread migrates; the others find it done
             if self.schema_ready:
                 return
             try:
-                try:
-                    self._create_schema()
-                except (IntegrityError, ProgrammingError):
-                    # Another replica created the tables at the same moment (a
-                    # PostgreSQL catalog race): once more, now they exist.
-                    self._create_schema()
+                if self.migrate:
+                    migrate.upgrade(self.engine)
+                else:
+                    self._check_revision()
             except (*UNAVAILABLE, IntegrityError, ProgrammingError) as exc:
                 raise self._unavailable(exc) from None
             self.schema_ready, self.last_error = True, None
 
-    def _create_schema(self) -> None:
-        with self.engine.connect().execution_options(write=True) as conn, conn.begin():
-            metadata.create_all(conn)
-            version = conn.execute(select(schema_info.c.version)).scalar()
-            if version is None:
-                conn.execute(insert(schema_info).values(version=SCHEMA_VERSION))
-            elif version > SCHEMA_VERSION:
-                raise RuntimeError(f"store schema {version} is newer than this service's {SCHEMA_VERSION}")
+    def _check_revision(self) -> None:
+        with self.engine.connect() as conn:
+            found, wanted = migrate.current(conn), migrate.head()
+        if found != wanted:
+            self.last_error = f"schema at revision {found}, this code needs {wanted}: run efiln db upgrade"
+            log.error("store unavailable: %s", self.last_error)
+            raise StoreUnavailable(self.last_error)
 
     def _unavailable(self, exc: Exception) -> StoreUnavailable:
         self.last_error = (str(getattr(exc, "orig", exc)).strip().splitlines() or [type(exc).__name__])[0]
