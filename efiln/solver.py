@@ -101,6 +101,23 @@ def check_readings(readings: np.ndarray) -> None:
         raise ReadingsError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
 
 
+# A fix is valid, usable by an autopilot, when it lies in the domain, the solver
+# converged, the reading is consistent with the physics, and no axis is
+# uncertain beyond a bound (an unobservable direction shows as a huge std).
+# One rule, for localize answers, stored fixes and the bridge alike.
+INVALIDATING_FLAGS = frozenset({"not-converged", "out-of-domain", "inconsistent-reading"})
+DEFAULT_VALID_MAX_STD = 5.0  # m, per axis; the service's EFILN_VALID_MAX_STD
+
+
+def valid(in_domain: np.ndarray, flags, std: np.ndarray, max_std: float = DEFAULT_VALID_MAX_STD) -> np.ndarray:
+    """The validity rule, per row: in_domain (N,), flags (N tuples), std (N, 3) in m."""
+    std = np.asarray(std, dtype=np.float64).reshape(-1, 3)
+    clean = np.fromiter((INVALIDATING_FLAGS.isdisjoint(f) for f in flags), dtype=bool, count=len(std))
+    with np.errstate(invalid="ignore"):
+        bounded = np.all(std <= max_std, axis=1)  # NaN is not bounded
+    return np.asarray(in_domain, dtype=bool) & clean & bounded
+
+
 @dataclass
 class Fixes:
     """What `Localizer.localize` returns: one entry per reading, in order."""

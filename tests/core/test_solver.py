@@ -120,3 +120,14 @@ def test_every_flag_combination_is_one_shared_tuple():
     assert len(solver.FLAG_SETS) == 1 << len(solver.FLAG_NAMES)
     assert solver.FLAG_SETS[0] == () and solver.FLAG_SETS[-1] == solver.FLAG_NAMES
     assert solver.FLAG_SETS[0b01010] == ("azimuth-unobservable", "out-of-domain")
+
+
+def test_the_validity_rule():
+    from efiln.solver import valid
+
+    std = np.array([[1.0, 1.0, 0.5], [1.0, 9.0, 0.5], [0.1, 0.1, np.nan], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    flags = [(), ("azimuth-unobservable",), (), ("not-converged",), ("late",)]
+    in_domain = np.array([True, True, True, True, False])
+    assert valid(in_domain, flags, std, 5.0).tolist() == [True, False, False, False, False]
+    assert valid(in_domain, flags, std, 10.0).tolist() == [True, True, False, False, False]
+    assert valid(np.ones(1, bool), [("late",)], [[1.0, 1.0, 1.0]]).tolist() == [True]
