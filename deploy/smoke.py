@@ -130,18 +130,22 @@ def wait_ready(dep: Deployment, client: httpx.Client, replicas: int = 2, timeout
     start, last = time.monotonic(), "nothing yet"
     while time.monotonic() - start < timeout:
         try:
-            pg = dep.containers("postgres")
-            api = dep.replicas()
-            if pg and dep.healthy(pg[0]) and len(api) >= replicas and all(dep.healthy(n) for n in api):
+            health = {name: dep.healthy(name) for name in dep.containers("postgres") + dep.replicas()}
+            if len(health) > replicas and all(health.values()):
                 r = client.get(BASE + "/readyz")
                 last = f"{r.status_code} {r.text[:200]}"
                 if r.status_code == 200 and r.json()["store"] == "up":
                     return time.monotonic() - start
             else:
-                last = f"postgres {pg}, api {api}"
+                last = f"healthchecks {health}"
         except httpx.HTTPError as exc:
             last = repr(exc)
         time.sleep(1)
+    for name in dep.containers(running=False):
+        logs = sh("podman", "logs", "--tail", "15", name, check_rc=False)
+        check_out = sh("podman", "healthcheck", "run", name, check_rc=False, quiet=True)
+        print(f"--- {name}: healthcheck {check_out.returncode} {check_out.stdout.strip()} {check_out.stderr.strip()}")
+        print(logs.stdout[-2500:] + logs.stderr[-2500:], file=sys.stderr)
     raise SmokeFailure(f"not ready after {timeout:.0f} s: {last}")
 
 
