@@ -3,14 +3,23 @@
 The solver hands a batch as `efiln.solver.Fixes` (arrays); a fix on its way
 into the store and out of it as JSON is a `Fix`. `schemas.Fix` only
 describes it in the OpenAPI document (a test holds the two to the same fields).
+
+A stored fix is what the solver and the filter said; its answer adds what
+follows from that and the settings in force: `valid` (efiln.solver.valid on
+the stored in_domain, flags and std) and, where the fix's model has a site,
+`geo` {lat, lon, depth}. `answers` adds both to a whole page at once.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from efiln.solver import Fixes
+import numpy as np
+
+from efiln.service.settings import Settings
+from efiln.solver import Fixes, valid
 
 
 @dataclass(slots=True)
@@ -48,6 +57,36 @@ class Fix:
         kind = "filtered" if "velocity" in fix else "raw"
         values = {**fix, "flags": tuple(fix["flags"])}
         return cls(kind=kind, **values)
+
+
+# What an answer adds to the stored record (schemas.Fix describes both).
+ANSWERED = ("valid", "geo")
+
+
+def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
+    """The fixes as JSON answers: each stored record with `valid`, and `geo` where its model has a site."""
+    out = [fix.to_json() for fix in fixes]
+    if not fixes:
+        return out
+    ok = valid(
+        np.fromiter((f.in_domain for f in fixes), dtype=bool, count=len(fixes)),
+        [f.flags for f in fixes],
+        np.array([f.std for f in fixes], dtype=np.float64),
+        settings.valid_max_std,
+    )
+    for answer, is_valid in zip(out, ok.tolist(), strict=True):
+        answer["valid"] = is_valid
+    by_model: dict[str, list[int]] = {}
+    for i, fix in enumerate(fixes):
+        by_model.setdefault(fix.model.rpartition("@")[0] or fix.model, []).append(i)
+    for name, rows in by_model.items():
+        site = settings.site_for(name)
+        if site is None:
+            continue
+        geo = site.to_geodetic(np.array([fixes[i].position for i in rows], dtype=np.float64))
+        for i, (lat, lon, depth) in zip(rows, geo.tolist(), strict=True):
+            out[i]["geo"] = {"lat": lat, "lon": lon, "depth": depth}
+    return out
 
 
 def raw_fixes(times: list[float], fixes: Fixes, model: str) -> list[Fix]:

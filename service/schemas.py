@@ -51,6 +51,12 @@ class LocalizeResponse(BaseModel):
     std: list[Vector] = Field(description="1-sigma uncertainty per axis, m")
     in_domain: list[bool] = Field(description="answer inside the bundle's training domain")
     flags: list[list[str]] = Field(description="per-row quality warnings")
+    valid: list[bool] = Field(
+        description="usable by an autopilot: in the domain, converged, consistent and std within EFILN_VALID_MAX_STD"
+    )
+    geo: list[Vector] | None = Field(
+        None, description="[lat, lon, depth] per row (degrees WGS84, m below the surface); only when a site is set"
+    )
 
 
 class ForwardRequest(BaseModel):
@@ -69,6 +75,13 @@ class Domain(BaseModel):
     max: Vector
 
 
+class Site(BaseModel):
+    lat: float = Field(description="latitude of the local origin, degrees WGS84")
+    lon: float = Field(description="longitude of the local origin, degrees WGS84")
+    depth: float = Field(description="depth of the local origin, m below the surface")
+    heading_deg: float = Field(description="bearing of the local x axis, degrees clockwise from true north")
+
+
 class ModelInfo(BaseModel):
     name: str
     version: str
@@ -81,6 +94,7 @@ class ModelInfo(BaseModel):
     sha256: str
     architecture: dict[str, Any]
     code_version: str
+    site: Site | None = Field(None, description="where the local frame lies on the Earth; only when a site is set")
 
 
 class ModelList(BaseModel):
@@ -121,6 +135,12 @@ class IngestRequest(BaseModel):
     )
 
 
+class GeoPoint(BaseModel):
+    lat: float = Field(description="degrees WGS84")
+    lon: float = Field(description="degrees WGS84")
+    depth: float = Field(description="m below the surface")
+
+
 class Fix(BaseModel):
     seq: int = Field(description="storage sequence number: the cursor just after this fix")
     t: float
@@ -134,6 +154,8 @@ class Fix(BaseModel):
     model: str = Field(description="name@version of the bundle that localized it")
     velocity: Vector | None = Field(None, description="filtered fixes only: [vx, vy, vz] in m/s")
     velocity_std: Vector | None = Field(None, description="filtered fixes only: 1-sigma per axis, m/s")
+    valid: bool = Field(description="the validity rule on in_domain, flags and std (as on /v1/localize)")
+    geo: GeoPoint | None = Field(None, description="the position on the Earth; only when the model has a site")
 
 
 class Skipped(BaseModel):
@@ -251,7 +273,7 @@ class V2InputTensor(BaseModel):
     )
 
 
-V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags"]
+V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags", "valid"]
 
 
 class V2OutputParameters(BaseModel):

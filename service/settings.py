@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, field_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from efiln.geo import Site
+from efiln.solver import DEFAULT_VALID_MAX_STD
 from efiln.tracking import DEFAULT_GATE, FilterParams
 
 
@@ -99,6 +102,29 @@ class Settings(BaseSettings):
         "over the GIL)",
     )
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
+    valid_max_std: float = Field(
+        DEFAULT_VALID_MAX_STD,
+        gt=0,
+        description="a fix is valid only if its std is at most this on every axis, m (and it is in the domain, "
+        "converged and consistent: efiln.solver.valid)",
+    )
+    site_origin: str | None = Field(
+        None,
+        description="'lat,lon,depth' of the local origin (degrees WGS84, degrees, m below the surface), the site of "
+        "every model: answers then carry geo and take depth; unset: local coordinates only",
+    )
+    site_heading_deg: float = Field(
+        0.0,
+        description="bearing of the local x axis, degrees clockwise from true north (y is 90 degrees "
+        "counter-clockwise from x, z up)",
+    )
+    site_file: Path | None = Field(
+        None,
+        description='JSON {"model name": {"lat", "lon", "depth", "heading_deg"}}: per-model sites, overriding '
+        "site_origin for those names",
+    )
+    _sites: dict[str, Site] = PrivateAttr(default_factory=dict)
+    _site: Site | None = PrivateAttr(None)
 
     @field_validator("cors_origins", "api_keys", "admin_keys", mode="before")
     @classmethod
@@ -106,6 +132,25 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return [v.strip() for v in value.split(",") if v.strip()]
         return value
+
+    @model_validator(mode="after")
+    def load_sites(self) -> Settings:
+        """The sites, checked once at start: a bad origin or site file stops the service with the reason."""
+        if self.site_origin is not None:
+            self._site = Site.parse(self.site_origin, self.site_heading_deg)
+        if self.site_file is not None:
+            try:
+                entries = json.loads(self.site_file.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ValueError(f"site file {self.site_file}: {exc}") from None
+            if not isinstance(entries, dict):
+                raise ValueError(f'site file {self.site_file}: expected {{"model name": {{"lat", ...}}}}')
+            self._sites = {str(name): Site.from_dict(entry) for name, entry in entries.items()}
+        return self
+
+    def site_for(self, model: str) -> Site | None:
+        """The site of a model name (its own from the site file, else the default), or None."""
+        return self._sites.get(model, self._site)
 
     @property
     def filter_params(self) -> FilterParams:

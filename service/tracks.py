@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efiln.service.fixes import Fix, raw_fixes
+from efiln.service.fixes import Fix, answers, raw_fixes
 from efiln.service.registry import Served
+from efiln.service.settings import Settings
 from efiln.service.store import Batch, Store
 from efiln.tracking import ConstantVelocityFilter, FilterParams, TrackState
 
@@ -36,11 +37,11 @@ class Ingested:
     batch: Batch
     skipped: list[dict]
 
-    def to_json(self) -> dict:
+    def to_json(self, settings: Settings) -> dict:
         return {
             "target_id": self.target_id,
-            "fixes": [f.to_json() for f in self.batch.raw],
-            "filtered": [f.to_json() for f in self.batch.filtered],
+            "fixes": answers(self.batch.raw, settings),
+            "filtered": answers(self.batch.filtered, settings),
             "skipped": self.skipped,
         }
 

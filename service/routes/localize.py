@@ -34,6 +34,10 @@ async def localize(request: Request):
         return pipeline.Job(resolve_model(request, body.optional_model(payload)), fields, refine, noise)
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
-        return answer({"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes)})
+        content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes, settings.valid_max_std)}
+        site = settings.site_for(job.served.name)
+        if site is not None:
+            content["geo"] = site.to_geodetic(fixes.positions)
+        return answer(content)
 
     return await pipeline.localize(request, await pipeline.read_body(request), decode, encode, status=422)

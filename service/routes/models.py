@@ -12,7 +12,7 @@ from efiln.bundle import is_version
 from efiln.service import body, pipeline
 from efiln.service.auth import ADMIN_KEY
 from efiln.service.body import ApiError, answer
-from efiln.service.deps import RegistryDep
+from efiln.service.deps import RegistryDep, SettingsDep
 from efiln.service.registry import PinFailed, Registry, ReloadRefused, Served, UnknownModel, reload
 from efiln.service.schemas import (
     ADMIN_ERRORS,
@@ -25,13 +25,14 @@ from efiln.service.schemas import (
     ReloadReport,
     request_body,
 )
+from efiln.service.settings import Settings
 
 log = logging.getLogger("efiln.registry")
 
 router = APIRouter(tags=["models"], responses=VALIDATION_ERROR)
 
 
-def model_info(registry: Registry, served: Served) -> dict:
+def model_info(registry: Registry, served: Served, settings: Settings) -> dict:
     m = served.bundle.manifest
     t = m.training
     summary = {
@@ -41,7 +42,7 @@ def model_info(registry: Registry, served: Served) -> dict:
         "noise": t.get("noise"),
         "epochs": t.get("adam_steps_run", 0) + t.get("lbfgs_iters_run", 0),
     }
-    return {
+    info = {
         "name": m.name,
         "version": str(m.version),
         "default": registry.default_version(m.name) == m.version,
@@ -54,6 +55,10 @@ def model_info(registry: Registry, served: Served) -> dict:
         "architecture": m.architecture.model_dump(),
         "code_version": m.code_version,
     }
+    site = settings.site_for(m.name)
+    if site is not None:
+        info["site"] = site.to_dict()
+    return info
 
 
 def versions_of(registry: Registry, name: str) -> dict[int, Served]:
@@ -64,28 +69,32 @@ def versions_of(registry: Registry, name: str) -> dict[int, Served]:
 
 
 @router.get("/v1/models", response_model=ModelList)
-async def list_models(registry: RegistryDep):
+async def list_models(registry: RegistryDep, settings: SettingsDep):
     """Every served version of every model."""
-    return {"models": [model_info(registry, s) for versions in registry.models.values() for s in versions.values()]}
+    return {
+        "models": [
+            model_info(registry, s, settings) for versions in registry.models.values() for s in versions.values()
+        ]
+    }
 
 
 @router.get("/v1/models/{name}", response_model=ModelVersions, responses=ERRORS)
-async def model_versions(name: str, registry: RegistryDep):
+async def model_versions(name: str, registry: RegistryDep, settings: SettingsDep):
     """That name's versions, newest first, and which is the default."""
     versions = versions_of(registry, name)
     return {
         "name": name,
         "default": str(registry.default_version(name)),
-        "versions": [model_info(registry, versions[v]) for v in sorted(versions, reverse=True)],
+        "versions": [model_info(registry, versions[v], settings) for v in sorted(versions, reverse=True)],
     }
 
 
 @router.get("/v1/models/{name}/versions/{version}", response_model=ModelInfo, responses=ERRORS)
-async def model_version(name: str, version: str, registry: RegistryDep):
+async def model_version(name: str, version: str, registry: RegistryDep, settings: SettingsDep):
     """One version's ModelInfo."""
     versions_of(registry, name)
     try:
-        return model_info(registry, registry.resolve(f"{name}@{version}"))
+        return model_info(registry, registry.resolve(f"{name}@{version}"), settings)
     except UnknownModel as exc:
         raise ApiError(404, str(exc)) from None
 
@@ -121,7 +130,7 @@ async def reload_route(request: Request):
     openapi_extra=request_body(PinRequest),
     dependencies=[ADMIN_KEY],
 )
-async def pin_default(name: str, request: Request):
+async def pin_default(name: str, request: Request, settings: SettingsDep):
     """Pin the default version of a model (kept in models/<name>/DEFAULT): rollback is one call."""
     payload = await pipeline.read_json(request)
     body.unknown_keys(payload, {"version"})
@@ -141,4 +150,4 @@ async def pin_default(name: str, request: Request):
             await run_in_threadpool(registry.warm)
         request.app.state.registry = registry
     log.info("default of %s pinned to version %s", name, version)
-    return await model_versions(name, registry)
+    return await model_versions(name, registry, settings)

@@ -19,6 +19,7 @@ from efiln.service import body, pipeline, tracks
 from efiln.service.auth import READ_KEY, WRITE_KEY
 from efiln.service.body import ApiError, answer
 from efiln.service.deps import ResolverDep, SettingsDep, StoreDep
+from efiln.service.fixes import answers
 from efiln.service.registry import Served
 from efiln.service.schemas import (
     ERRORS,
@@ -82,16 +83,17 @@ async def ingest(target_id: TargetId, request: Request, resolve: ResolverDep, se
             decoded = await run_in_threadpool(decode, raw)
         result = await in_store(tracks.ingest, store, settings.filter_params, target_id, *decoded)
     request.scope["efiln.rows"] = result.readings
-    return answer(result.to_json(), status_code=201)
+    return answer(result.to_json(settings), status_code=201)
 
 
 @router.get("/v1/targets", response_model=TargetList, responses=STORE_ERRORS, dependencies=[READ_KEY])
-async def list_targets(store: StoreDep):
+async def list_targets(store: StoreDep, settings: SettingsDep):
     """Every target with its newest fix and how old it is."""
     rows = await in_store(store.list_targets)
     now = time.time()
+    last = iter(answers([fix for _, _, fix in rows if fix], settings))
     summaries = [
-        {"id": id_, "count": count, "last_fix": fix.to_json() if fix else None, "age_s": now - fix.t if fix else None}
+        {"id": id_, "count": count, "last_fix": next(last) if fix else None, "age_s": now - fix.t if fix else None}
         for id_, count, fix in rows
     ]
     return answer({"targets": summaries})
@@ -104,13 +106,15 @@ async def list_targets(store: StoreDep):
     | STORE_ERRORS,
     dependencies=[READ_KEY],
 )
-async def latest(target_id: TargetId, request: Request, store: StoreDep, kind: Kind = "filtered"):
+async def latest(
+    target_id: TargetId, request: Request, store: StoreDep, settings: SettingsDep, kind: Kind = "filtered"
+):
     """The newest fix, with an ETag: a poller sending If-None-Match gets 304 until it changes."""
     fix = await in_store(store.latest, target_id, kind)
     etag = f'"{kind}-{fix.seq}"'
     if etag in {tag.strip() for tag in request.headers.get("if-none-match", "").split(",")}:
         return Response(status_code=304, headers={"ETag": etag})
-    return answer(fix.to_json(), headers={"ETag": etag, "Cache-Control": "no-cache"})
+    return answer(answers([fix], settings)[0], headers={"ETag": etag, "Cache-Control": "no-cache"})
 
 
 @router.get(
@@ -122,6 +126,7 @@ async def latest(target_id: TargetId, request: Request, store: StoreDep, kind: K
 async def track(
     target_id: TargetId,
     store: StoreDep,
+    settings: SettingsDep,
     kind: Kind = "filtered",
     after: Annotated[
         int, Query(ge=0, le=2**63 - 1, description="cursor from a previous answer's next: only newer fixes")
@@ -132,4 +137,4 @@ async def track(
 ):
     """A page of the track, oldest first; poll with after=next to get only what is new."""
     fixes, cursor = await in_store(store.track, target_id, kind, after, start, end, limit)
-    return answer({"fixes": [fix.to_json() for fix in fixes], "next": cursor})
+    return answer({"fixes": answers(fixes, settings), "next": cursor})

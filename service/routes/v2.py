@@ -3,8 +3,9 @@
 A model is a bundle name; its versions are the bundle versions. `infer` takes
 one input tensor `fields` of shape [N, 3] (FP32 or FP64) and returns
 `positions` [N, 3], `std` [N, 3], `residual` [N] (FP64), `in_domain` [N]
-(BOOL) and `flags` [N] (BYTES, comma-separated). Request parameters `refine`
-(bool) and `noise` (number) mean what they mean on /v1/localize.
+(BOOL), `flags` [N] (BYTES, comma-separated) and `valid` [N] (BOOL).
+Request parameters `refine` (bool) and `noise` (number) mean what they mean
+on /v1/localize.
 
 Tensor data may come as JSON (flat or nested, row-major) or in the binary
 tensor extension (`Inference-Header-Content-Length`: a JSON header followed
@@ -72,6 +73,7 @@ OUTPUTS = {
     "residual": ("FP64", []),
     "in_domain": ("BOOL", []),
     "flags": ("BYTES", []),
+    "valid": ("BOOL", []),
 }
 assert set(OUTPUTS) == set(pipeline.OUTPUT_FIELDS)
 INVALID = 400  # this protocol answers every refused request 400
@@ -154,7 +156,7 @@ async def _infer(request: Request, served: Served, settings) -> Response:
         return pipeline.Job(served, fields, refine, noise, {"asked": asked, "id": request_json.get("id")})
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
-        values, rows = pipeline.outputs(fixes), len(job.fields)
+        values, rows = pipeline.outputs(fixes, settings.valid_max_std), len(job.fields)
         tensors = [_tensor(name, values[name], rows, binary) for name, binary in job.extra["asked"]]
         header = {"model_name": served.name, "model_version": str(served.version), "outputs": [t for t, _ in tensors]}
         if isinstance(job.extra["id"], str):

@@ -150,8 +150,10 @@ async def test_inline_thresholds_decide_where_a_request_is_solved(make_client, m
 
 
 def test_the_openapi_fix_describes_the_one_fix_record():
+    from efiln.service.fixes import ANSWERED
+
     record = {f.name for f in dataclasses.fields(Fix)} - {"kind"}
-    assert record == set(schemas.Fix.model_fields)
+    assert record | set(ANSWERED) == set(schemas.Fix.model_fields)
 
 
 async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_transaction(

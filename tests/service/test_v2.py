@@ -33,7 +33,7 @@ def test_health_and_metadata(service):
     meta = client.get_model_metadata("efiln")
     assert meta["versions"] == ["2", "1"]
     assert meta["inputs"] == [{"name": "fields", "datatype": "FP64", "shape": [-1, 3]}]
-    assert {o["name"] for o in meta["outputs"]} == {"positions", "std", "residual", "in_domain", "flags"}
+    assert {o["name"] for o in meta["outputs"]} == {"positions", "std", "residual", "in_domain", "flags", "valid"}
 
 
 @pytest.mark.parametrize("binary", [True, False])
@@ -42,7 +42,7 @@ def test_infer_gives_what_v1_localize_gives(service, binary, datatype):
     client = triton.InferenceServerClient(service.removeprefix("http://"))
     outputs = [
         triton.InferRequestedOutput(name, binary_data=binary)
-        for name in ("positions", "std", "residual", "in_domain", "flags")
+        for name in ("positions", "std", "residual", "in_domain", "flags", "valid")
     ]
     result = client.infer(
         "efiln", [fields_input(FIELDS, datatype, binary)], outputs=outputs, parameters={"noise": 0.05}
@@ -53,6 +53,7 @@ def test_infer_gives_what_v1_localize_gives(service, binary, datatype):
     np.testing.assert_array_equal(result.as_numpy("std"), np.array(v1["std"]))
     np.testing.assert_array_equal(result.as_numpy("residual"), np.array(v1["residual"]))
     np.testing.assert_array_equal(result.as_numpy("in_domain"), np.array(v1["in_domain"]))
+    np.testing.assert_array_equal(result.as_numpy("valid"), np.array(v1["valid"]))
     flags = [f.decode() if isinstance(f, bytes) else f for f in result.as_numpy("flags")]
     assert flags == [",".join(f) for f in v1["flags"]]
     assert result.get_response()["model_version"] == "2"
