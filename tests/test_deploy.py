@@ -223,3 +223,61 @@ def test_no_real_secret_is_committed_and_no_placeholder_works():
 def test_compose_points_the_api_at_the_compose_postgres(url_key):
     url = compose()["services"]["api"]["environment"][url_key]
     assert url.startswith("postgresql+psycopg://") and "@postgres:5432/" in url
+
+
+def k8s() -> dict[tuple[str, str], dict]:
+    docs = [d for f in sorted((ROOT / "deploy/k8s").glob("*.yaml")) for d in yaml.safe_load_all(f.read_text()) if d]
+    return {(d["kind"], d["metadata"].get("name") or d["metadata"]["generateName"]): d for d in docs}
+
+
+def test_the_kubernetes_manifests_match_the_images_ports_and_settings():
+    from efiln.service.main import create_app
+
+    objects, services = k8s(), compose()["services"]
+    deployment = objects[("Deployment", "efiln-api")]
+    pod = deployment["spec"]["template"]
+    (api,) = pod["spec"]["containers"]
+    assert api["image"] == services["api"]["image"]
+    assert api["args"] == yaml.safe_load([args for inst, args in stage("serve") if inst == "CMD"][-1])
+    (port,) = api["ports"]
+    assert str(port["containerPort"]) in instructions("EXPOSE")
+    # probes on real routes, readiness on /readyz
+    routes = set(create_app(Settings()).openapi()["paths"])
+    assert api["readinessProbe"]["httpGet"]["path"] == "/readyz"
+    assert api["livenessProbe"]["httpGet"]["path"] in instructions("HEALTHCHECK")[0]
+    for probe in ("readinessProbe", "livenessProbe"):
+        assert api[probe]["httpGet"]["path"] in routes and api[probe]["httpGet"]["port"] == port["name"]
+    # settings: every variable is a setting; the secret carries what compose takes from .env
+    settings = {f"EFILN_{name.upper()}" for name in Settings.model_fields}
+    assert {e["name"] for e in api["env"]} <= settings
+    assert any(e.get("secretRef", {}).get("name") == "efiln" for e in api["envFrom"])
+    assert "EFILN_DATABASE_URL" not in {e["name"] for e in api["env"]}  # a secret: it carries the password
+    # as the image: non-root (its uid), read-only root, writable /tmp and /data, bundles under EFILN_MODELS_DIR
+    uid = re.search(r"useradd .*--uid (\d+)", " ".join(instructions("RUN"))).group(1)
+    assert pod["spec"]["securityContext"]["runAsUser"] == int(uid) and pod["spec"]["securityContext"]["runAsNonRoot"]
+    assert api["securityContext"]["readOnlyRootFilesystem"] is True
+    mounts = {m["mountPath"]: m["name"] for m in api["volumeMounts"]}
+    models_dir = next(e["value"] for e in api["env"] if e["name"] == "EFILN_MODELS_DIR")
+    assert {"/tmp", "/data", models_dir} <= set(mounts) and models_dir in instructions("VOLUME")[0]
+    assert pod["spec"]["terminationGracePeriodSeconds"] > Settings.model_fields["shutdown_timeout_s"].default
+    assert deployment["spec"]["replicas"] >= 2
+    # the Service selects these pods and targets the port by name; the autoscaler scales this Deployment
+    service = objects[("Service", "efiln")]
+    labels = pod["metadata"]["labels"]
+    assert service["spec"]["selector"].items() <= labels.items()
+    assert deployment["spec"]["selector"]["matchLabels"].items() <= labels.items()
+    assert service["spec"]["ports"][0]["targetPort"] == port["name"]
+    hpa = objects[("HorizontalPodAutoscaler", "efiln-api")]
+    assert hpa["spec"]["scaleTargetRef"]["name"] == "efiln-api" and hpa["spec"]["minReplicas"] >= 2
+    # the trainer Job: the trainer image, a real command, writing into the claim the API pods read
+    job = objects[("Job", "efiln-train-")]["spec"]["template"]["spec"]
+    (trainer,) = job["containers"]
+    assert trainer["image"] == services["trainer"]["image"]
+    parser = argparse.ArgumentParser()
+    cli.COMMANDS[trainer["args"][1]][0](parser.add_subparsers(dest="command"))
+    out = parser.parse_args(trainer["args"][1:]).out
+    claims = {v["name"]: v["persistentVolumeClaim"]["claimName"] for v in job["volumes"] + pod["spec"]["volumes"]
+              if "persistentVolumeClaim" in v}  # fmt: skip
+    trainer_mounts = {m["mountPath"]: m["name"] for m in trainer["volumeMounts"]}
+    assert claims[trainer_mounts[out]] == claims[mounts[models_dir]] == "efiln-models"
+    assert ("PersistentVolumeClaim", "efiln-models") in objects
