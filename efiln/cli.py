@@ -76,13 +76,16 @@ def add_evaluate(sub) -> None:
     p.add_argument("bundle", help="models/<name>/<version>")
     p.add_argument("--points", type=int, default=20000, help="fresh random points per noise level")
     p.add_argument("--seed", type=int, default=12345)
+    p.add_argument(
+        "--noise-floor", type=float, default=0.0, help="the sensor's absolute noise floor in V/m (default 0)"
+    )
 
 
 def run_evaluate(args) -> None:
     need("train", "matplotlib")
     from efiln.training.evaluate import evaluate
 
-    evaluate(args.bundle, points=args.points, seed=args.seed)
+    evaluate(args.bundle, points=args.points, seed=args.seed, noise_floor=args.noise_floor)
     print(open(f"{args.bundle}/report.md").read())
 
 
@@ -127,6 +130,9 @@ def add_layout(sub) -> None:
     report.add_argument("--noise", type=float, default=0.05, help="relative noise per component")
     report.add_argument("--out", required=True, help="folder for report.md, report.json and bound.png")
     report.add_argument("--points", type=int, default=41, help="grid points per axis")
+    report.add_argument(
+        "--noise-floor", type=float, default=0.0, help="the sensor's absolute noise floor in V/m (default 0)"
+    )
     show = actions.add_parser("show", help="validate a layout and print it as a layout file (JSON)")
     show.add_argument("layout")
 
@@ -140,7 +146,7 @@ def run_layout(args) -> None:
         need("train", "matplotlib")
         from efiln.training.layout_report import report
 
-        print(report(args.layout, args.noise, args.out, args.points).read_text())
+        print(report(args.layout, args.noise, args.out, args.points, args.noise_floor).read_text())
         return
     layout, domain, warnings = layouts.load(args.layout)
     for warning in warnings:

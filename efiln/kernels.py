@@ -37,8 +37,25 @@ UNOBSERVABLE_STD_PER_NOISE = 5.0
 AZIMUTH_SHARE = 0.8  # share of the variance along the azimuth to name it so
 RESIDUAL_LIMIT = 1e-6  # relative residual beyond this + RESIDUAL_NOISE_MULTIPLE x the stated noise flags a reading
 RESIDUAL_NOISE_MULTIPLE = 5
-# Bit b of a row's flag code stands for FLAG_NAMES[b].
-FLAG_NAMES = ("not-converged", "azimuth-unobservable", "poorly-conditioned", "out-of-domain", "inconsistent-reading")
+# The unobservability test reads a covariance per unit relative noise at this
+# reference level (UNOBSERVABLE_STD_PER_NOISE x FLAG_NOISE = a quarter of the
+# span); a floor or a depth, which do not scale with the level, enter at it.
+FLAG_NOISE = 0.05
+# A reading whose magnitude is below this many noise floors is flagged
+# below-noise-floor. Each component then has sigma >= floor, so the vector's
+# noise is ~sqrt(3) floor: at 4 floors its direction is uncertain by ~25 deg,
+# and a true field at (or below) the floor reads |m| < 4 floors 99.4 % of the
+# time (|m|^2 / floor^2 is noncentral chi-square, 3 dof, lambda <= 1).
+BELOW_FLOOR_MULTIPLE = 4.0
+# Bit b of a row's flag code stands for FLAG_NAMES[b]; new flags go at the end.
+FLAG_NAMES = (
+    "not-converged",
+    "azimuth-unobservable",
+    "poorly-conditioned",
+    "out-of-domain",
+    "inconsistent-reading",
+    "below-noise-floor",
+)
 
 
 # --- 3x3 algebra ---------------------------------------------------------------
@@ -241,6 +258,176 @@ def levenberg_marquardt_reference(layout: Layout, readings, start, max_step, max
     return positions, converged, field, jacobian
 
 
+# --- Depth-aided Levenberg-Marquardt --------------------------------------------
+# With a measured depth a row has four residuals for three unknowns: the field's,
+# each weighted by 1 / sigma_i, and (z - z_measured) / z_std. The step is
+# Gauss-Newton on the normal equations (J^T J, 3x3), Marquardt-damped after a
+# failed step; the loop is otherwise the one above.
+
+
+@compiled
+def _depth_cost(ex, ey, ez, z, mx, my, mz, zm, wx, wy, wz, wd):
+    """The weighted sum of squares of the four residuals."""
+    return ((ex - mx) * wx) ** 2 + ((ey - my) * wy) ** 2 + ((ez - mz) * wz) ** 2 + ((z - zm) * wd) ** 2
+
+
+@compiled
+def _depth_step(ex, ey, ez, xx, yy, zz, xy, xz, yz, z, mx, my, mz, zm, wx, wy, wz, wd, lam):
+    """The (damped) Gauss-Newton step of the four weighted residuals."""
+    rx, ry, rz, rd = (ex - mx) * wx, (ey - my) * wy, (ez - mz) * wz, (z - zm) * wd
+    # The weighted Jacobian's field rows (J is symmetric: row i is column i); the depth row is (0, 0, wd).
+    ax, bx, cx = wx * xx, wx * xy, wx * xz
+    ay, by, cy = wy * xy, wy * yy, wy * yz
+    az, bz, cz = wz * xz, wz * yz, wz * zz
+    k = 1.0 + lam
+    return _solve_symmetric(
+        (ax * ax + ay * ay + az * az) * k,
+        (bx * bx + by * by + bz * bz) * k,
+        (cx * cx + cy * cy + cz * cz + wd * wd) * k,
+        ax * bx + ay * by + az * bz,
+        ax * cx + ay * cy + az * cz,
+        bx * cx + by * cy + bz * cz,
+        ax * rx + ay * ry + az * rz,
+        bx * rx + by * ry + bz * rz,
+        cx * rx + cy * ry + cz * rz + wd * rd,
+    )
+
+
+@compiled
+def _levenberg_marquardt_depth_columns(
+    readings,
+    weights,
+    depth,
+    depth_weight,
+    start,
+    positions,
+    coefficients,
+    max_step,
+    max_iter,
+    tol,
+    p,
+    e,
+    jac,
+    converged,
+):
+    for n in range(readings.shape[1]):
+        mx, my, mz, zm = readings[0, n], readings[1, n], readings[2, n], depth[n]
+        wx, wy, wz, wd = weights[0, n], weights[1, n], weights[2, n], depth_weight[n]
+        x, y, z = start[0, n], start[1, n], start[2, n]
+        ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(x, y, z, positions, coefficients)
+        cost = _depth_cost(ex, ey, ez, z, mx, my, mz, zm, wx, wy, wz, wd)
+        fitted = False
+        lam = 0.0
+        for _ in range(max_iter if np.isfinite(cost) else 0):
+            sx, sy, sz = _depth_step(ex, ey, ez, xx, yy, zz, xy, xz, yz, z, mx, my, mz, zm, wx, wy, wz, wd, lam)
+            size = np.sqrt(sx * sx + sy * sy + sz * sz)
+            scale = min(1.0, max_step / size)
+            tx, ty, tz = x - scale * sx, y - scale * sy, z - scale * sz
+            trial = point_field(tx, ty, tz, positions, coefficients)
+            trial_cost = _depth_cost(trial[0], trial[1], trial[2], tz, mx, my, mz, zm, wx, wy, wz, wd)
+            better = trial_cost <= cost
+            if better:
+                x, y, z, cost = tx, ty, tz, trial_cost
+                ex, ey, ez, xx, yy, zz, xy, xz, yz = trial
+                lam /= LM_DAMPING_DOWN
+            else:
+                lam = max(lam * LM_DAMPING_UP, LM_DAMPING_START)
+            fitted = (better and size <= tol * (1.0 + np.sqrt(tx * tx + ty * ty + tz * tz))) or cost <= EXACT_COST
+            if fitted or lam > LM_DAMPING_LIMIT:
+                break
+        p[0, n], p[1, n], p[2, n] = x, y, z
+        store_field(e, jac, n, ex, ey, ez, xx, yy, zz, xy, xz, yz)
+        converged[n] = fitted
+
+
+def levenberg_marquardt_depth(
+    layout: Layout,
+    readings: np.ndarray,
+    weights: np.ndarray,
+    depth: np.ndarray,
+    depth_weight: np.ndarray,
+    start: np.ndarray,
+    max_step: float,
+    max_iter: int = LM_MAX_ITER,
+    tol: float = LM_TOL,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least squares of the field and a measured depth per column.
+
+    Minimizes sum_i ((E_i(p) - m_i) w_i)^2 + ((z - depth) depth_weight)^2:
+    readings, weights, start (3, N); depth, depth_weight (N,). Stops, caps
+    steps and returns as levenberg_marquardt does.
+    """
+    n = readings.shape[1]
+    p, e, jac, converged = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n)), np.empty(n, dtype=bool)
+    _levenberg_marquardt_depth_columns(
+        loop_input(readings),
+        loop_input(weights),
+        loop_input(depth),
+        loop_input(depth_weight),
+        loop_input(start),
+        layout.positions,
+        layout.coefficients,
+        float(max_step),
+        int(max_iter),
+        float(tol),
+        p,
+        e,
+        jac,
+        converged,
+    )
+    return p, converged, e, jac
+
+
+def _depth_residual_and_jacobian(layout, point, target, weights, depth, depth_weight):
+    """The four weighted residuals and their 4x3 Jacobian at one point."""
+    field, jacobian = field_stacked(layout, point[:, None], jacobian=True)
+    residual = np.append((field[:, 0] - target) * weights, (point[2] - depth) * depth_weight)
+    return residual, np.vstack([jacobian[:, :, 0] * weights[:, None], [0.0, 0.0, depth_weight]])
+
+
+@np.errstate(all="ignore")  # singular and far-field steps give inf/NaN, as in the compiled loop
+def levenberg_marquardt_depth_reference(
+    layout: Layout, readings, weights, depth, depth_weight, start, max_step, max_iter=LM_MAX_ITER, tol=LM_TOL
+):
+    """levenberg_marquardt_depth, one column at a time with 4x3 matrices and np.linalg."""
+    count = readings.shape[1]
+    positions = np.empty((3, count))
+    converged = np.zeros(count, dtype=bool)
+    for column in range(count):
+        row = (readings[:, column], weights[:, column], depth[column], depth_weight[column])
+        point = start[:, column].astype(float)
+        residual, jacobian = _depth_residual_and_jacobian(layout, point, *row)
+        cost = residual @ residual
+        damping = 0.0
+        for _ in range(max_iter if np.isfinite(cost) else 0):
+            normal = jacobian.T @ jacobian
+            normal += damping * np.diag(np.diag(normal))
+            step = solve_symmetric_reference(normal, jacobian.T @ residual)
+            size = np.linalg.norm(step)
+            trial = point - min(1.0, max_step / size) * step
+            trial_residual, trial_jacobian = _depth_residual_and_jacobian(layout, trial, *row)
+            trial_cost = trial_residual @ trial_residual
+            accepted = bool(trial_cost <= cost)
+            if accepted:
+                point, residual, jacobian, cost = trial, trial_residual, trial_jacobian, trial_cost
+                damping = damping / LM_DAMPING_DOWN
+            else:
+                damping = max(damping * LM_DAMPING_UP, LM_DAMPING_START)
+            small_step = accepted and size <= tol * (1.0 + np.linalg.norm(trial))
+            converged[column] = small_step or cost <= EXACT_COST
+            if converged[column] or damping > LM_DAMPING_LIMIT:
+                break
+        positions[:, column] = point
+    field, jacobian = field_stacked(layout, positions, jacobian=True)
+    return positions, converged, field, jacobian
+
+
+def depth_cost(e, p, readings, weights, depth, depth_weight) -> np.ndarray:
+    """The depth-aided least-squares cost (N,) at positions p (3, N) with fields e (3, N) there."""
+    cost = np.sum(((e - readings) * weights) ** 2, axis=0) + ((p[2] - depth) * depth_weight) ** 2
+    return np.where(np.isfinite(cost), cost, np.inf)
+
+
 # --- Newton fallback -----------------------------------------------------------
 
 
@@ -317,11 +504,84 @@ def newton_best_reference(
     return best
 
 
+@compiled
+def _newton_depth_columns(
+    readings, weights, depth, depth_weight, start, positions, coefficients, max_step, iterations, best
+):
+    for n in range(readings.shape[1]):
+        mx, my, mz, zm = readings[0, n], readings[1, n], readings[2, n], depth[n]
+        wx, wy, wz, wd = weights[0, n], weights[1, n], weights[2, n], depth_weight[n]
+        x, y, z = start[0, n], start[1, n], start[2, n]
+        bx, by, bz, best_cost = x, y, z, np.inf
+        for _ in range(iterations):
+            ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(x, y, z, positions, coefficients)
+            cost = _depth_cost(ex, ey, ez, z, mx, my, mz, zm, wx, wy, wz, wd)
+            if cost < best_cost:
+                bx, by, bz, best_cost = x, y, z, cost
+            sx, sy, sz = _depth_step(ex, ey, ez, xx, yy, zz, xy, xz, yz, z, mx, my, mz, zm, wx, wy, wz, wd, 0.0)
+            size = np.sqrt(sx * sx + sy * sy + sz * sz)
+            if np.isfinite(size):
+                scale = min(1.0, max_step / size)
+                x, y, z = x - scale * sx, y - scale * sy, z - scale * sz
+            else:
+                x, y, z = bx, by, bz
+        best[0, n], best[1, n], best[2, n] = bx, by, bz
+
+
+def newton_best_depth(
+    layout: Layout,
+    readings: np.ndarray,
+    weights: np.ndarray,
+    depth: np.ndarray,
+    depth_weight: np.ndarray,
+    start: np.ndarray,
+    max_step: float,
+    iterations: int = NEWTON_ITERATIONS,
+) -> np.ndarray:
+    """newton_best for the depth-aided least squares: undamped Gauss-Newton steps, the best iterate kept."""
+    best = np.empty((3, readings.shape[1]))
+    _newton_depth_columns(
+        loop_input(readings),
+        loop_input(weights),
+        loop_input(depth),
+        loop_input(depth_weight),
+        loop_input(start),
+        layout.positions,
+        layout.coefficients,
+        float(max_step),
+        int(iterations),
+        best,
+    )
+    return best
+
+
+@np.errstate(all="ignore")
+def newton_best_depth_reference(
+    layout: Layout, readings, weights, depth, depth_weight, start, max_step, iterations=NEWTON_ITERATIONS
+) -> np.ndarray:
+    """newton_best_depth, one column at a time with 4x3 matrices and np.linalg."""
+    best = np.empty((3, readings.shape[1]))
+    for column in range(readings.shape[1]):
+        row = (readings[:, column], weights[:, column], depth[column], depth_weight[column])
+        point = start[:, column].astype(float)
+        best_point, best_cost = point, np.inf
+        for _ in range(iterations):
+            residual, jacobian = _depth_residual_and_jacobian(layout, point, *row)
+            cost = residual @ residual
+            if cost < best_cost:
+                best_point, best_cost = point, cost
+            step = solve_symmetric_reference(jacobian.T @ jacobian, jacobian.T @ residual)
+            size = np.linalg.norm(step)
+            point = point - min(1.0, max_step / size) * step if np.isfinite(size) else best_point
+        best[:, column] = best_point
+    return best
+
+
 # --- Flags ---------------------------------------------------------------------
 
 
 @compiled
-def _flag_codes(p, unit_cov, converged, residual, in_domain, noise, span, codes):
+def _flag_codes(p, unit_cov, converged, residual, in_domain, allowance, depth_miss, below_floor, span, codes):
     """Each row's flags as bits, in FLAG_NAMES' order."""
     for n in range(p.shape[1]):
         total = unit_cov[0, 0, n] + unit_cov[1, 1, n] + unit_cov[2, 2, n]  # >= the largest eigenvalue
@@ -340,8 +600,21 @@ def _flag_codes(p, unit_cov, converged, residual, in_domain, noise, span, codes)
             | (unobservable and along_azimuth) << 1
             | (unobservable and not along_azimuth) << 2
             | (not in_domain[n]) << 3
-            | (not (residual[n] <= RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * noise)) << 4
+            | (not (residual[n] <= allowance[n] and depth_miss[n] <= RESIDUAL_NOISE_MULTIPLE)) << 4
+            | below_floor[n] << 5
         )
+
+
+def residual_allowance(noise: float, floor_share: np.ndarray | None, count: int) -> np.ndarray:
+    """The relative residual (N,) beyond which a reading is inconsistent.
+
+    RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE x the reading's relative noise:
+    `noise`, plus with a floor sqrt(3) floor / |m| (floor_share = floor / |m|),
+    the floor's share of the vector's noise.
+    """
+    if floor_share is None:
+        return np.full(count, RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * noise)
+    return RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * (noise + np.sqrt(3.0) * floor_share)
 
 
 def flag_codes(
@@ -352,22 +625,36 @@ def flag_codes(
     in_domain: np.ndarray,
     noise: float,
     span: float,
+    floor_share: np.ndarray | None = None,
+    depth_miss: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each row's flags as an int64 code, bit b for FLAG_NAMES[b].
 
     p (3, N) positions, unit_cov (3, 3, N) their covariance per unit relative
-    noise, converged, residual, in_domain (N,); span: the domain's largest side.
+    noise (at FLAG_NOISE where a floor or a depth enters it), converged,
+    residual, in_domain (N,); span: the domain's largest side. floor_share
+    (N,): noise_floor / |m| (None: no floor); depth_miss (N,):
+    |z - z_measured| / z_std (None, or 0 where a row has no depth).
     """
-    codes = np.empty(p.shape[1], dtype=np.int64)
-    _flag_codes(p, loop_input(unit_cov), converged, residual, in_domain, float(noise), span, codes)
+    count = p.shape[1]
+    allowance = residual_allowance(noise, floor_share, count)
+    below = np.zeros(count, dtype=bool) if floor_share is None else floor_share * BELOW_FLOOR_MULTIPLE > 1.0
+    miss = np.zeros(count) if depth_miss is None else loop_input(depth_miss)
+    codes = np.empty(count, dtype=np.int64)
+    _flag_codes(p, loop_input(unit_cov), converged, residual, in_domain, allowance, miss, below, span, codes)
     return codes
 
 
 @np.errstate(invalid="ignore")  # NaN and inf covariances are flagged, not warned about
-def flag_codes_reference(p, unit_cov, converged, residual, in_domain, noise: float, span: float) -> np.ndarray:
+def flag_codes_reference(
+    p, unit_cov, converged, residual, in_domain, noise: float, span: float, floor_share=None, depth_miss=None
+) -> np.ndarray:
     """flag_codes, one row at a time, naming each flag before packing the bits."""
     codes = np.zeros(p.shape[1], dtype=np.int64)
     for row in range(p.shape[1]):
+        relative_noise = noise + (0.0 if floor_share is None else np.sqrt(3.0) * floor_share[row])
+        magnitude_in_floors = np.inf if floor_share is None else 1.0 / floor_share[row]
+        depth_off = 0.0 if depth_miss is None else depth_miss[row]
         cov = unit_cov[:, :, row]
         x, y = p[0, row], p[1, row]
         radius = max(np.hypot(x, y), 1e-300)  # on the axis any horizontal direction will do
@@ -380,7 +667,11 @@ def flag_codes_reference(p, unit_cov, converged, residual, in_domain, noise: flo
             "azimuth-unobservable": unobservable and azimuth_variance >= AZIMUTH_SHARE * total_variance,
             "poorly-conditioned": unobservable and not azimuth_variance >= AZIMUTH_SHARE * total_variance,
             "out-of-domain": not in_domain[row],
-            "inconsistent-reading": not residual[row] <= RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * noise,
+            "inconsistent-reading": not (
+                residual[row] <= RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * relative_noise
+                and depth_off <= RESIDUAL_NOISE_MULTIPLE
+            ),
+            "below-noise-floor": magnitude_in_floors < BELOW_FLOOR_MULTIPLE,
         }
         codes[row] = sum(1 << FLAG_NAMES.index(name) for name, up in raised.items() if up)
     return codes

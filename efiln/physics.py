@@ -125,8 +125,14 @@ def paper_layout() -> Layout:
     )
 
 
-def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator) -> np.ndarray:
-    """The paper's noise model: each component gets sigma = level * |E_i|."""
+def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator, floor: float = 0.0) -> np.ndarray:
+    """The paper's noise model: each component gets sigma = level * |E_i|.
+
+    With a sensor's absolute noise floor (V/m), sigma_i = sqrt((level |E_i|)^2 + floor^2).
+    """
+    if floor > 0:
+        relative = level * np.abs(fields)
+        return fields + np.sqrt(relative * relative + floor * floor) * rng.standard_normal(fields.shape)
     if level == 0:
         return fields.copy()
     return fields + level * np.abs(fields) * rng.standard_normal(fields.shape)

@@ -35,17 +35,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efiln.kernels import FLAG_NAMES, diagonal, flag_codes, levenberg_marquardt, newton_best
+from efiln.kernels import (
+    FLAG_NAMES,
+    FLAG_NOISE,
+    depth_cost,
+    diagonal,
+    flag_codes,
+    levenberg_marquardt,
+    levenberg_marquardt_depth,
+    newton_best,
+    newton_best_depth,
+)
 from efiln.physics import Domain, Layout, field_stacked
 from efiln.uncertainty import (
     CHI2_GATE,
+    CHI2_GATE_DEPTH,
     MIN_EFFECTIVE_SAMPLES,
     MIN_EFFECTIVE_SAMPLES_FALLBACK,
-    NOISE_FLOOR,
+    RELATIVE_GUARD,
+    Depth,
     chi_square,
     covariance_from_jacobian,
     fisher_covariance,
     posterior_median,
+    sigma,
 )
 
 # --- Tuning constants (the solver's own; the kernels' and the uncertainty's are in theirs) ---
@@ -61,6 +74,15 @@ IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
 # spreads of the domain and whose spread is below this share of its sides.
 NEAR_SPREADS = 3
 MAX_SPREAD_SHARE = 0.5
+DEFAULT_Z_STD = 0.05  # m: a depth sensor's std when a reading gives none
+# Noise-free, a depth-aided row weighs its field as a reading of this relative
+# noise: the field then fixes the answer (a depth off by its std moves it by
+# ~1e-12 m), the depth only picks among roots and checks consistency.
+NOISE_FREE_LEVEL = 1e-9
+# The depth-aided least-squares cost (a chi-square with 1 degree of freedom at
+# the answer) beyond which a row is retried from more starts, and a retried
+# row counts as converged when its best cost is within it.
+RETRY_DEPTH_COST = CHI2_GATE_DEPTH
 
 # Every combination of flags, as one shared tuple, indexed by its bits.
 FLAG_SETS = tuple(
@@ -105,7 +127,8 @@ def check_readings(readings: np.ndarray) -> None:
 # converged, the reading is consistent with the physics, and no axis is
 # uncertain beyond a bound (an unobservable direction shows as a huge std).
 # One rule, for localize answers, stored fixes and the bridge alike.
-INVALIDATING_FLAGS = frozenset({"not-converged", "out-of-domain", "inconsistent-reading"})
+# A reading below the noise floor carries noise, not a position: invalid too.
+INVALIDATING_FLAGS = frozenset({"not-converged", "out-of-domain", "inconsistent-reading", "below-noise-floor"})
 DEFAULT_VALID_MAX_STD = 5.0  # m, per axis; the service's EFILN_VALID_MAX_STD
 
 
@@ -118,6 +141,20 @@ def valid(in_domain: np.ndarray, flags, std: np.ndarray, max_std: float = DEFAUL
     return np.asarray(in_domain, dtype=bool) & clean & bounded
 
 
+def measured_depth(z, z_std, count: int) -> Depth:
+    """The depth of each row (NaN: none) and its std, checked: ReadingsError for what cannot be one."""
+    z = np.asarray(z, dtype=np.float64)
+    if z.shape != (count,):
+        raise ReadingsError(f"z must hold one value per reading ({count},), got shape {z.shape}")
+    if np.isinf(z).any():
+        raise ReadingsError(f"z of row {int(np.argmax(np.isinf(z)))} is not finite (NaN means no depth)")
+    std = np.broadcast_to(np.asarray(DEFAULT_Z_STD if z_std is None else z_std, dtype=np.float64), z.shape)
+    bad = ~(np.isfinite(std) & (std > 0))
+    if bad.any():
+        raise ReadingsError(f"z_std of row {int(np.argmax(bad))} must be a finite number > 0 (m)")
+    return Depth(z, np.ascontiguousarray(std))
+
+
 @dataclass
 class Fixes:
     """What `Localizer.localize` returns: one entry per reading, in order."""
@@ -128,6 +165,7 @@ class Fixes:
     in_domain: np.ndarray  # (N,) bool
     flags: list[tuple[str, ...]]  # shared, immutable tuples: one per combination
     answerable: np.ndarray  # (N,) bool: position, std and residual all finite in float64
+    valid: np.ndarray  # (N,) bool: `valid(in_domain, flags, std, max_std)`, the Localizer's max_std
 
     def rows(self, start: int, end: int) -> Fixes:
         return Fixes(
@@ -137,6 +175,7 @@ class Fixes:
             self.in_domain[start:end],
             self.flags[start:end],
             self.answerable[start:end],
+            self.valid[start:end],
         )
 
     def first_unanswerable(self) -> int | None:
@@ -147,11 +186,19 @@ class Fixes:
 class Localizer:
     """Network first guess + physics refinement + uncertainty, for one bundle."""
 
-    def __init__(self, predictor, layout: Layout, domain: Domain, floor: float = NOISE_FLOOR):
+    def __init__(
+        self,
+        predictor,
+        layout: Layout,
+        domain: Domain,
+        floor: float = RELATIVE_GUARD,
+        valid_max_std: float = DEFAULT_VALID_MAX_STD,
+    ):
         self.predictor = predictor
         self.layout = layout
         self.domain = domain
-        self.floor = floor
+        self.floor = floor  # the noise model's relative guard (uncertainty.RELATIVE_GUARD), not a sensor's floor
+        self.valid_max_std = valid_max_std
         lo, hi = np.asarray(domain.min), np.asarray(domain.max)
         self.span = float(np.max(hi - lo))
         self.max_step = MAX_STEP_SHARE * self.span
@@ -165,37 +212,75 @@ class Localizer:
     def from_bundle(cls, bundle, **kwargs) -> Localizer:
         return cls(bundle.predictor, bundle.layout, bundle.domain, **kwargs)
 
-    def localize(self, readings: np.ndarray, refine: bool = True, noise: float = 0.0) -> Fixes:
-        """Positions, std, residual, in_domain and flags for (N, 3) readings."""
+    def localize(
+        self,
+        readings: np.ndarray,
+        refine: bool = True,
+        noise: float = 0.0,
+        noise_floor: float = 0.0,
+        z: np.ndarray | None = None,
+        z_std: float | np.ndarray | None = None,
+    ) -> Fixes:
+        """Positions, std, residual, in_domain, flags and validity for (N, 3) readings.
+
+        noise: relative noise level; noise_floor: the sensor's absolute noise
+        floor in V/m (sigma_i^2 = (noise |E_i|)^2 + noise_floor^2). z: (N,)
+        measured local z, NaN where a row has none; z_std: its std in m, a
+        number or (N,) (default DEFAULT_Z_STD).
+        """
         readings = np.asarray(readings, dtype=np.float64)
         check_readings(readings)
         if not (np.isfinite(noise) and noise >= 0):
             raise ValueError("noise must be a finite number >= 0")
+        if not (np.isfinite(noise_floor) and noise_floor >= 0):
+            raise ValueError("noise_floor must be a finite number >= 0 (V/m)")
+        depth = None if z is None else measured_depth(z, z_std, len(readings))
         # Overflow and division warnings are expected on the way (singular
         # rows, far-field trials); every result is checked, so keep logs quiet.
         with np.errstate(all="ignore"):
-            return self._localize(readings, refine, noise)
+            return self._localize(readings, refine, float(noise), float(noise_floor), depth)
 
-    def _localize(self, readings, refine, noise) -> Fixes:
+    def _localize(self, readings, refine, noise, noise_floor, depth) -> Fixes:
         m = np.ascontiguousarray(readings.T)
         guess = np.ascontiguousarray(self.predictor.predict(readings).T)
         if refine:
-            p, converged, e, jac = self._root(m, guess)
+            p, converged, e, jac = (
+                self._root(m, guess) if depth is None else self._root_aided(m, guess, noise, noise_floor, depth)
+            )
         else:
             p, converged = guess, np.ones(m.shape[1], dtype=bool)
             e, jac = field_stacked(self.layout, p, jacobian=True)
-        unit_cov = covariance_from_jacobian(e, jac, 0.0, self.floor)
-        std = noise * np.sqrt(diagonal(unit_cov))
-        if refine and noise > 0:
-            p, std = self._posterior(m, p, std, unit_cov, noise, guess)
+        # The covariance is scale^2 x cov. Relative noise alone (no floor, no
+        # depth): cov per unit noise, scale the level, and the flags read cov.
+        # With a floor or a depth, which do not scale with the level: cov as
+        # is (scale 1, or 0 noise-free), the flags' per unit noise at FLAG_NOISE.
+        noisy = noise > 0 or noise_floor > 0
+        if noise_floor == 0 and depth is None:
+            cov, scale = covariance_from_jacobian(e, jac, 0.0, self.floor), noise
+            flag_cov = cov
+        else:
+            information = None if depth is None else depth.information
+            flag_cov = covariance_from_jacobian(e, jac, FLAG_NOISE, self.floor, noise_floor, information)
+            flag_cov /= FLAG_NOISE * FLAG_NOISE
+            cov, scale = flag_cov, 0.0
+            if noisy:
+                cov, scale = covariance_from_jacobian(e, jac, noise, self.floor, noise_floor, information), 1.0
+        std = scale * np.sqrt(diagonal(cov))
+        if refine and noisy:
+            p, std = self._posterior(m, p, std, cov, scale, noise, noise_floor, depth, guess)
             residual = self._misses(p, m)  # the answer moved off the root
         else:
             residual = relative_miss(e, m)
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=IN_DOMAIN_TOLERANCE)
-        flags = self._flags(p, unit_cov, converged, residual, in_domain, noise)
+        floor_share = None if noise_floor == 0 else noise_floor / np.sqrt(_squared(m))
+        depth_miss = None if depth is None else np.abs(p[2] - depth.z) / depth.std
+        codes = flag_codes(p, flag_cov, converged, residual, in_domain, noise, self.span, floor_share, depth_miss)
+        flags = list(map(FLAG_SETS.__getitem__, codes.tolist()))
         answerable = np.isfinite(p).all(axis=0) & np.isfinite(std).all(axis=0) & np.isfinite(residual)
-        return Fixes(positions, np.ascontiguousarray(std.T), residual, in_domain, flags, answerable)
+        std_rows = np.ascontiguousarray(std.T)
+        ok = valid(in_domain, flags, std_rows, self.valid_max_std)
+        return Fixes(positions, std_rows, residual, in_domain, flags, answerable, ok)
 
     def misfit(self, positions: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """Relative misfit |E(p) - m| / |m| of (N, 3) positions against (N, 3) readings."""
@@ -241,42 +326,120 @@ class Localizer:
         e[:, retry], jac[:, :, retry] = field_stacked(self.layout, p[:, retry], jacobian=True)
         return p, converged, e, jac
 
-    def _posterior(self, m, root, std, unit_cov, noise, guess):
+    def _root_aided(self, m, guess, noise, noise_floor, depth):
+        """_root for readings with a depth: rows without one go through _root as they are.
+
+        A row with a depth solves the weighted least squares of its three
+        field components (weights 1 / sigma_i at the reading, the noise model
+        stated; noise-free, at NOISE_FREE_LEVEL) and (z - z_measured) / z_std,
+        by depth-aided LM started from the network's x, y and the measured z.
+        Rows LM leaves unfinished, outside the domain or with a cost beyond
+        RETRY_DEPTH_COST are retried by Gauss-Newton from where LM stopped and
+        from the retry grid's x, y at the measured z; a row keeps the lowest
+        cost, preferring answers inside the domain within that cost.
+        """
+        aided = np.isfinite(depth.z)
+        p, converged = np.empty_like(m), np.empty(m.shape[1], dtype=bool)
+        e, jac = np.empty_like(m), np.empty((3, 3, m.shape[1]))
+        plain = np.flatnonzero(~aided)
+        if plain.size:
+            p[:, plain], converged[plain], e[:, plain], jac[:, :, plain] = self._root(m[:, plain], guess[:, plain])
+        rows = np.flatnonzero(aided)
+        if rows.size == 0:
+            return p, converged, e, jac
+        mr, zm, wd = m[:, rows], depth.z[rows], 1.0 / depth.std[rows]
+        level = noise if noise > 0 or noise_floor > 0 else NOISE_FREE_LEVEL
+        w = 1.0 / sigma(mr, level, self.floor, noise_floor)
+        start = np.vstack([guess[:2, rows], zm])
+        pr, cr, er, jr = levenberg_marquardt_depth(self.layout, mr, w, zm, wd, start, self.max_step)
+        cost = depth_cost(er, pr, mr, w, zm, wd)
+        inside = self.domain.contains(pr.T, tolerance=RETRY_OUTSIDE_SHARE * self.span)
+        retry = np.flatnonzero(~cr | (cost > RETRY_DEPTH_COST) | ~inside)
+        if retry.size:
+            grid = self.restarts[:2, ::RESTARTS_PER_AXIS]  # the grid's x, y (one per column of z)
+            k = 1 + grid.shape[1]
+            starts = np.empty((3, retry.size, k))
+            starts[:, :, 0] = pr[:, retry]
+            starts[:2, :, 1:] = grid[:, None, :]
+            starts[2, :, 1:] = zm[retry, None]
+            rep = (np.repeat(a, k, axis=-1) for a in (mr[:, retry], w[:, retry], zm[retry], wd[retry]))
+            reps, repw, repz, repd = rep
+            cand = newton_best_depth(self.layout, reps, repw, repz, repd, starts.reshape(3, -1), self.max_step)
+            cand_cost = depth_cost(field_stacked(self.layout, cand)[0], cand, reps, repw, repz, repd)
+            fits = cand_cost <= RETRY_DEPTH_COST
+            rank = np.minimum(cand_cost, 1e300) - 2e300 * (fits & self.domain.contains(cand.T))
+            pick = np.arange(retry.size) * k + np.argmin(rank.reshape(retry.size, k), axis=1)
+            pr[:, retry] = cand[:, pick]
+            cr[retry] = fits[pick]
+            er[:, retry], jr[:, :, retry] = field_stacked(self.layout, pr[:, retry], jacobian=True)
+        p[:, rows], converged[rows], e[:, rows], jac[:, :, rows] = pr, cr, er, jr
+        return p, converged, e, jac
+
+    def _posterior(self, m, root, std, cov, scale, noise, noise_floor, depth, guess):
         """Posterior median and spread where the reading plausibly comes from the domain.
 
         The proposal is centred on the root. A noisy reading can lack a root
         near its true point and fit a far twin exactly instead: rows that
         fail there are tried again centred on the network's guess (moved into
-        the domain). A median is kept only if it explains the reading
-        (chi-square within the gate) from enough effective samples, so a
+        the domain; with a depth, at the measured z). A median is kept only
+        if it explains the reading (chi-square within the gate, counting the
+        depth where there is one) from enough effective samples, so a
         reading from outside the domain is never pulled in: it keeps its
-        root and its Cramer-Rao std.
+        root and its Cramer-Rao std. The covariance is scale^2 x cov.
         """
         lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
         p, std = root.copy(), std.copy()
         pending = np.ones(root.shape[1], dtype=bool)
+        if depth is not None:
+            guess = np.vstack([guess[:2], np.where(np.isfinite(depth.z), depth.z, guess[2])])
+            depth = Depth(
+                np.where(np.isfinite(depth.z), depth.z, 0.0), np.where(np.isfinite(depth.z), depth.std, np.inf)
+            )
         guess = np.clip(guess, lo, hi)
-        attempts = ((root, unit_cov, MIN_EFFECTIVE_SAMPLES), (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK))
-        for centre, cov, min_ess in attempts:
-            if cov is None:
-                cov = fisher_covariance(self.layout, centre, 0.0, self.floor)
-            spread = noise * np.sqrt(diagonal(cov))
+        attempts = ((root, cov, MIN_EFFECTIVE_SAMPLES), (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK))
+        for centre, centre_cov, min_ess in attempts:
+            if centre_cov is None:
+                centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth)
+            spread = scale * np.sqrt(diagonal(centre_cov))
             near = np.all((centre >= lo - NEAR_SPREADS * spread) & (centre <= hi + NEAR_SPREADS * spread), axis=0)
             rows = np.flatnonzero(pending & near & np.all(spread < MAX_SPREAD_SHARE * (hi - lo), axis=0))
             if rows.size == 0:
                 continue
-            cov_rows = noise * noise * cov[:, :, rows]
-            median, post_std, ess = posterior_median(
-                self.layout, self.domain, m[:, rows], centre[:, rows], cov_rows, noise, self.floor
-            )
-            good = np.all(np.isfinite(median), axis=0) & (ess >= min_ess)
-            good &= chi_square(self.layout, median, m[:, rows], noise, self.floor) <= CHI2_GATE
+            cov_rows = scale * scale * centre_cov[:, :, rows]
+            if depth is None and noise_floor == 0:
+                median, post_std, ess = posterior_median(
+                    self.layout, self.domain, m[:, rows], centre[:, rows], cov_rows, noise, self.floor
+                )
+                chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor)
+                gate = CHI2_GATE
+            else:
+                rows_depth = None if depth is None else depth.rows(rows)
+                median, post_std, ess = posterior_median(
+                    self.layout,
+                    self.domain,
+                    m[:, rows],
+                    centre[:, rows],
+                    cov_rows,
+                    noise,
+                    self.floor,
+                    noise_floor=noise_floor,
+                    depth=rows_depth,
+                )
+                chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor, noise_floor, rows_depth)
+                gate = (
+                    CHI2_GATE
+                    if rows_depth is None
+                    else np.where(np.isfinite(rows_depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
+                )
+            good = np.all(np.isfinite(median), axis=0) & (ess >= min_ess) & (chi2 <= gate)
             p[:, rows[good]] = median[:, good]
             std[:, rows[good]] = post_std[:, good]
             pending[rows[good]] = False
         return p, std
 
-    def _flags(self, p, unit_cov, converged, residual, in_domain, noise) -> list[tuple[str, ...]]:
-        """Per-row flags: each row gets the shared tuple of its combination."""
-        codes = flag_codes(p, unit_cov, converged, residual, in_domain, noise, self.span)
-        return list(map(FLAG_SETS.__getitem__, codes.tolist()))
+    def _covariance_at(self, p, scale, noise, noise_floor, depth):
+        """The Cramer-Rao covariance at p, of the kind _localize made: per unit noise (scale = noise) or as is."""
+        if depth is None and noise_floor == 0:
+            return fisher_covariance(self.layout, p, 0.0, self.floor)
+        information = None if depth is None else depth.information
+        return fisher_covariance(self.layout, p, noise, self.floor, noise_floor, information)

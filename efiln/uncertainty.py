@@ -1,22 +1,28 @@
 """How sure an answer is: the noise model, the Cramer-Rao bound and the posterior.
 
-- The noise model is the paper's, sigma_i = level * |E_i|, floored at
-  level * NOISE_FLOOR * |E| so a vanishing component does not pose as a
-  perfect one.
+- The noise model is the paper's, sigma_i = level * |E_i|, guarded at
+  level * RELATIVE_GUARD * |E| so a vanishing component does not pose as a
+  perfect one; with a sensor's absolute noise floor f (V/m),
+  sigma_i^2 = (level * |E_i|)^2 + f^2.
 - The Cramer-Rao covariance at a position comes from the Jacobian and that
-  noise model; computed per unit relative noise (level 0), it scales by
-  level^2.
+  noise model; with no floor and no depth it is computed per unit relative
+  noise (level 0) and scales by level^2. A depth measured with std z_std
+  adds 1 / z_std^2 to the information on the z axis.
 - With noise stated, the posterior under a uniform prior on the domain is
   sampled by importance sampling from a widened Laplace Gaussian: its
-  per-axis median (the estimator with the least per-axis MAE) and std.
+  per-axis median (the estimator with the least per-axis MAE) and std. A
+  measured depth multiplies the likelihood by its Gaussian.
 - CHI2_GATE is the one chi-square gate of the project, shared by the solver
   (does a median explain its reading?) and the tracking filter (is a fix an
-  outlier?).
+  outlier?); CHI2_GATE_DEPTH is the same p = 0.001 with a depth's fourth
+  degree of freedom.
 
 Coordinates are stacked (3, N) and 3x3 matrices (3, 3, N), batch axis last.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,10 +30,12 @@ from efiln.kernels import cholesky, inverse3
 from efiln.physics import Domain, Layout, field_stacked
 
 # --- Tuning constants ------------------------------------------------------------
-NOISE_FLOOR = 1e-3  # sigma_i >= level * NOISE_FLOOR * |E|
+RELATIVE_GUARD = 1e-3  # sigma_i >= level * RELATIVE_GUARD * |E| (not a sensor's floor: that is noise_floor)
+NOISE_FLOOR = RELATIVE_GUARD  # the guard's former name, for callers that import it
 # Chi-square, 3 degrees of freedom, p = 0.001 (exactly 16.266; the solver's
 # reference answers were recorded with 16.3).
 CHI2_GATE = 16.3
+CHI2_GATE_DEPTH = 18.467  # chi-square, 4 degrees of freedom (3 field components and a depth), p = 0.001
 POSTERIOR_SAMPLES = 192  # importance samples per row for the posterior median
 PROPOSAL_SCALE = 1.6  # proposal = the Laplace Gaussian widened by this factor
 MIN_EFFECTIVE_SAMPLES = 8  # fewer and a posterior median is not trusted
@@ -43,29 +51,68 @@ INFORMATION_GUARD = 1e-12
 _EYE = np.eye(3)[:, :, None]
 
 
-def sigma(e: np.ndarray, level: float, floor: float = NOISE_FLOOR) -> np.ndarray:
+@dataclass(frozen=True)
+class Depth:
+    """Measured local z (N,) of some rows, with its std (N,) in m: every row of it has one."""
+
+    z: np.ndarray
+    std: np.ndarray
+
+    def rows(self, index) -> Depth:
+        return Depth(self.z[index], self.std[index])
+
+    @property
+    def information(self) -> np.ndarray:
+        """1 / std^2: what the depth adds to the information on the z axis."""
+        return 1.0 / (self.std * self.std)
+
+
+def sigma(e: np.ndarray, level: float, guard: float = RELATIVE_GUARD, noise_floor: float = 0.0) -> np.ndarray:
     """Per-component noise std (3, ...) of fields e (3, ...) at relative `level`.
 
-    level 0 gives the std per unit relative noise.
+    With no noise_floor, level 0 gives the std per unit relative noise. With
+    a noise_floor (V/m), sigma_i = sqrt((level |E_i|)^2 + noise_floor^2) at
+    the level as stated, 0 included (a floor alone).
     """
     magnitude = np.sqrt(np.einsum("i...,i...->...", e, e))
+    if noise_floor > 0:
+        relative = level * np.maximum(np.abs(e), guard * magnitude)
+        return np.sqrt(relative * relative + noise_floor * noise_floor)
     scale = level if level > 0 else 1.0
-    return scale * np.maximum(np.abs(e), floor * magnitude)
+    return scale * np.maximum(np.abs(e), guard * magnitude)
 
 
-def fisher_covariance(layout: Layout, p: np.ndarray, level: float, floor: float = NOISE_FLOOR) -> np.ndarray:
+def fisher_covariance(
+    layout: Layout,
+    p: np.ndarray,
+    level: float,
+    guard: float = RELATIVE_GUARD,
+    noise_floor: float = 0.0,
+    depth_information: np.ndarray | None = None,
+) -> np.ndarray:
     """Cramer-Rao covariance (3, 3, N) at positions p (3, N).
 
-    level 0 gives the covariance per unit relative noise (scale by level^2).
+    With no noise_floor, level 0 gives the covariance per unit relative noise
+    (scale by level^2). depth_information (N,): 1 / z_std^2 where a row's
+    depth is measured, 0 where not.
     """
     e, jac = field_stacked(layout, p, jacobian=True)
-    return covariance_from_jacobian(e, jac, level, floor)
+    return covariance_from_jacobian(e, jac, level, guard, noise_floor, depth_information)
 
 
-def covariance_from_jacobian(e: np.ndarray, jac: np.ndarray, level: float, floor: float = NOISE_FLOOR) -> np.ndarray:
+def covariance_from_jacobian(
+    e: np.ndarray,
+    jac: np.ndarray,
+    level: float,
+    guard: float = RELATIVE_GUARD,
+    noise_floor: float = 0.0,
+    depth_information: np.ndarray | None = None,
+) -> np.ndarray:
     """fisher_covariance from the field (3, N) and Jacobian (3, 3, N) already known at the positions."""
-    jw = jac / sigma(e, level, floor)[:, None, :]
+    jw = jac / sigma(e, level, guard, noise_floor)[:, None, :]
     info = np.einsum("kan,kbn->abn", jw, jw)
+    if depth_information is not None:
+        info[2, 2] += depth_information
     info += _EYE * (np.einsum("iin->n", info) * INFORMATION_GUARD + 1e-300)
     return inverse3(info)
 
@@ -82,11 +129,20 @@ def standard_samples(count: int) -> np.ndarray:
 
 
 def chi_square(
-    layout: Layout, p: np.ndarray, readings: np.ndarray, level: float, floor: float = NOISE_FLOOR
+    layout: Layout,
+    p: np.ndarray,
+    readings: np.ndarray,
+    level: float,
+    guard: float = RELATIVE_GUARD,
+    noise_floor: float = 0.0,
+    depth: Depth | None = None,
 ) -> np.ndarray:
-    """Sum of squared normalized misfits of readings (3, N) at positions p (3, N)."""
+    """Sum of squared normalized misfits of readings (3, N) at positions p (3, N), and of the depth if given."""
     e, _ = field_stacked(layout, p)
-    return np.sum(((e - readings) / sigma(e, level, floor)) ** 2, axis=0)
+    total = np.sum(((e - readings) / sigma(e, level, guard, noise_floor)) ** 2, axis=0)
+    if depth is not None:
+        total = total + ((p[2] - depth.z) / depth.std) ** 2
+    return total
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -104,14 +160,17 @@ def posterior_median(
     centre: np.ndarray,
     cov: np.ndarray,
     level: float,
-    floor: float = NOISE_FLOOR,
+    guard: float = RELATIVE_GUARD,
     samples: int = POSTERIOR_SAMPLES,
+    noise_floor: float = 0.0,
+    depth: Depth | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-axis posterior median and std under a uniform prior on `domain`.
 
     readings, centre: (3, N); cov: (3, 3, N). Importance sampling from
-    N(centre, PROPOSAL_SCALE^2 cov). Returns median (3, N), std (3, N) and
-    the effective sample size (N,).
+    N(centre, PROPOSAL_SCALE^2 cov); a measured depth multiplies the
+    likelihood by N(z; depth.z, depth.std^2). Returns median (3, N), std
+    (3, N) and the effective sample size (N,).
     """
     z = standard_samples(samples)
     chol = cholesky(cov)
@@ -122,9 +181,11 @@ def posterior_median(
         ]
     )  # (3, N, K)
     e, _ = field_stacked(layout, cand)
-    s = sigma(e, level, floor)
+    s = sigma(e, level, guard, noise_floor)
     resid = (readings[:, :, None] - e) / s
     logw = -0.5 * np.sum(resid * resid, axis=0) - np.sum(np.log(s), axis=0) + 0.5 * np.sum(z * z, axis=0)
+    if depth is not None:
+        logw -= 0.5 * ((cand[2] - depth.z[:, None]) / depth.std[:, None]) ** 2
     lo, hi = np.asarray(domain.min)[:, None, None], np.asarray(domain.max)[:, None, None]
     inside = np.all((cand >= lo) & (cand <= hi), axis=0)
     logw = np.where(inside & np.isfinite(logw), logw, -np.inf)

@@ -1,8 +1,11 @@
 """The Bayes bound: the least error any estimator can reach from one reading.
 
 For each reading, the posterior under a uniform prior on the domain and the
-paper's noise model (each component N(E_i(p), (level |E_i(p)|)^2), no floor)
-is summed on a fine grid. Its per-axis median has the least possible per-axis
+paper's noise model (each component N(E_i(p), (level |E_i(p)|)^2), no
+relative guard; with a sensor's noise floor f, variance (level |E_i|)^2 + f^2)
+is summed on a fine grid. With a measured depth z_m of std z_std the
+likelihood gains N(z; z_m, z_std^2), and the grid's z axis spans
+z_m +- DEPTH_SPREADS z_std, where all of that mass lies. Its per-axis median has the least possible per-axis
 MAE, its mean the least RMSE. The grid is a box around the true point wide
 enough to hold the posterior (grown until the mass at its faces is
 negligible, up to the whole domain), so it is independent of any solver.
@@ -18,6 +21,7 @@ import numpy as np
 from efiln import physics
 
 GRID = 72  # points per axis of each reading's box
+DEPTH_SPREADS = 8.0  # with a depth, the box's z axis spans this many depth stds either side of it
 
 
 def _marginal_stats(axis_values: np.ndarray, mass: np.ndarray) -> tuple[float, float]:
@@ -34,19 +38,28 @@ def _marginal_stats(axis_values: np.ndarray, mass: np.ndarray) -> tuple[float, f
     return float(median), float(np.sum(axis_values * mass))
 
 
-def posterior_estimates(layout, domain, truth, reading, level, half_width=8.0):
-    """(median, mean, grown) for one reading; half_width in m to start the box."""
+def posterior_estimates(
+    layout, domain, truth, reading, level, half_width=8.0, noise_floor=0.0, depth=None, depth_std=0.05
+):
+    """(median, mean) for one reading; half_width in m to start the box; depth: the measured z, or None."""
     lo_d, hi_d = np.asarray(domain.min), np.asarray(domain.max)
     half = np.full(3, half_width)
+    if depth is not None:
+        half[2] = np.inf  # z spans the depth's own window: the box grows in x and y only
     while True:
         lo, hi = np.maximum(truth - half, lo_d), np.minimum(truth + half, hi_d)
+        if depth is not None:
+            lo[2] = max(depth - DEPTH_SPREADS * depth_std, lo_d[2])
+            hi[2] = min(depth + DEPTH_SPREADS * depth_std, hi_d[2])
         axes = [np.linspace(a, b, GRID) for a, b in zip(lo, hi, strict=False)]
         gx, gy, gz = np.meshgrid(*axes, indexing="ij")
         e, _ = physics.field_stacked(layout, np.stack([gx, gy, gz]))
         logp = np.zeros_like(gx)
         for comp, measured in zip(e, reading, strict=False):
-            s = level * np.abs(comp)
+            s = np.sqrt((level * comp) ** 2 + noise_floor**2) if noise_floor > 0 else level * np.abs(comp)
             logp += -0.5 * ((measured - comp) / s) ** 2 - np.log(s)
+        if depth is not None:
+            logp += -0.5 * ((gz - depth) / depth_std) ** 2
         post = np.exp(logp - logp.max())
         post /= post.sum()
         # Mass on the box's faces that are not the domain's own: grow if any.
@@ -66,9 +79,25 @@ def posterior_estimates(layout, domain, truth, reading, level, half_width=8.0):
     return np.array(median), np.array(mean)
 
 
-def bayes_bound(layout, domain, truth: np.ndarray, readings: np.ndarray, level: float) -> dict:
-    """Per-axis MAE of the posterior median and RMSE of the posterior mean."""
-    estimates = [posterior_estimates(layout, domain, t, r, level) for t, r in zip(truth, readings, strict=True)]
+def bayes_bound(
+    layout,
+    domain,
+    truth: np.ndarray,
+    readings: np.ndarray,
+    level: float,
+    noise_floor: float = 0.0,
+    z: np.ndarray | None = None,
+    z_std: float = 0.05,
+) -> dict:
+    """Per-axis MAE of the posterior median and RMSE of the posterior mean.
+
+    noise_floor: the sensor's absolute floor (V/m); z: (N,) measured depths of std z_std (m), or None.
+    """
+    depths = [None] * len(truth) if z is None else list(z)
+    estimates = [
+        posterior_estimates(layout, domain, t, r, level, noise_floor=noise_floor, depth=d, depth_std=z_std)
+        for t, r, d in zip(truth, readings, depths, strict=True)
+    ]
     medians = np.array([median for median, _ in estimates])
     means = np.array([mean for _, mean in estimates])
     return {

@@ -6,8 +6,12 @@ grid. Figures, network alone and refined side by side: per-axis MAE and RMSE
 paper's Table III), the calibration of the reported std, the Bayes bound on
 the same readings, the noise-free refined tail on 100,000 points, and
 spiral / circle / random-point trajectories plotted real against predicted
-(the paper's Fig. 4). Results are merged into the manifest and written as
-report.md with PNGs beside the bundle.
+(the paper's Fig. 4). With `noise_floor` (V/m) every noisy reading also
+carries the sensor's absolute floor, sigma_i^2 = (level |E_i|)^2 + floor^2,
+and the solver and the bound are told so. A depth-aided section gives the
+solver each reading's true z plus depth noise of z_std, against the
+depth-aided Bayes bound on the same readings. Results are merged into the
+manifest and written as report.md with PNGs beside the bundle.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from efiln.solver import Localizer
 from efiln.training.bayes import bayes_bound
 
 NOISE_LEVELS = (0.0, 0.05, 0.10)
+Z_STD = 0.05  # m: the depth sensor's std in the depth-aided section
 Estimator = Callable[[np.ndarray], np.ndarray]
 
 
@@ -38,10 +43,10 @@ def error_metrics(truth: np.ndarray, estimate: np.ndarray) -> dict:
     }
 
 
-def fresh_readings(layout, domain, count: int, noise: float, rng: np.random.Generator):
-    """`count` uniform random points of the domain and their readings at `noise`."""
+def fresh_readings(layout, domain, count: int, noise: float, rng: np.random.Generator, noise_floor: float = 0.0):
+    """`count` uniform random points of the domain and their readings at `noise` (and `noise_floor`, V/m)."""
     truth = domain.sample(count, rng)
-    return truth, physics.add_noise(physics.field(layout, truth), noise, rng)
+    return truth, physics.add_noise(physics.field(layout, truth), noise, rng, noise_floor)
 
 
 def accuracy(
@@ -104,15 +109,45 @@ def fmt_row(label: str, m: dict) -> str:
 
 
 def calibration(truth: np.ndarray, fixes) -> dict:
-    """Share of per-axis errors inside 1 and 2 reported sigmas (Gaussian: 68 %, 95 %)."""
+    """Share of per-axis errors inside 1 and 2 reported sigmas (Gaussian: 68 %, 95 %), overall and per axis."""
     ratio = np.abs(fixes.positions - truth) / fixes.std
-    return {"within_1sigma": float(np.mean(ratio <= 1)), "within_2sigma": float(np.mean(ratio <= 2))}
+    return {
+        "within_1sigma": float(np.mean(ratio <= 1)),
+        "within_2sigma": float(np.mean(ratio <= 2)),
+        "within_2sigma_per_axis": np.mean(ratio <= 2, axis=0).tolist(),
+    }
+
+
+def depth_aided(localizer: Localizer, layout, domain, count: int, noise: float, noise_floor: float, rng) -> dict:
+    """Fresh readings with z given at its true value plus N(0, Z_STD^2): solver with and without it, and the bound."""
+    truth, readings = fresh_readings(layout, domain, count, noise, rng, noise_floor)
+    z = truth[:, 2] + Z_STD * rng.standard_normal(count)
+    bound = bayes_bound(layout, domain, truth, readings, noise, noise_floor, z=z, z_std=Z_STD)
+    aided = localizer.localize(readings, refine=True, noise=noise, noise_floor=noise_floor, z=z, z_std=Z_STD)
+    alone = localizer.localize(readings, refine=True, noise=noise, noise_floor=noise_floor)
+    refined = error_metrics(truth, aided.positions)
+    refined["calibration"] = calibration(truth, aided)
+    return {
+        "points": count,
+        "z_std": Z_STD,
+        "bayes": {"mae": bound["mae"], "rmse": bound["rmse"]},
+        "refined with depth": refined,
+        "refined without depth": error_metrics(truth, alone.positions),
+    }
 
 
 def evaluate(
-    path: Path | str, points: int = 20000, seed: int = 12345, tail_points: int = 100_000, bayes_points: int = 1000
+    path: Path | str,
+    points: int = 20000,
+    seed: int = 12345,
+    tail_points: int = 100_000,
+    bayes_points: int = 1000,
+    noise_floor: float = 0.0,
 ) -> dict:
-    """Evaluate a bundle, write report.md and PNGs beside it, update its manifest."""
+    """Evaluate a bundle, write report.md and PNGs beside it, update its manifest.
+
+    noise_floor: the sensor's absolute noise floor in V/m, added to every noisy reading and stated to the solver.
+    """
     path = Path(path)
     bundle = load_bundle(path)
     localizer = Localizer.from_bundle(bundle)
@@ -121,13 +156,13 @@ def evaluate(
     network = bundle.predictor.predict
     table = {}
     for noise in NOISE_LEVELS:
-        truth, readings = fresh_readings(layout, domain, points, noise, rng)
-        fixes = localizer.localize(readings, refine=True, noise=noise)
+        truth, readings = fresh_readings(layout, domain, points, noise, rng, noise_floor)
+        fixes = localizer.localize(readings, refine=True, noise=noise, noise_floor=noise_floor)
         row = {
             "network": error_metrics(truth, network(readings)),
             "refined": error_metrics(truth, fixes.positions),
         }
-        if noise > 0:
+        if noise > 0 or noise_floor > 0:
             row["refined"]["calibration"] = calibration(truth, fixes)
         table[f"{noise:g}"] = row
 
@@ -140,8 +175,8 @@ def evaluate(
     # The Bayes bound, on the very readings every estimator sees (a paired comparison).
     bayes = {}
     for noise in NOISE_LEVELS[1:]:
-        truth, readings = fresh_readings(layout, domain, bayes_points, noise, rng)
-        bound = bayes_bound(layout, domain, truth, readings, noise)
+        truth, readings = fresh_readings(layout, domain, bayes_points, noise, rng, noise_floor)
+        bound = bayes_bound(layout, domain, truth, readings, noise, noise_floor)
         root = localizer.localize(readings, refine=True, noise=0.0).positions
         bayes[f"{noise:g}"] = {
             "points": bayes_points,
@@ -149,8 +184,14 @@ def evaluate(
             "network": error_metrics(truth, network(readings)),
             "root (maximum likelihood)": error_metrics(truth, root),
             "root clipped to domain": error_metrics(truth, np.clip(root, domain.min, domain.max)),
-            "refined (default)": error_metrics(truth, localizer.localize(readings, refine=True, noise=noise).positions),
+            "refined (default)": error_metrics(
+                truth, localizer.localize(readings, refine=True, noise=noise, noise_floor=noise_floor).positions
+            ),
         }
+    depth = {
+        f"{noise:g}": depth_aided(localizer, layout, domain, bayes_points, noise, noise_floor, rng)
+        for noise in NOISE_LEVELS[1:]
+    }
 
     # Readings from outside the domain must not come back as confident in-domain answers.
     outside = domain.sample(2000, rng) + rng.choice([-1, 1], (2000, 3)) * rng.uniform(15, 40, (2000, 3))
@@ -163,9 +204,11 @@ def evaluate(
         "evaluation": {
             "seed": seed,
             "points": points,
+            "noise_floor": noise_floor,
             "by_noise": table,
             "noise_free_tail": tail,
             "bayes": bayes,
+            "depth_aided": depth,
             "out_of_domain": out_of_domain,
             "trajectories": paths,
         }
@@ -173,6 +216,38 @@ def evaluate(
     update_metrics(path, metrics)
     write_report(bundle, metrics["evaluation"], path / "report.md")
     return metrics
+
+
+def depth_report(sections: dict) -> list[str]:
+    """The report's depth-aided section."""
+    if not sections:
+        return []
+    first = next(iter(sections.values()))
+    lines = [
+        "",
+        "## Depth-aided (z given: its true value plus depth noise)",
+        "",
+        f"{first['points']} fresh readings a noise level; z measured with std {first['z_std']} m. The bound is the "
+        "depth-aided posterior median on a fine grid (training/bayes.py), on the same readings and depths.",
+        "",
+        "| noise | estimator | MAE x / y / z (m) | vs bound | 2-sigma coverage x / y / z |",
+        "|---|---|---|---|---|",
+    ]
+    for noise, rows in sections.items():
+        bound = np.array(rows["bayes"]["mae"])
+        lines.append(
+            f"| {float(noise):.0%} | depth-aided Bayes bound | {bound[0]:.3f} / {bound[1]:.3f} / {bound[2]:.3f} "
+            "| 1.00 | |"
+        )
+        for label in ("refined with depth", "refined without depth"):
+            mae = np.array(rows[label]["mae"])
+            ratio = " / ".join(f"{r:.3f}" for r in mae / bound)
+            cal = rows[label].get("calibration")
+            cover = " / ".join(f"{c:.1%}" for c in cal["within_2sigma_per_axis"]) if cal else ""
+            lines.append(
+                f"| {float(noise):.0%} | {label} | {mae[0]:.3f} / {mae[1]:.3f} / {mae[2]:.3f} | {ratio} | {cover} |"
+            )
+    return lines
 
 
 def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
@@ -186,6 +261,11 @@ def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
         f"{m.training.get('train_seconds')} s on {m.training.get('device')}, "
         f"{m.training.get('train_points')} training points, noise {m.training.get('noise')}.",
         f"Fresh uniform random points: {ev['points']} per noise level (seed {ev['seed']}).",
+        *(
+            [f"Every reading also carries the sensor's absolute noise floor, {ev['noise_floor']:g} V/m per component."]
+            if ev.get("noise_floor")
+            else []
+        ),
         "",
     ]
     for noise, rows in ev["by_noise"].items():
@@ -224,6 +304,7 @@ def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
             mae = np.array(metrics["mae"])
             ratio = " / ".join(f"{r:.3f}" for r in mae / bound)
             lines.append(f"| {float(noise):.0%} | {label} | {mae[0]:.3f} / {mae[1]:.3f} / {mae[2]:.3f} | {ratio} |")
+    lines += depth_report(ev.get("depth_aided", {}))
     o = ev["out_of_domain"]
     lines += [
         "",

@@ -10,6 +10,12 @@ reading not at all. E is the gradient of a harmonic potential, so its
 Jacobian has trace 0 and its determinant changes sign only across a surface
 where it is singular: a domain whose determinant takes both signs is crossed
 by such a surface (the paper's pair: the midplane z = 50).
+
+With a sensor's absolute noise floor (V/m) the bound uses sigma_i^2 =
+(noise |E_i|)^2 + floor^2, and the report marks where the field itself falls
+below BELOW_FLOOR_MULTIPLE floors: there the solver flags every reading
+`below-noise-floor` and no fix is valid, which is where the layout stops
+working.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 
 from efiln import layouts  # noqa: E402
+from efiln.kernels import BELOW_FLOOR_MULTIPLE  # noqa: E402
 from efiln.physics import Domain, Layout, field_stacked  # noqa: E402
 from efiln.uncertainty import fisher_covariance  # noqa: E402
 
@@ -36,13 +43,17 @@ def grid_axes(domain: Domain, points_per_axis: int) -> list[np.ndarray]:
     return [np.linspace(lo, hi, points_per_axis) for lo, hi in zip(domain.min, domain.max, strict=False)]
 
 
-def analyse(layout: Layout, domain: Domain, noise: float, points_per_axis: int = 41) -> dict:
-    """Bound maps and figures on a regular grid (points_per_axis^3 points)."""
+def analyse(layout: Layout, domain: Domain, noise: float, points_per_axis: int = 41, noise_floor: float = 0.0) -> dict:
+    """Bound maps and figures on a regular grid (points_per_axis^3 points); noise_floor in V/m."""
     axes = grid_axes(domain, points_per_axis)
     grid = np.stack(np.meshgrid(*axes, indexing="ij")).reshape(3, -1)
     with np.errstate(all="ignore"):
-        cov = noise * noise * fisher_covariance(layout, grid, 0.0)
-        _, jac = field_stacked(layout, grid, jacobian=True)
+        if noise_floor > 0:
+            cov = fisher_covariance(layout, grid, noise, noise_floor=noise_floor)
+        else:
+            cov = noise * noise * fisher_covariance(layout, grid, 0.0)
+        e, jac = field_stacked(layout, grid, jacobian=True)
+    below = np.sqrt(np.einsum("in,in->n", e, e)) < BELOW_FLOOR_MULTIPLE * noise_floor
     error_3d = np.sqrt(np.einsum("iin->n", cov))
     eigval, eigvec = np.linalg.eigh(np.moveaxis(cov, -1, 0))
     worst_std, worst_dir = np.sqrt(np.maximum(eigval[:, -1], 0)), eigvec[:, :, -1]
@@ -65,6 +76,8 @@ def analyse(layout: Layout, domain: Domain, noise: float, points_per_axis: int =
         "axes": axes,
         "error_3d": error_3d.reshape([points_per_axis] * 3),
         "unobservable": unobservable.reshape([points_per_axis] * 3),
+        "below_floor": below.reshape([points_per_axis] * 3),
+        "below_floor_share": float(below.mean()),
         "percentiles": {p: float(np.percentile(error_3d, p)) for p in (50, 90, 95, 99)},
         "max": float(np.max(error_3d)),
         "shares": {t: float(np.mean(error_3d < t)) for t in THRESHOLDS},
@@ -83,6 +96,8 @@ def plot(result: dict, domain: Domain, layout: Layout, path: Path, title: str) -
     for ax, k in zip(panels[:3], levels, strict=False):
         image = ax.pcolormesh(x, y, error[:, :, k].T, norm=norm, cmap="viridis", shading="auto")
         ax.contour(x, y, result["unobservable"][:, :, k].T.astype(float), levels=[0.5], colors="red", linewidths=1.5)
+        if result["below_floor"][:, :, k].any():
+            ax.contourf(x, y, result["below_floor"][:, :, k].T.astype(float), levels=[0.5, 1.5], colors="white")
         ax.set_title(f"plan at z = {z[k]:.1f} m")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
@@ -91,6 +106,8 @@ def plot(result: dict, domain: Domain, layout: Layout, path: Path, title: str) -
     side = panels[3]
     image = side.pcolormesh(x, z, error[:, mid, :].T, norm=norm, cmap="viridis", shading="auto")
     side.contour(x, z, result["unobservable"][:, mid, :].T.astype(float), levels=[0.5], colors="red", linewidths=1.5)
+    if result["below_floor"][:, mid, :].any():
+        side.contourf(x, z, result["below_floor"][:, mid, :].T.astype(float), levels=[0.5, 1.5], colors="white")
     side.set_title(f"side at y = {y[mid]:.1f} m")
     side.set_xlabel("x (m)")
     side.set_ylabel("z (m)")
@@ -100,17 +117,21 @@ def plot(result: dict, domain: Domain, layout: Layout, path: Path, title: str) -
         if domain.min[0] <= px <= domain.max[0] and domain.min[2] <= pz <= domain.max[2]:
             side.plot(px, pz, "s", color="orange")
     fig.colorbar(image, ax=panels, label="Cramer-Rao 1-sigma 3-D error (m)", shrink=0.9)
-    fig.suptitle(title + " (red: a coordinate unobservable)")
+    fig.suptitle(title + " (red: a coordinate unobservable; white: field below the noise floor)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def report(layout_name: str, noise: float, out: Path | str, points_per_axis: int = 41) -> Path:
+def report(
+    layout_name: str, noise: float, out: Path | str, points_per_axis: int = 41, noise_floor: float = 0.0
+) -> Path:
     layout, domain, warnings = layouts.load(layout_name)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    result = analyse(layout, domain, noise, points_per_axis)
+    result = analyse(layout, domain, noise, points_per_axis, noise_floor)
     title = f"layout {layout_name}: {len(layout.electrodes)} electrodes, {layout.medium}, {noise:.0%} noise"
+    if noise_floor > 0:
+        title += f", floor {noise_floor:.3g} V/m"
     plot(result, domain, layout, out / "bound.png", title)
     regions = result["regions"]
     lines = [
@@ -119,6 +140,15 @@ def report(layout_name: str, noise: float, out: Path | str, points_per_axis: int
         f"{len(layout.electrodes)} electrodes, {layout.medium} medium, "
         f"domain {list(domain.min)} .. {list(domain.max)} m;",
         f"relative noise {noise:.1%} per component (sigma_i = noise x |E_i|); grid of {points_per_axis}^3 points.",
+        *(
+            [
+                f"Sensor noise floor {noise_floor:.3g} V/m: sigma_i^2 = (noise x |E_i|)^2 + floor^2. "
+                f"The field is below {BELOW_FLOOR_MULTIPLE:g} floors (every reading flagged `below-noise-floor`, "
+                f"no valid fix) on **{100 * result['below_floor_share']:.1f} %** of the grid."
+            ]
+            if noise_floor > 0
+            else []
+        ),
         "",
         "| electrode | position (m) | strength |",
         "| --- | --- | --- |",
@@ -162,6 +192,7 @@ def report(layout_name: str, noise: float, out: Path | str, points_per_axis: int
         "",
     ]
     (out / "report.md").write_text("\n".join(lines))
-    summary = {k: result[k] for k in ("percentiles", "max", "shares", "regions", "jacobian_sign_changes")}
+    keys = ("percentiles", "max", "shares", "regions", "jacobian_sign_changes", "below_floor_share")
+    summary = {k: result[k] for k in keys} | {"noise": noise, "noise_floor": noise_floor}
     (out / "report.json").write_text(json.dumps(summary, indent=2))
     return out / "report.md"

@@ -220,14 +220,29 @@ def random_flag_inputs(count, span, rng):
 
 @pytest.mark.parametrize("count", BATCHES)
 @pytest.mark.parametrize("noise", [0.0, 0.05])
-def test_flag_codes_match_their_reference(count, noise):
+@pytest.mark.parametrize("floor_and_depth", [False, True])
+def test_flag_codes_match_their_reference(count, noise, floor_and_depth):
     rng = np.random.default_rng(count)
     span = 100.0
     inputs = random_flag_inputs(count, span, rng)
-    codes = kernels.flag_codes(*inputs, noise, span)
-    np.testing.assert_array_equal(codes, kernels.flag_codes_reference(*inputs, noise, span))
+    extra = {}
+    if floor_and_depth:  # floor / |m| around 1 / BELOW_FLOOR_MULTIPLE, depth misses around the multiple
+        extra = {"floor_share": 10.0 ** rng.uniform(-8, 0, count), "depth_miss": rng.uniform(0, 8, count)}
+    codes = kernels.flag_codes(*inputs, noise, span, **extra)
+    np.testing.assert_array_equal(codes, kernels.flag_codes_reference(*inputs, noise, span, **extra))
+    below = codes >> kernels.FLAG_NAMES.index("below-noise-floor") & 1
     if count >= 100:  # the inputs reach every flag
-        assert all(np.any(codes >> bit & 1) for bit in range(len(kernels.FLAG_NAMES)))
+        bits = range(len(kernels.FLAG_NAMES) - (0 if floor_and_depth else 1))
+        assert all(np.any(codes >> bit & 1) for bit in bits)
+    if floor_and_depth:
+        np.testing.assert_array_equal(below, extra["floor_share"] * kernels.BELOW_FLOOR_MULTIPLE > 1)
+        inconsistent = codes >> kernels.FLAG_NAMES.index("inconsistent-reading") & 1
+        assert inconsistent[extra["depth_miss"] > kernels.RESIDUAL_NOISE_MULTIPLE].all()
+    else:
+        assert not below.any()
+        # With no floor and no depth the codes are those of the plain allowance.
+        plain = kernels.flag_codes(*inputs, noise, span, np.zeros(count), np.zeros(count))
+        np.testing.assert_array_equal(codes, plain)
 
 
 @pytest.mark.parametrize("name", LAYOUTS)
