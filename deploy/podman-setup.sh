@@ -18,8 +18,8 @@ if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -
     { apt-get update -q && apt-get install -y -q podman runc debootstrap uidmap; } >/tmp/podman-setup-apt.log 2>&1 \
         || { tail -20 /tmp/podman-setup-apt.log >&2; echo "podman-setup: apt-get install failed" >&2; exit 1; }
 fi
-# The issue's two settings: ulimits these sandboxes grant (podman's default asks
-# for more), and runc as the OCI runtime.
+# The two settings podman needs on these machines (issue 16): default ulimits
+# within what the machine grants, and runc as the OCI runtime.
 conf=/etc/containers/containers.conf
 if [[ ! -e "$conf" ]]; then
     mkdir -p /etc/containers
