@@ -211,6 +211,39 @@ def run_db(args) -> None:
         engine.dispose()
 
 
+def add_bridge(sub) -> None:
+    p = sub.add_parser(
+        "bridge", help="send a target's filtered fix to an autopilot (MAVLink) and chart plotters (NMEA)"
+    )
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
+    p.add_argument("--target", required=True, help="target id")
+    p.add_argument("--key", help="API key, when reads need one")
+    p.add_argument("--rate", type=float, default=4.0, help="polls and messages per second (default 4)")
+    p.add_argument("--stale-s", type=float, default=2.0, help="a fix older than this is sent as no fix (default 2)")
+    p.add_argument("--mavlink", help="pymavlink connection: udpout:HOST:PORT, tcp:HOST:PORT or a serial device")
+    p.add_argument("--vision", action="store_true", help="also VISION_POSITION_ESTIMATE (local NED, covariance)")
+    p.add_argument("--nmea", help="udp:HOST:PORT or tcp:HOST:PORT for GGA, RMC and RATLL")
+
+
+def run_bridge(args) -> None:
+    need("bridge", "pymavlink")
+    import logging
+
+    from efiln.service.bridge import run_until_signalled
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    run_until_signalled(
+        url=args.url,
+        target=args.target,
+        key=args.key,
+        rate=args.rate,
+        stale_s=args.stale_s,
+        mavlink=args.mavlink,
+        vision=args.vision,
+        nmea=args.nmea,
+    )
+
+
 COMMANDS = {
     "train": (add_train, run_train),
     "evaluate": (add_evaluate, run_evaluate),
@@ -218,6 +251,7 @@ COMMANDS = {
     "simulate": (add_simulate, run_simulate),
     "layout": (add_layout, run_layout),
     "db": (add_db, run_db),
+    "bridge": (add_bridge, run_bridge),
 }
 
 

@@ -60,9 +60,9 @@ def free_port() -> int:
 
 
 @contextmanager
-def running_service(models_dir, tmp_path, **env):
-    """`efiln serve` in a subprocess on a free port, ready; yields (url, process)."""
-    port = free_port()
+def running_service(models_dir, tmp_path, port=None, **env):
+    """`efiln serve` in a subprocess on a free port (or `port`), ready; yields (url, process)."""
+    port = port or free_port()
     full_env = {
         **os.environ,
         "EFILN_MODELS_DIR": str(models_dir),
