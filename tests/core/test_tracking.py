@@ -1,7 +1,24 @@
+import json
+
 import numpy as np
 import pytest
 
-from efiln.tracking import ConstantVelocityFilter, FilterParams, TrackState
+from efiln import trajectories
+from efiln.physics import Domain
+from efiln.tracking import (
+    ConstantVelocityFilter,
+    FilterParams,
+    TrackFilter,
+    TrackState,
+    estimate_of,
+    process_covariance,
+    smooth,
+    transition,
+)
+
+# One model twice: the IMM is then exactly one Kalman filter (the same Q in both, so the
+# models never part), which the hand-written references below can be held against.
+SINGLE = FilterParams(process_noise=0.05, manoeuvre_noise=0.05)
 
 
 def straight_run(n=600, rate=10.0, speed=1.5, sigma=2.0, seed=0):
@@ -13,6 +30,23 @@ def straight_run(n=600, rate=10.0, speed=1.5, sigma=2.0, seed=0):
 
 def run(f, t, fixes, std):
     return [f.update(ti, p, s) for ti, p, s in zip(t.tolist(), fixes.tolist(), std.tolist(), strict=False)]
+
+
+def correlated_fixes(n, seed=0, dt=0.1):
+    """A gently curving track, irregular steps, fixes with random correlated 3x3 covariances."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(np.r_[0.0, dt * rng.uniform(0.5, 1.5, n - 1)])
+    truth = np.stack([20 + 1.2 * t, 30 + 0.8 * t + 0.05 * t * t, 40 - 0.3 * t], axis=1)
+    covs, fixes = [], []
+    for k in range(n):
+        a = rng.standard_normal((3, 3))
+        c = a @ a.T + 0.2 * np.eye(3)
+        covs.append(c)
+        fixes.append(truth[k] + np.linalg.cholesky(c) @ rng.standard_normal(3))
+    return t, truth, np.array(fixes), np.array(covs)
+
+
+# --- The former API, through the wrapper: the behaviour the service relies on -------------
 
 
 def test_filter_beats_single_fixes_and_learns_velocity():
@@ -58,6 +92,10 @@ def test_a_long_gap_restarts_and_an_older_fix_is_refused():
         f.update(6.0, [9, 9, 9], [1, 1, 1])
     with pytest.raises(ValueError, match="finite"):
         f.update(8.0, [float("nan"), 9, 9], [1, 1, 1])
+    with pytest.raises(ValueError, match="finite"):
+        f.update(8.0, [9, 9, 9], [1, float("inf"), 1])
+    with pytest.raises(ValueError, match="finite"):
+        TrackFilter().update(8.0, [9, 9, 9], np.full((3, 3), np.nan))
 
 
 def test_state_round_trip_continues_identically():
@@ -68,3 +106,184 @@ def test_state_round_trip_continues_identically():
     rest_a = run(a, t[30:], fixes[30:], std[30:])
     rest_b = run(b, t[30:], fixes[30:], std[30:])
     assert [e.position for e in rest_a] == [e.position for e in rest_b]
+
+
+# --- The filter against a hand-written Kalman filter ---------------------------------------
+
+
+def test_the_filter_is_the_kalman_filter_on_one_model():
+    t, _, fixes, covs = correlated_fixes(25)
+    f = TrackFilter(SINGLE)
+    got = [f.update(tk, z, c) for tk, z, c in zip(t.tolist(), fixes, covs, strict=True)]
+    # the reference, written out: start at the first fix, velocity prior, then predict/update
+    x = np.r_[fixes[0], 0.0, 0.0, 0.0]
+    p = np.zeros((6, 6))
+    p[:3, :3], p[3:, 3:] = covs[0], np.eye(3) * SINGLE.initial_speed_std**2
+    h = np.hstack([np.eye(3), np.zeros((3, 3))])
+    for k in range(1, len(t)):
+        dt = t[k] - t[k - 1]
+        a = np.block([[np.eye(3), dt * np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
+        q = SINGLE.process_noise * np.kron([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]], np.eye(3))
+        x, p = a @ x, a @ p @ a.T + q
+        gain = p @ h.T @ np.linalg.inv(h @ p @ h.T + covs[k])
+        x, p = x + gain @ (fixes[k] - h @ x), (np.eye(6) - gain @ h) @ p
+        np.testing.assert_allclose(got[k].position, x[:3], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(got[k].velocity, x[3:], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(got[k].cov, p[:3, :3], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(got[k].std, np.sqrt(np.diag(p)[:3]), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(got[k].velocity_std, np.sqrt(np.diag(p)[3:]), rtol=0, atol=1e-10)
+    assert transition(0.5) @ np.r_[1.0, 2, 3, 4, 5, 6] == pytest.approx([3, 4.5, 6, 4, 5, 6])
+    assert process_covariance(2.0, 1.0)[0, 3] == pytest.approx(1.0)
+
+
+def test_a_fix_covariance_is_used_whole():
+    """Errors correlated along one direction: the full covariance filter beats the diagonal one
+    (on a track that follows the filter's model, so that the full one is the optimal filter)."""
+    rng = np.random.default_rng(3)
+    t = np.arange(400) / 10.0
+    velocity = np.cumsum(np.sqrt(SINGLE.process_noise * 0.1) * rng.standard_normal((400, 3)), axis=0) + [1.5, 0, 0]
+    truth = np.array([20.0, 50.0, 40.0]) + np.cumsum(velocity * 0.1, axis=0)
+    u = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+    cov = 9.0 * np.outer(u, u) + 0.01 * np.eye(3)  # 3 m along the diagonal, 0.1 m across
+    fixes = truth + rng.standard_normal((len(t), 3)) @ np.linalg.cholesky(cov).T
+    full = TrackFilter(SINGLE)
+    diag = TrackFilter(SINGLE)
+    e_full = np.array([full.update(tk, z, cov).position for tk, z in zip(t.tolist(), fixes, strict=True)])
+    e_diag = np.array(
+        [diag.update(tk, z, np.diag(np.diag(cov))).position for tk, z in zip(t.tolist(), fixes, strict=True)]
+    )
+    across = np.array([1.0, -1.0, 0.0]) / np.sqrt(2)  # the fixes' well-observed direction
+    assert np.abs((e_full - truth) @ across)[50:].mean() < 0.5 * np.abs((e_diag - truth) @ across)[50:].mean()
+
+
+def test_a_direction_a_fix_does_not_observe_cannot_run_off():
+    """~1e3 m along y (an azimuth on the midplane): the ceiling keeps the track near its fixes."""
+    t, truth, fixes, _ = straight_run(n=300, sigma=0.0)
+    rng = np.random.default_rng(1)
+    fixes = fixes + np.c_[0.1 * rng.standard_normal(300), 10 * rng.standard_normal(300), np.zeros(300)]
+    cov = np.diag([0.01, 1e6, 0.01])
+    f = TrackFilter()
+    est = np.array([f.update(tk, z, cov).position for tk, z in zip(t.tolist(), fixes, strict=True)])
+    assert np.abs(est - truth)[:, 1].max() < 30.0
+
+
+# --- Manoeuvres -----------------------------------------------------------------------------
+
+
+def test_the_manoeuvre_model_takes_over_in_a_turn_and_the_track_holds():
+    domain = Domain((10.0, 10.0, 10.0), (110.0, 110.0, 110.0))
+    times, truth = trajectories.fly(trajectories.survey, domain, 1.5, 10.0)
+    rng = np.random.default_rng(0)
+    cov = np.diag([0.25, 0.25, 0.04])
+    fixes = truth + rng.standard_normal(truth.shape) * np.sqrt(np.diag(cov))
+    f = TrackFilter()
+    est = [f.update(tk, z, cov) for tk, z in zip(times.tolist(), fixes, strict=True)]
+    mode = np.array([e.mode_probability for e in est])
+    turn = int(np.argmax(times >= 60.0 / 1.5))  # the first 90-degree turn, at the end of the first leg
+    quiet = mode[turn - 150 : turn].mean()
+    assert quiet < 0.1
+    assert mode[turn : turn + 30].max() > 0.5  # within 3 s of the turn
+    assert mode[turn + 150 : turn + 200].mean() < 0.2  # and quiet again on the next leg
+    assert not any("reset" in e.flags for e in est[1:])
+    err = np.abs(np.array([e.position for e in est]) - truth)
+    assert err[turn : turn + 50].max() < 2.0
+
+
+# --- Stored states: exact, rebuildable, former ones converted --------------------------------
+
+
+def test_a_state_survives_json_exactly_and_a_rebuilt_filter_reruns_to_the_bit():
+    t, _, fixes, covs = correlated_fixes(80, seed=5)
+    f = TrackFilter()
+    states, estimates = [], []
+    for tk, z, c in zip(t.tolist(), fixes, covs, strict=True):
+        estimates.append(f.update(tk, z, c))
+        states.append(json.loads(json.dumps(f.state.to_dict())))
+    for k in (0, 17, 40, 78):
+        assert TrackState.from_dict(states[k]).to_dict() == states[k]
+        rebuilt = TrackFilter(FilterParams(), TrackState.from_dict(states[k]))
+        again = [rebuilt.update(tk, z, c) for tk, z, c in zip(t[k + 1 :].tolist(), fixes[k + 1 :], covs[k + 1 :])]
+        assert again == estimates[k + 1 :]
+        assert rebuilt.state.to_dict() == states[-1]
+    assert estimate_of(TrackState.from_dict(states[30])) == estimates[30]
+
+
+def test_a_state_stored_by_the_former_filter_loads_and_tracks_on():
+    former = {
+        "t": 10.0,
+        "position": [20.0, 50.0, 40.0],
+        "velocity": [1.5, 0.0, 0.0],
+        "covariance": [[0.04, 0.01, 0.01], [0.05, 0.0, 0.02], [0.01, 0.001, 0.005]],
+        "rejected": 2,
+    }
+    state = TrackState.from_dict(former)
+    mean, cov = state.merged()
+    assert mean.tolist() == [20.0, 50.0, 40.0, 1.5, 0.0, 0.0]
+    assert cov[0, 0] == 0.04 and cov[0, 3] == cov[3, 0] == 0.01 and cov[4, 4] == 0.02 and cov[0, 1] == 0.0
+    assert state.rejected == 2 and state.t == 10.0
+    est = ConstantVelocityFilter(state=state).update(10.1, [20.16, 50.0, 40.0], [0.2, 0.2, 0.1])
+    assert est.flags == () and abs(est.position[0] - 20.15) < 0.05
+    assert TrackState.from_dict(state.to_dict()).to_dict() == state.to_dict()
+    with pytest.raises(ValueError, match="format"):
+        TrackState.from_dict({**state.to_dict(), "format": 99})
+
+
+# --- The smoother -----------------------------------------------------------------------------
+
+
+def batch_solution(t, fixes, covs, params):
+    """The smoothed means and position covariances as one least-squares problem over all states:
+    flat prior on the first position, N(0, v0^2) on its velocity, process and fix terms."""
+    n = len(t)
+    info = np.zeros((6 * n, 6 * n))
+    vector = np.zeros(6 * n)
+    info[3:6, 3:6] += np.eye(3) / params.initial_speed_std**2
+    for k in range(n):
+        rk = np.linalg.inv(covs[k])
+        info[6 * k : 6 * k + 3, 6 * k : 6 * k + 3] += rk
+        vector[6 * k : 6 * k + 3] += rk @ fixes[k]
+    for k in range(n - 1):
+        dt = t[k + 1] - t[k]
+        a = np.hstack([-transition(dt), np.eye(6)])  # x_{k+1} - F x_k
+        block = slice(6 * k, 6 * k + 12)
+        info[block, block] += a.T @ np.linalg.inv(process_covariance(params.process_noise, dt)) @ a
+    mean = np.linalg.solve(info, vector).reshape(n, 6)
+    cov = np.linalg.inv(info)
+    return mean, np.array([cov[6 * k : 6 * k + 3, 6 * k : 6 * k + 3] for k in range(n)])
+
+
+def test_the_smoother_is_the_batch_least_squares_solution_on_a_linear_problem():
+    t, _, fixes, covs = correlated_fixes(40, seed=2, dt=1.0)  # steps of ~1 s: a well-conditioned batch
+    f = TrackFilter(SINGLE)
+    states = []
+    for tk, z, c in zip(t.tolist(), fixes, covs, strict=True):
+        f.update(tk, z, c)
+        states.append(f.state.to_dict())
+    got = smooth(states, SINGLE)
+    mean, cov = batch_solution(t, fixes, covs, SINGLE)
+    np.testing.assert_allclose([e.position for e in got], mean[:, :3], rtol=0, atol=1e-9)
+    np.testing.assert_allclose([e.velocity for e in got], mean[:, 3:], rtol=0, atol=1e-9)
+    np.testing.assert_allclose([e.cov for e in got], cov, rtol=0, atol=1e-9)
+    assert [e.t for e in got] == t.tolist()
+
+
+def test_the_smoother_splits_at_a_restart_and_ends_on_the_filtered_estimate():
+    t, truth, fixes, std = straight_run(n=200, sigma=0.5)
+    f = ConstantVelocityFilter(FilterParams(reset_after=3))
+    states, est = [], []
+    fixes = fixes.copy()
+    fixes[100:] += [60.0, 0, 0]
+    for tk, z, s in zip(t.tolist(), fixes.tolist(), std.tolist(), strict=True):
+        est.append(f.update(tk, z, s))
+        states.append(f.state.to_dict())
+    restart = next(k for k in range(1, 200) if "reset" in est[k].flags)
+    smoothed = smooth(states, f.params)
+    whole = [e.position for e in smoothed]
+    assert whole[restart:] == [e.position for e in smooth(states[restart:], f.params)]
+    assert whole[:restart] == [e.position for e in smooth(states[:restart], f.params)]
+    assert smoothed[-1] == est[-1]
+    # and it is better than the filter where it has the future to look at
+    pos = np.array(whole)[:90]
+    filtered = np.array([e.position for e in est])[:90]
+    assert np.abs(pos - truth[:90]).mean() < 0.8 * np.abs(filtered - truth[:90]).mean()
+    assert smooth([], f.params) == []
