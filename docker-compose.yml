@@ -7,7 +7,9 @@
 #   docker compose --profile train run --rm trainer
 #   docker compose kill -s HUP api   # every replica rescans the models volume
 #
-# Ingest and admin routes need keys by default. Reloads and pinned defaults act
+# The API replicas bring the store's schema to their revision at start, under
+# a lock, so they migrate once between them (`efiln db upgrade` does the same
+# by hand). Ingest and admin routes need keys by default. Reloads and pinned defaults act
 # on the replica that got the call: after `PUT /v1/models/{name}/default` or
 # new bundles, reload them all with the SIGHUP above.
 services:

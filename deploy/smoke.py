@@ -278,6 +278,12 @@ def checks(dep: Deployment, client: httpx.Client) -> dict[str, float]:
     r = client.post(url, json=body, headers={"X-API-Key": API_KEY})
     check(r.status_code == 201 and len(r.json()["fixes"]) == 5, "ingest with the key: 201, 5 fixes stored")
 
+    # The replicas migrated the empty database at start, once, under the migration lock.
+    revision = sh("podman", "exec", dep.replicas()[0], "efiln", "db", "current").stdout.strip()
+    check(revision.startswith("store at revision 0") and "(head " in revision, f"migrated: {revision}")
+    revision_at, head = revision.split("revision ")[1].split(" (head ")
+    check(revision_at == head.rstrip(")"), "the store is at the newest revision")
+
     track_path = f"/v1/targets/{TARGET}/track?kind=raw"
     tracks = {name: dep.inside(name, track_path) for name in dep.replicas()}
     bodies = {json.dumps(json.loads(body)["fixes"], sort_keys=True) for status, body in tracks.values()}

@@ -281,3 +281,8 @@ def test_the_kubernetes_manifests_match_the_images_ports_and_settings():
     trainer_mounts = {m["mountPath"]: m["name"] for m in trainer["volumeMounts"]}
     assert claims[trainer_mounts[out]] == claims[mounts[models_dir]] == "efiln-models"
     assert ("PersistentVolumeClaim", "efiln-models") in objects
+    # migrations as a Job of the serving image, and the API pods leave the schema to it
+    (migrate,) = objects[("Job", "efiln-migrate-")]["spec"]["template"]["spec"]["containers"]
+    assert migrate["image"] == api["image"] and migrate["args"] == ["efiln", "db", "upgrade"]
+    assert any(e.get("secretRef", {}).get("name") == "efiln" for e in migrate["envFrom"])
+    assert {"name": "EFILN_MIGRATE_ON_START", "value": "false"} in api["env"]

@@ -51,6 +51,7 @@ spec:
             - {name: EFILN_MODELS_DIR, value: /app/models}
             - {name: EFILN_LOG_LEVEL, value: info}
             - {name: EFILN_PROTECT_READS, value: "false"}
+            - {name: EFILN_MIGRATE_ON_START, value: "false"}  # the efiln-migrate Job upgrades the schema
           readinessProbe:  # out of the Service until the default bundle is loaded and warmed
             httpGet: {path: /readyz, port: http}
             periodSeconds: 5
