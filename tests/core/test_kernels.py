@@ -267,3 +267,60 @@ def test_flag_codes_match_their_reference_on_real_covariances(name):
         assert not codes[in_domain].any() or not (codes[in_domain] & 0b110).any()
     else:
         assert azimuth[:100].all() and not azimuth[100:].any()
+
+
+# --- Depth-aided Levenberg-Marquardt and Gauss-Newton ---------------------------
+
+
+def depth_inputs(layout, domain, count, seed, noise):
+    """Readings at `noise`, their noise-model weights, a depth of std 0.05 m and starts a share of the span off."""
+    from efiln.uncertainty import sigma
+
+    truth, m, start = readings_and_starts(layout, domain, count, seed=seed, spread=0.05)
+    rng = np.random.default_rng(seed + 1)
+    m = m * (1 + noise * rng.standard_normal(m.shape))
+    weights = 1.0 / sigma(m, max(noise, 1e-9))
+    depth = truth[2] + 0.05 * rng.standard_normal(count)
+    return truth, m, weights, depth, np.full(count, 1 / 0.05), start
+
+
+@pytest.mark.parametrize("name", LAYOUTS)
+@pytest.mark.parametrize("count", BATCHES)
+@pytest.mark.parametrize("noise", [0.0, 0.05])
+def test_depth_aided_kernels_match_their_references(name, count, noise):
+    layout, domain = LAYOUTS[name]
+    truth, m, w, depth, wd, start = depth_inputs(layout, domain, count, 200 + count, noise)
+    step = 0.1 * box(domain)[2]
+    p, converged, e, jac = kernels.levenberg_marquardt_depth(layout, m, w, depth, wd, start, step)
+    ref_p, ref_converged, ref_e, _ = kernels.levenberg_marquardt_depth_reference(layout, m, w, depth, wd, start, step)
+    assert np.mean(converged == ref_converged) > 0.99
+    both = converged & ref_converged
+    assert relative_gap(p[:, both], ref_p[:, both]).max(initial=0) < 1e-8
+    e_at_p, jac_at_p = physics.field_stacked(layout, p, jacobian=True)
+    np.testing.assert_array_equal(e, e_at_p)
+    np.testing.assert_array_equal(jac, jac_at_p)
+    np.testing.assert_allclose(
+        kernels.depth_cost(e, p, m, w, depth, wd)[both],
+        kernels.depth_cost(ref_e, ref_p, m, w, depth, wd)[both],
+        rtol=1e-6,
+    )
+    best = kernels.newton_best_depth(layout, m, w, depth, wd, start, step)
+    ref_best = kernels.newton_best_depth_reference(layout, m, w, depth, wd, start, step)
+    cost = kernels.depth_cost(physics.field_stacked(layout, best)[0], best, m, w, depth, wd)
+    ref_cost = kernels.depth_cost(physics.field_stacked(layout, ref_best)[0], ref_best, m, w, depth, wd)
+    np.testing.assert_allclose(cost, ref_cost, rtol=1e-6, atol=1e-9)
+    if noise == 0:
+        # Noise-free, the field outweighs the depth: the answer is the true point, not the noisy depth.
+        assert converged.mean() > 0.99 and relative_gap(truth[:, converged], p[:, converged]).max() < 1e-9
+
+
+def test_depth_aided_least_squares_is_the_minimum_of_its_cost():
+    # At the answer the gradient J^T r of the four weighted residuals vanishes.
+    layout, domain = LAYOUTS["paper_layout()"]
+    truth, m, w, depth, wd, start = depth_inputs(layout, domain, 50, 5, 0.05)
+    p, converged, e, jac = kernels.levenberg_marquardt_depth(layout, m, w, depth, wd, start, 10.0)
+    assert converged.all()
+    for n in range(50):
+        jw = np.vstack([jac[:, :, n] * w[:, n, None], [0.0, 0.0, wd[n]]])
+        r = np.append((e[:, n] - m[:, n]) * w[:, n], (p[2, n] - depth[n]) * wd[n])
+        assert np.linalg.norm(jw.T @ r) < 1e-6 * np.linalg.norm(jw, 2) * max(np.linalg.norm(r), 1.0)

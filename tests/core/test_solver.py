@@ -131,3 +131,114 @@ def test_the_validity_rule():
     assert valid(in_domain, flags, std, 5.0).tolist() == [True, False, False, False, False]
     assert valid(in_domain, flags, std, 10.0).tolist() == [True, True, False, False, False]
     assert valid(np.ones(1, bool), [("late",)], [[1.0, 1.0, 1.0]]).tolist() == [True]
+
+
+# --- Depth aiding, the noise floor and validity ---------------------------------
+
+
+def noisy_case(count, seed, noise=0.05, floor=0.0, layout=LAYOUT):
+    rng = np.random.default_rng(seed)
+    truth = DOMAIN.sample(count, rng)
+    readings = physics.add_noise(physics.field(layout, truth), noise, rng, floor)
+    return rng, truth, readings
+
+
+def test_fixes_carry_the_validity_rule_and_rows_keep_it():
+    rng, truth, readings = noisy_case(300, 11)
+    loc = Localizer(Offset(truth, 1.0), LAYOUT, DOMAIN, valid_max_std=2.0)
+    fixes = loc.localize(readings, noise=0.05)
+    np.testing.assert_array_equal(fixes.valid, solver.valid(fixes.in_domain, fixes.flags, fixes.std, 2.0))
+    assert 0 < fixes.valid.mean() < 1  # the 2 m bound bites somewhere
+    assert fixes.rows(5, 9).valid.tolist() == fixes.valid[5:9].tolist()
+
+
+def test_depth_aided_noise_free_is_exact_even_with_a_noisy_depth():
+    rng = np.random.default_rng(12)
+    truth = DOMAIN.sample(2000, rng)
+    loc = Localizer(Offset(truth, 5.0), LAYOUT, DOMAIN)
+    for z in (truth[:, 2], truth[:, 2] + 0.05 * rng.standard_normal(2000)):
+        fixes = loc.localize(fields_at(truth), noise=0.0, z=z)
+        err = np.linalg.norm(fixes.positions - truth, axis=1)
+        assert np.percentile(err, 99.9) < 1e-6 and np.all(fixes.std == 0)
+        assert not any("inconsistent-reading" in f for f in fixes.flags)
+
+
+def test_a_depth_of_nan_is_no_depth():
+    rng, truth, readings = noisy_case(200, 13, noise=0.0)
+    loc = Localizer(Offset(truth, 3.0), LAYOUT, DOMAIN)
+    z = truth[:, 2].copy()
+    z[::2] = np.nan
+    plain = loc.localize(readings)
+    mixed = loc.localize(readings, z=z)
+    np.testing.assert_array_equal(mixed.positions[::2], plain.positions[::2])
+    np.testing.assert_allclose(mixed.positions[1::2], truth[1::2], atol=1e-6)
+
+
+def test_depth_aided_answers_beat_those_without_and_keep_their_coverage():
+    rng, truth, readings = noisy_case(1500, 14)
+    z = truth[:, 2] + 0.05 * rng.standard_normal(len(truth))
+    loc = Localizer(Offset(truth, 1.0), LAYOUT, DOMAIN)
+    aided = loc.localize(readings, noise=0.05, z=z)
+    alone = loc.localize(readings, noise=0.05)
+    mae_aided = np.abs(aided.positions - truth).mean(axis=0)
+    mae_alone = np.abs(alone.positions - truth).mean(axis=0)
+    assert np.all(mae_aided < mae_alone) and mae_aided[2] < 0.06  # z at about the depth's own error
+    assert np.all(np.mean(np.abs(aided.positions - truth) <= 2 * aided.std, axis=0) >= 0.9)
+    # About the depth's 0.05 m (less near a face, where the domain cuts the posterior off).
+    assert np.all(aided.std[:, 2] < 0.08) and 0.04 < np.median(aided.std[:, 2]) < 0.07
+
+
+def test_depth_does_not_fix_the_azimuth_and_an_inconsistent_depth_is_flagged():
+    truth = np.array([[40.0, 30.0, 50.0], [40.0, 30.0, 80.0]])
+    loc = Localizer(Offset(truth, 0.0), LAYOUT, DOMAIN)
+    fixes = loc.localize(fields_at(truth), refine=False, noise=0.05, z=truth[:, 2])
+    assert "azimuth-unobservable" in fixes.flags[0] and fixes.flags[1] == ()
+    assert fixes.std[0, 0] > 100 and fixes.std[0, 2] < 0.05
+    wrong = loc.localize(fields_at(truth), noise=0.0, z=truth[:, 2] + 3.0, z_std=0.05)
+    assert all("inconsistent-reading" in f for f in wrong.flags) and not wrong.valid.any()
+
+
+def test_bad_depths_are_refused():
+    loc = Localizer(Offset(np.zeros((2, 3)), 0.0), LAYOUT, DOMAIN)
+    readings = fields_at([[40.0, 30.0, 60.0], [50, 50, 70]])
+    with pytest.raises(solver.ReadingsError, match="one value per reading"):
+        loc.localize(readings, z=np.zeros(3))
+    with pytest.raises(solver.ReadingsError, match="not finite"):
+        loc.localize(readings, z=np.array([np.inf, 1.0]))
+    with pytest.raises(solver.ReadingsError, match="z_std"):
+        loc.localize(readings, z=np.zeros(2), z_std=0.0)
+    with pytest.raises(ValueError, match="noise_floor"):
+        loc.localize(readings, noise_floor=-1.0)
+
+
+def test_a_floor_alone_still_has_an_uncertainty():
+    rng, truth, readings = noisy_case(500, 15, noise=0.0, floor=2e4)  # the paper's fields are 4e5-4e6 V/m
+    loc = Localizer(Offset(truth, 1.0), LAYOUT, DOMAIN)
+    fixes = loc.localize(readings, noise=0.0, noise_floor=2e4)
+    assert np.all(fixes.std > 0)
+    assert 0.9 <= np.mean(np.abs(fixes.positions - truth) <= 2 * fixes.std)
+    np.testing.assert_array_equal(loc.localize(readings, noise_floor=0.0).std, 0.0)
+
+
+def test_readings_below_the_floor_are_flagged_and_invalid():
+    from efiln.kernels import BELOW_FLOOR_MULTIPLE
+
+    rng, truth, readings = noisy_case(400, 16, noise=0.05)
+    magnitude = np.linalg.norm(readings, axis=1)
+    floor = float(np.median(magnitude)) / BELOW_FLOOR_MULTIPLE
+    fixes = Localizer(Offset(truth, 1.0), LAYOUT, DOMAIN).localize(readings, noise=0.05, noise_floor=floor)
+    below = np.array(["below-noise-floor" in f for f in fixes.flags])
+    np.testing.assert_array_equal(below, magnitude < BELOW_FLOOR_MULTIPLE * floor)
+    assert 0.3 < below.mean() < 0.7 and not fixes.valid[below].any()
+    assert "below-noise-floor" in solver.INVALIDATING_FLAGS and solver.FLAG_NAMES[-1] == "below-noise-floor"
+
+
+def test_the_floor_widens_the_inconsistency_allowance():
+    # A network answer 0.5 m off misfits the reading by a few percent: inconsistent with 0.1 % noise,
+    # consistent once the floor is as large as the misfit.
+    truth = np.array([[60.0, 60.0, 70.0]])
+    loc = Localizer(Offset(truth, 0.5), LAYOUT, DOMAIN)
+    m = fields_at(truth)
+    tight = loc.localize(m, refine=False, noise=0.001)
+    loose = loc.localize(m, refine=False, noise=0.001, noise_floor=float(np.linalg.norm(m)) * tight.residual[0])
+    assert "inconsistent-reading" in tight.flags[0] and "inconsistent-reading" not in loose.flags[0]

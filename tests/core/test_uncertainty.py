@@ -120,3 +120,44 @@ def test_posterior_median_stays_in_the_domain():
     cov = uncertainty.fisher_covariance(layout, p, 0.05)
     median, _, ess = uncertainty.posterior_median(layout, domain, readings, p, cov, 0.05)
     assert domain.contains(median.T).all() and np.all(ess < uncertainty.POSTERIOR_SAMPLES / 2)
+
+
+def test_sigma_with_a_floor_adds_in_quadrature_and_without_one_is_unchanged():
+    e = np.array([[3.0, 1e-9], [-4.0, 2.0], [0.0, -1.0]])
+    guarded = 0.05 * np.maximum(np.abs(e), uncertainty.RELATIVE_GUARD * np.linalg.norm(e, axis=0))
+    np.testing.assert_allclose(uncertainty.sigma(e, 0.05, noise_floor=0.3), np.sqrt(guarded**2 + 0.09), rtol=1e-15)
+    np.testing.assert_array_equal(uncertainty.sigma(e, 0.0, noise_floor=0.3), np.full_like(e, 0.3))  # a floor alone
+    np.testing.assert_array_equal(uncertainty.sigma(e, 0.05, noise_floor=0.0), uncertainty.sigma(e, 0.05))
+    assert uncertainty.NOISE_FLOOR == uncertainty.RELATIVE_GUARD  # the guard's former name
+
+
+@pytest.mark.parametrize("name", LAYOUTS)
+def test_covariance_with_a_floor_and_a_depth_is_the_inverse_information(name):
+    layout, domain = LAYOUTS[name]
+    p = points_in(domain, 60, 5)
+    p = p[:, np.abs(p[2] - 50) > 5][:, :30]  # off the paper's midplane, where the information is singular
+    e, jac = physics.field_stacked(layout, p, jacobian=True)
+    floor = 0.1 * float(np.median(np.abs(e)))
+    depth = np.where(np.arange(30) % 2 == 0, 1 / 0.05**2, 0.0)
+    cov = uncertainty.covariance_from_jacobian(e, jac, 0.05, noise_floor=floor, depth_information=depth)
+    for n in range(30):
+        s2 = (0.05 * np.maximum(np.abs(e[:, n]), 1e-3 * np.linalg.norm(e[:, n]))) ** 2 + floor**2
+        information = jac[:, :, n].T @ np.diag(1 / s2) @ jac[:, :, n] + np.diag([0.0, 0.0, depth[n]])
+        information += np.eye(3) * np.trace(information) * uncertainty.INFORMATION_GUARD
+        np.testing.assert_allclose(cov[:, :, n], np.linalg.inv(information), rtol=1e-6, atol=1e-12)
+    assert np.all(np.sqrt(cov[2, 2, ::2]) <= 0.05)  # a depth bounds the z std by its own
+
+
+def test_chi_square_and_posterior_count_the_depth():
+    layout, domain = LAYOUTS["seabed-hub"]
+    p = points_in(domain, 40, 6)
+    readings = physics.field_stacked(layout, p)[0]
+    depth = uncertainty.Depth(p[2] + 0.1, np.full(40, 0.05))
+    np.testing.assert_allclose(uncertainty.chi_square(layout, p, readings, 0.01, depth=depth), 4.0, rtol=1e-9)
+    cov = uncertainty.fisher_covariance(layout, p, 0.01, depth_information=depth.information)
+    median, std, _ = uncertainty.posterior_median(layout, domain, readings, p, cov, 0.01, depth=depth)
+    # The field says z, the depth z + 0.1: the posterior lies between, nearer the more precise.
+    field_std = np.sqrt(uncertainty.fisher_covariance(layout, p, 0.01)[2, 2])
+    expected = p[2] + 0.1 * field_std**2 / (field_std**2 + 0.05**2)
+    inside = np.all((p > np.asarray(domain.min)[:, None] + 1) & (p < np.asarray(domain.max)[:, None] - 1), axis=0)
+    assert np.all(np.abs(median[2] - expected)[inside] < 0.3 * np.sqrt(cov[2, 2, inside]))

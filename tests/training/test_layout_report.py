@@ -23,3 +23,13 @@ def test_report_writes_markdown_json_and_a_map(tmp_path):
     text = path.read_text()
     assert "No unobservable region" in text and "0.5 m:" in text
     assert (tmp_path / "bound.png").stat().st_size > 10_000 and (tmp_path / "report.json").is_file()
+
+
+def test_a_floor_marks_where_the_seawater_layout_stops_working(tmp_path):
+    layout, domain, _ = layouts.load("paper-seawater")  # fields of 9 uV/m and more in its domain
+    quiet = analyse(layout, domain, 0.01, points_per_axis=11, noise_floor=1e-6)
+    loud = analyse(layout, domain, 0.01, points_per_axis=11, noise_floor=2e-5)
+    assert quiet["below_floor_share"] == 0 < loud["below_floor_share"] < 1
+    assert loud["percentiles"][50] > quiet["percentiles"][50] > analyse(layout, domain, 0.01, 11)["percentiles"][50]
+    text = report("paper-seawater", 0.01, tmp_path, points_per_axis=11, noise_floor=2e-5).read_text()
+    assert "Sensor noise floor 2e-05 V/m" in text and "below-noise-floor" in text
