@@ -138,13 +138,17 @@ def vectors(body: dict, key: str, max_rows: int) -> np.ndarray:
     return _as_vectors(_rows(body, key, max_rows, "[x, y, z] rows"), key)
 
 
-def timed_vectors(body: dict, key: str, max_rows: int, vector_key: str) -> tuple[np.ndarray, np.ndarray]:
-    """body[key] as a list of {"t": seconds, vector_key: [a, b, c]}: (N,) times and (N, 3) vectors."""
+def timed_vectors(
+    body: dict, key: str, max_rows: int, vector_key: str, optional: frozenset[str] = frozenset()
+) -> tuple[np.ndarray, np.ndarray]:
+    """body[key] as a list of {"t": seconds, vector_key: [a, b, c]} (and any of `optional`):
+    (N,) times and (N, 3) vectors."""
     value = _rows(body, key, max_rows, f'{{"t": ..., "{vector_key}": [x, y, z]}} objects')
     expected = {"t", vector_key}
     for i, item in enumerate(value):
-        if not isinstance(item, dict) or item.keys() != expected:
-            raise ApiError(422, f"{key!r} item {i} must be an object with exactly the keys 't' and {vector_key!r}")
+        if not isinstance(item, dict) or not expected <= item.keys() <= expected | optional:
+            also = f" (and optionally {', '.join(map(repr, sorted(optional)))})" if optional else ""
+            raise ApiError(422, f"{key!r} item {i} must be an object with the keys 't' and {vector_key!r}{also}")
     times = [item["t"] for item in value]
     kinds = set(map(type, times))
     if not kinds <= NUMBER_TYPES:
@@ -215,6 +219,62 @@ def optional_noise(body: dict, default: float) -> float:
     if type(value) not in NUMBER_TYPES or not (0 <= value <= 1):
         raise ApiError(422, "'noise' must be a number from 0 to 1 (relative noise, 0.05 = 5 %)")
     return float(value)
+
+
+def optional_floor(body: dict) -> float:
+    """The sensor's absolute noise floor in V/m, 0 when absent."""
+    value = body.get("noise_floor", 0.0)
+    if value is None:
+        return 0.0
+    if type(value) not in NUMBER_TYPES or not (0 <= value < float("inf")):
+        raise ApiError(422, "'noise_floor' must be a finite number >= 0 (V/m)")
+    return float(value)
+
+
+def _numbers(value, key: str, count: int, nullable: bool) -> np.ndarray:
+    """A list of `count` numbers (null: NaN, where `nullable`) as float64."""
+    if not isinstance(value, list) or len(value) != count:
+        raise ApiError(422, f"{key!r} must be a list of {count} numbers, one per reading")
+    allowed = NUMBER_TYPES | ({type(None)} if nullable else set())
+    if not set(map(type, value)) <= allowed:
+        raise ApiError(422, f"{key!r} must hold numbers{' or null (no value for that row)' if nullable else ''}")
+    try:
+        array = np.array([np.nan if v is None else v for v in value], dtype=np.float64)
+    except OverflowError:
+        raise ApiError(422, f"{key!r} holds an integer beyond float64") from None
+    if np.isinf(array).any():
+        raise ApiError(422, f"{key!r} row {int(np.argmax(np.isinf(array)))} is not finite")
+    return array
+
+
+def _std(value, key: str, count: int) -> float | np.ndarray:
+    """A std in m: a number, or a list of one per reading; every one finite and > 0."""
+    std = float(value) if type(value) in NUMBER_TYPES else _numbers(value, key, count, nullable=False)
+    if not np.all(np.isfinite(std) & (np.asarray(std) > 0)):
+        raise ApiError(422, f"{key!r} must be finite and > 0 (m)")
+    return std
+
+
+def depth_aiding(body: dict, count: int, site) -> tuple[np.ndarray | None, float | np.ndarray | None]:
+    """`z` (local, m) or `depth` (m below the surface, through `site`) aligned with the readings, with
+    `z_std` / `depth_std` (a number or one per reading): (z with NaN where a row has none, its std),
+    or (None, None) when the body states neither."""
+    if "z" in body and "depth" in body:
+        raise ApiError(422, "give 'z' (local) or 'depth' (below the surface), not both")
+    key = "depth" if "depth" in body else "z"
+    other = "z_std" if key == "depth" else "depth_std"
+    if other in body:
+        raise ApiError(422, f"{other!r} goes with {other.removesuffix('_std')!r}, not {key!r}")
+    if body.get(key) is None:
+        if body.get(f"{key}_std") is not None:
+            raise ApiError(422, f"'{key}_std' needs {key!r}")
+        return None, None
+    if key == "depth" and site is None:
+        raise ApiError(422, "'depth' needs a site (EFILN_SITE_ORIGIN) to become a local z; send 'z' instead")
+    values = _numbers(body[key], key, count, nullable=True)
+    std = body.get(f"{key}_std")
+    std = None if std is None else _std(std, f"{key}_std", count)
+    return (site.z_of_depth(values) if key == "depth" else values), std
 
 
 def unknown_keys(body: dict, allowed: set[str]) -> None:

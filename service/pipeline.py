@@ -84,6 +84,20 @@ class Job:
     refine: bool
     noise: float
     extra: dict[str, Any] = field(default_factory=dict)
+    noise_floor: float = 0.0  # V/m, the sensor's absolute noise
+    z: np.ndarray | None = None  # (N,) measured local z, NaN where a row has none
+    z_std: float | np.ndarray | None = None
+
+    @property
+    def plain(self) -> bool:
+        """Neither a floor nor a depth: the batcher may share the solver call with others."""
+        return self.z is None and self.noise_floor == 0
+
+    def localize(self) -> Fixes:
+        """The solver's call for this job, in the calling thread."""
+        return self.served.localizer.localize(
+            self.fields, self.refine, self.noise, self.noise_floor, self.z, self.z_std
+        )
 
 
 Decode = Callable[[bytes], Job]
@@ -94,11 +108,12 @@ async def solve(request: Request, job: Job) -> Fixes:
     """Fixes for one job on the event loop: batched with others when small; else
     in a worker thread, a few at a time (shared by every route that localizes)."""
     state = request.app.state
-    localizer = job.served.localizer
     if len(job.fields) <= state.settings.inline_rows:
-        return await state.batcher.localize(localizer, job.fields, job.refine, job.noise)
+        if job.plain:
+            return await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
+        return job.localize()
     async with state.localize_slots:
-        return await run_in_threadpool(localizer.localize, job.fields, job.refine, job.noise)
+        return await run_in_threadpool(job.localize)
 
 
 async def localize(request: Request, raw: bytes, decode: Decode, encode: Encode, status: int) -> Response:
@@ -116,7 +131,7 @@ def _whole(request: Request, raw: bytes, decode: Decode, encode: Encode, status:
     """Decode, solve and encode in the calling thread: for bodies too large for the event loop."""
     job = decode(raw)
     with refused("fields", status):
-        fixes = job.served.localizer.localize(job.fields, job.refine, job.noise)
+        fixes = job.localize()
     return _encode(request, job, fixes, encode, status)
 
 

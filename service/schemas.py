@@ -42,6 +42,17 @@ class LocalizeRequest(BaseModel):
     model: ModelSelector = None
     refine: bool = Field(True, description="physics refinement on the forward model; false: the network's own answer")
     noise: float | None = Field(None, ge=0, le=1, description="relative noise of the readings (0.05 = 5 %), for std")
+    noise_floor: float | None = Field(
+        None, ge=0, description="absolute sensor noise, V/m: sigma_i^2 = (noise |E_i|)^2 + noise_floor^2"
+    )
+    z: list[float | None] | None = Field(
+        None, description="measured local z per reading, m (null: none for that row); aligned with fields"
+    )
+    z_std: float | list[float] | None = Field(None, description="std of z, m: a number or one per reading (0.05)")
+    depth: list[float | None] | None = Field(
+        None, description="measured depth per reading, m below the surface (instead of z; needs a site)"
+    )
+    depth_std: float | list[float] | None = Field(None, description="std of depth, m: a number or one per reading")
 
 
 class LocalizeResponse(BaseModel):
@@ -122,6 +133,10 @@ class TimedReading(BaseModel):
     model_config = ConfigDict(extra="forbid")
     t: float = Field(description="time of the reading, s (Unix epoch seconds from the vehicle's clock)")
     field: Vector = Field(description="[Ex, Ey, Ez] in V/m")
+    z: float | None = Field(None, description="measured local z, m")
+    z_std: float | None = Field(None, gt=0, description="std of z, m (0.05)")
+    depth: float | None = Field(None, description="measured depth, m below the surface (instead of z; needs a site)")
+    depth_std: float | None = Field(None, gt=0, description="std of depth, m (0.05)")
 
 
 class IngestRequest(BaseModel):
@@ -133,6 +148,7 @@ class IngestRequest(BaseModel):
     noise: float | None = Field(
         None, ge=0, le=1, description="relative noise of the readings; EFILN_INGEST_NOISE otherwise"
     )
+    noise_floor: float | None = Field(None, ge=0, description="absolute sensor noise, V/m (as on /v1/localize)")
 
 
 class GeoPoint(BaseModel):
@@ -288,6 +304,7 @@ class V2RequestedOutput(BaseModel):
 class V2Parameters(BaseModel):
     refine: bool = Field(True, description="as on /v1/localize")
     noise: float | None = Field(None, ge=0, le=1, description="as on /v1/localize; EFILN_DEFAULT_NOISE when absent")
+    noise_floor: float | None = Field(None, ge=0, description="as on /v1/localize: absolute sensor noise, V/m")
     binary_data_output: bool = Field(False, description="every output as binary tensor data")
 
 

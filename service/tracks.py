@@ -54,6 +54,9 @@ def ingest(
     times: np.ndarray,
     fields: np.ndarray,
     noise: float,
+    noise_floor: float = 0.0,
+    z: np.ndarray | None = None,
+    z_std: np.ndarray | None = None,
 ) -> Ingested:
     """Localize one batch (checked readings, any order), filter it onto the target's track and store both."""
     # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
@@ -64,7 +67,9 @@ def ingest(
     order = order[keep]
     t_sorted, m_sorted = times[order], fields[order]
 
-    fixes = served.localizer.localize(m_sorted, True, noise)
+    z_sorted = None if z is None else z[order]
+    std_sorted = None if z_std is None else z_std[order]
+    fixes = served.localizer.localize(m_sorted, True, noise, noise_floor, z_sorted, std_sorted)
     bad = fixes.first_unanswerable()
     if bad is not None:
         raise Unanswerable(int(order[bad]), "answer in float64")

@@ -12,7 +12,7 @@ from efiln.solver import Fixes
 
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR, route_class=body.PlainRoute)
 
-ALLOWED = {"fields", "model", "refine", "noise"}
+ALLOWED = {"fields", "model", "refine", "noise", "noise_floor", "z", "z_std", "depth", "depth_std"}
 
 
 @router.post(
@@ -31,7 +31,10 @@ async def localize(request: Request):
         fields = body.vectors(payload, "fields", settings.max_rows)
         refine = body.optional_bool(payload, "refine", True)
         noise = body.optional_noise(payload, settings.default_noise)
-        return pipeline.Job(resolve_model(request, body.optional_model(payload)), fields, refine, noise)
+        served = resolve_model(request, body.optional_model(payload))
+        z, z_std = body.depth_aiding(payload, len(fields), settings.site_for(served.name))
+        floor = body.optional_floor(payload)
+        return pipeline.Job(served, fields, refine, noise, noise_floor=floor, z=z, z_std=z_std)
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes, settings.valid_max_std)}

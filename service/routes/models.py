@@ -68,7 +68,7 @@ def versions_of(registry: Registry, name: str) -> dict[int, Served]:
     return versions
 
 
-@router.get("/v1/models", response_model=ModelList)
+@router.get("/v1/models", response_model=ModelList, response_model_exclude_unset=True)
 async def list_models(registry: RegistryDep, settings: SettingsDep):
     """Every served version of every model."""
     return {
@@ -78,7 +78,7 @@ async def list_models(registry: RegistryDep, settings: SettingsDep):
     }
 
 
-@router.get("/v1/models/{name}", response_model=ModelVersions, responses=ERRORS)
+@router.get("/v1/models/{name}", response_model=ModelVersions, responses=ERRORS, response_model_exclude_unset=True)
 async def model_versions(name: str, registry: RegistryDep, settings: SettingsDep):
     """That name's versions, newest first, and which is the default."""
     versions = versions_of(registry, name)
@@ -89,7 +89,12 @@ async def model_versions(name: str, registry: RegistryDep, settings: SettingsDep
     }
 
 
-@router.get("/v1/models/{name}/versions/{version}", response_model=ModelInfo, responses=ERRORS)
+@router.get(
+    "/v1/models/{name}/versions/{version}",
+    response_model=ModelInfo,
+    responses=ERRORS,
+    response_model_exclude_unset=True,
+)
 async def model_version(name: str, version: str, registry: RegistryDep, settings: SettingsDep):
     """One version's ModelInfo."""
     versions_of(registry, name)

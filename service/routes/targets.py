@@ -33,13 +33,32 @@ from efiln.service.schemas import (
     request_body,
 )
 from efiln.service.store import StoreUnavailable, UnknownTarget
-from efiln.solver import check_readings
+from efiln.solver import DEFAULT_Z_STD, check_readings
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
 TargetId = Annotated[str, Path(pattern=r"^[A-Za-z0-9._:-]{1,128}$", description="letters, digits and . _ : -")]
 Kind = Annotated[Literal["raw", "filtered"], Query(description="raw fixes or the filtered track")]
 RETRY_AFTER_S = "5"
+AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may carry besides t and field
+
+
+def reading_depths(readings: list[dict], site) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each reading's own z or depth (NaN where it has none) and std; (None, None) when none has one."""
+    if not any(AIDING & item.keys() for item in readings):
+        return None, None
+    z, std = np.full(len(readings), np.nan), np.full(len(readings), DEFAULT_Z_STD)
+    for i, item in enumerate(readings):
+        try:
+            one = {k: [v] if k in ("z", "depth") and v is not None else v for k, v in item.items() if k in AIDING}
+            value, spread = body.depth_aiding(one, 1, site)
+        except ApiError as exc:
+            raise ApiError(exc.status, f"'readings' item {i}: {exc.detail}") from None
+        if value is not None:
+            z[i] = value[0]
+            if spread is not None:
+                std[i] = float(np.asarray(spread).reshape(-1)[0])
+    return z, std
 
 
 async def in_store(work, *args):
@@ -66,14 +85,17 @@ async def ingest(target_id: TargetId, request: Request, resolve: ResolverDep, se
     """Localize and store a batch of one target's readings, and advance its track."""
     raw = await pipeline.read_body(request)
 
-    def decode(raw: bytes) -> tuple[Served, np.ndarray, np.ndarray, float]:
+    def decode(raw: bytes) -> tuple[Served, np.ndarray, np.ndarray, float, dict]:
         payload = body.parse_json_object(raw)
-        body.unknown_keys(payload, {"readings", "model", "noise"})
-        times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field")
+        body.unknown_keys(payload, {"readings", "model", "noise", "noise_floor"})
+        times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field", AIDING)
         noise = body.optional_noise(payload, settings.ingest_noise)
         with pipeline.refused("readings", 422):
             check_readings(fields)
-        return resolve(body.optional_model(payload)), times, fields, noise
+        served = resolve(body.optional_model(payload))
+        aiding = {"noise_floor": body.optional_floor(payload)}
+        aiding["z"], aiding["z_std"] = reading_depths(payload["readings"], settings.site_for(served.name))
+        return served, times, fields, noise, aiding
 
     # A large body is decoded in a worker thread too. A few batches at a time
     # (EFILN_INGEST_CONCURRENCY): more would only fight over the GIL.
@@ -81,7 +103,10 @@ async def ingest(target_id: TargetId, request: Request, resolve: ResolverDep, se
     async with request.app.state.ingest_slots:
         if decoded is None:
             decoded = await run_in_threadpool(decode, raw)
-        result = await in_store(tracks.ingest, store, settings.filter_params, target_id, *decoded)
+        served, times, fields, noise, aiding = decoded
+        result = await in_store(
+            lambda: tracks.ingest(store, settings.filter_params, target_id, served, times, fields, noise, **aiding)
+        )
     request.scope["efiln.rows"] = result.readings
     return answer(result.to_json(settings), status_code=201)
 

@@ -4,8 +4,8 @@ A model is a bundle name; its versions are the bundle versions. `infer` takes
 one input tensor `fields` of shape [N, 3] (FP32 or FP64) and returns
 `positions` [N, 3], `std` [N, 3], `residual` [N] (FP64), `in_domain` [N]
 (BOOL), `flags` [N] (BYTES, comma-separated) and `valid` [N] (BOOL).
-Request parameters `refine` (bool) and `noise` (number) mean what they mean
-on /v1/localize.
+Request parameters `refine` (bool), `noise` and `noise_floor` (numbers) mean
+what they mean on /v1/localize.
 
 Tensor data may come as JSON (flat or nested, row-major) or in the binary
 tensor extension (`Inference-Header-Content-Length`: a JSON header followed
@@ -152,8 +152,13 @@ async def _infer(request: Request, served: Served, settings) -> Response:
         request_json, tail = _split_body(raw, header_length)
         fields = _fields(request_json, tail, settings.max_rows)
         refine, noise = _parameters(request_json, settings.default_noise)
+        try:
+            floor = body.optional_floor(_object(request_json, "parameters", "'parameters'"))
+        except ApiError as exc:
+            raise V2Error(400, f"parameter {exc.detail}") from None
         asked = _requested(request_json)
-        return pipeline.Job(served, fields, refine, noise, {"asked": asked, "id": request_json.get("id")})
+        extra = {"asked": asked, "id": request_json.get("id")}
+        return pipeline.Job(served, fields, refine, noise, extra, noise_floor=floor)
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         values, rows = pipeline.outputs(fixes, settings.valid_max_std), len(job.fields)
