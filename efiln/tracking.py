@@ -49,20 +49,20 @@ START_PROBABILITIES = (0.5, 0.5)
 
 
 class FilterParams(BaseModel):
-    process_noise: float = Field(
-        0.01, gt=0, description="quiet model: white-acceleration spectral density, m^2/s^3"
-    )
+    process_noise: float = Field(0.01, gt=0, description="quiet model: white-acceleration spectral density, m^2/s^3")
     manoeuvre_noise: float = Field(
         1.0, gt=0, description="manoeuvre model: white-acceleration spectral density, m^2/s^3"
     )
     quiet_sojourn_s: float = Field(30.0, gt=0, description="mean time in the quiet model before a manoeuvre, s")
-    manoeuvre_sojourn_s: float = Field(2.0, gt=0, description="mean duration of a manoeuvre, s")
+    manoeuvre_sojourn_s: float = Field(5.0, gt=0, description="mean duration of a manoeuvre, s")
     initial_speed_std: float = Field(2.0, gt=0, description="prior std of each velocity component at a (re)start, m/s")
     gate: float = Field(DEFAULT_GATE, gt=0, description="Mahalanobis d^2 above which a fix is rejected as an outlier")
     reset_after: int = Field(5, ge=1, description="consecutive rejected fixes that restart the filter")
     max_gap_s: float = Field(10.0, gt=0, description="a longer gap between fixes restarts the filter")
     min_std: float = Field(
-        1e-3, gt=0, description="floor on a fix's std along any direction, m (a noise-free fix is not infinitely precise)"
+        1e-3,
+        gt=0,
+        description="floor on a fix's std along any direction, m (a noise-free fix is not infinitely precise)",
     )
     max_std: float = Field(
         50.0,

@@ -202,7 +202,10 @@ def test_a_state_survives_json_exactly_and_a_rebuilt_filter_reruns_to_the_bit():
     for k in (0, 17, 40, 78):
         assert TrackState.from_dict(states[k]).to_dict() == states[k]
         rebuilt = TrackFilter(FilterParams(), TrackState.from_dict(states[k]))
-        again = [rebuilt.update(tk, z, c) for tk, z, c in zip(t[k + 1 :].tolist(), fixes[k + 1 :], covs[k + 1 :])]
+        again = [
+            rebuilt.update(tk, z, c)
+            for tk, z, c in zip(t[k + 1 :].tolist(), fixes[k + 1 :], covs[k + 1 :], strict=True)
+        ]
         assert again == estimates[k + 1 :]
         assert rebuilt.state.to_dict() == states[-1]
     assert estimate_of(TrackState.from_dict(states[30])) == estimates[30]

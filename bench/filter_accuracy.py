@@ -1,0 +1,282 @@
+"""The tracking filter and smoother, measured in-process against the truth and the PCRB.
+
+    python bench/filter_accuracy.py [--seeds 5] [--grid]
+
+Per trajectory (the paper's spiral as `efiln simulate` flies it, the circle, a
+survey with 90-degree turns: legs of 60 m, 12 m apart, at z = 40 m, and a
+straight run across the midplane z = 50), at 1.5 m/s, 10 Hz, 5 % noise, once
+per seed: readings from `physics.field` with 5 % relative noise, localized by
+the committed bundle models/efiln/2 (noise = 0.05); each fix's covariance is
+the Cramer-Rao covariance at the fix. Then:
+
+- today's filter (`git show 5c00115:efiln/tracking.py`, per-axis, fed the
+  localizer's per-axis std as the service does; copied below as the baseline),
+- the IMM filter (`efiln.tracking.TrackFilter`, fed the 3x3 covariance) and
+  the smoother over all of its per-fix states (`efiln.tracking.smooth`);
+
+per-axis MAE and RMSE of raw, baseline, filtered and smoothed fixes, the
+average NEES of the filtered fixes with their own `cov`, restarts after the
+first fix, and the PCRB of the trajectory: the information-form recursion
+J_{k+1} = (Q + F J_k^-1 F')^-1 + H' R_k^-1 H with R_k the Cramer-Rao
+covariance at the TRUE position and Q the IMM's quiet model (`process_noise`),
+J_0 from the first fix and the velocity prior. It shares nothing with the
+filter's code but the trajectory. The table shows the worst seed of each
+figure (the largest error, NEES farthest from 3).
+
+--grid runs a few process-noise settings over all trajectories (the tuning,
+one setting for all of them) and prints the criteria of each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import itertools
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from efiln import physics, trajectories, uncertainty  # noqa: E402
+from efiln.bundle import load_bundle  # noqa: E402
+from efiln.solver import Localizer  # noqa: E402
+from efiln.tracking import FilterParams, TrackFilter, smooth  # noqa: E402
+
+NOISE, RATE, SPEED = 0.05, 10.0, 1.5
+BUNDLE = ROOT / "models" / "efiln" / "2"
+PATHS = {
+    "spiral": trajectories.spiral,
+    "circle": trajectories.circle,
+    "survey": trajectories.survey,
+    "straight": functools.partial(trajectories.straight, z0=25.0, z1=75.0),
+    "midplane": functools.partial(trajectories.straight, z0=50.0, z1=50.0),
+}
+
+
+# --- Today's filter, the baseline (efiln/tracking.py at 5c00115, trimmed to the algebra) ----------
+
+
+class BaselineFilter:
+    """Per-axis constant-velocity Kalman filter with std-only fixes, as the service ran it."""
+
+    def __init__(self, q=0.02, v0=2.0, gate=16.3, reset_after=5, max_gap_s=10.0, min_std=1e-3):
+        self.q, self.v0, self.gate, self.reset_after, self.max_gap_s, self.min_std = (
+            q,
+            v0,
+            gate,
+            reset_after,
+            max_gap_s,
+            min_std,
+        )
+        self.t: float | None = None
+        self.x = [0.0] * 3
+        self.v = [0.0] * 3
+        self.c = [[0.0, 0.0, 0.0] for _ in range(3)]
+        self.rejected = 0
+
+    def restart(self, t, z, std):
+        self.t, self.x, self.v, self.rejected = t, list(z), [0.0] * 3, 0
+        self.c = [[sd * sd, 0.0, self.v0**2] for sd in std]
+        return "reset"
+
+    def update(self, t, z, std):
+        std = [max(sd, self.min_std) for sd in std]
+        if self.t is None or t - self.t > self.max_gap_s:
+            return self.restart(t, z, std)
+        dt = t - self.t
+        q11, q12, q22 = self.q * dt**3 / 3, self.q * dt**2 / 2, self.q * dt
+        pred, d2 = [], 0.0
+        for a in range(3):
+            pxx, pxv, pvv = self.c[a]
+            x = self.x[a] + self.v[a] * dt
+            pxx, pxv, pvv = pxx + 2 * dt * pxv + dt * dt * pvv + q11, pxv + dt * pvv + q12, pvv + q22
+            s = pxx + std[a] ** 2
+            d2 += (z[a] - x) ** 2 / s
+            pred.append((x, pxx, pxv, pvv, z[a] - x, s))
+        self.t = t
+        if d2 > self.gate:
+            self.rejected += 1
+            if self.rejected >= self.reset_after:
+                return self.restart(t, z, std)
+            for a, (x, pxx, pxv, pvv, _, _) in enumerate(pred):
+                self.x[a], self.c[a] = x, [pxx, pxv, pvv]
+            return "gated"
+        self.rejected = 0
+        for a, (x, pxx, pxv, pvv, nu, s) in enumerate(pred):
+            kx, kv = pxx / s, pxv / s
+            self.x[a], self.v[a] = x + kx * nu, self.v[a] + kv * nu
+            self.c[a] = [pxx - kx * pxx, pxv - kx * pxv, pvv - kv * pxv]
+        return ""
+
+
+# --- The runs -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Flight:
+    times: np.ndarray  # (N,)
+    truth: np.ndarray  # (N, 3)
+    fixes: np.ndarray  # (N, 3)
+    std: np.ndarray  # (N, 3) the localizer's
+    cov: np.ndarray  # (N, 3, 3) Cramer-Rao at the fix
+    cov_truth: np.ndarray  # (N, 3, 3) Cramer-Rao at the truth (the PCRB's R_k)
+    baseline: np.ndarray  # (N, 3) today's filter's positions
+
+
+def baseline(times: np.ndarray, fixes: np.ndarray, std: np.ndarray) -> np.ndarray:
+    f = BaselineFilter()
+    out = []
+    for t, z, sd in zip(times.tolist(), fixes.tolist(), std.tolist(), strict=True):
+        f.update(t, z, sd)
+        out.append(list(f.x))
+    return np.array(out)
+
+
+def flights(seeds: int) -> dict[str, list[Flight]]:
+    bundle = load_bundle(BUNDLE)
+    localizer = Localizer.from_bundle(bundle)
+    out: dict[str, list[Flight]] = {}
+    for name, path in PATHS.items():
+        times, truth = trajectories.fly(path, bundle.domain, SPEED, RATE)
+        cov_truth = np.moveaxis(uncertainty.fisher_covariance(bundle.layout, truth.T.copy(), NOISE), -1, 0)
+        out[name] = []
+        for seed in range(seeds):
+            readings = physics.add_noise(physics.field(bundle.layout, truth), NOISE, np.random.default_rng(seed))
+            fixes = localizer.localize(readings, True, NOISE)
+            cov = np.moveaxis(uncertainty.fisher_covariance(bundle.layout, fixes.positions.T.copy(), NOISE), -1, 0)
+            base = baseline(times, fixes.positions, fixes.std)
+            out[name].append(Flight(times, truth, fixes.positions, fixes.std, cov, cov_truth, base))
+    return out
+
+
+def pcrb(flight: Flight, params: FilterParams) -> np.ndarray:
+    """Per-axis position variance bounds (N, 3) under the quiet constant-velocity model."""
+    h = np.hstack([np.eye(3), np.zeros((3, 3))])
+    j = np.zeros((6, 6))
+    j[:3, :3] = np.linalg.inv(flight.cov_truth[0])
+    j[3:, 3:] = np.eye(3) / params.initial_speed_std**2
+    bounds = [np.diag(np.linalg.inv(j))[:3]]
+    for k in range(1, len(flight.times)):
+        dt = flight.times[k] - flight.times[k - 1]
+        f = np.eye(6) + np.diag([dt] * 3, 3)
+        q = params.process_noise * np.block(
+            [[dt**3 / 3 * np.eye(3), dt**2 / 2 * np.eye(3)], [dt**2 / 2 * np.eye(3), dt * np.eye(3)]]
+        )
+        j = np.linalg.inv(q + f @ np.linalg.inv(j) @ f.T) + h.T @ np.linalg.inv(flight.cov_truth[k]) @ h
+        bounds.append(np.diag(np.linalg.inv(j))[:3])
+    return np.array(bounds)
+
+
+def errors(est: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
+    e = est - truth
+    return {"mae": np.abs(e).mean(axis=0), "rmse": np.sqrt((e * e).mean(axis=0))}
+
+
+def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> dict:
+    track = TrackFilter(params)
+    filtered, states = [], []
+    started = time.perf_counter()
+    for t, z, c in zip(flight.times.tolist(), flight.fixes, flight.cov, strict=True):
+        filtered.append(track.update(t, z, c))
+        states.append(track.state.to_dict())
+    per_fix = (time.perf_counter() - started) / len(flight.times)
+    smoothed = smooth(states, params)
+    pos = np.array([e.position for e in filtered])
+    e = pos - flight.truth
+    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(np.array([f.cov for f in filtered])), e)
+    out = {
+        "raw": errors(flight.fixes, flight.truth),
+        "baseline": errors(flight.baseline, flight.truth),
+        "filtered": errors(pos, flight.truth),
+        "smoothed": errors(np.array([s.position for s in smoothed]), flight.truth),
+        "nees": float(nees.mean()),
+        "resets": sum("reset" in f.flags for f in filtered[1:]),
+        "gated": sum("gated" in f.flags for f in filtered),
+        "mode": np.array([f.mode_probability for f in filtered]),
+        "us_per_fix": per_fix * 1e6,
+    }
+    if bound is not None:
+        out["pcrb"] = np.sqrt(bound.mean(axis=0))
+        out["ratio"] = out["filtered"]["rmse"] / out["pcrb"]
+    return out
+
+
+def worst(runs: list[dict]) -> dict:
+    """Per figure, the worst seed: largest errors and ratios, NEES farthest from 3, most resets."""
+    w: dict = {}
+    for kind in ("raw", "baseline", "filtered", "smoothed"):
+        w[kind] = {m: np.max([r[kind][m] for r in runs], axis=0) for m in ("mae", "rmse")}
+    w["nees"] = max((r["nees"] for r in runs), key=lambda n: abs(n - 3))
+    w["resets"] = max(r["resets"] for r in runs)
+    w["gated"] = max(r["gated"] for r in runs)
+    w["us_per_fix"] = float(np.mean([r["us_per_fix"] for r in runs]))
+    # the smoother's gain, per seed then worst: smoothed / filtered MAE per axis
+    w["smooth_share"] = np.max([r["smoothed"]["mae"] / r["filtered"]["mae"] for r in runs], axis=0)
+    if "pcrb" in runs[0]:
+        w["pcrb"] = np.min([r["pcrb"] for r in runs], axis=0)  # the same for every seed (truth only)
+        w["ratio"] = np.max([r["ratio"] for r in runs], axis=0)
+        w["ratio_min"] = np.min([r["ratio"] for r in runs], axis=0)
+    return w
+
+
+def fmt(v: np.ndarray) -> str:
+    return " ".join(f"{x:.3f}" for x in v)
+
+
+def report(params: FilterParams, data: dict[str, list[Flight]]) -> None:
+    print(f"params: {params.model_dump()}")
+    print(f"{NOISE:.0%} noise, {RATE:g} Hz, {SPEED} m/s, {len(next(iter(data.values())))} seeds: worst seed per figure")
+    for name, runs in data.items():
+        bound = pcrb(runs[0], params)
+        w = worst([measure(f, params, bound) for f in runs])
+        print(f"\n{name} ({len(runs[0].times)} fixes, {w['us_per_fix']:.0f} us per filter step)")
+        print("                     MAE x y z (m)          RMSE x y z (m)")
+        for kind in ("raw", "baseline", "filtered", "smoothed"):
+            print(f"  {kind:<10} {fmt(w[kind]['mae']):>24}   {fmt(w[kind]['rmse']):>24}")
+        print(f"  smoothed / filtered MAE: {fmt(w['smooth_share'])}")
+        print(f"  PCRB (quiet model Q) RMS: {fmt(w['pcrb'])}; filtered RMSE / PCRB: {fmt(w['ratio'])} ")
+        print(f"     (best seed {fmt(w['ratio_min'])})")
+        print(f"  average NEES (filtered, own cov): {w['nees']:.2f}; resets: {w['resets']}; gated: {w['gated']}")
+
+
+def grid(data: dict[str, list[Flight]]) -> None:
+    data = {n: runs for n, runs in data.items() if n != "midplane"}  # degenerate: no bound to be near
+    settings = itertools.product((0.002, 0.005, 0.01, 0.02), (0.3, 1.0, 3.0), (30.0,), (2.0, 5.0))
+    bounds: dict[float, dict[str, np.ndarray]] = {}
+    print(
+        "q_quiet q_manoeuvre sojourns | filtered RMSE/PCRB, NEES per trajectory | spiral smoothed/filtered | "
+        "survey MAE | spiral filtered (today)"
+    )
+    for q, qm, quiet, man in settings:
+        params = FilterParams(process_noise=q, manoeuvre_noise=qm, quiet_sojourn_s=quiet, manoeuvre_sojourn_s=man)
+        if q not in bounds:
+            bounds[q] = {n: pcrb(runs[0], params) for n, runs in data.items()}
+        ws = {n: worst([measure(f, params, bounds[q][n]) for f in runs]) for n, runs in data.items()}
+        print(
+            f"{q:<7} {qm:<11} {quiet:g}/{man:g} | "
+            + " ".join(f"{w['ratio_min'].min():.2f}-{w['ratio'].max():.2f},{w['nees']:.2f}" for w in ws.values())
+            + f" | {fmt(ws['spiral']['smooth_share'])} | {fmt(ws['survey']['filtered']['mae'])}"
+            + f" | {fmt(ws['spiral']['filtered']['mae'])} ({fmt(ws['spiral']['baseline']['mae'])})",
+            flush=True,
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--grid", action="store_true", help="run the tuning grid instead of the report")
+    args = parser.parse_args()
+    data = flights(args.seeds)
+    if args.grid:
+        grid(data)
+    else:
+        report(FilterParams(), data)
+
+
+if __name__ == "__main__":
+    main()
