@@ -166,6 +166,9 @@ class Registry:
         for batch in (fields[:1], fields):
             served.localizer.localize(batch, refine=True, noise=0.05)
             served.localizer.localize(batch, refine=False)
+            # depth aiding and a noise floor take loops of their own
+            z = np.full(len(batch), (lo[2] + hi[2]) / 2)
+            served.localizer.localize(batch, refine=True, noise=0.05, noise_floor=1e-9, z=z)
 
     def labels(self) -> set[str]:
         return {f"{name}@{v}" for name, versions in self.models.items() for v in versions}

@@ -186,7 +186,8 @@ def test_warm_compiles_every_loop_a_request_can_reach():
     rng = np.random.default_rng(0)
     for rows in (1, 2, 8, 65, 300):
         fields = physics.field(served.bundle.layout, served.bundle.domain.sample(rows, rng) * 3)  # some far outside
-        for options in ({}, {"refine": False}, {"noise": 0.05}, {"noise": 0}):
+        depth = {"z": np.full(rows, 60.0), "noise_floor": 1e-9}
+        for options in ({}, {"refine": False}, {"noise": 0.05}, {"noise": 0}, depth, {**depth, "noise": 0.05}):
             served.localizer.localize(fields, **options)
     read_only = fields.copy()
     read_only.flags.writeable = False

@@ -46,7 +46,10 @@ async def test_openapi_document_validates_and_describes_the_batch_bodies(client)
     doc = (await client.get("/openapi.json")).json()
     validate(doc)
     body = doc["paths"]["/v1/localize"]["post"]["requestBody"]["content"]["application/json"]["schema"]
-    assert set(body["properties"]) == {"fields", "model", "refine", "noise"}
+    assert set(body["properties"]) == {
+        *("fields", "model", "refine", "noise"),
+        *("noise_floor", "z", "z_std", "depth", "depth_std"),
+    }
     ok = doc["paths"]["/v1/localize"]["post"]["responses"]["200"]["content"]["application/json"]["schema"]
     assert ok == {"$ref": "#/components/schemas/LocalizeResponse"}
     assert {"400", "404", "413", "422"} <= set(doc["paths"]["/v1/localize"]["post"]["responses"])

@@ -136,7 +136,7 @@ async def test_concurrent_batches_of_one_target_are_serialized(make_client, stor
     "payload, status, message",
     [
         ({"readings": []}, 422, "non-empty"),
-        ({"readings": [{"t": 1.0}]}, 422, "exactly the keys"),
+        ({"readings": [{"t": 1.0}]}, 422, "with the keys 't' and 'field'"),
         ({"readings": [{"t": "now", "field": [1, 2, 3]}]}, 422, "must be a number"),
         ({"readings": [{"t": 1.0, "field": [1, 2]}]}, 422, "3 numbers"),
         ({"readings": [{"t": 1.0, "field": [0, 0, 0]}]}, 422, "zero field"),
