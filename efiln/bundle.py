@@ -16,7 +16,7 @@ import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
@@ -24,7 +24,16 @@ from safetensors.numpy import load as load_safetensors
 from safetensors.numpy import save as save_safetensors
 
 from efiln import __version__
-from efiln.network import ACTIVATIONS, INPUT_TRANSFORMS, Architecture, MinMax, Predictor, layer_names
+from efiln.network import (
+    ACTIVATIONS,
+    AMORTIZED_PREFIX,
+    INPUT_TRANSFORMS,
+    AmortizedPredictor,
+    Architecture,
+    MinMax,
+    Predictor,
+    layer_names,
+)
 from efiln.physics import Domain, Layout
 
 MANIFEST = "manifest.json"
@@ -73,6 +82,46 @@ class DomainModel(BaseModel):
     max: tuple[float, float, float]
 
 
+class AmortizedNormalizationModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    features: ScaleModel
+    noise: ScaleModel  # of log10(relative noise level), one column
+    positions: ScaleModel
+
+
+class AmortizedModel(BaseModel):
+    """An optional amortized posterior head: a second network, trained on noisy readings.
+
+    It answers, for a reading at a stated relative noise level inside
+    `noise_levels` (and a noise floor inside `noise_floor`, with a depth only
+    if `depth`), the per-axis posterior median under a uniform prior on the
+    domain (`estimate`), as the minimizer of its `loss`. Its tensors are in
+    the bundle's weights file under the prefix `amortized.`; the first layer
+    takes the input transform's features and one noise column.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    noise_levels: tuple[float, float]  # relative levels, inclusive
+    noise_floor: tuple[float, float] = (0.0, 0.0)  # V/m: absolute floors it was trained for
+    depth: bool = False  # whether it was trained with a measured depth
+    estimate: Literal["posterior-median"] = "posterior-median"
+    loss: Literal["l1"] = "l1"
+    std: Literal["cramer-rao"] = "cramer-rao"  # where its std comes from: the Cramer-Rao covariance at the answer
+    architecture: ArchitectureModel
+    normalization: AmortizedNormalizationModel
+    training: dict[str, Any] = {}
+
+    @field_validator("noise_levels", "noise_floor")
+    @classmethod
+    def ordered_range(cls, value: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+        lo, hi = value
+        if not (0 <= lo <= hi and np.isfinite(hi)):
+            raise ValueError(f"{info.field_name} must be [lo, hi] with 0 <= lo <= hi, finite; got {list(value)}")
+        if info.field_name == "noise_levels" and lo == 0:
+            raise ValueError("noise_levels must start above 0 (the head is conditioned on the log of the level)")
+        return value
+
+
 class Manifest(BaseModel):
     """What `manifest.json` holds; its schema is checked on every load."""
 
@@ -89,6 +138,12 @@ class Manifest(BaseModel):
     metrics: dict[str, Any] = {}
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     code_version: str
+    amortized: AmortizedModel | None = None  # absent from bundles without a head
+
+    def to_json(self) -> str:
+        """The manifest file's text; a bundle without a head has no `amortized` key at all."""
+        exclude = {"amortized"} if self.amortized is None else None
+        return self.model_dump_json(indent=2, exclude=exclude) + "\n"
 
     @field_validator("format")
     @classmethod
@@ -116,6 +171,7 @@ class Bundle:
     predictor: Predictor
     layout: Layout
     domain: Domain
+    amortized: AmortizedPredictor | None = None  # the manifest's `amortized` head, when it has one
 
     @property
     def name(self) -> str:
@@ -159,16 +215,30 @@ def save_bundle(
     training: dict,
     metrics: dict | None = None,
     extra_files: dict[str, bytes] | None = None,
+    amortized: AmortizedModel | None = None,
+    amortized_tensors: dict[str, np.ndarray] | None = None,
 ) -> Path:
     """Write a new version of `name` under `models_root` and return its path.
 
+    With `amortized` (the head's manifest section) and `amortized_tensors`
+    (its layers by layer_names, unprefixed), the head is written beside the
+    network, its tensors prefixed `amortized.` in the same weights file.
     The bundle is assembled in a hidden temporary folder and renamed into
     place, so a reader never sees half a bundle and two writers never share a
     version number.
     """
+    if (amortized is None) != (amortized_tensors is None):
+        raise ValueError("an amortized head needs both its manifest section and its tensors")
+    everything = dict(tensors)
+    if amortized is not None and amortized_tensors is not None:
+        head_arch = Architecture(**amortized.architecture.model_dump())
+        problem = misfit_tensors(amortized_tensors, head_arch, head_arch.inputs + 1)
+        if problem:
+            raise ValueError(f"the amortized head's tensors do not fit its architecture: {problem}")
+        everything.update({AMORTIZED_PREFIX + k: v for k, v in amortized_tensors.items()})
     name_dir = Path(models_root) / name
     name_dir.mkdir(parents=True, exist_ok=True)
-    weights = save_safetensors({k: np.ascontiguousarray(v) for k, v in tensors.items()})
+    weights = save_safetensors({k: np.ascontiguousarray(v) for k, v in everything.items()})
     staging = name_dir / f".staging-{uuid.uuid4().hex}"
     staging.mkdir()
     (staging / WEIGHTS).write_bytes(weights)
@@ -191,8 +261,9 @@ def save_bundle(
             metrics=metrics or {},
             sha256=hashlib.sha256(weights).hexdigest(),
             code_version=code_version(),
+            amortized=amortized,
         )
-        (staging / MANIFEST).write_text(manifest.model_dump_json(indent=2) + "\n")
+        (staging / MANIFEST).write_text(manifest.to_json())
         try:
             os.rename(staging, name_dir / str(version))
             return name_dir / str(version)
@@ -237,6 +308,9 @@ def load_bundle(path: Path | str) -> Bundle:
         tensors = load_safetensors(weights)
     except Exception as exc:  # safetensors raises several types for a damaged file
         raise BundleError(f"{path / WEIGHTS}: not readable safetensors: {exc}") from None
+    head = {k[len(AMORTIZED_PREFIX) :]: v for k, v in tensors.items() if k.startswith(AMORTIZED_PREFIX)}
+    if manifest.amortized is not None:
+        tensors = {k: v for k, v in tensors.items() if not k.startswith(AMORTIZED_PREFIX)}
     problem = misfit_tensors(tensors, arch)
     if problem:
         raise BundleError(f"{path / WEIGHTS}: weights do not fit the architecture: {problem}")
@@ -250,12 +324,34 @@ def load_bundle(path: Path | str) -> Bundle:
         predictor=Predictor(tensors, arch, feature_scale, position_scale),
         layout=Layout.from_dict(manifest.layout),
         domain=Domain.from_dict(manifest.domain.model_dump()),
+        amortized=None if manifest.amortized is None else amortized_head(path, manifest.amortized, head),
     )
 
 
-def misfit_tensors(tensors: dict[str, np.ndarray], arch: Architecture) -> str | None:
-    """What keeps `tensors` from being the network `arch` describes, or None."""
-    sizes = [arch.inputs] + [arch.width] * (arch.hidden_layers + 1) + [3]
+def amortized_head(path: Path, section: AmortizedModel, tensors: dict[str, np.ndarray]) -> AmortizedPredictor:
+    """The manifest's amortized head on its tensors (unprefixed), checked; BundleError naming a misfit."""
+    arch = Architecture(**section.architecture.model_dump())
+    problem = misfit_tensors(tensors, arch, arch.inputs + 1)
+    if problem:
+        raise BundleError(f"{path / WEIGHTS}: the amortized head's weights do not fit its architecture: {problem}")
+    scales = {k: MinMax.from_dict(v.model_dump()) for k, v in section.normalization}
+    if len(scales["features"].min) != arch.inputs or len(scales["noise"].min) != 1 or len(scales["positions"].min) != 3:
+        raise BundleError(f"{path}: the amortized head's normalization does not match its architecture")
+    return AmortizedPredictor(
+        tensors,
+        arch,
+        scales["features"],
+        scales["noise"],
+        scales["positions"],
+        section.noise_levels,
+        section.noise_floor,
+        section.depth,
+    )
+
+
+def misfit_tensors(tensors: dict[str, np.ndarray], arch: Architecture, inputs: int | None = None) -> str | None:
+    """What keeps `tensors` from being the network `arch` describes (with `inputs` columns in), or None."""
+    sizes = [arch.inputs if inputs is None else inputs] + [arch.width] * (arch.hidden_layers + 1) + [3]
     expected: dict[str, tuple[int, ...]] = {}
     for (weight, bias), fan_in, fan_out in zip(layer_names(arch), sizes, sizes[1:], strict=False):
         expected[weight], expected[bias] = (fan_out, fan_in), (fan_out,)
@@ -275,7 +371,7 @@ def update_metrics(path: Path, metrics: dict) -> Manifest:
     manifest = read_manifest(path)
     manifest.metrics.update(metrics)
     tmp = Path(path) / f".{MANIFEST}.{uuid.uuid4().hex}"
-    tmp.write_text(manifest.model_dump_json(indent=2) + "\n")
+    tmp.write_text(manifest.to_json())
     os.replace(tmp, Path(path) / MANIFEST)
     return manifest
 

@@ -128,6 +128,14 @@ def layer_names(arch: Architecture) -> list[tuple[str, str]]:
     return [(f"layers.{2 * i}.weight", f"layers.{2 * i}.bias") for i in range(arch.hidden_layers + 2)]
 
 
+def stored_layers(tensors: dict[str, np.ndarray], arch: Architecture) -> list:
+    """The layers as mlp() takes them, from a bundle's tensors (named as layer_names says).
+
+    C-contiguous (in, out) copies: the layout mlp()'s matmuls run fastest on.
+    """
+    return [(np.ascontiguousarray(tensors[w].T), np.array(tensors[b])) for w, b in layer_names(arch)]
+
+
 def check_architecture(arch: Architecture) -> None:
     if arch.activation not in ACTIVATIONS:
         raise ValueError(f"unknown activation {arch.activation!r}; expected one of {sorted(ACTIVATIONS)}")
@@ -140,6 +148,13 @@ def check_architecture(arch: Architecture) -> None:
 # Rows per pass of the network: a chunk's activations stay in cache
 # (twice as fast at 10,000 rows as one pass; docs/benchmarks.md).
 CHUNK_ROWS = 2048
+
+
+def run_chunked(x: np.ndarray, layers: list, activation) -> np.ndarray:
+    """mlp() over float64 inputs (N, F), in the layers' dtype, CHUNK_ROWS rows a pass; float64 (N, out) back."""
+    x = x.astype(layers[0][0].dtype)
+    chunks = range(0, max(len(x), 1), CHUNK_ROWS)  # at least one, so no rows give (0, 3)
+    return np.concatenate([mlp(x[i : i + CHUNK_ROWS], layers, activation) for i in chunks]).astype(np.float64)
 
 
 class Predictor:
@@ -160,15 +175,78 @@ class Predictor:
         self.arch = arch
         self.feature_scale = feature_scale
         self.position_scale = position_scale
-        # C-contiguous (in, out) copies: the layout mlp()'s matmuls run fastest on.
-        self.layers = [(np.ascontiguousarray(tensors[w].T), np.array(tensors[b])) for w, b in layer_names(arch)]
+        self.layers = stored_layers(tensors, arch)
         self.activation = ACTIVATIONS[arch.activation]
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:
         return self.feature_scale.forward(field_features(fields, self.arch.input_transform))
 
     def predict(self, fields: np.ndarray) -> np.ndarray:
-        x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64)).astype(self.layers[0][0].dtype)
-        chunks = range(0, max(len(x), 1), CHUNK_ROWS)  # at least one, so no rows give (0, 3)
-        scaled = np.concatenate([mlp(x[i : i + CHUNK_ROWS], self.layers, self.activation) for i in chunks])
-        return self.position_scale.inverse(scaled.astype(np.float64))
+        x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64))
+        return self.position_scale.inverse(run_chunked(x, self.layers, self.activation))
+
+
+# --- The amortized posterior head ------------------------------------------------
+# A second network of the same kind, trained on noisy readings: features of
+# the reading and the log of the stated relative noise level in, the per-axis
+# posterior median out (trained with an L1 loss: the minimizer of the expected
+# absolute error, axis by axis, is the posterior median). A bundle keeps its
+# tensors in the same weights file, under this prefix (efiln.bundle).
+AMORTIZED_PREFIX = "amortized."
+
+
+def noise_input(noise: float | np.ndarray, count: int, noise_scale: MinMax) -> np.ndarray:
+    """The head's conditioning column (count, 1): log10 of the relative noise level, min-max scaled."""
+    level = np.broadcast_to(np.asarray(noise, dtype=np.float64), (count,))
+    return noise_scale.forward(np.log10(level)[:, None])
+
+
+class AmortizedPredictor:
+    """The amortized head: (fields, noise level) -> per-axis posterior median, in numpy.
+
+    Inputs: the reading's features (the bundle's input transform, min-max
+    scaled by `feature_scale`) and one more column, noise_input(); the
+    first layer therefore takes arch.inputs + 1 columns. The head answers
+    only for what it was trained on: relative levels in noise_levels, noise
+    floors (V/m) in noise_floor, a measured depth only if `depth`; `covers`
+    says whether a request is its to answer.
+
+    tensors: the head's own, unprefixed (layer_names), weights (out, in).
+    """
+
+    def __init__(
+        self,
+        tensors: dict[str, np.ndarray],
+        arch: Architecture,
+        feature_scale: MinMax,
+        noise_scale: MinMax,
+        position_scale: MinMax,
+        noise_levels: tuple[float, float],
+        noise_floor: tuple[float, float] = (0.0, 0.0),
+        depth: bool = False,
+    ):
+        check_architecture(arch)
+        self.arch = arch
+        self.feature_scale = feature_scale
+        self.noise_scale = noise_scale
+        self.position_scale = position_scale
+        self.noise_levels = (float(noise_levels[0]), float(noise_levels[1]))
+        self.noise_floor = (float(noise_floor[0]), float(noise_floor[1]))
+        self.depth = depth
+        self.layers = stored_layers(tensors, arch)
+        self.activation = ACTIVATIONS[arch.activation]
+
+    def covers(self, noise: float, noise_floor: float = 0.0, depth: bool = False) -> bool:
+        """Whether a request (relative level, floor in V/m, a depth or none) lies inside what it was trained for."""
+        (lo, hi), (floor_lo, floor_hi) = self.noise_levels, self.noise_floor
+        return bool(lo <= noise <= hi and floor_lo <= noise_floor <= floor_hi and (self.depth or not depth))
+
+    def inputs(self, fields: np.ndarray, noise: float | np.ndarray) -> np.ndarray:
+        """(N, F + 1) float64: the scaled features and the noise column."""
+        fields = np.ascontiguousarray(fields, dtype=np.float64)
+        features = self.feature_scale.forward(field_features(fields, self.arch.input_transform))
+        return np.concatenate([features, noise_input(noise, len(fields), self.noise_scale)], axis=1)
+
+    def predict(self, fields: np.ndarray, noise: float | np.ndarray) -> np.ndarray:
+        """(N, 3) positions: the per-axis posterior median for readings at relative noise `noise`."""
+        return self.position_scale.inverse(run_chunked(self.inputs(fields, noise), self.layers, self.activation))

@@ -2,7 +2,15 @@ import numpy as np
 import pytest
 
 from efiln import physics
-from efiln.network import CHUNK_ROWS, Architecture, MinMax, Predictor, field_features, layer_names
+from efiln.network import (
+    CHUNK_ROWS,
+    AmortizedPredictor,
+    Architecture,
+    MinMax,
+    Predictor,
+    field_features,
+    layer_names,
+)
 
 
 def test_minmax_round_trip():
@@ -81,3 +89,42 @@ def test_unknown_activation_is_refused_by_the_predictor():
         Predictor(
             {}, Architecture("raw", 4, 1, "relu6"), MinMax((0.0,) * 3, (1.0,) * 3), MinMax((0.0,) * 3, (1.0,) * 3)
         )
+
+
+def test_amortized_head_runs_its_layers_on_features_and_the_noise_column():
+    """AmortizedPredictor against the layers applied by hand: the scaled features,
+    then log10 of the level scaled over the trained range, one column more in."""
+    arch = Architecture("logdir", 6, 1, "tanh")
+    rng = np.random.default_rng(11)
+    shapes = {"layers.0": (6, 9), "layers.2": (6, 6), "layers.4": (3, 6)}  # (out, in), as a bundle stores them
+    tensors = {f"{k}.weight": rng.uniform(-1, 1, shape).astype(np.float32) for k, shape in shapes.items()}
+    tensors |= {f"{k}.bias": rng.uniform(-0.5, 0.5, shape[0]).astype(np.float32) for k, shape in shapes.items()}
+    fields = physics.field(physics.paper_layout(), rng.uniform(10, 110, (CHUNK_ROWS + 3, 3)))
+    features = field_features(fields, "logdir")
+    scale = MinMax.fit(features, symmetric=True)
+    noise_scale = MinMax((np.log10(0.04),), (np.log10(0.11),), symmetric=True)
+    positions = MinMax((10.0, 10.0, 10.0), (110.0, 110.0, 110.0), symmetric=True)
+    head = AmortizedPredictor(tensors, arch, scale, noise_scale, positions, (0.04, 0.11))
+    for level in (0.04, 0.07, 0.11):
+        column = 2 * (np.log10(level) - np.log10(0.04)) / (np.log10(0.11) - np.log10(0.04)) - 1
+        x = np.concatenate([scale.forward(features), np.full((len(fields), 1), column)], axis=1).astype(np.float32)
+        x = np.tanh(x @ tensors["layers.0.weight"].T + tensors["layers.0.bias"])
+        x = np.tanh(x @ tensors["layers.2.weight"].T + tensors["layers.2.bias"])
+        x = x @ tensors["layers.4.weight"].T + tensors["layers.4.bias"]
+        np.testing.assert_allclose(head.predict(fields, level), positions.inverse(x.astype(np.float64)), atol=1e-4)
+    assert not np.allclose(head.predict(fields, 0.04), head.predict(fields, 0.11))  # the level is an input
+    per_row = head.predict(fields[:2], np.array([0.04, 0.11]))
+    np.testing.assert_array_equal(per_row, [head.predict(fields[:1], 0.04)[0], head.predict(fields[1:2], 0.11)[0]])
+
+
+def test_amortized_head_covers_only_what_it_was_trained_for():
+    arch = Architecture("raw", 2, 0, "tanh")
+    tensors = {"layers.0.weight": np.zeros((2, 4)), "layers.0.bias": np.zeros(2)}
+    tensors |= {"layers.2.weight": np.zeros((3, 2)), "layers.2.bias": np.zeros(3)}
+    unit = MinMax((0.0,) * 3, (1.0,) * 3)
+    head = AmortizedPredictor(tensors, arch, unit, MinMax((-2.0,), (-1.0,)), unit, (0.04, 0.11))
+    assert head.covers(0.04) and head.covers(0.05) and head.covers(0.11)
+    assert not head.covers(0.0) and not head.covers(0.03) and not head.covers(0.12)
+    assert not head.covers(0.05, noise_floor=1e-3) and not head.covers(0.05, depth=True)
+    aided = AmortizedPredictor(tensors, arch, unit, MinMax((-2.0,), (-1.0,)), unit, (0.04, 0.11), (0.0, 1.0), True)
+    assert aided.covers(0.05, noise_floor=0.5, depth=True) and not aided.covers(0.05, noise_floor=2.0)
