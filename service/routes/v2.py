@@ -1,7 +1,9 @@
 """The open inference protocol (KServe v2, also spoken by Triton) over HTTP/REST.
 
 A model is a bundle name; its versions are the bundle versions. `infer` takes
-one input tensor `fields` of shape [N, 3] (FP32 or FP64) and returns
+the input tensor `fields` of shape [N, 3] (FP32 or FP64), and optionally `z`
+of shape [N] (FP32 or FP64; NaN, or null in JSON, where a row has no depth:
+depth aiding in the local frame, its std the parameter `z_std`), and returns
 `positions` [N, 3], `std` [N, 3], `residual` [N] (FP64), `in_domain` [N]
 (BOOL), `flags` [N] (BYTES, comma-separated) and `valid` [N] (BOOL).
 Request parameters `refine` (bool), `noise` and `noise_floor` (numbers) mean
@@ -150,15 +152,21 @@ async def _infer(request: Request, served: Served, settings) -> Response:
 
     def decode(raw: bytes) -> pipeline.Job:
         request_json, tail = _split_body(raw, header_length)
-        fields = _fields(request_json, tail, settings.max_rows)
+        fields, z = _inputs(request_json, tail, settings.max_rows)
         refine, noise = _parameters(request_json, settings.default_noise)
+        params = _object(request_json, "parameters", "'parameters'")
         try:
-            floor = body.optional_floor(_object(request_json, "parameters", "'parameters'"))
+            floor = body.optional_floor(params)
         except ApiError as exc:
             raise V2Error(400, f"parameter {exc.detail}") from None
+        z_std = params.get("z_std")
+        if z_std is not None and not (type(z_std) in body.NUMBER_TYPES and 0 < z_std < float("inf")):
+            raise V2Error(400, "parameter 'z_std' must be a number above 0 (m)")
+        if z_std is not None and z is None:
+            raise V2Error(400, "parameter 'z_std' needs the input 'z'")
         asked = _requested(request_json)
         extra = {"asked": asked, "id": request_json.get("id")}
-        return pipeline.Job(served, fields, refine, noise, extra, noise_floor=floor)
+        return pipeline.Job(served, fields, refine, noise, extra, noise_floor=floor, z=z, z_std=z_std)
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         values, rows = pipeline.outputs(fixes, settings.valid_max_std), len(job.fields)
@@ -190,42 +198,66 @@ def _split_body(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
     return body.parse_json_object(raw[:size]), raw[size:]
 
 
-def _fields(request_json: dict, tail: bytes, max_rows: int) -> np.ndarray:
+def _inputs(request_json: dict, tail: bytes, max_rows: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The `fields` tensor (N, 3) and the optional `z` tensor (N,); binary data lies in the tail in input order."""
     inputs = request_json.get("inputs")
-    if not isinstance(inputs, list) or len(inputs) != 1 or not isinstance(inputs[0], dict):
-        raise V2Error(400, "'inputs' must hold exactly one tensor, 'fields'")
-    tensor = inputs[0]
-    if tensor.get("name") != "fields":
-        raise V2Error(400, f"unknown input {tensor.get('name')!r}; the input is 'fields'")
-    datatype, shape = tensor.get("datatype"), tensor.get("shape")
+    if not isinstance(inputs, list) or not 1 <= len(inputs) <= 2 or not all(isinstance(t, dict) for t in inputs):
+        raise V2Error(400, "'inputs' must hold the tensor 'fields', and optionally 'z'")
+    names = [t.get("name") for t in inputs]
+    unknown = [n for n in names if n not in ("fields", "z")]
+    if unknown or len(set(names)) != len(names) or "fields" not in names:
+        raise V2Error(400, f"inputs {names!r}: 'fields' once, and optionally 'z' once")
+    fields = z = None
+    offset = 0
+    for tensor in inputs:
+        if tensor["name"] == "fields":
+            fields, used = _tensor_values(tensor, tail[offset:], max_rows, columns=3)
+            fields = fields.reshape(-1, 3)
+        else:
+            z, used = _tensor_values(tensor, tail[offset:], max_rows, columns=None)
+        offset += used
+    assert fields is not None
+    if z is not None and len(z) != len(fields):
+        raise V2Error(400, f"'z' has {len(z)} rows; 'fields' has {len(fields)}")
+    return fields, z
+
+
+def _tensor_values(tensor: dict, tail: bytes, max_rows: int, columns: int | None) -> tuple[np.ndarray, int]:
+    """One input's numbers as float64 (flat) and the binary bytes it used; shape [N, columns] or [N]."""
+    name, datatype, shape = tensor["name"], tensor.get("datatype"), tensor.get("shape")
     if datatype not in INPUT_DTYPES:
-        raise V2Error(400, f"'fields' datatype must be FP32 or FP64, not {datatype!r}")
+        raise V2Error(400, f"{name!r} datatype must be FP32 or FP64, not {datatype!r}")
+    want = "[N, 3]" if columns else "[N]"
     if not (
         isinstance(shape, list)
-        and len(shape) == 2
+        and len(shape) == (2 if columns else 1)
         and all(type(d) is int for d in shape)
-        and shape[1] == 3
+        and (not columns or shape[1] == columns)
         and shape[0] >= 1
     ):
-        raise V2Error(400, f"'fields' shape must be [N, 3] with N >= 1, not {shape!r}")
+        raise V2Error(400, f"{name!r} shape must be {want} with N >= 1, not {shape!r}")
     if shape[0] > max_rows:
         raise V2Error(413, f"{shape[0]} rows is over the limit of {max_rows}")
-    count = shape[0] * 3
-    binary_size = _object(tensor, "parameters", "'fields' parameters").get("binary_data_size")
+    count = shape[0] * (columns or 1)
+    binary_size = _object(tensor, "parameters", f"{name!r} parameters").get("binary_data_size")
     if binary_size is not None:
         itemsize = np.dtype(INPUT_DTYPES[datatype]).itemsize
         if type(binary_size) is not int or binary_size != count * itemsize or len(tail) < binary_size:
-            raise V2Error(400, f"binary 'fields' must be {count * itemsize} bytes for shape {shape}")
+            raise V2Error(400, f"binary {name!r} must be {count * itemsize} bytes for shape {shape}")
         values = np.frombuffer(tail[:binary_size], dtype=np.dtype(INPUT_DTYPES[datatype]).newbyteorder("<"))
-    else:
-        data = tensor.get("data")
-        if not isinstance(data, list):
-            raise V2Error(400, "'fields' needs 'data' (or binary data)")
+        return values.astype(np.float64), binary_size
+    data = tensor.get("data")
+    if not isinstance(data, list):
+        raise V2Error(400, f"{name!r} needs 'data' (or binary data)")
+    if columns:
         flat = data if all(type(v) in body.NUMBER_TYPES for v in data) else _flatten(data)
-        if len(flat) != count:
-            raise V2Error(400, f"'fields' data has {len(flat)} numbers; shape {shape} needs {count}")
-        values = np.array(flat, dtype=np.float64)
-    return values.astype(np.float64).reshape(shape[0], 3)
+    elif all(v is None or type(v) in body.NUMBER_TYPES for v in data):
+        flat = [np.nan if v is None else v for v in data]  # null: no depth for that row
+    else:
+        raise V2Error(400, f"{name!r} data must be numbers or null")
+    if len(flat) != count:
+        raise V2Error(400, f"{name!r} data has {len(flat)} numbers; shape {shape} needs {count}")
+    return np.array(flat, dtype=np.float64), 0
 
 
 def _flatten(data: list) -> list:

@@ -59,6 +59,56 @@ def test_infer_gives_what_v1_localize_gives(service, binary, datatype):
     assert result.get_response()["model_version"] == "2"
 
 
+@pytest.mark.parametrize("binary", [True, False])
+def test_depth_aiding_as_an_optional_input_gives_what_v1_gives(service, binary):
+    """`z` [N] beside `fields` (NaN, or null in JSON, where a row has none), its std the parameter z_std."""
+    client = triton.InferenceServerClient(service.removeprefix("http://"))
+    z = TRUTH[:, 2] + np.random.default_rng(5).normal(0, 0.05, len(TRUTH))
+    z[::4] = np.nan  # every fourth reading without a depth
+    if binary:
+        depth = triton.InferInput("z", [len(z)], "FP64")
+        depth.set_data_from_numpy(z, binary_data=True)
+        inputs = [fields_input(FIELDS), depth]
+        result = client.infer("efiln", inputs, parameters={"noise": 0.05, "z_std": 0.05})
+        positions, std = result.as_numpy("positions"), result.as_numpy("std")
+    else:
+        tensors = [
+            {"name": "fields", "datatype": "FP64", "shape": [len(z), 3], "data": FIELDS.ravel().tolist()},
+            {"name": "z", "datatype": "FP64", "shape": [len(z)], "data": [None if np.isnan(v) else v for v in z]},
+        ]
+        body = {"inputs": tensors, "parameters": {"noise": 0.05, "z_std": 0.05}}
+        answer = httpx.post(f"{service}/v2/models/efiln/infer", json=body).json()
+        by_name = {o["name"]: np.array(o["data"]).reshape(o["shape"]) for o in answer["outputs"]}
+        positions, std = by_name["positions"], by_name["std"]
+    zs = [None if np.isnan(v) else v for v in z]
+    v1 = httpx.post(
+        f"{service}/v1/localize", json={"fields": FIELDS.tolist(), "noise": 0.05, "z": zs, "z_std": 0.05}
+    ).json()
+    np.testing.assert_array_equal(positions, np.array(v1["positions"]))
+    np.testing.assert_array_equal(std, np.array(v1["std"]))
+    aided = ~np.isnan(z)
+    assert np.all(std[aided, 2] < 0.06)  # depth fixes z where it is given ...
+    none = {"fields": FIELDS.tolist(), "noise": 0.05, "z": [None] * len(z), "z_std": 0.05}
+    plain = httpx.post(f"{service}/v1/localize", json=none).json()
+    np.testing.assert_array_equal(positions[~aided], np.array(plain["positions"])[~aided])  # ... and only there
+
+
+def test_a_depth_input_that_does_not_fit_is_400(service):
+    url = f"{service}/v2/models/efiln/infer"
+    fields = {"name": "fields", "datatype": "FP64", "shape": [2, 3], "data": FIELDS[:2].ravel().tolist()}
+    bad = [
+        [fields, {"name": "z", "datatype": "FP64", "shape": [3], "data": [1.0, 2.0, 3.0]}],
+        [fields, {"name": "z", "datatype": "FP64", "shape": [2], "data": ["a", 2.0]}],
+        [fields, {"name": "depth", "datatype": "FP64", "shape": [2], "data": [1.0, 2.0]}],
+        [fields, fields],
+    ]
+    for inputs in bad:
+        r = httpx.post(url, json={"inputs": inputs})
+        assert r.status_code == 400 and "error" in r.json(), (inputs, r.text)
+    r = httpx.post(url, json={"inputs": [fields], "parameters": {"z_std": 0.1}})
+    assert r.status_code == 400 and "z_std" in r.json()["error"]
+
+
 def test_infer_a_version_and_all_outputs_by_default(service):
     client = triton.InferenceServerClient(service.removeprefix("http://"))
     result = client.infer("efiln", [fields_input(FIELDS[:3])], model_version="1")  # no outputs named: all, binary
