@@ -24,7 +24,7 @@ from efiln.solver import Fixes, valid
 
 @dataclass(slots=True)
 class Fix:
-    kind: str  # "raw" (the localizer's) or "filtered" (the tracking filter's)
+    kind: str  # "raw" (the localizer's), "filtered" (the tracking filter's) or "smoothed" (its RTS smoother's)
     t: float
     position: list[float]
     std: list[float]
@@ -32,9 +32,13 @@ class Fix:
     in_domain: bool
     flags: tuple[str, ...]
     model: str  # name@version of the bundle that localized it
-    velocity: list[float] | None = None  # filtered fixes only
+    velocity: list[float] | None = None  # filtered and smoothed fixes only
     velocity_std: list[float] | None = None
     seq: int = 0  # the target's sequence number, handed out by the store
+    cov: list[list[float]] | None = None  # 3x3 position covariance, m^2 (raw: the one the filter was fed)
+    mode_probability: float | None = None  # filtered and smoothed: the manoeuvre model's probability
+    reading: list[float] | None = None  # raw: the field it was localized from, V/m (stored, not answered)
+    state: dict[str, Any] | None = None  # filtered: TrackState.to_dict() after it (stored, not answered)
 
     def to_json(self) -> dict[str, Any]:
         fix = {
@@ -47,9 +51,12 @@ class Fix:
             "flags": list(self.flags),
             "model": self.model,
         }
-        if self.kind == "filtered":
+        if self.kind != "raw":
             fix["velocity"] = self.velocity
             fix["velocity_std"] = self.velocity_std
+            fix["mode_probability"] = self.mode_probability
+        if self.cov is not None:  # fixes stored before covariances were have none
+            fix["cov"] = self.cov
         return fix
 
     @classmethod
@@ -59,8 +66,10 @@ class Fix:
         return cls(kind=kind, **values)
 
 
-# What an answer adds to the stored record (schemas.Fix describes both).
+# What an answer adds to the stored record (schemas.Fix describes both), and
+# what of the record it leaves out.
 ANSWERED = ("valid", "geo")
+UNANSWERED = ("kind", "reading", "state")
 
 
 def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
@@ -89,17 +98,24 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
     return out
 
 
-def raw_fixes(times: list[float], fixes: Fixes, model: str) -> list[Fix]:
-    """The solver's batch as one raw Fix per reading."""
+def raw_fixes(
+    times: list[float], fixes: Fixes, model: str, cov: np.ndarray | None = None, readings: np.ndarray | None = None
+) -> list[Fix]:
+    """The solver's batch as one raw Fix per reading; with each one's 3x3 covariance (N, 3, 3) and reading (N, 3)."""
+    n = len(times)
+    covs = [None] * n if cov is None else cov.tolist()
+    fields = [None] * n if readings is None else readings.tolist()
     return [
-        Fix("raw", t, p, s, r, d, f, model)
-        for t, p, s, r, d, f in zip(
+        Fix("raw", t, p, s, r, d, f, model, cov=c, reading=m)
+        for t, p, s, r, d, f, c, m in zip(
             times,
             fixes.positions.tolist(),
             fixes.std.tolist(),
             fixes.residual.tolist(),
             fixes.in_domain.tolist(),
             fixes.flags,
+            covs,
+            fields,
             strict=True,
         )
     ]

@@ -165,11 +165,20 @@ class Fix(BaseModel):
     residual: float = Field(description="|E(p) - E| / |E| of the position against its reading")
     in_domain: bool
     flags: list[str] = Field(
-        description="localizer flags; 'late' on a raw fix older than the filter; 'gated' or 'reset' on a filtered fix"
+        description="localizer flags; 'late' on a raw fix older than the reorder window, never filtered; 'gated' "
+        "or 'reset' on a filtered or smoothed fix"
     )
     model: str = Field(description="name@version of the bundle that localized it")
-    velocity: Vector | None = Field(None, description="filtered fixes only: [vx, vy, vz] in m/s")
-    velocity_std: Vector | None = Field(None, description="filtered fixes only: 1-sigma per axis, m/s")
+    velocity: Vector | None = Field(None, description="filtered and smoothed fixes only: [vx, vy, vz] in m/s")
+    velocity_std: Vector | None = Field(None, description="filtered and smoothed fixes only: 1-sigma per axis, m/s")
+    cov: list[Vector] | None = Field(
+        None,
+        description="3x3 position covariance, m^2 (std is the root of its diagonal); on a raw fix the one the "
+        "filter was fed; absent on fixes stored before it was kept",
+    )
+    mode_probability: float | None = Field(
+        None, description="filtered and smoothed fixes only: the manoeuvre model's probability (the filter's)"
+    )
     valid: bool = Field(description="the validity rule on in_domain, flags and std (as on /v1/localize)")
     geo: GeoPoint | None = Field(None, description="the position on the Earth; only when the model has a site")
 
@@ -198,7 +207,9 @@ class TargetList(BaseModel):
 
 
 class Track(BaseModel):
-    fixes: list[Fix] = Field(description="oldest first (in storage order)")
+    fixes: list[Fix] = Field(
+        description="oldest first (in storage order); a filtered fix whose t a poller already has replaces it"
+    )
     next: int = Field(description="cursor: pass as after= to get only what is newer")
 
 

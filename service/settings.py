@@ -12,7 +12,12 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from efiln.geo import Site
 from efiln.solver import DEFAULT_VALID_MAX_STD
-from efiln.tracking import DEFAULT_GATE, FilterParams
+from efiln.tracking import FilterParams
+
+
+def _filter(name: str):
+    """FilterParams' own default of one field: one number, in efiln/tracking.py."""
+    return FilterParams.model_fields[name].default
 
 
 class Settings(BaseSettings):
@@ -83,12 +88,39 @@ class Settings(BaseSettings):
         le=1,
         description="relative noise ingest assumes when a batch states none (the filter needs an error bar)",
     )
-    track_process_noise: float = Field(0.02, gt=0, description="tracking filter: white-acceleration density, m^2/s^3")
-    track_gate: float = Field(
-        DEFAULT_GATE, gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier"
+    track_process_noise: float = Field(
+        _filter("process_noise"), gt=0, description="tracking filter, quiet model: white-acceleration density, m^2/s^3"
     )
-    track_reset_after: int = Field(5, ge=1, description="tracking filter: outliers in a row that restart it")
-    track_max_gap_s: float = Field(10.0, gt=0, description="tracking filter: a longer gap between fixes restarts it")
+    track_manoeuvre_noise: float = Field(
+        _filter("manoeuvre_noise"),
+        gt=0,
+        description="tracking filter, manoeuvre model: white-acceleration density, m^2/s^3",
+    )
+    track_quiet_sojourn_s: float = Field(
+        _filter("quiet_sojourn_s"), gt=0, description="tracking filter: mean time in the quiet model, s"
+    )
+    track_manoeuvre_sojourn_s: float = Field(
+        _filter("manoeuvre_sojourn_s"), gt=0, description="tracking filter: mean duration of a manoeuvre, s"
+    )
+    track_max_std: float = Field(
+        _filter("max_std"), gt=0, description="tracking filter: ceiling on a fix's std along any direction, m"
+    )
+    track_gate: float = Field(
+        _filter("gate"), gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier"
+    )
+    track_reset_after: int = Field(
+        _filter("reset_after"), ge=1, description="tracking filter: outliers in a row that restart it"
+    )
+    track_max_gap_s: float = Field(
+        _filter("max_gap_s"), gt=0, description="tracking filter: a longer gap between fixes restarts it"
+    )
+    track_reorder_s: float = Field(
+        30.0,
+        ge=0,
+        description="a reading at most this many seconds older than the filter's newest is filtered in time "
+        "order (the filter reruns from before it and the filtered fixes after it are replaced); an older one is "
+        "stored raw and flagged late; 0: every older reading is late",
+    )
     localize_concurrency: int = Field(
         2,
         ge=1,
@@ -156,6 +188,10 @@ class Settings(BaseSettings):
     def filter_params(self) -> FilterParams:
         return FilterParams(
             process_noise=self.track_process_noise,
+            manoeuvre_noise=self.track_manoeuvre_noise,
+            quiet_sojourn_s=self.track_quiet_sojourn_s,
+            manoeuvre_sojourn_s=self.track_manoeuvre_sojourn_s,
+            max_std=self.track_max_std,
             gate=self.track_gate,
             reset_after=self.track_reset_after,
             max_gap_s=self.track_max_gap_s,

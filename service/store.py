@@ -16,11 +16,13 @@ for the same vehicle cannot both advance its filter from the same state.
 
 Timestamps: within a target, a (kind, t) pair is unique. A reading whose t is
 already stored is a duplicate (a vehicle resending a batch whose answer it
-lost) and is skipped, so retries are idempotent. A reading older than the
-filter's state is late: stored as a raw fix flagged "late", not filtered (the
-filter does not run backwards). The cursor of a track is the fix's sequence
-number within its target, so a poller sees every new fix exactly once, late ones
-included.
+lost) and is skipped, so retries are idempotent. What a reading older than
+the filter's state does is tracks.py's to decide; the store gives it, inside
+the transaction, the stored state before such a reading and the raw fixes
+after it (`History.rerun_from`), and replaces the filtered fixes a rerun
+recomputes (delete, then insert with new sequence numbers). The cursor of a
+track is the fix's sequence number within its target, so a poller sees every
+new fix exactly once, late and replacing ones included.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import operator
 import threading
 import time
@@ -49,6 +52,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     create_engine,
+    delete,
     event,
     select,
     update,
@@ -106,6 +110,13 @@ fixes = Table(
     Column("flags", Text, nullable=False),  # comma-separated
     Column("model", String(160), nullable=False),
     Column("received", Float(53), nullable=False),  # server clock at ingest
+    # Revision 0002: rows stored before it have none of these.
+    Column("cov", Text),  # 3x3 position covariance as JSON (raw: the one the filter was fed)
+    Column("mode_probability", Float(53)),  # filtered
+    Column("state", Text),  # filtered: the TrackState after it, as JSON (what a rerun or the smoother starts from)
+    Column("ex", Float(53)),  # raw: the reading, V/m (a rerun's residuals)
+    Column("ey", Float(53)),
+    Column("ez", Float(53)),
     UniqueConstraint("target_id", "kind", "t", name="uq_efiln_fix_time"),
 )
 
@@ -123,17 +134,54 @@ class UnknownTarget(LookupError):
 
 @dataclass
 class Batch:
-    """What one ingest writes: its raw and filtered fixes (seq still 0) and the target's new filter state."""
+    """What one ingest writes: its raw and filtered fixes (seq still 0) and the target's new filter state.
+
+    replace_after: the stored filtered fixes after this t are deleted first (a rerun recomputed them,
+    they are among `filtered`); -inf: all of them; None: none.
+    """
 
     raw: list[Fix]
     filtered: list[Fix]
     filter_state: dict[str, Any]
+    replace_after: float | None = None
 
 
-# Given the target's filter state (None before its first batch) and which of
-# the batch's times are already stored, the batch to write. It runs inside the
+@dataclass
+class Rerun:
+    """Where a rerun of the filter starts: the stored filtered fix just before a time, and the raw fixes after it."""
+
+    after: float  # t of that filtered fix (-inf: none before, the rerun starts the track)
+    state: dict[str, Any] | None  # its TrackState as JSON (None: none before)
+    raw: list[Fix]  # every stored raw fix after `after`, in time order (with cov and reading where stored)
+
+
+class History:
+    """What a plan may read of its target, inside the write transaction and under the target's lock."""
+
+    def __init__(self, conn: Connection, target_id: str, filter_state: dict | None, stored_times: set[float]):
+        self.conn, self.target_id = conn, target_id
+        self.filter_state = filter_state  # the newest state (None before the first batch)
+        self.stored_times = stored_times  # which of the batch's times are already stored (raw)
+
+    def rerun_from(self, t: float) -> Rerun | None:
+        """The rerun for a reading at t; None when the filtered fix before t was stored with no state."""
+        where = (fixes.c.target_id == self.target_id, fixes.c.kind == "filtered", fixes.c.t < t)
+        before = self.conn.execute(
+            select(fixes.c.t, fixes.c.state).where(*where).order_by(fixes.c.t.desc()).limit(1)
+        ).first()
+        if before is not None and before.state is None:
+            return None
+        after = -math.inf if before is None else float(before[0])  # (Row.t is the row itself, not column t)
+        query = select(fixes).where(fixes.c.target_id == self.target_id, fixes.c.kind == "raw")
+        if before is not None:
+            query = query.where(fixes.c.t > after)
+        rows = self.conn.execute(query.order_by(fixes.c.t)).mappings().all()
+        return Rerun(after, None if before is None else orjson.loads(before.state), [_fix(r) for r in rows])
+
+
+# Given what it may read of the target, the batch to write. It runs inside the
 # write transaction, under the target's lock: whatever it raises stores nothing.
-Plan = Callable[[dict[str, Any] | None, set[float]], Batch]
+Plan = Callable[[History], Batch]
 
 
 def _sqlite_pragmas(engine: Engine) -> None:
@@ -248,7 +296,13 @@ class Store:
                 )
             ).scalars()
         )
-        batch = plan(json.loads(row.filter_state) if row.filter_state else None, stored_times)
+        state = json.loads(row.filter_state) if row.filter_state else None
+        batch = plan(History(conn, target_id, state, stored_times))
+        if batch.replace_after is not None:
+            gone = delete(fixes).where(fixes.c.target_id == target_id, fixes.c.kind == "filtered")
+            if math.isfinite(batch.replace_after):
+                gone = gone.where(fixes.c.t > batch.replace_after)
+            conn.execute(gone)
         now = time.time()
         # Sequence numbers are the target's own, handed out under its row lock.
         for seq, fix in enumerate(batch.raw + batch.filtered, start=row.last_seq + 1):
@@ -259,7 +313,7 @@ class Store:
             "raw_count": row.raw_count + len(batch.raw),
             "filter_state": json.dumps(batch.filter_state),
         }
-        if batch.filtered:
+        if batch.filtered:  # in time order, and a rerun reaches the newest: the last one is the newest
             values["last_filtered"] = orjson.dumps(batch.filtered[-1].to_json()).decode()
         newest_raw = max(batch.raw, key=lambda f: f.t, default=None)
         previous_raw = json.loads(row.last_raw) if row.last_raw else None
@@ -299,20 +353,67 @@ class Store:
         return self._run(work)
 
     def track(
-        self, target_id: str, kind: str, after: int, start: float | None, end: float | None, limit: int
+        self,
+        target_id: str,
+        kind: str,
+        after: int,
+        start: float | None,
+        end: float | None,
+        limit: int,
+        conn: Connection | None = None,
     ) -> tuple[list[Fix], int]:
         """Fixes of `kind` stored after cursor `after`, oldest first; and the next cursor."""
 
         def work(conn):
             if conn.execute(select(targets.c.id).where(targets.c.id == target_id)).first() is None:
                 raise UnknownTarget(f"no target {target_id!r}")
-            query = select(fixes).where(fixes.c.target_id == target_id, fixes.c.kind == kind, fixes.c.seq > after)
+            query = select(*ANSWERED_COLUMNS).where(
+                fixes.c.target_id == target_id, fixes.c.kind == kind, fixes.c.seq > after
+            )
             if start is not None:
                 query = query.where(fixes.c.t >= start)
             if end is not None:
                 query = query.where(fixes.c.t <= end)
             rows = conn.execute(query.order_by(fixes.c.seq).limit(limit)).mappings().all()
             return [_fix(r) for r in rows], (rows[-1]["seq"] if rows else after)
+
+        return work(conn) if conn is not None else self._run(work)
+
+    def smoothing_window(
+        self,
+        target_id: str,
+        after: int,
+        start: float | None,
+        end: float | None,
+        limit: int,
+        horizon_s: float,
+    ) -> tuple[list[Fix], list[tuple[float, dict | None]], int]:
+        """What a page of the smoothed track needs: the page of filtered fixes (as `track` finds them, with
+        their readings), the stored states (t, state) of every filtered fix from the page's earliest t
+        to horizon_s past its latest, not past `end`, in time order; and the next cursor."""
+
+        def work(conn):
+            page, cursor = self.track(target_id, "filtered", after, start, end, limit, conn)
+            if not page:
+                return [], [], cursor
+            first, last = min(f.t for f in page), max(f.t for f in page)
+            until = last + horizon_s if end is None else min(end, last + horizon_s)
+            mine = (fixes.c.target_id == target_id, fixes.c.t >= first)
+            readings = conn.execute(
+                select(fixes.c.t, fixes.c.ex, fixes.c.ey, fixes.c.ez).where(
+                    *mine, fixes.c.kind == "raw", fixes.c.t <= last
+                )
+            )
+            by_t = {t: [ex, ey, ez] for t, ex, ey, ez in readings if ex is not None}
+            for fix in page:
+                fix.reading = by_t.get(fix.t)
+            rows = conn.execute(
+                select(fixes.c.t, fixes.c.state)
+                .where(*mine, fixes.c.kind == "filtered", fixes.c.t <= until)
+                .order_by(fixes.c.t)
+            )
+            states = [(t, None if state is None else orjson.loads(state)) for t, state in rows]
+            return page, states, cursor
 
         return self._run(work)
 
@@ -327,6 +428,7 @@ def _stored_fix(text: str | None) -> Fix | None:
 def _row(target_id: str, fix: Fix, now: float) -> dict:
     velocity = fix.velocity or [None] * 3
     velocity_std = fix.velocity_std or [None] * 3
+    reading = fix.reading or [None] * 3
     return {
         "target_id": target_id,
         "kind": fix.kind,
@@ -349,12 +451,20 @@ def _row(target_id: str, fix: Fix, now: float) -> dict:
         "flags": ",".join(fix.flags),
         "model": fix.model,
         "received": now,
+        "cov": None if fix.cov is None else orjson.dumps(fix.cov).decode(),
+        "mode_probability": fix.mode_probability,
+        # orjson writes floats shortest-round-trip, so the state loads back bit for bit.
+        "state": None if fix.state is None else orjson.dumps(fix.state).decode(),
+        "ex": reading[0],
+        "ey": reading[1],
+        "ez": reading[2],
     }
 
 
 def _fix(row) -> Fix:
-    """A stored row (a mapping of its columns) as a Fix."""
+    """A stored row (a mapping of some or all of its columns) as a Fix."""
     filtered = row["kind"] == "filtered"
+    cov, state, ex = row.get("cov"), row.get("state"), row.get("ex")
     return Fix(
         kind=row["kind"],
         seq=row["seq"],
@@ -367,10 +477,16 @@ def _fix(row) -> Fix:
         model=row["model"],
         velocity=[row["vx"], row["vy"], row["vz"]] if filtered else None,
         velocity_std=[row["svx"], row["svy"], row["svz"]] if filtered else None,
+        cov=None if cov is None else orjson.loads(cov),
+        mode_probability=row.get("mode_probability"),
+        reading=None if ex is None else [ex, row["ey"], row["ez"]],
+        state=None if state is None else orjson.loads(state),
     )
 
 
 FIX_COLUMNS = [column.name for column in fixes.columns]
+# What a page of a track reads: not the filter's state (~2 kB a fix) nor the reading.
+ANSWERED_COLUMNS = [c for c in fixes.columns if c.name not in ("state", "ex", "ey", "ez")]
 _fix_tuple = operator.itemgetter(*FIX_COLUMNS)
 
 

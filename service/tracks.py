@@ -1,4 +1,4 @@
-"""Ingest of one target's readings: localize, run the tracking filter, persist.
+"""Ingest of one target's readings: localize, run the tracking filter, persist; and its smoothed track.
 
 The readings are localized first (outside any transaction). The filter then
 runs inside the store's write transaction, under the target's lock, because
@@ -7,10 +7,21 @@ for one vehicle must not both start from the same state, and sequence numbers
 are handed out there too. Nothing here knows HTTP: faults are domain
 exceptions, which the route maps to answers; raised inside the transaction,
 they store nothing.
+
+Out-of-order readings. A reading older than the filter's newest state but
+within `reorder_s` of it is filtered in time order: the filter reruns from
+the state stored with the filtered fix just before it, over it and every
+stored raw fix after it, and those filtered fixes are replaced (the store
+deletes them and inserts the rerun's with new sequence numbers). The filter
+is deterministic and a stored state reloads bit for bit, so the track is the
+one in-order posting would have made. Older than the window, a reading is
+stored raw, flagged "late", and not filtered (nor is it by a later rerun).
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,8 +29,20 @@ import numpy as np
 from efiln.service.fixes import Fix, answers, raw_fixes
 from efiln.service.registry import Served
 from efiln.service.settings import Settings
-from efiln.service.store import Batch, Store
-from efiln.tracking import ConstantVelocityFilter, FilterParams, TrackState
+from efiln.service.store import Batch, History, Store
+from efiln.solver import DEFAULT_Z_STD, Localizer
+from efiln.tracking import Estimate, FilterParams, TrackFilter, TrackState, smooth
+from efiln.uncertainty import fisher_covariance
+
+# How far past a page's last fix the smoother reads ahead, s of track time. The smoothed
+# estimate at a fix depends on the fixes after it with a weight that decays within seconds:
+# on the spiral (10 Hz, the default FilterParams) cutting the look-ahead at 30 s moves it by
+# 1e-8 m, at 60 s by 1e-14 m, at 120 s not at all. Without a bound, the first page of a long
+# track would read every state to its end.
+SMOOTH_HORIZON_S = 120.0
+
+# The bundle that answers a stored fix's model ("name@version"), for residuals; None: not served.
+LocalizerFor = Callable[[str], Localizer | None]
 
 
 class Unanswerable(ValueError):
@@ -46,6 +69,75 @@ class Ingested:
         }
 
 
+def fix_covariance(
+    localizer: Localizer,
+    positions: np.ndarray,
+    std: np.ndarray,
+    noise: float,
+    noise_floor: float = 0.0,
+    z_std: np.ndarray | None = None,
+) -> np.ndarray:
+    """Each fix's 3x3 covariance (N, 3, 3): the Cramer-Rao covariance's correlations at the fix, scaled to
+    the fix's own std (cov_ij = corr_ij std_i std_j).
+
+    Why both: the solver answers a per-axis std only (the posterior's spread, what the client is told and
+    what the domain bounds), but the error is not axis-aligned (near the midplane it lies along the
+    azimuth, correlated in x and y), and the CRB at the fix, with the request's noise, floor and depth, has
+    that shape. Its own scale is the linearization's, which overstates a direction the domain cuts off
+    (~1e3 m on the midplane) and ignores the posterior; so the shape is the CRB's and the size the answer's.
+    z_std (N,): a measured depth's std where a row has one, NaN where not.
+    """
+    information = None if z_std is None else np.where(np.isfinite(z_std), 1.0 / (z_std * z_std), 0.0)
+    with np.errstate(all="ignore"):
+        crb = fisher_covariance(
+            localizer.layout, np.ascontiguousarray(positions.T), noise, localizer.floor, noise_floor, information
+        )  # (3, 3, N), any positive scale: only its correlations are kept
+        scale = np.sqrt(np.einsum("iin->in", crb))  # (3, N)
+        corr = crb / (scale[:, None, :] * scale[None, :, :])
+    corr = np.where(np.isfinite(corr), corr, np.eye(3)[:, :, None])  # a degenerate row: uncorrelated
+    return np.ascontiguousarray(np.transpose(corr, (2, 0, 1))) * std[:, :, None] * std[:, None, :]
+
+
+def residuals(fixes: Sequence[Fix], positions: Sequence[list[float]], localizer_for: LocalizerFor) -> list[float]:
+    """|E(p) - m| / |m| of each position against its fix's stored reading, with the fix's own bundle
+    (the stored residual where the reading or the bundle is gone: fixes from before revision 0002)."""
+    out = [fix.residual for fix in fixes]
+    by_model: dict[str, list[int]] = {}
+    for i, fix in enumerate(fixes):
+        if fix.reading is not None:
+            by_model.setdefault(fix.model, []).append(i)
+    for model, rows in by_model.items():
+        localizer = localizer_for(model)
+        if localizer is None:
+            continue
+        miss = localizer.misfit(np.array([positions[i] for i in rows]), np.array([fixes[i].reading for i in rows]))
+        for i, value in zip(rows, miss.tolist(), strict=True):
+            out[i] = value
+    return out
+
+
+def _filtered(raw: Fix, e: Estimate, kind: str, residual: float, state: dict | None = None) -> Fix:
+    """The filter's (or the smoother's) estimate at `raw` as a Fix; a smoothed one keeps raw's seq and reading."""
+    smoothed = kind == "smoothed"
+    return Fix(
+        kind,
+        float(e.t),
+        list(e.position),
+        list(e.std),
+        float(residual),
+        raw.in_domain,
+        tuple(e.flags),
+        raw.model,
+        list(e.velocity),
+        list(e.velocity_std),
+        raw.seq if smoothed else 0,
+        e.cov,
+        float(e.mode_probability),
+        raw.reading if smoothed else None,
+        state,
+    )
+
+
 def ingest(
     store: Store,
     params: FilterParams,
@@ -57,6 +149,8 @@ def ingest(
     noise_floor: float = 0.0,
     z: np.ndarray | None = None,
     z_std: np.ndarray | None = None,
+    reorder_s: float = 0.0,
+    localizer_for: LocalizerFor | None = None,
 ) -> Ingested:
     """Localize one batch (checked readings, any order), filter it onto the target's track and store both."""
     # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
@@ -74,46 +168,89 @@ def ingest(
     if bad is not None:
         raise Unanswerable(int(order[bad]), "answer in float64")
     model = f"{served.name}@{served.version}"
-    raw = raw_fixes(t_sorted.tolist(), fixes, model)
+    depth_std = None
+    if z_sorted is not None:
+        depth_std = np.where(np.isfinite(z_sorted), DEFAULT_Z_STD if std_sorted is None else std_sorted, np.nan)
+    cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std)
+    raw = raw_fixes(t_sorted.tolist(), fixes, model, cov, m_sorted)
+    item = {id(fix): int(i) for fix, i in zip(raw, order.tolist(), strict=True)}  # the request's own numbering
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 
-    def plan(filter_state: dict | None, stored_times: set[float]) -> Batch:
-        stored[:] = [{"t": fix.t, "reason": "duplicate"} for fix in raw if fix.t in stored_times]
-        state = TrackState.from_dict(filter_state) if filter_state else TrackState()
-        track = ConstantVelocityFilter(params, state)
-        fresh, filtered_at, estimates = [], [], []
-        for i, fix in enumerate(raw):
-            if fix.t in stored_times:
-                continue
-            late = state.t is not None and fix.t <= state.t
-            if late:  # the filter does not run backwards: stored raw, flagged
+    def bundle(name: str) -> Localizer | None:
+        if name == model:
+            return served.localizer
+        return localizer_for(name) if localizer_for else None
+
+    def plan(history: History) -> Batch:
+        stored[:] = [{"t": fix.t, "reason": "duplicate"} for fix in raw if fix.t in history.stored_times]
+        fresh = [fix for fix in raw if fix.t not in history.stored_times]
+        state = TrackState.from_dict(history.filter_state) if history.filter_state else TrackState()
+        newest = -math.inf if state.t is None else state.t
+        behind = [fix for fix in fresh if fix.t < newest]
+        rerun = None
+        if behind and newest - behind[-1].t <= reorder_s:
+            window = [fix for fix in behind if newest - fix.t <= reorder_s]
+            rerun = history.rerun_from(window[0].t)
+            # A rerun needs what revision 0002 stores: without it, these readings stay late.
+            if rerun is not None and any(f.cov is None for f in rerun.raw if "late" not in f.flags):
+                rerun = None
+        reordered = set() if rerun is None else {id(f) for f in behind if newest - f.t <= reorder_s}
+        for fix in behind:
+            if id(fix) not in reordered:  # beyond the window: stored raw, flagged, never filtered
                 fix.flags = (*fix.flags, "late")
-            else:
-                filtered_at.append(i)
-                estimates.append(track.update(fix.t, fix.position, fix.std))
-            fresh.append(fix)
-        filtered = []
-        if estimates:
-            residuals = served.localizer.misfit(np.asarray([e.position for e in estimates]), m_sorted[filtered_at])
-            if not np.isfinite(residuals).all():  # found by fuzzing: a reading of ~1e-150 V/m
-                item = int(order[filtered_at[int(np.argmin(np.isfinite(residuals)))]])
-                raise Unanswerable(item, "residual in float64 at its filtered position")
-            for i, e, residual in zip(filtered_at, estimates, residuals.tolist(), strict=True):
-                filtered.append(
-                    Fix(
-                        "filtered",
-                        float(e.t),
-                        list(e.position),
-                        list(e.std),
-                        float(residual),
-                        raw[i].in_domain,
-                        tuple(e.flags),
-                        model,
-                        list(e.velocity),
-                        list(e.velocity_std),
-                    )
-                )
-        return Batch(fresh, filtered, track.state.to_dict())
+        if rerun is None:
+            inputs = [fix for fix in fresh if fix.t > newest]
+        else:
+            state = TrackState() if rerun.state is None else TrackState.from_dict(rerun.state)
+            again = [fix for fix in rerun.raw if "late" not in fix.flags]
+            inputs = sorted(again + [f for f in fresh if "late" not in f.flags], key=lambda f: f.t)
+        track = TrackFilter(params, state)
+        estimates, states = [], []
+        for fix in inputs:
+            estimates.append(track.update(fix.t, fix.position, fix.cov))
+            states.append(track.state.to_dict())
+        positions = [e.position for e in estimates]
+        misses = residuals(inputs, positions, bundle)
+        for fix, miss in zip(inputs, misses, strict=True):
+            if not math.isfinite(miss):  # found by fuzzing: a reading of ~1e-150 V/m
+                if id(fix) not in item:
+                    continue  # a stored fix's: it was finite when stored, so the bundle changed; keep it
+                raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
+        filtered = [
+            _filtered(fix, e, "filtered", miss, s)
+            for fix, e, miss, s in zip(inputs, estimates, misses, states, strict=True)
+        ]
+        return Batch(fresh, filtered, track.state.to_dict(), None if rerun is None else rerun.after)
 
     batch = store.ingest(target_id, float(t_sorted[0]), float(t_sorted[-1]), plan)
     return Ingested(target_id, len(raw), batch, repeats + stored)
+
+
+def smoothed_track(
+    store: Store,
+    params: FilterParams,
+    target_id: str,
+    after: int,
+    start: float | None,
+    end: float | None,
+    limit: int,
+    localizer_for: LocalizerFor,
+) -> tuple[list[Fix], int]:
+    """The page of the filtered track that `after`, `from`, `to` and `limit` select, each fix replaced by its
+    Rauch-Tung-Striebel smoothed estimate over the stored states of the window (from the page's first fix to
+    `to`, at most SMOOTH_HORIZON_S past its last); fixes stored with no state (before revision 0002) as filtered."""
+    page, states, cursor = store.smoothing_window(target_id, after, start, end, limit, SMOOTH_HORIZON_S)
+    estimates: dict[float, Estimate] = {}
+    run: list[dict] = []
+    for _, state in [*states, (math.nan, None)]:  # a missing state ends a run; so does the end
+        if state is not None:
+            run.append(state)
+            continue
+        estimates.update((e.t, e) for e in smooth(run, params))
+        run = []
+    out = [_filtered(fix, estimates[fix.t], "smoothed", fix.residual) if fix.t in estimates else fix for fix in page]
+    moved = [i for i, (fix, source) in enumerate(zip(out, page, strict=True)) if fix is not source]
+    misses = residuals([out[i] for i in moved], [out[i].position for i in moved], localizer_for)
+    for i, miss in zip(moved, misses, strict=True):
+        out[i].residual = miss
+    return out, cursor

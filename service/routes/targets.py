@@ -18,9 +18,9 @@ from starlette.concurrency import run_in_threadpool
 from efiln.service import body, pipeline, tracks
 from efiln.service.auth import READ_KEY, WRITE_KEY
 from efiln.service.body import ApiError, answer
-from efiln.service.deps import ResolverDep, SettingsDep, StoreDep
+from efiln.service.deps import RegistryDep, ResolverDep, SettingsDep, StoreDep
 from efiln.service.fixes import answers
-from efiln.service.registry import Served
+from efiln.service.registry import Registry, Served, UnknownModel
 from efiln.service.schemas import (
     ERRORS,
     STORE_ERRORS,
@@ -33,12 +33,16 @@ from efiln.service.schemas import (
     request_body,
 )
 from efiln.service.store import StoreUnavailable, UnknownTarget
-from efiln.solver import DEFAULT_Z_STD, check_readings
+from efiln.solver import DEFAULT_Z_STD, Localizer, check_readings
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
 TargetId = Annotated[str, Path(pattern=r"^[A-Za-z0-9._:-]{1,128}$", description="letters, digits and . _ : -")]
 Kind = Annotated[Literal["raw", "filtered"], Query(description="raw fixes or the filtered track")]
+TrackKind = Annotated[
+    Literal["raw", "filtered", "smoothed"],
+    Query(description="raw fixes, the filtered track, or the filtered track smoothed (RTS) over the window"),
+]
 RETRY_AFTER_S = "5"
 AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may carry besides t and field
 
@@ -61,6 +65,21 @@ def reading_depths(readings: list[dict], site) -> tuple[np.ndarray | None, np.nd
     return z, std
 
 
+def localizers(registry: Registry):
+    """The localizer of a stored fix's model ("name@version"; a version no longer served: the name's
+    default, the same layout as a rule), for residuals; None when the name is not served either."""
+
+    def localizer_for(model: str) -> Localizer | None:
+        for selector in (model, model.rpartition("@")[0]):
+            try:
+                return registry.resolve(selector).localizer
+            except UnknownModel:
+                continue
+        return None
+
+    return localizer_for
+
+
 async def in_store(work, *args):
     """Run a store call off the event loop; an unreachable store is a 503, never a 500."""
     try:
@@ -81,7 +100,14 @@ async def in_store(work, *args):
     openapi_extra=request_body(IngestRequest),
     dependencies=[WRITE_KEY],
 )
-async def ingest(target_id: TargetId, request: Request, resolve: ResolverDep, settings: SettingsDep, store: StoreDep):
+async def ingest(
+    target_id: TargetId,
+    request: Request,
+    resolve: ResolverDep,
+    settings: SettingsDep,
+    store: StoreDep,
+    registry: RegistryDep,
+):
     """Localize and store a batch of one target's readings, and advance its track."""
     raw = await pipeline.read_body(request)
 
@@ -104,8 +130,20 @@ async def ingest(target_id: TargetId, request: Request, resolve: ResolverDep, se
         if decoded is None:
             decoded = await run_in_threadpool(decode, raw)
         served, times, fields, noise, aiding = decoded
+        params, reorder_s, others = settings.filter_params, settings.track_reorder_s, localizers(registry)
         result = await in_store(
-            lambda: tracks.ingest(store, settings.filter_params, target_id, served, times, fields, noise, **aiding)
+            lambda: tracks.ingest(
+                store,
+                params,
+                target_id,
+                served,
+                times,
+                fields,
+                noise,
+                **aiding,
+                reorder_s=reorder_s,
+                localizer_for=others,
+            )
         )
     request.scope["efiln.rows"] = result.readings
     return answer(result.to_json(settings), status_code=201)
@@ -152,7 +190,8 @@ async def track(
     target_id: TargetId,
     store: StoreDep,
     settings: SettingsDep,
-    kind: Kind = "filtered",
+    registry: RegistryDep,
+    kind: TrackKind = "filtered",
     after: Annotated[
         int, Query(ge=0, le=2**63 - 1, description="cursor from a previous answer's next: only newer fixes")
     ] = 0,
@@ -160,6 +199,12 @@ async def track(
     end: Annotated[float | None, Query(alias="to", allow_inf_nan=False, description="latest t, s")] = None,
     limit: Annotated[int, Query(ge=1, le=10_000, description="most fixes in one answer")] = 1000,
 ):
-    """A page of the track, oldest first; poll with after=next to get only what is new."""
-    fixes, cursor = await in_store(store.track, target_id, kind, after, start, end, limit)
+    """A page of the track, oldest first; poll with after=next to get only what is new.
+
+    smoothed: the page that kind=filtered would answer, each fix smoothed over the window's stored states."""
+    if kind == "smoothed":
+        args = (settings.filter_params, target_id, after, start, end, limit, localizers(registry))
+        fixes, cursor = await in_store(tracks.smoothed_track, store, *args)
+    else:
+        fixes, cursor = await in_store(store.track, target_id, kind, after, start, end, limit)
     return answer({"fixes": answers(fixes, settings), "next": cursor})

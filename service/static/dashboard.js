@@ -1,13 +1,21 @@
 // EFILN fleet dashboard: polls the HTTP API once a second and draws every
 // target in plan (x-y) and side (x-z) views. Only what is new is fetched:
-// each track is read with the cursor of the previous answer.
+// each track is read with the cursor of the previous answer. A filtered fix
+// may come again with a newer seq (an out-of-order reading refiltered it):
+// fixes are kept by t, the newest one for each t wins. With "smoothed" on,
+// the last SMOOTH_WINDOW_S of each track is read smoothed every poll (a
+// smoothed fix changes as later fixes arrive) and drawn as a second line.
 "use strict";
 
 const STALE_AFTER_S = Number(document.body.dataset.staleAfter) || 10;
 const MAX_POINTS = 5000; // per track and kind: enough for minutes at 10 Hz
+const SMOOTH_WINDOW_S = 60;
 const COLOURS = ["#4cc9f0", "#f72585", "#b5e48c", "#ffb703", "#9d4edd", "#2ec4b6", "#ff9f1c", "#e0aaff"];
 
-const state = { model: null, targets: new Map(), key: localStorage.getItem("efiln-key") || "" };
+const state = {
+  model: null, targets: new Map(), key: localStorage.getItem("efiln-key") || "",
+  smoothed: localStorage.getItem("efiln-smoothed") === "1",
+};
 
 async function api(path) {
   const headers = state.key ? { "X-API-Key": state.key } : {};
@@ -23,16 +31,40 @@ async function api(path) {
 function target(id) {
   if (!state.targets.has(id)) {
     const colour = COLOURS[state.targets.size % COLOURS.length];
-    state.targets.set(id, { id, colour, raw: [], filtered: [], cursor: { raw: 0, filtered: 0 }, summary: null });
+    state.targets.set(id, {
+      id, colour, summary: null, cursor: { raw: 0, filtered: 0 },
+      fixes: { raw: new Map(), filtered: new Map() }, // t -> position, the newest seq's
+      raw: [], filtered: [], smoothed: [], // positions in time order, as drawn
+    });
   }
   return state.targets.get(id);
+}
+
+function inTimeOrder(byT) {
+  return [...byT.keys()].sort((a, b) => a - b).map(k => byT.get(k));
 }
 
 async function pollTrack(t, kind) {
   const page = await api(`/v1/targets/${encodeURIComponent(t.id)}/track?kind=${kind}&after=${t.cursor[kind]}&limit=10000`);
   t.cursor[kind] = page.next;
-  t[kind].push(...page.fixes.map(f => f.position));
-  if (t[kind].length > MAX_POINTS) t[kind].splice(0, t[kind].length - MAX_POINTS);
+  if (!page.fixes.length) return;
+  const byT = t.fixes[kind];
+  for (const f of page.fixes) { byT.delete(f.t); byT.set(f.t, f.position); } // pages come in seq order
+  if (byT.size > MAX_POINTS) {
+    const oldest = [...byT.keys()].sort((a, b) => a - b).slice(0, byT.size - MAX_POINTS);
+    for (const k of oldest) byT.delete(k);
+  }
+  t[kind] = inTimeOrder(byT);
+}
+
+async function pollSmoothed(t) {
+  const last = t.summary && t.summary.last_fix;
+  if (!state.smoothed || !last || !last.velocity) { t.smoothed = []; return; }
+  const from = last.t - SMOOTH_WINDOW_S;
+  const page = await api(`/v1/targets/${encodeURIComponent(t.id)}/track?kind=smoothed&from=${from}&limit=10000`);
+  const byT = new Map();
+  for (const f of page.fixes) byT.set(f.t, f.position);
+  t.smoothed = inTimeOrder(byT);
 }
 
 async function poll() {
@@ -47,7 +79,7 @@ async function poll() {
     for (const summary of targets) {
       const t = target(summary.id);
       t.summary = summary;
-      await Promise.all([pollTrack(t, "raw"), pollTrack(t, "filtered")]);
+      await Promise.all([pollTrack(t, "raw"), pollTrack(t, "filtered"), pollSmoothed(t)]);
     }
     status.textContent = `updated ${new Date().toLocaleTimeString()}`;
     status.classList.remove("error");
@@ -102,6 +134,12 @@ function drawView(canvas, axes) {
     ctx.beginPath();
     t.filtered.forEach((p, i) => { const [x, y] = px(p); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
     ctx.stroke(); ctx.setLineDash([]);
+    if (t.smoothed.length) {
+      ctx.strokeStyle = "#ffffff"; ctx.lineWidth = 1.5; ctx.globalAlpha = 0.8;
+      ctx.beginPath();
+      t.smoothed.forEach((p, i) => { const [x, y] = px(p); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
+      ctx.stroke(); ctx.globalAlpha = 1; ctx.strokeStyle = colour; ctx.lineWidth = 2;
+    }
     const last = t.summary && t.summary.last_fix;
     if (last) {
       const [x, y] = px(last.position);
@@ -146,8 +184,16 @@ function draw() {
   drawView(document.getElementById("side"), [0, 2]);
   drawTable();
   // What is drawn, for tests and for anyone curious: points per target and kind.
-  window.efilnDrawn = Object.fromEntries([...state.targets.values()].map(t => [t.id, { raw: t.raw.length, filtered: t.filtered.length }]));
+  window.efilnDrawn = Object.fromEntries([...state.targets.values()].map(
+    t => [t.id, { raw: t.raw.length, filtered: t.filtered.length, smoothed: t.smoothed.length }]));
 }
+
+const smoothedToggle = document.getElementById("smoothed");
+smoothedToggle.checked = state.smoothed;
+smoothedToggle.addEventListener("change", () => {
+  state.smoothed = smoothedToggle.checked;
+  localStorage.setItem("efiln-smoothed", state.smoothed ? "1" : "0");
+});
 
 document.getElementById("key-form").addEventListener("submit", event => {
   event.preventDefault();

@@ -150,9 +150,10 @@ async def test_inline_thresholds_decide_where_a_request_is_solved(make_client, m
 
 
 def test_the_openapi_fix_describes_the_one_fix_record():
-    from efiln.service.fixes import ANSWERED
+    from efiln.service.fixes import ANSWERED, UNANSWERED
 
-    record = {f.name for f in dataclasses.fields(Fix)} - {"kind"}
+    assert set(UNANSWERED) == {"kind", "reading", "state"}  # what the store keeps and no answer shows
+    record = {f.name for f in dataclasses.fields(Fix)} - set(UNANSWERED)
     assert record | set(ANSWERED) == set(schemas.Fix.model_fields)
 
 
@@ -179,7 +180,7 @@ async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_tr
 
     monkeypatch.setattr(Store, "_ingest", watching)
     monkeypatch.setattr(
-        tracks.ConstantVelocityFilter, "update", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer"))
+        tracks.TrackFilter, "update", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer"))
     )
     later = {"readings": [{"t": 2.0, "field": fields(1, seed=3)[0]}]}
     r = await client.post("/v1/targets/v1/fixes", json=later)

@@ -57,7 +57,7 @@ def test_dashboard_draws_live_and_stale_targets(server):
             "window.efilnDrawn && window.efilnDrawn['auv-old'] && window.efilnDrawn['auv-old'].filtered > 0"
         )
         drawn = page.evaluate("window.efilnDrawn")
-        assert drawn["auv-live"] == {"raw": 150, "filtered": 150}
+        assert drawn["auv-live"] == {"raw": 150, "filtered": 150, "smoothed": 0}
         assert page.get_attribute('tr[data-target="auv-live"]', "class") == "live"
         assert page.get_attribute('tr[data-target="auv-old"]', "class") == "stale"
         # both views have the track drawn in the live target's colour (#4cc9f0 or the second one)
@@ -65,6 +65,9 @@ def test_dashboard_draws_live_and_stale_targets(server):
             const c = document.getElementById(id), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
             let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++; return n; })""")
         assert all(n > 2000 for n in painted), painted
+        # the smoothed toggle draws each track's last minute smoothed (all 15 s of auv-live's)
+        page.check("#smoothed")
+        page.wait_for_function("window.efilnDrawn['auv-live'].smoothed === 150", timeout=10_000)
         # polling fetches only what is new: a new batch appears without a reload
         post_track(server, "auv-live", now + 5.0, n=10)
         page.wait_for_function("window.efilnDrawn['auv-live'].raw === 160", timeout=10_000)

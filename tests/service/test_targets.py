@@ -81,7 +81,8 @@ async def test_track_cursor_gives_only_what_is_new(make_client, store_url):
 
 
 async def test_duplicates_are_skipped_and_late_readings_stored_unfiltered(make_client, store_url):
-    client = await make_client(database_url=store_url)
+    # A window of 0.2 s: the reading 0.35 s older than the filter below is beyond it (within it: test_reorder.py).
+    client = await make_client(database_url=store_url, track_reorder_s=0.2)
     t, truth = flight(20)
     body = batch(t[:10], truth[:10])
     first = (await client.post("/v1/targets/auv-1/fixes", json=body)).json()
@@ -89,7 +90,7 @@ async def test_duplicates_are_skipped_and_late_readings_stored_unfiltered(make_c
     resent = await client.post("/v1/targets/auv-1/fixes", json=body)
     assert resent.status_code == 201
     assert resent.json()["fixes"] == [] and len(resent.json()["skipped"]) == 10
-    # a repeat inside a batch, and a reading older than the track: stored raw, flagged late
+    # a repeat inside a batch, and a reading older than the reorder window: stored raw, flagged late
     mixed = batch([t[12], t[12], t[11], t[5] + 0.05], [truth[12], truth[12], truth[11], truth[5]])
     answer = (await client.post("/v1/targets/auv-1/fixes", json=mixed)).json()
     assert [s["t"] for s in answer["skipped"]] == [t[12]]
@@ -185,3 +186,29 @@ async def test_a_reading_without_finite_answers_is_refused_and_nothing_stored(cl
     )
     assert r.status_code == 422 and "finite" in r.json()["detail"]
     assert (await client.get("/v1/targets")).json() == {"targets": []}
+
+
+async def test_fixes_carry_the_crb_shaped_covariance_scaled_to_their_std(make_client, store_url):
+    from efiln.service.settings import Settings
+    from efiln.tracking import FilterParams
+    from efiln.uncertainty import fisher_covariance
+
+    assert Settings().filter_params == FilterParams()  # the settings' defaults are the filter's own
+    client = await make_client(database_url=store_url)
+    t, truth = flight(40)
+    body = (await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))).json()
+    raw, filtered = body["fixes"], body["filtered"]
+    cov = np.array([f["cov"] for f in raw])
+    std = np.array([f["std"] for f in raw])
+    np.testing.assert_allclose(np.sqrt(np.diagonal(cov, axis1=1, axis2=2)), std, rtol=1e-12)
+    crb = np.moveaxis(fisher_covariance(LAYOUT, np.array([f["position"] for f in raw]).T, 0.05), -1, 0)
+    scale = np.sqrt(np.diagonal(crb, axis1=1, axis2=2))
+    np.testing.assert_allclose(cov / (std[:, :, None] * std[:, None, :]), crb / (scale[:, :, None] * scale[:, None, :]))
+    assert np.abs(cov[:, 0, 1]).max() > 0  # correlated, not axis-aligned
+    for f in filtered:
+        c = np.array(f["cov"])
+        assert c.shape == (3, 3) and np.allclose(c, c.T) and np.all(np.linalg.eigvalsh(c) > 0)
+        np.testing.assert_allclose(np.sqrt(np.diagonal(c)), f["std"], rtol=1e-12)
+        assert 0.0 <= f["mode_probability"] <= 1.0
+    stored = (await client.get("/v1/targets/auv-1/track")).json()["fixes"]
+    assert [f["cov"] for f in stored] == [f["cov"] for f in filtered]  # stored as answered, exactly
