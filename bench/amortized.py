@@ -7,13 +7,15 @@ every estimator), per-axis MAE as a ratio to the Bayes bound
 (training/bayes.py) for: the network alone, the amortized head, the head
 with the chi-square gate's fallback (rows whose answer does not explain the
 reading within uncertainty.CHI2_GATE are answered by the sampler instead),
-and the sampling path (Localizer.localize with the noise stated). Coverage:
+the Localizer's own amortized path (the same, with its flags), and the
+sampling path (Localizer.localize with the noise stated, amortized=False). Coverage:
 the share of per-axis errors within 1 and 2 sigma, sigma for the head being
 the Cramer-Rao std at its answer (level x the per-unit-noise covariance,
 no other factor). Then readings/s at one batch: the network alone (as
 bench/solver.py times it: localize with refine off), the head's forward
 pass, the head with its Cramer-Rao std and the gate (the fast path's work),
-and the sampling path; interleaved so machine noise hits them alike.
+the Localizer's amortized path and the sampling path; interleaved so machine
+noise hits them alike.
 """
 
 from __future__ import annotations
@@ -69,7 +71,8 @@ def accuracy(bundle, localizer, points: int, seed: int) -> dict:
         started = time.perf_counter()
         bound = np.array(bayes_bound(bundle.layout, bundle.domain, truth, readings, level)["mae"])
         bound_seconds = time.perf_counter() - started
-        sampled = localizer.localize(readings, refine=True, noise=level)
+        sampled = localizer.localize(readings, refine=True, noise=level, amortized=False)
+        solver = localizer.localize(readings, refine=True, noise=level)  # the Localizer's own fast path
         p, std, passed = amortized_fix(bundle, readings, level)
         gated, gated_std = p.copy(), std.copy()
         gated[~passed], gated_std[~passed] = sampled.positions[~passed], sampled.std[~passed]
@@ -79,6 +82,7 @@ def accuracy(bundle, localizer, points: int, seed: int) -> dict:
             "amortized head (unclipped)": (raw, None),
             "amortized head": (p, std),
             "amortized + gate fallback": (gated, gated_std),
+            "Localizer, amortized path": (solver.positions, solver.std),
             "sampling path": (sampled.positions, sampled.std),
         }
         table = {}
@@ -105,7 +109,10 @@ def speed(bundle, localizer, batch: int, repeats: int) -> dict:
         "network alone (localize, refine off)": lambda: localizer.localize(clean, refine=False, noise=0.0),
         "amortized head, forward pass": lambda: bundle.amortized.predict(noisy, 0.05),
         "amortized head + CR std + gate": lambda: amortized_fix(bundle, noisy, 0.05),
-        "sampling path (localize, 5 % stated)": lambda: localizer.localize(noisy, refine=True, noise=0.05),
+        "Localizer, amortized path, 5 % stated": lambda: localizer.localize(noisy, refine=True, noise=0.05),
+        "sampling path (localize, 5 % stated)": lambda: localizer.localize(
+            noisy, refine=True, noise=0.05, amortized=False
+        ),
     }
     for run in cases.values():
         run()  # warm up (compiles)

@@ -4,7 +4,10 @@
 
 Prints readings/s for the network alone, network + refinement noise-free, and
 network + refinement with 5 % noise stated (root, then posterior median), on
-the same readings, interleaved so machine noise hits them alike.
+the same readings, interleaved so machine noise hits them alike. A bundle
+with an amortized posterior head answers the 5 % case through it (the
+default path); the sampling path is then timed beside it, and the share of
+rows each took is printed.
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ def main() -> None:
         "network + refine, noise-free": lambda: localizer.localize(clean, refine=True, noise=0.0),
         "network + refine, 5 % noise stated": lambda: localizer.localize(noisy, refine=True, noise=0.05),
     }
+    if bundle.amortized is not None:
+        cases["sampling path, 5 % noise stated"] = lambda: localizer.localize(
+            noisy, refine=True, noise=0.05, amortized=False
+        )
     for run in cases.values():
         run()  # warm up
     seconds = {name: [] for name in cases}
@@ -56,6 +63,8 @@ def main() -> None:
     for name, times in seconds.items():
         t = statistics.median(times)
         print(f"{name:40s} {args.batch / t:12,.0f} {t * 1e3:9.1f} {t / base:10.1f}")
+    paths = np.array(localizer.localize(noisy, refine=True, noise=0.05).posterior)
+    print("5 % noise stated, rows by path: " + ", ".join(f"{p} {np.mean(paths == p):.2%}" for p in sorted(set(paths))))
 
 
 if __name__ == "__main__":

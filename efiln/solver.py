@@ -166,6 +166,7 @@ class Fixes:
     flags: list[tuple[str, ...]]  # shared, immutable tuples: one per combination
     answerable: np.ndarray  # (N,) bool: position, std and residual all finite in float64
     valid: np.ndarray  # (N,) bool: `valid(in_domain, flags, std, max_std)`, the Localizer's max_std
+    posterior: list[str]  # the path each answer took, one of POSTERIOR_PATHS (shared strings)
 
     def rows(self, start: int, end: int) -> Fixes:
         return Fixes(
@@ -176,15 +177,39 @@ class Fixes:
             self.flags[start:end],
             self.answerable[start:end],
             self.valid[start:end],
+            self.posterior[start:end],
         )
+
+    def put(self, index: np.ndarray, other: Fixes) -> None:
+        """Overwrite the rows `index` (ascending row numbers) with `other`'s, in order."""
+        for name in ("positions", "std", "residual", "in_domain", "answerable", "valid"):
+            getattr(self, name)[index] = getattr(other, name)
+        for row, flags, path in zip(index.tolist(), other.flags, other.posterior, strict=True):
+            self.flags[row], self.posterior[row] = flags, path
 
     def first_unanswerable(self) -> int | None:
         """The first row with no finite answer (readings at the edge of float64's range), or None."""
         return None if self.answerable.all() else int(np.argmin(self.answerable))
 
 
+# The path an answer took (Fixes.posterior):
+# - "network": refine off, the network's answer as is;
+# - "root": the root of E(p) = m is the answer (noise-free, or with noise stated
+#   where no posterior median explains the reading: its Cramer-Rao std);
+# - "sampled": the posterior median by importance sampling (uncertainty.posterior_median);
+# - "amortized": the bundle's amortized head's posterior median, with the
+#   Cramer-Rao std at it, kept because it explains the reading (the chi-square gate).
+POSTERIOR_PATHS = ("network", "root", "sampled", "amortized")
+NETWORK, ROOT, SAMPLED, AMORTIZED = POSTERIOR_PATHS
+
+
 class Localizer:
-    """Network first guess + physics refinement + uncertainty, for one bundle."""
+    """Network first guess + physics refinement + uncertainty, for one bundle.
+
+    amortized: the bundle's amortized posterior head (efiln.network.AmortizedPredictor),
+    or None. With noise stated inside what it covers, it answers instead of
+    the sampler; rows its answer does not explain take the sampling path.
+    """
 
     def __init__(
         self,
@@ -193,8 +218,10 @@ class Localizer:
         domain: Domain,
         floor: float = RELATIVE_GUARD,
         valid_max_std: float = DEFAULT_VALID_MAX_STD,
+        amortized=None,
     ):
         self.predictor = predictor
+        self.amortized = amortized
         self.layout = layout
         self.domain = domain
         self.floor = floor  # the noise model's relative guard (uncertainty.RELATIVE_GUARD), not a sensor's floor
@@ -210,6 +237,7 @@ class Localizer:
 
     @classmethod
     def from_bundle(cls, bundle, **kwargs) -> Localizer:
+        kwargs.setdefault("amortized", bundle.amortized)
         return cls(bundle.predictor, bundle.layout, bundle.domain, **kwargs)
 
     def localize(
@@ -220,13 +248,16 @@ class Localizer:
         noise_floor: float = 0.0,
         z: np.ndarray | None = None,
         z_std: float | np.ndarray | None = None,
+        amortized: bool = True,
     ) -> Fixes:
-        """Positions, std, residual, in_domain, flags and validity for (N, 3) readings.
+        """Positions, std, residual, in_domain, flags, validity and path for (N, 3) readings.
 
         noise: relative noise level; noise_floor: the sensor's absolute noise
         floor in V/m (sigma_i^2 = (noise |E_i|)^2 + noise_floor^2). z: (N,)
         measured local z, NaN where a row has none; z_std: its std in m, a
-        number or (N,) (default DEFAULT_Z_STD).
+        number or (N,) (default DEFAULT_Z_STD). amortized: use the bundle's
+        amortized head where it covers the request (False: the sampling
+        path, the reference the head is held to).
         """
         readings = np.asarray(readings, dtype=np.float64)
         check_readings(readings)
@@ -237,8 +268,35 @@ class Localizer:
         depth = None if z is None else measured_depth(z, z_std, len(readings))
         # Overflow and division warnings are expected on the way (singular
         # rows, far-field trials); every result is checked, so keep logs quiet.
+        head = self.amortized if amortized and refine else None
         with np.errstate(all="ignore"):
+            if head is not None and noise > 0 and head.covers(float(noise), float(noise_floor), depth is not None):
+                return self._amortized(readings, float(noise))
             return self._localize(readings, refine, float(noise), float(noise_floor), depth)
+
+    def _amortized(self, readings, noise) -> Fixes:
+        """The amortized head's answers, their Cramer-Rao std; the rows they do not explain, sampled.
+
+        The head estimates the posterior median under the uniform prior on
+        the domain, which lies in the domain: its answer is clipped there (a
+        network's answer may stray a hair outside). It is kept where it
+        explains the reading, chi-square within CHI2_GATE (the test the
+        sampler's medians pass): elsewhere, a reading from outside the domain
+        or a poor answer, the row takes the sampling path.
+        """
+        m = np.ascontiguousarray(readings.T)
+        lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
+        p = np.clip(np.ascontiguousarray(self.amortized.predict(readings, noise).T), lo, hi)
+        e, jac = field_stacked(self.layout, p, jacobian=True)
+        cov = covariance_from_jacobian(e, jac, 0.0, self.floor)  # per unit relative noise
+        chi2 = np.sum(((e - m) / sigma(e, noise, self.floor)) ** 2, axis=0)  # uncertainty.chi_square, e known
+        std = noise * np.sqrt(diagonal(cov))
+        converged = np.ones(m.shape[1], dtype=bool)
+        fixes = self._fixes(p, std, relative_miss(e, m), cov, converged, m, noise, 0.0, None, [AMORTIZED] * m.shape[1])
+        rejected = np.flatnonzero(~(chi2 <= CHI2_GATE) | ~fixes.answerable)
+        if rejected.size:
+            fixes.put(rejected, self._localize(readings[rejected], True, noise, 0.0, None))
+        return fixes
 
     def _localize(self, readings, refine, noise, noise_floor, depth) -> Fixes:
         m = np.ascontiguousarray(readings.T)
@@ -266,11 +324,18 @@ class Localizer:
             if noisy:
                 cov, scale = covariance_from_jacobian(e, jac, noise, self.floor, noise_floor, information), 1.0
         std = scale * np.sqrt(diagonal(cov))
+        paths = [NETWORK if not refine else ROOT] * m.shape[1]
         if refine and noisy:
-            p, std = self._posterior(m, p, std, cov, scale, noise, noise_floor, depth, guess)
+            p, std, sampled = self._posterior(m, p, std, cov, scale, noise, noise_floor, depth, guess)
             residual = self._misses(p, m)  # the answer moved off the root
+            for row in np.flatnonzero(sampled).tolist():
+                paths[row] = SAMPLED
         else:
             residual = relative_miss(e, m)
+        return self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths)
+
+    def _fixes(self, p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths) -> Fixes:
+        """Fixes from the stacked answers: in_domain, flags, answerable and validity added."""
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=IN_DOMAIN_TOLERANCE)
         floor_share = None if noise_floor == 0 else noise_floor / np.sqrt(_squared(m))
@@ -280,7 +345,7 @@ class Localizer:
         answerable = np.isfinite(p).all(axis=0) & np.isfinite(std).all(axis=0) & np.isfinite(residual)
         std_rows = np.ascontiguousarray(std.T)
         ok = valid(in_domain, flags, std_rows, self.valid_max_std)
-        return Fixes(positions, std_rows, residual, in_domain, flags, answerable, ok)
+        return Fixes(positions, std_rows, residual, in_domain, flags, answerable, ok, paths)
 
     def misfit(self, positions: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """Relative misfit |E(p) - m| / |m| of (N, 3) positions against (N, 3) readings."""
@@ -386,6 +451,7 @@ class Localizer:
         depth where there is one) from enough effective samples, so a
         reading from outside the domain is never pulled in: it keeps its
         root and its Cramer-Rao std. The covariance is scale^2 x cov.
+        Returns positions, std and the mask of rows whose median was kept.
         """
         lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
         p, std = root.copy(), std.copy()
@@ -435,7 +501,7 @@ class Localizer:
             p[:, rows[good]] = median[:, good]
             std[:, rows[good]] = post_std[:, good]
             pending[rows[good]] = False
-        return p, std
+        return p, std, ~pending
 
     def _covariance_at(self, p, scale, noise, noise_floor, depth):
         """The Cramer-Rao covariance at p, of the kind _localize made: per unit noise (scale = noise) or as is."""

@@ -10,12 +10,19 @@ spiral / circle / random-point trajectories plotted real against predicted
 carries the sensor's absolute floor, sigma_i^2 = (level |E_i|)^2 + floor^2,
 and the solver and the bound are told so. A depth-aided section gives the
 solver each reading's true z plus depth noise of z_std, against the
-depth-aided Bayes bound on the same readings. Results are merged into the
-manifest and written as report.md with PNGs beside the bundle.
+depth-aided Bayes bound on the same readings. A bundle with an amortized
+posterior head gets both posterior paths side by side at each noise level:
+the head (with the chi-square gate's fallback to the sampler, what the
+service answers) and the sampler alone, each against the Bayes bound on the
+same readings, with its 1- and 2-sigma coverage, the share of rows that took
+each path, and readings/s on the evaluation's batch beside the network's.
+Results are merged into the manifest and written as report.md with PNGs
+beside the bundle.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -118,6 +125,43 @@ def calibration(truth: np.ndarray, fixes) -> dict:
     }
 
 
+def timed(run: Callable[[], object], repeats: int = 3) -> tuple[object, float]:
+    """The result of run() and its best time in seconds of `repeats` runs."""
+    best, result = float("inf"), None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = run()
+        best = min(best, time.perf_counter() - start)
+    return result, best
+
+
+def posterior_paths(localizer: Localizer, truth, readings, noise: float, noise_floor: float, bound, batch) -> dict:
+    """The amortized and the sampling path on the same readings: MAE against the bound, coverage, path
+    shares; readings/s of each on `batch` (readings at the same noise) beside the network alone's."""
+    _, network_seconds = timed(lambda: localizer.localize(batch, refine=False, noise=0.0))
+    result: dict = {"network_readings_per_s": len(batch) / network_seconds}
+    for label, amortized in (("amortized", True), ("sampled", False)):
+
+        def run(rows: np.ndarray, amortized: bool = amortized):
+            return localizer.localize(rows, refine=True, noise=noise, noise_floor=noise_floor, amortized=amortized)
+
+        fixes = run(readings)
+        _, seconds = timed(lambda: run(batch))
+        metrics = error_metrics(truth, fixes.positions)
+        paths = np.array(fixes.posterior)
+        result[label] = {
+            **metrics,
+            "vs_bound": (np.array(metrics["mae"]) / np.array(bound["mae"])).tolist(),
+            "calibration": {
+                **calibration(truth, fixes),
+                "within_1sigma_per_axis": np.mean(np.abs(fixes.positions - truth) <= fixes.std, axis=0).tolist(),
+            },
+            "paths": {name: float(np.mean(paths == name)) for name in sorted(set(fixes.posterior))},
+            "readings_per_s": len(batch) / seconds,
+        }
+    return result
+
+
 def depth_aided(localizer: Localizer, layout, domain, count: int, noise: float, noise_floor: float, rng) -> dict:
     """Fresh readings with z given at its true value plus N(0, Z_STD^2): solver with and without it, and the bound."""
     truth, readings = fresh_readings(layout, domain, count, noise, rng, noise_floor)
@@ -154,7 +198,7 @@ def evaluate(
     layout, domain = bundle.layout, bundle.domain
     rng = np.random.default_rng(seed)
     network = bundle.predictor.predict
-    table = {}
+    table, batches = {}, {}
     for noise in NOISE_LEVELS:
         truth, readings = fresh_readings(layout, domain, points, noise, rng, noise_floor)
         fixes = localizer.localize(readings, refine=True, noise=noise, noise_floor=noise_floor)
@@ -165,6 +209,7 @@ def evaluate(
         if noise > 0 or noise_floor > 0:
             row["refined"]["calibration"] = calibration(truth, fixes)
         table[f"{noise:g}"] = row
+        batches[noise] = readings
 
     # The noise-free tail: float64 should reach ~1e-9 m everywhere but z = 50 itself.
     truth = domain.sample(tail_points, rng)
@@ -173,10 +218,14 @@ def evaluate(
     tail["not_converged"] = int(sum("not-converged" in f for f in fixes.flags))
 
     # The Bayes bound, on the very readings every estimator sees (a paired comparison).
-    bayes = {}
+    bayes, by_path = {}, {}
     for noise in NOISE_LEVELS[1:]:
         truth, readings = fresh_readings(layout, domain, bayes_points, noise, rng, noise_floor)
         bound = bayes_bound(layout, domain, truth, readings, noise, noise_floor)
+        if bundle.amortized is not None:
+            by_path[f"{noise:g}"] = posterior_paths(
+                localizer, truth, readings, noise, noise_floor, bound, batches[noise]
+            )
         root = localizer.localize(readings, refine=True, noise=0.0).positions
         bayes[f"{noise:g}"] = {
             "points": bayes_points,
@@ -208,6 +257,7 @@ def evaluate(
             "by_noise": table,
             "noise_free_tail": tail,
             "bayes": bayes,
+            **({"posterior_paths": by_path} if by_path else {}),
             "depth_aided": depth,
             "out_of_domain": out_of_domain,
             "trajectories": paths,
@@ -246,6 +296,42 @@ def depth_report(sections: dict) -> list[str]:
             cover = " / ".join(f"{c:.1%}" for c in cal["within_2sigma_per_axis"]) if cal else ""
             lines.append(
                 f"| {float(noise):.0%} | {label} | {mae[0]:.3f} / {mae[1]:.3f} / {mae[2]:.3f} | {ratio} | {cover} |"
+            )
+    return lines
+
+
+def paths_report(bundle: Bundle, sections: dict) -> list[str]:
+    """The report's section on the two posterior paths, side by side."""
+    if not sections or bundle.amortized is None:
+        return []
+    lo, hi = bundle.amortized.noise_levels
+    lines = [
+        "",
+        "## Posterior paths: the amortized head and the sampler",
+        "",
+        f"The bundle's amortized head was trained for relative noise {lo:g} to {hi:g}. `amortized`: its answer "
+        "with the Cramer-Rao std at it, rows whose answer does not explain the reading (chi-square gate) "
+        "sampled instead; `sampled`: the importance sampler alone. Same readings as the bound above; "
+        "readings/s on the test batch above, the network alone's beside it.",
+        "",
+        "| noise | path | MAE x / y / z (m) | vs bound | within 1 sigma x / y / z | within 2 sigma x / y / z "
+        "| rows by path | readings/s | x network |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for noise, rows in sections.items():
+        network = rows["network_readings_per_s"]
+        for label in ("amortized", "sampled"):
+            r = rows[label]
+            mae, c = r["mae"], r["calibration"]
+            shares = ", ".join(f"{name} {share:.1%}" for name, share in r["paths"].items())
+            lines.append(
+                f"| {float(noise):.0%} | {label} | {mae[0]:.3f} / {mae[1]:.3f} / {mae[2]:.3f} | "
+                + " / ".join(f"{v:.3f}" for v in r["vs_bound"])
+                + " | "
+                + " / ".join(f"{v:.1%}" for v in c["within_1sigma_per_axis"])
+                + " | "
+                + " / ".join(f"{v:.1%}" for v in c["within_2sigma_per_axis"])
+                + f" | {shares} | {r['readings_per_s']:,.0f} | {r['readings_per_s'] / network:.2f} |"
             )
     return lines
 
@@ -304,6 +390,7 @@ def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
             mae = np.array(metrics["mae"])
             ratio = " / ".join(f"{r:.3f}" for r in mae / bound)
             lines.append(f"| {float(noise):.0%} | {label} | {mae[0]:.3f} / {mae[1]:.3f} / {mae[2]:.3f} | {ratio} |")
+    lines += paths_report(bundle, ev.get("posterior_paths", {}))
     lines += depth_report(ev.get("depth_aided", {}))
     o = ev["out_of_domain"]
     lines += [

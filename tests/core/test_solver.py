@@ -242,3 +242,118 @@ def test_the_floor_widens_the_inconsistency_allowance():
     tight = loc.localize(m, refine=False, noise=0.001)
     loose = loc.localize(m, refine=False, noise=0.001, noise_floor=float(np.linalg.norm(m)) * tight.residual[0])
     assert "inconsistent-reading" in tight.flags[0] and "inconsistent-reading" not in loose.flags[0]
+
+
+# --- The amortized head and the path each answer takes ---------------------------
+
+
+class Lookup:
+    """A stand-in network for any subset of known readings: each one's truth, pushed `by` metres off."""
+
+    def __init__(self, truth, readings, by):
+        self.rows = {row.tobytes(): t for row, t in zip(np.asarray(readings, dtype=float), truth, strict=True)}
+        self.by = by
+
+    def predict(self, fields):
+        truth = np.array([self.rows[row.tobytes()] for row in np.asarray(fields, dtype=float)]).reshape(-1, 3)
+        return truth + self.by * np.array([0.6, -0.48, 0.64])
+
+
+class Head:
+    """A stand-in amortized head: the truth, pushed `by` metres off on the rows in `broken`."""
+
+    noise_levels = (0.04, 0.11)
+
+    def __init__(self, truth, by=0.0, broken=None):
+        self.truth, self.by = truth, by
+        self.broken = np.zeros(len(truth), bool) if broken is None else broken
+        self.calls = 0
+
+    def covers(self, noise, noise_floor=0.0, depth=False):
+        return self.noise_levels[0] <= noise <= self.noise_levels[1] and noise_floor == 0 and not depth
+
+    def predict(self, fields, noise):
+        self.calls += 1
+        return self.truth + self.by * self.broken[:, None] * np.array([0.6, -0.48, 0.64])
+
+
+def test_the_gate_sends_a_broken_heads_rows_to_the_sampler():
+    rng, truth, readings = noisy_case(600, 21)
+    broken = rng.random(len(truth)) < 0.3
+    head = Head(truth, by=25.0, broken=broken)
+    loc = Localizer(Lookup(truth, readings, 1.0), LAYOUT, DOMAIN, amortized=head)
+    fixes = loc.localize(readings, noise=0.05)
+    sampled = loc.localize(readings, noise=0.05, amortized=False)
+    paths = np.array(fixes.posterior)
+    assert head.calls == 1 and set(sampled.posterior) <= {"sampled", "root"}
+    # The broken rows fail the gate (all but where the clipped answer still explains the reading:
+    # a corner, within a few std) and are answered exactly as the sampling path answers them.
+    caught = broken & (paths != "amortized")
+    assert caught.sum() >= 0.98 * broken.sum() and set(paths[caught]) <= {"sampled", "root"}
+    np.testing.assert_array_equal(fixes.positions[caught], sampled.positions[caught])
+    np.testing.assert_array_equal(fixes.std[caught], sampled.std[caught])
+    assert [fixes.flags[i] for i in np.flatnonzero(caught)] == [sampled.flags[i] for i in np.flatnonzero(caught)]
+    assert [fixes.posterior[i] for i in np.flatnonzero(caught)] == [
+        sampled.posterior[i] for i in np.flatnonzero(caught)
+    ]
+    # A head answering the truth explains its reading: kept (chi-square beyond the gate 1 time in 1000).
+    kept = (paths == "amortized") & ~broken
+    assert kept[~broken].mean() > 0.98
+    np.testing.assert_array_equal(fixes.positions[kept], truth[kept])
+    # Its std is the Cramer-Rao std at the answer, and valid follows the one rule.
+    cov = solver.fisher_covariance(LAYOUT, truth[kept].T, 0.05)
+    np.testing.assert_allclose(fixes.std[kept], np.sqrt(np.einsum("iin->ni", cov)), rtol=1e-9)
+    np.testing.assert_array_equal(fixes.valid, solver.valid(fixes.in_domain, fixes.flags, fixes.std))
+    assert fixes.rows(3, 9).posterior == fixes.posterior[3:9]
+
+
+def test_the_head_answers_only_inside_what_it_covers():
+    rng, truth, readings = noisy_case(50, 22)
+    head = Head(truth)
+    loc = Localizer(Lookup(truth, readings, 1.0), LAYOUT, DOMAIN, amortized=head)
+    assert set(loc.localize(readings, noise=0.05).posterior) == {"amortized"}
+    z = truth[:, 2]
+    for kwargs in (
+        {"noise": 0.02},
+        {"noise": 0.2},
+        {"noise": 0.05, "noise_floor": 1e3},
+        {"noise": 0.05, "z": z},
+        {"noise": 0.05, "amortized": False},
+    ):
+        assert set(loc.localize(readings, **kwargs).posterior) <= {"sampled", "root"}, kwargs
+    assert head.calls == 1
+    assert set(loc.localize(readings, noise=0.0).posterior) == {"root"}
+    assert set(loc.localize(readings, refine=False, noise=0.05).posterior) == {"network"}
+    assert head.calls == 1
+    assert Localizer(Offset(truth, 1.0), LAYOUT, DOMAIN).amortized is None
+
+
+def test_a_reading_from_outside_the_domain_keeps_its_root_despite_the_head():
+    outside = np.array([[140.0, 60.0, 70.0], [60.0, 60.0, 150.0]])
+    inside = np.clip(outside, 10, 110)  # a head answers in the domain, where its prior lives
+    loc = Localizer(Lookup(outside, fields_at(outside), 1.0), LAYOUT, DOMAIN, amortized=Head(inside))
+    fixes = loc.localize(fields_at(outside), noise=0.05)
+    assert fixes.posterior == ["root", "root"] and not fixes.in_domain.any()
+    assert all("out-of-domain" in f for f in fixes.flags)
+    np.testing.assert_allclose(fixes.positions, outside, atol=1e-6)
+
+
+def test_the_committed_heads_answers_are_the_samplers_within_the_bounds_tolerance():
+    """models/efiln/3's head against the sampler on the same fresh readings: per-axis MAE within 5 %
+    of it, row by row close to it in units of std, coverage kept, nearly every row on the fast path."""
+    from pathlib import Path
+
+    bundle = load_bundle(Path(__file__).resolve().parents[2] / "models" / "efiln" / "3")
+    assert bundle.amortized is not None and bundle.amortized.covers(0.05) and bundle.amortized.covers(0.10)
+    loc = Localizer.from_bundle(bundle)
+    for noise, seed in ((0.05, 31), (0.10, 32)):
+        rng, truth, readings = noisy_case(3000, seed, noise=noise)
+        fast = loc.localize(readings, noise=noise)
+        slow = loc.localize(readings, noise=noise, amortized=False)
+        assert np.mean(np.array(fast.posterior) == "amortized") > 0.99
+        mae_fast, mae_slow = (np.abs(f.positions - truth).mean(axis=0) for f in (fast, slow))
+        assert np.all(mae_fast <= 1.05 * mae_slow), (noise, mae_fast / mae_slow)
+        assert np.all(np.median(np.abs(fast.positions - slow.positions) / slow.std, axis=0) < 0.25)
+        assert np.all(np.mean(np.abs(fast.positions - truth) <= 2 * fast.std, axis=0) >= 0.9)
+        network = np.abs(bundle.predictor.predict(readings) - truth).mean(axis=0)
+        assert np.all(mae_fast <= network)

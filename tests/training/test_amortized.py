@@ -108,3 +108,23 @@ def test_bad_settings_are_refused():
         AmortizedConfig(noise_levels=(0.0, 0.1))
     with pytest.raises(ValueError, match="noise_levels"):
         AmortizedConfig(noise_levels=(0.1, 0.05))
+
+
+def test_evaluate_reports_both_posterior_paths_side_by_side(head_bundle, tmp_path):
+    import shutil
+
+    from efiln.training.evaluate import evaluate
+
+    path = tmp_path / "efiln" / "1"
+    shutil.copytree(head_bundle, path)
+    evaluate(path, points=300, tail_points=500, bayes_points=20)
+    paths = json.loads((path / MANIFEST).read_text())["metrics"]["evaluation"]["posterior_paths"]
+    assert set(paths) == {"0.05", "0.1"}
+    for level in paths.values():
+        assert level["sampled"]["paths"].keys() <= {"sampled", "root"}
+        assert level["amortized"]["paths"].get("amortized", 0) > 0.5
+        for row in ("amortized", "sampled"):
+            assert len(level[row]["vs_bound"]) == 3 and level[row]["readings_per_s"] > 0
+            assert len(level[row]["calibration"]["within_1sigma_per_axis"]) == 3
+    report = (path / "report.md").read_text()
+    assert "Posterior paths" in report and "| 5% | amortized |" in report and "| 10% | sampled |" in report
