@@ -8,7 +8,11 @@
 2. Ingest: wrk posts batches of 100 readings (fresh timestamps each time,
    spread over 4 targets per wrk thread) into the SQLite store for
    --duration seconds; readings/s and latency.
-3. Durability: the service is stopped and started again on the same file;
+3. Out of order: the spiral's readings posted in batches of 10, once in
+   time order and once with each batch up to 3 batches (3 s) late, within
+   EFILN_TRACK_REORDER_S; the wall time of each and the largest difference
+   between the two filtered tracks (0 expected: a rerun is exact).
+4. Durability: the service is stopped and started again on the same file;
    every acknowledged fix (201 answers x 100) must still be there.
 """
 
@@ -18,6 +22,7 @@ import argparse
 import shutil
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import httpx
@@ -64,6 +69,40 @@ def stored_raw(url: str) -> int:
     return sum(t["count"] for t in httpx.get(f"{url}/v1/targets").json()["targets"] if t["id"].startswith("bench-"))
 
 
+def out_of_order(url: str, layout, domain, seed: int = 0) -> None:
+    """Section 3: in order against shuffled within the reorder window."""
+    from efiln import trajectories
+
+    times, truth = trajectories.fly(trajectories.spiral, domain, 1.5, 10.0)
+    fields = physics.add_noise(physics.field(layout, truth), 0.05, np.random.default_rng(seed)).tolist()
+    t0 = 1765000000.0
+    readings = [{"t": t0 + t, "field": f} for t, f in zip(times.tolist(), fields, strict=True)]
+    chunks = [readings[i : i + 10] for i in range(0, len(readings), 10)]
+    rng = np.random.default_rng(seed)
+    shuffled = sorted(range(len(chunks)), key=lambda k: k + rng.uniform(0, 3))  # each at most 3 batches late
+    late = sum(1 for i, k in enumerate(shuffled) if k < max(shuffled[: i + 1]))
+    tracks = {}
+    with httpx.Client(base_url=url, timeout=60) as client:
+        for name, order in (("in-order", range(len(chunks))), ("shuffled", shuffled)):
+            started = time.perf_counter()
+            for k in order:
+                client.post(f"/v1/targets/{name}/fixes", json={"readings": chunks[k], "noise": 0.05}).raise_for_status()
+            wall = time.perf_counter() - started
+            fixes, after = {}, 0
+            while page := client.get(f"/v1/targets/{name}/track", params={"after": after, "limit": 10000}).json():
+                if not page["fixes"]:
+                    break
+                fixes.update((f["t"], f["position"]) for f in page["fixes"])
+                after = page["next"]
+            tracks[name] = fixes
+            print(f"   {name}: {len(readings)} readings in {wall:.2f} s ({len(readings) / wall:,.0f} readings/s)")
+    a, b = tracks["in-order"], tracks["shuffled"]
+    difference = (
+        max(max(abs(x - y) for x, y in zip(a[t], b[t], strict=True)) for t in a) if a.keys() == b.keys() else None
+    )
+    print(f"   {late} of {len(chunks)} batches arrived after a newer one; max |shuffled - in order| = {difference} m")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
@@ -99,11 +138,13 @@ def main() -> None:
             f"{result['p50'] * 1e3:.1f} ms, "
             f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}"
         )
+        print("3. out of order: batches of 10, the spiral, each batch up to 3 s late")
+        out_of_order(url, layout, domain)
         before = stored_raw(url)
     with serve(env) as (url, _):
         after = stored_raw(url)
     print(
-        f"3. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, "
+        f"4. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, "
         f"{after:,} after"
     )
     shutil.rmtree(tmp, ignore_errors=True)

@@ -191,7 +191,10 @@ class Skipped(BaseModel):
 class IngestResponse(BaseModel):
     target_id: str
     fixes: list[Fix] = Field(description="the raw fixes stored, in time order")
-    filtered: list[Fix] = Field(description="the filtered fixes stored, in time order")
+    filtered: list[Fix] = Field(
+        description="the filtered fixes stored, in time order: the batch's, and after an out-of-order reading "
+        "the refiltered ones that replace those after it"
+    )
     skipped: list[Skipped] = Field(description="readings not stored (duplicate times)")
 
 

@@ -198,3 +198,22 @@ def out_of_order(raw: list[dict]) -> int:
         count += fix["t"] < newest
         newest = max(newest, fix["t"])
     return count
+
+
+@pytest.mark.anyio
+async def test_the_default_window_is_30_s_of_reading_time_behind_the_newest(make_client):
+    client = await make_client()
+    t, truth = flight(40)
+    await client.post("/v1/targets/w/fixes", json=batch(t[:20], truth[:20]))  # t 0 .. 1.9 s
+    shifted = batch(t[20:] + 40.0, truth[20:])  # t 42 .. 43.9 s: a gap, the filter restarts
+    await client.post("/v1/targets/w/fixes", json=shifted)
+    newest = t[-1] + 40.0
+    inside = batch([newest - 29.5], [truth[20]])
+    outside = batch([newest - 30.5], [truth[20]])
+    far = (await client.post("/v1/targets/w/fixes", json=outside)).json()
+    assert "late" in far["fixes"][0]["flags"] and far["filtered"] == []
+    near = (await client.post("/v1/targets/w/fixes", json=inside)).json()
+    assert "late" not in near["fixes"][0]["flags"]
+    assert [f["t"] for f in near["filtered"]] == [newest - 29.5, *(t[20:] + 40.0).tolist()]
+    stored = await whole(client, "w")
+    assert sorted(f["t"] for f in stored) == sorted([*t[:20].tolist(), newest - 29.5, *(t[20:] + 40.0).tolist()])
