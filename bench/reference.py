@@ -54,22 +54,19 @@ def cases():
 def main() -> None:
     action, target = sys.argv[1], sys.argv[2]
     arrays = {f"{key}/{name}": value for key, fields in cases() for name, value in fields.items()}
-    readings = len(arrays) // 5 * POINTS
     if action == "save":
         np.savez(target, **arrays)
-        print(f"saved {len(arrays) // 5} cases, {readings} readings, to {target}")
+        print(f"saved {len(arrays) // 5} cases, {len(arrays) // 5 * POINTS} readings, to {target}")
         return
     saved = np.load(target)
-    bad = [
-        k
-        for k in saved.files
-        if k not in arrays or not np.array_equal(saved[k], arrays[k], equal_nan=saved[k].dtype.kind == "f")
-    ]
-    bad += [k for k in arrays if k not in saved.files]
-    print(
-        f"{len(arrays) // 5} cases, {readings} readings: "
-        + ("bit-identical" if not bad else f"{len(bad)} arrays differ: {bad[:10]}")
-    )
+    compared = [k for k in saved.files if k in arrays]
+    bad = [k for k in compared if not np.array_equal(saved[k], arrays[k], equal_nan=saved[k].dtype.kind == "f")]
+    bad += [k for k in saved.files if k not in arrays]  # a case that went missing
+    new = sorted({k.split("/")[0] for k in arrays if k not in saved.files})  # bundles added since the save
+    verdict = "bit-identical" if not bad else f"{len(bad)} arrays differ: {bad[:10]}"
+    print(f"{len(compared) // 5} cases, {len(compared) // 5 * POINTS} readings: {verdict}")
+    if new:
+        print(f"not compared (no saved answer): {len(new)} new cases, e.g. {new[0]}")
     sys.exit(1 if bad else 0)
 
 
