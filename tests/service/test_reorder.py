@@ -124,10 +124,10 @@ async def test_the_smoothed_track_is_rts_over_the_stored_states(make_client, sto
 
 def test_fleet_of_8_clients_on_two_replicas_makes_the_in_order_track(models_dir, tmp_path):
     """8 clients post interleaved batches of one target to two replicas on one PostgreSQL at once."""
-    n, clients, size = 640, 8, 8
+    n, clients, size = 640, 8, 6  # 13 batches of 6 and one of 2 per client; the in-order ones of 10
     t, truth = flight(n)
     readings = batch(t, truth)["readings"]
-    # Reading k goes to client k % 8, which posts its share in time order, batches of 8 (6.4 s each).
+    # Reading k goes to client k % 8, which posts its share in time order, batches of 6 (4.8 s each).
     shares = [[readings[k] for k in range(c, n, clients)] for c in range(clients)]
     with postgres_schema() as schema:
         env = {"EFILN_DATABASE_URL": postgres_url(schema), "EFILN_TRACK_REORDER_S": "300"}
@@ -160,10 +160,10 @@ def test_fleet_of_8_clients_on_two_replicas_makes_the_in_order_track(models_dir,
                 th.join()
             fleet_s = time.monotonic() - started
             assert failures == []
-            # The same readings posted in order, by one client, in batches of 8.
+            # The same readings posted in order, by one client, in batches of 10.
             with httpx.Client(timeout=60) as http:
-                for first in range(0, n, size):
-                    body = {"readings": readings[first : first + size], "noise": 0.05}
+                for first in range(0, n, 10):
+                    body = {"readings": readings[first : first + 10], "noise": 0.05}
                     assert http.post(f"{one}/v1/targets/ordered/fixes", json=body).status_code == 201
 
                 def track(url, target):
@@ -177,11 +177,12 @@ def test_fleet_of_8_clients_on_two_replicas_makes_the_in_order_track(models_dir,
                 stored, reference = track(two, "fleet"), newest_per_t(track(one, "ordered"))
                 raw = http.get(f"{one}/v1/targets/fleet/track", params={"kind": "raw", "limit": 10000}).json()
     late = [f for a in answers for f in a["fixes"] if "late" in f["flags"]]
-    behind = out_of_order([f for a in answers for f in a["fixes"]])
+    behind, lag = out_of_order([f for a in answers for f in a["fixes"]])
     received = newest_per_t([f for a in answers for f in a["filtered"]])  # what the answers carried
     difference = max_difference(newest_per_t(stored), reference)
     print(
-        f"\nfleet: {n} readings, {len(answers)} batches, {behind} readings behind the newest stored before them, "
+        f"\nfleet: {n} readings, {len(answers)} batches, {behind} readings behind the newest stored before them "
+        f"(by up to {lag:.1f} s), "
         f"{len(late)} late, {fleet_s:.1f} s; max |fleet - in order| = {difference:.3g} m"
     )
     assert late == [] and len(raw["fixes"]) == n
@@ -191,13 +192,15 @@ def test_fleet_of_8_clients_on_two_replicas_makes_the_in_order_track(models_dir,
     assert behind > n // 4  # the test did send readings out of order
 
 
-def out_of_order(raw: list[dict]) -> int:
-    """How many readings were stored after a newer one (in seq order, t below the newest before it)."""
-    newest, count = -np.inf, 0
+def out_of_order(raw: list[dict]) -> tuple[int, float]:
+    """How many readings were stored after a newer one (in seq order, t below the newest before it), and
+    by how much at most, s."""
+    newest, count, most = -np.inf, 0, 0.0
     for fix in sorted(raw, key=lambda f: f["seq"]):
-        count += fix["t"] < newest
+        if fix["t"] < newest:
+            count, most = count + 1, max(most, newest - fix["t"])
         newest = max(newest, fix["t"])
-    return count
+    return count, most
 
 
 @pytest.mark.anyio
