@@ -261,7 +261,11 @@ def publish_from(cfg: AmortizedConfig, head_from: str | Path) -> Path:
 def publish(
     cfg: AmortizedConfig, base: Bundle, section: AmortizedModel, tensors: dict, extra: dict[str, bytes]
 ) -> Path:
-    """The base's network, layout, domain and training record, plus the head, as the next version."""
+    """The base's network, layout, domain and training record (its loss curve too), plus the head,
+    as the next version."""
+    for carried in ("loss_history.json", "loss.png"):
+        if (base.path / carried).is_file():
+            extra = {carried: (base.path / carried).read_bytes(), **extra}
     return save_bundle(
         Path(cfg.out),
         cfg.name or base.name,

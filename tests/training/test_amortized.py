@@ -65,6 +65,7 @@ def test_a_trained_head_lands_beside_the_same_network(tiny_bundle, head_bundle):
     assert section["noise_levels"] == [0.04, 0.11] and section["loss"] == "l1"
     assert section["training"]["warm_start"] == "efiln/1" and section["training"]["steps_run"] == 250
     assert manifest["training"]["first_guess_from"] == "efiln/1"
+    assert (head_bundle / "loss.png").read_bytes() == (tiny_bundle / "loss.png").read_bytes()  # the network's
     history = json.loads((head_bundle / "amortized_loss_history.json").read_text())
     assert sum(history[a][-1] for a in "xyz") < sum(history[a][0] for a in "xyz")
 
