@@ -286,7 +286,7 @@ class V2InputTensor(BaseModel):
             ]
         }
     )
-    name: Literal["fields"] = Field(description="the one input")
+    name: Literal["fields"] = Field(description="the readings")
     shape: Annotated[
         list[int],
         Field(
@@ -301,6 +301,25 @@ class V2InputTensor(BaseModel):
     data: list[float] | list[Vector] | None = Field(
         None, description="row-major numbers, flat or as [N][3] rows (absent with binary data)"
     )
+
+
+class V2DepthTensor(BaseModel):
+    """The optional second input: depth aiding, one local z per row of `fields` (null: none for that row)."""
+
+    model_config = V2InputTensor.model_config
+    name: Literal["z"] = Field(description="measured local z, m; its std the parameter z_std")
+    shape: Annotated[
+        list[int],
+        Field(
+            min_length=1,
+            max_length=1,
+            description="[N], N as in fields",
+            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}]},
+        ),
+    ]
+    datatype: V2Datatype = Field(description="FP32 or FP64")
+    parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
+    data: list[float | None] | None = Field(None, description="one z per row, null where none (absent with binary)")
 
 
 V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags", "valid"]
@@ -319,13 +338,23 @@ class V2Parameters(BaseModel):
     refine: bool = Field(True, description="as on /v1/localize")
     noise: float | None = Field(None, ge=0, le=1, description="as on /v1/localize; EFILN_DEFAULT_NOISE when absent")
     noise_floor: float | None = Field(None, ge=0, description="as on /v1/localize: absolute sensor noise, V/m")
+    z_std: float | None = Field(None, gt=0, description="with the input z: its std, m (default 0.05)")
     binary_data_output: bool = Field(False, description="every output as binary tensor data")
 
 
+def _fields_then_depth(schema: dict[str, Any]) -> None:
+    """inputs' order in the schema: item 0 is the fields tensor, item 1 (optional) the z tensor."""
+    inputs = schema["properties"]["inputs"]
+    inputs["prefixItems"] = list(inputs["items"]["anyOf"])
+
+
 class V2InferRequest(BaseModel):
+    model_config = ConfigDict(json_schema_extra=_fields_then_depth)
     id: str | None = None
     parameters: V2Parameters | None = None
-    inputs: list[V2InputTensor] = Field(min_length=1, max_length=1)
+    inputs: list[V2InputTensor | V2DepthTensor] = Field(
+        min_length=1, max_length=2, description="fields first, then optionally z"
+    )
     outputs: list[V2RequestedOutput] | None = None
 
 

@@ -51,8 +51,11 @@ async def test_a_405_lists_every_method_of_the_path(client):
 async def test_v2_input_name_and_datatype_are_enums_in_the_schema(client):
     document = (await client.get("/openapi.json")).json()
     body = document["paths"]["/v2/models/{name}/infer"]["post"]["requestBody"]["content"]["application/json"]
-    tensor = body["schema"]["properties"]["inputs"]["items"]
-    assert tensor["properties"]["name"]["const"] == "fields"
+    inputs = body["schema"]["properties"]["inputs"]
+    tensor, depth = inputs["prefixItems"]  # fields first, then optionally z
+    assert {t["properties"]["name"]["const"] for t in inputs["items"]["anyOf"]} == {"fields", "z"}
+    assert tensor["properties"]["name"]["const"] == "fields" and depth["properties"]["name"]["const"] == "z"
+    assert depth["properties"]["shape"]["maxItems"] == 1
     assert tensor["properties"]["datatype"]["enum"] == ["FP32", "FP64"]
     shape = tensor["properties"]["shape"]
     assert shape["minItems"] == shape["maxItems"] == 2 and shape["prefixItems"][1] == {"const": 3}
