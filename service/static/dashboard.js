@@ -160,6 +160,7 @@ function drawTable() {
     const row = document.createElement("tr");
     row.dataset.target = t.id;
     row.className = stale ? "stale" : "live";
+    if (f && !f.valid) row.classList.add("invalid");
     const cells = [
       t.id,
       f ? f.position.map(v => v.toFixed(2)).join(", ") : "–",
@@ -167,6 +168,7 @@ function drawTable() {
       f && f.velocity ? Math.hypot(...f.velocity).toFixed(2) : "–",
       s && s.age_s !== null ? `${s.age_s.toFixed(1)} s${stale ? " (stale)" : ""}` : "–",
       s ? String(s.count) : "0",
+      f ? (f.valid && !stale ? "valid" : "no fix") : "–",  // the one validity rule, as the bridge reads it
     ];
     cells.forEach((text, i) => {
       const cell = document.createElement("td");

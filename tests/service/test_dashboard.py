@@ -60,6 +60,9 @@ def test_dashboard_draws_live_and_stale_targets(server):
         assert drawn["auv-live"] == {"raw": 150, "filtered": 150, "smoothed": 0}
         assert page.get_attribute('tr[data-target="auv-live"]', "class") == "live"
         assert page.get_attribute('tr[data-target="auv-old"]', "class") == "stale"
+        # the fix column applies the validity rule (a stale target has no fix)
+        assert page.inner_text('tr[data-target="auv-live"] td:last-child') == "valid"
+        assert page.inner_text('tr[data-target="auv-old"] td:last-child') == "no fix"
         # both views have the track drawn in the live target's colour (#4cc9f0 or the second one)
         painted = page.evaluate("""() => ['plan', 'side'].map(id => {
             const c = document.getElementById(id), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
