@@ -4,7 +4,9 @@
 
 Starts `efiln serve` (one uvicorn worker) on a free port, waits for /readyz,
 then drives it with wrk (Debian's `wrk` package): /healthz as the baseline,
-/v1/localize at batch 1, and at batch 10,000 with and without refinement.
+/v1/localize at batch 1, and at batch 10,000 with and without refinement and
+with 5 % noise stated (the default model's amortized head where it has one,
+else the sampler; the answers' posterior_path says which).
 The cases run in turn, round after round, so a slow spell of the machine
 falls on every case alike; each round's batch-1 share of /healthz is taken
 from that round's own pair. Prints, per case, the median over rounds of
@@ -19,6 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,6 +47,9 @@ def main() -> None:
     ):
         layout, domain = default_model(url)
         rng = np.random.default_rng(0)
+        noisy = physics.add_noise(physics.field(layout, domain.sample(10_000, rng)), 0.05, rng)
+        paths = httpx.post(f"{url}/v1/localize", json={"fields": noisy.tolist(), "noise": 0.05}, timeout=60).json()
+        path_shares = {p: paths["posterior_path"].count(p) / len(noisy) for p in sorted(set(paths["posterior_path"]))}
 
         def script(name: str, rows: int, **extra) -> Path:
             return post_script(tmp, name, {"fields": physics.field(layout, domain.sample(rows, rng)), **extra})
@@ -59,6 +65,12 @@ def main() -> None:
                 script("big_raw", 10_000, refine=False),
             ),
             ("localize batch 10,000, refined", 10_000, f"{url}/v1/localize", script("big", 10_000)),
+            (
+                "localize batch 10,000, 5 % noise",
+                10_000,
+                f"{url}/v1/localize",
+                post_script(tmp, "big_noisy", {"fields": noisy, "noise": 0.05}),
+            ),
         ]
         runs = {name: [] for name, *_ in cases}
         for _ in range(args.rounds):
@@ -80,15 +92,26 @@ def main() -> None:
                 f"{name:38s} {rps:9,.0f} {readings:>11s} {p50 * 1e3:8.2f} {p99 * 1e3:8.2f} {errors:7d} "
                 f"{' '.join(filter(None, (r['socket_errors'] for r in rs)))}"
             )
-        pairs = zip(runs["localize batch 1"], runs["GET /healthz"], strict=False)
-        shares = [one["rps"] / base["rps"] for one, base in pairs]
+
+        def shares(case: str, base: str) -> list[float]:
+            """Each round's throughput of `case` over that round's `base`."""
+            return [one["rps"] / other["rps"] for one, other in zip(runs[case], runs[base], strict=True)]
+
+        batch_one = shares("localize batch 1", "GET /healthz")
         print(
             "batch-1 localize throughput / healthz throughput, per round: "
-            + ", ".join(f"{s:.0%}" for s in shares)
-            + f"; median {np.median(shares):.0%}"
+            + ", ".join(f"{s:.0%}" for s in batch_one)
+            + f"; median {np.median(batch_one):.0%}"
         )
         for name in ("localize batch 10,000, refine false", "localize batch 10,000, refined"):
             print(f"{name} readings/s per round: " + ", ".join(f"{r['rps'] * r['rows']:,.0f}" for r in runs[name]))
+        noisy_share = shares("localize batch 10,000, 5 % noise", "localize batch 10,000, refine false")
+        print(
+            "batch 10,000 with 5 % noise / refine false, per round: "
+            + ", ".join(f"{r:.2f}" for r in noisy_share)
+            + f"; median {np.median(noisy_share):.2f}; rows by path: "
+            + ", ".join(f"{p} {s:.1%}" for p, s in path_shares.items())
+        )
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -5,9 +5,11 @@
 1. Accuracy: `efiln simulate`'s vehicle flies the paper's spiral at 1.5 m/s,
    read at 10 Hz with 5 % noise, once per seed, into a running service; the
    per-axis MAE of the raw and the filtered fixes it got back.
-2. Ingest: wrk posts batches of 100 readings (fresh timestamps each time,
-   spread over 4 targets per wrk thread) into the SQLite store for
-   --duration seconds; readings/s and latency.
+2. Ingest: wrk posts batches of 100 readings with 5 % noise stated (fresh
+   timestamps each time, spread over 4 targets per wrk thread: 8 targets
+   for wrk's 2 threads) over --connections connections into the SQLite
+   store for --duration seconds; readings/s and latency. `--only ingest`
+   runs this section alone.
 3. Out of order: the spiral's readings posted in batches of 10, once in
    time order and once with each batch up to 3 batches (3 s) late, within
    EFILN_TRACK_REORDER_S; the wall time of each and the largest difference
@@ -103,15 +105,38 @@ def out_of_order(url: str, layout, domain, seed: int = 0) -> None:
     print(f"   {late} of {len(chunks)} batches arrived after a newer one; max |shuffled - in order| = {difference} m")
 
 
+def ingest(url: str, tmp: Path, duration: int, connections: int) -> int:
+    """Section 2; returns the readings acknowledged."""
+    layout, domain = default_model(url)
+    rng = np.random.default_rng(0)
+    fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
+    script = tmp / "ingest.lua"
+    script.write_text(INGEST_SCRIPT.format(fields=", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())))
+    result = wrk(f"{url}/v1/targets", duration, connections, script)
+    print(
+        f"2. ingest, batches of {BATCH} at 5 % noise, 8 targets, SQLite, wrk -t2 -c{connections} -d{duration}s: "
+        f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 "
+        f"{result['p50'] * 1e3:.1f} ms, "
+        f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}"
+    )
+    return (result["requests"] - result["non_2xx"]) * BATCH
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--duration", type=int, default=15)
     parser.add_argument("--connections", type=int, default=8)
+    parser.add_argument("--only", choices=["ingest"], help="run one section alone")
     args = parser.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
+    if args.only == "ingest":
+        with serve(env) as (url, _):
+            ingest(url, tmp, args.duration, args.connections)
+        shutil.rmtree(tmp, ignore_errors=True)
+        return
     with serve(env) as (url, _):
         print("1. spiral, 1.5 m/s, 10 Hz, 5 % noise (per-axis MAE, m)")
         maes = []
@@ -123,21 +148,8 @@ def main() -> None:
             print(f"   seed {seed}: raw {r['raw_mae']}  filtered {r['filtered_mae']}")
         print(f"   worst filtered over {args.seeds} seeds: {np.max(maes, axis=0).round(3).tolist()}")
 
+        acknowledged = ingest(url, tmp, args.duration, args.connections)
         layout, domain = default_model(url)
-        rng = np.random.default_rng(0)
-        fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
-        script = tmp / "ingest.lua"
-        script.write_text(
-            INGEST_SCRIPT.format(fields=", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist()))
-        )
-        result = wrk(f"{url}/v1/targets", args.duration, args.connections, script)
-        acknowledged = (result["requests"] - result["non_2xx"]) * BATCH
-        print(
-            f"2. ingest, batches of {BATCH}, SQLite, wrk -t2 -c{args.connections} -d{args.duration}s: "
-            f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 "
-            f"{result['p50'] * 1e3:.1f} ms, "
-            f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}"
-        )
         print("3. out of order: batches of 10, the spiral, each batch up to 3 s late")
         out_of_order(url, layout, domain)
         before = stored_raw(url)

@@ -65,6 +65,10 @@ class LocalizeResponse(BaseModel):
     valid: list[bool] = Field(
         description="usable by an autopilot: in the domain, converged, consistent and std within EFILN_VALID_MAX_STD"
     )
+    posterior_path: list[Literal["network", "root", "sampled", "amortized"]] = Field(
+        description="how each answer was made: the network alone (refine false), the root (noise-free, or no "
+        "posterior explains the reading), the sampled posterior median, or the bundle's amortized head's"
+    )
     geo: list[Vector] | None = Field(
         None, description="[lat, lon, depth] per row (degrees WGS84, m below the surface); only when a site is set"
     )

@@ -38,6 +38,7 @@ async def localize(request: Request):
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes, settings.valid_max_std)}
+        content["posterior_path"] = fixes.posterior  # how each answer was made (efiln.solver.POSTERIOR_PATHS)
         site = settings.site_for(job.served.name)
         if site is not None:
             content["geo"] = site.to_geodetic(fixes.positions)

@@ -19,11 +19,12 @@ pytestmark = pytest.mark.anyio
 async def test_without_a_site_the_answer_is_the_old_one_plus_valid(client):
     answer = await client.post("/v1/localize", json={"fields": FIELDS, "noise": 0.05})
     body = answer.json()
-    assert list(body) == ["model", "positions", "residual", "std", "in_domain", "flags", "valid"]
+    assert list(body) == ["model", "positions", "residual", "std", "in_domain", "flags", "valid", "posterior_path"]
     expected = valid(np.array(body["in_domain"]), [tuple(f) for f in body["flags"]], np.array(body["std"]))
     assert body["valid"] == expected.tolist()
-    old = {k: v for k, v in body.items() if k != "valid"}
-    assert answer.content == orjson.dumps(old)[:-1] + b',"valid":' + orjson.dumps(body["valid"]) + b"}"
+    old = {k: v for k, v in body.items() if k not in ("valid", "posterior_path")}
+    added = b',"valid":' + orjson.dumps(body["valid"]) + b',"posterior_path":' + orjson.dumps(body["posterior_path"])
+    assert answer.content == orjson.dumps(old)[:-1] + added + b"}"
     info = (await client.get("/v1/models/efiln/versions/2")).json()
     assert "site" not in info
 

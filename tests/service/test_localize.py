@@ -262,3 +262,28 @@ def test_a_plain_route_refuses_dependencies_it_would_ignore():
 
     with pytest.raises(TypeError, match="takes the Request alone"):
         router.add_api_route("/parameter", takes_more, methods=["POST"])
+
+
+async def test_each_answer_says_which_path_made_it(client):
+    truth = [[60.0, 40.0, 80.0], [30.0, 70.0, 40.0]]
+    for extra, path in (({}, "root"), ({"refine": False}, "network"), ({"noise": 0.05}, "sampled")):
+        body = (await client.post("/v1/localize", json={"fields": readings(truth), **extra})).json()
+        assert body["posterior_path"] == [path, path], extra
+
+
+async def test_a_bundle_with_an_amortized_head_answers_through_it(make_client, tmp_path):
+    """models/efiln/3 served: inside its trained levels the head answers; outside them, the sampler."""
+    import shutil
+    from pathlib import Path
+
+    root = tmp_path / "head-models" / "efiln"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "models" / "efiln" / "3", root / "3")
+    other = await make_client(models_dir=str(tmp_path / "head-models"))
+    rng = np.random.default_rng(4)
+    truth = DOMAIN.sample(40, rng)
+    noisy = physics.add_noise(np.array(readings(truth)), 0.05, rng).tolist()
+    fast = (await other.post("/v1/localize", json={"fields": noisy, "noise": 0.05})).json()
+    assert fast["model"] == {"name": "efiln", "version": "3"}
+    assert fast["posterior_path"].count("amortized") >= 38
+    outside = (await other.post("/v1/localize", json={"fields": noisy, "noise": 0.2})).json()
+    assert set(outside["posterior_path"]) <= {"sampled", "root"}
