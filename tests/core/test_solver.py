@@ -339,8 +339,9 @@ def test_a_reading_from_outside_the_domain_keeps_its_root_despite_the_head():
 
 
 def test_the_committed_heads_answers_are_the_samplers_within_the_bounds_tolerance():
-    """models/efiln/3's head against the sampler on the same fresh readings: per-axis MAE within 5 %
-    of it, row by row close to it in units of std, coverage kept, nearly every row on the fast path."""
+    """models/efiln/3's head against the sampler on the same fresh readings: per-axis MAE within 3 %
+    of it (the issue asks 5 % of the bound, which the sampler meets), row by row close to it in units
+    of std, coverage kept, nearly every row on the fast path, never worse than the network."""
     from pathlib import Path
 
     bundle = load_bundle(Path(__file__).resolve().parents[2] / "models" / "efiln" / "3")
@@ -352,7 +353,10 @@ def test_the_committed_heads_answers_are_the_samplers_within_the_bounds_toleranc
         slow = loc.localize(readings, noise=noise, amortized=False)
         assert np.mean(np.array(fast.posterior) == "amortized") > 0.99
         mae_fast, mae_slow = (np.abs(f.positions - truth).mean(axis=0) for f in (fast, slow))
-        assert np.all(mae_fast <= 1.05 * mae_slow), (noise, mae_fast / mae_slow)
+        assert np.all(mae_fast <= 1.03 * mae_slow), (noise, mae_fast / mae_slow)
+        # The level is an input that matters: told the other end of its range, the head does worse.
+        told = np.clip(bundle.amortized.predict(readings, 0.04 if noise > 0.07 else 0.11), 10, 110)
+        assert mae_fast.sum() < np.abs(told - truth).mean(axis=0).sum()
         assert np.all(np.median(np.abs(fast.positions - slow.positions) / slow.std, axis=0) < 0.25)
         assert np.all(np.mean(np.abs(fast.positions - truth) <= 2 * fast.std, axis=0) >= 0.9)
         network = np.abs(bundle.predictor.predict(readings) - truth).mean(axis=0)
