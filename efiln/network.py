@@ -233,7 +233,10 @@ class AmortizedPredictor:
         self.noise_levels = (float(noise_levels[0]), float(noise_levels[1]))
         self.noise_floor = (float(noise_floor[0]), float(noise_floor[1]))
         self.depth = depth
-        self.layers = stored_layers(tensors, arch)
+        # float64, unlike the first guess: this answer is final (no root
+        # refinement follows), and float32 matmuls round differently with the
+        # batch's size, so a reading's answer would depend on its batch (1e-5 m).
+        self.layers = [(w.astype(np.float64), b.astype(np.float64)) for w, b in stored_layers(tensors, arch)]
         self.activation = ACTIVATIONS[arch.activation]
 
     def covers(self, noise: float, noise_floor: float = 0.0, depth: bool = False) -> bool:

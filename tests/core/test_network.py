@@ -114,7 +114,8 @@ def test_amortized_head_runs_its_layers_on_features_and_the_noise_column():
         np.testing.assert_allclose(head.predict(fields, level), positions.inverse(x.astype(np.float64)), atol=1e-4)
     assert not np.allclose(head.predict(fields, 0.04), head.predict(fields, 0.11))  # the level is an input
     per_row = head.predict(fields[:2], np.array([0.04, 0.11]))
-    np.testing.assert_array_equal(per_row, [head.predict(fields[:1], 0.04)[0], head.predict(fields[1:2], 0.11)[0]])
+    alone = [head.predict(fields[:1], 0.04)[0], head.predict(fields[1:2], 0.11)[0]]
+    np.testing.assert_allclose(per_row, alone, rtol=0, atol=1e-9)  # float64: the batch changes only the last bits
 
 
 def test_amortized_head_covers_only_what_it_was_trained_for():

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -361,3 +363,14 @@ def test_the_committed_heads_answers_are_the_samplers_within_the_bounds_toleranc
         assert np.all(np.mean(np.abs(fast.positions - truth) <= 2 * fast.std, axis=0) >= 0.9)
         network = np.abs(bundle.predictor.predict(readings) - truth).mean(axis=0)
         assert np.all(mae_fast <= network)
+
+
+def test_the_amortized_answer_does_not_depend_on_its_batch():
+    """A reading gets the same answer alone or among others (tracks refiltered from any batching rely on it)."""
+    localizer = Localizer.from_bundle(load_bundle(Path(__file__).resolve().parents[2] / "models" / "efiln" / "3"))
+    truth = physics.Domain().sample(300, np.random.default_rng(8))
+    fields = physics.add_noise(physics.field(physics.paper_layout(), truth), 0.05, np.random.default_rng(9))
+    whole = localizer.localize(fields, noise=0.05)
+    assert (np.array(whole.posterior) == "amortized").mean() > 0.9
+    parts = np.concatenate([localizer.localize(fields[i : i + 7], noise=0.05).positions for i in range(0, 300, 7)])
+    np.testing.assert_allclose(parts, whole.positions, rtol=0, atol=1e-9)
