@@ -71,6 +71,22 @@ def run_train(args) -> None:
         print(f"report: {path / 'report.md'}")
 
 
+def add_train_amortized(sub) -> None:
+    p = sub.add_parser(
+        "train-amortized",
+        help="train an amortized posterior head onto a bundle's network (a new version); "
+        "`efiln train-amortized -- --help` lists its options",
+    )
+    p.add_argument("options", nargs=argparse.REMAINDER, help="options of efiln.training.amortized")
+
+
+def run_train_amortized(args) -> None:
+    need("train", "torch")
+    from efiln.training import amortized
+
+    amortized.main([a for a in args.options if a != "--"])
+
+
 def add_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="evaluate a bundle on fresh points; writes report.md beside it")
     p.add_argument("bundle", help="models/<name>/<version>")
@@ -246,6 +262,7 @@ def run_bridge(args) -> None:
 
 COMMANDS = {
     "train": (add_train, run_train),
+    "train-amortized": (add_train_amortized, run_train_amortized),
     "evaluate": (add_evaluate, run_evaluate),
     "serve": (add_serve, run_serve),
     "simulate": (add_simulate, run_simulate),

@@ -129,3 +129,11 @@ def test_evaluate_reports_both_posterior_paths_side_by_side(head_bundle, tmp_pat
             assert len(level[row]["calibration"]["within_1sigma_per_axis"]) == 3
     report = (path / "report.md").read_text()
     assert "Posterior paths" in report and "| 5% | amortized |" in report and "| 10% | sampled |" in report
+
+
+def test_the_cli_passes_its_options_to_the_trainer(capsys):
+    from efiln import cli
+
+    with pytest.raises(SystemExit) as done:
+        cli.main(["train-amortized", "--", "--help"])
+    assert done.value.code == 0 and "--head-from" in capsys.readouterr().out
