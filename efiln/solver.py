@@ -135,7 +135,9 @@ DEFAULT_VALID_MAX_STD = 5.0  # m, per axis; the service's EFILN_VALID_MAX_STD
 def valid(in_domain: np.ndarray, flags, std: np.ndarray, max_std: float = DEFAULT_VALID_MAX_STD) -> np.ndarray:
     """The validity rule, per row: in_domain (N,), flags (N tuples), std (N, 3) in m."""
     std = np.asarray(std, dtype=np.float64).reshape(-1, 3)
-    clean = np.fromiter((INVALIDATING_FLAGS.isdisjoint(f) for f in flags), dtype=bool, count=len(std))
+    # Flags are a handful of shared tuples: judge each once, then look them up.
+    judged = {f: INVALIDATING_FLAGS.isdisjoint(f) for f in set(flags)}
+    clean = np.fromiter(map(judged.__getitem__, flags), dtype=bool, count=len(std))
     with np.errstate(invalid="ignore"):
         bounded = np.all(std <= max_std, axis=1)  # NaN is not bounded
     return np.asarray(in_domain, dtype=bool) & clean & bounded
