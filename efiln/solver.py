@@ -138,8 +138,7 @@ def valid(in_domain: np.ndarray, flags, std: np.ndarray, max_std: float = DEFAUL
     # Flags are a handful of shared tuples: judge each once, then look them up.
     judged = {f: INVALIDATING_FLAGS.isdisjoint(f) for f in set(flags)}
     clean = np.fromiter(map(judged.__getitem__, flags), dtype=bool, count=len(std))
-    with np.errstate(invalid="ignore"):
-        bounded = np.all(std <= max_std, axis=1)  # NaN is not bounded
+    bounded = (std <= max_std).all(axis=1)  # NaN is not bounded (and comparing it warns of nothing)
     return np.asarray(in_domain, dtype=bool) & clean & bounded
 
 
