@@ -1,4 +1,4 @@
-"""The shapes of the HTTP contract (../shared/spec/http-api.md) as pydantic models.
+"""The shapes of the HTTP contract (docs/http-api.md) as pydantic models.
 
 Metadata routes validate with them; the batch routes parse bodies by hand
 (body.py) for speed and use these models only to document themselves in the
