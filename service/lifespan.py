@@ -29,7 +29,7 @@ async def reload_on_signal(app: FastAPI) -> None:
 async def lifespan(app: FastAPI):
     settings = app.state.settings
     blas_limit = tuning.limit_blas()
-    registry = Registry.scan(settings.models_dir, settings.default_model)
+    registry = Registry.scan(settings.models_dir, settings.default_model, valid_max_std=settings.valid_max_std)
     if registry.ready:
         registry.warm()
     else:

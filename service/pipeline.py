@@ -26,18 +26,17 @@ from starlette.concurrency import run_in_threadpool
 from efiln.service import body
 from efiln.service.body import ApiError
 from efiln.service.registry import Served
-from efiln.solver import Fixes, ReadingsError, valid
+from efiln.solver import Fixes, ReadingsError
 
-# What a fix is made of, in the order v1 answers list them: the solver's Fixes
-# carries all but the last; `valid` is the one rule (efiln.solver.valid) on them.
+# What a fix is made of, as the solver's Fixes carries it, in the order v1 answers
+# list them (`valid`: the one rule, efiln.solver.valid, at the setting valid_max_std,
+# which the registry gives every Localizer).
 OUTPUT_FIELDS = ("positions", "residual", "std", "in_domain", "flags", "valid")
 
 
-def outputs(fixes: Fixes, max_std: float) -> dict[str, Any]:
-    """The fixes' outputs by name; `max_std` is the setting valid_max_std."""
-    values = {name: getattr(fixes, name) for name in OUTPUT_FIELDS[:-1]}
-    values["valid"] = valid(fixes.in_domain, fixes.flags, fixes.std, max_std)
-    return values
+def outputs(fixes: Fixes) -> dict[str, Any]:
+    """The fixes' outputs by name."""
+    return {name: getattr(fixes, name) for name in OUTPUT_FIELDS}
 
 
 def model_ref(served: Served) -> dict:

@@ -23,7 +23,7 @@ import numpy as np
 
 from efiln import physics
 from efiln.bundle import Bundle, BundleError, find_bundles, is_version, load_bundle
-from efiln.solver import Localizer
+from efiln.solver import DEFAULT_VALID_MAX_STD, Localizer
 
 log = logging.getLogger("efiln.registry")
 
@@ -63,9 +63,16 @@ class Registry:
     models: dict[str, dict[int, Served]] = field(default_factory=dict)
     refused: dict[str, str] = field(default_factory=dict)  # bundle path -> why
     pins: dict[str, int] = field(default_factory=dict)  # name -> pinned default version
+    valid_max_std: float = DEFAULT_VALID_MAX_STD  # the validity rule's std bound, for every Localizer
 
     @classmethod
-    def scan(cls, models_dir: Path, default_name: str, previous: Registry | None = None) -> Registry:
+    def scan(
+        cls,
+        models_dir: Path,
+        default_name: str,
+        previous: Registry | None = None,
+        valid_max_std: float = DEFAULT_VALID_MAX_STD,
+    ) -> Registry:
         """Load and verify every bundle under `models_dir`; log and skip bad ones.
 
         With `previous`, a bundle whose manifest (and so its weights' hash) is
@@ -73,7 +80,7 @@ class Registry:
         bad on disk keeps being served from memory, where it was verified, and
         is reported as refused.
         """
-        registry = cls(default_name, Path(models_dir))
+        registry = cls(default_name, Path(models_dir), valid_max_std=valid_max_std)
         for path in find_bundles(models_dir):
             try:
                 bundle = load_bundle(path)
@@ -89,7 +96,7 @@ class Registry:
             if old and old.bundle.manifest == bundle.manifest:
                 served = old
             else:
-                served = Served(bundle, Localizer.from_bundle(bundle))
+                served = Served(bundle, Localizer.from_bundle(bundle, valid_max_std=valid_max_std))
                 log.info("loaded bundle %s@%s from %s", bundle.name, bundle.version, path)
             registry.models.setdefault(bundle.name, {})[bundle.version] = served
         registry.pins = registry._read_pins()
@@ -182,7 +189,7 @@ def reload(current: Registry) -> tuple[Registry, dict]:
     """
     if current.models_dir is None:
         raise ReloadRefused("this registry was not loaded from a models directory: nothing to rescan")
-    fresh = Registry.scan(current.models_dir, current.default_name, previous=current)
+    fresh = Registry.scan(current.models_dir, current.default_name, current, current.valid_max_std)
     if current.ready and not fresh.ready:
         raise ReloadRefused(
             f"reload refused: no servable version of the default model {current.default_name!r} would remain"

@@ -37,7 +37,7 @@ async def localize(request: Request):
         return pipeline.Job(served, fields, refine, noise, noise_floor=floor, z=z, z_std=z_std)
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
-        content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes, settings.valid_max_std)}
+        content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes)}
         content["posterior_path"] = fixes.posterior  # how each answer was made (efiln.solver.POSTERIOR_PATHS)
         site = settings.site_for(job.served.name)
         if site is not None:

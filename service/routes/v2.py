@@ -169,7 +169,7 @@ async def _infer(request: Request, served: Served, settings) -> Response:
         return pipeline.Job(served, fields, refine, noise, extra, noise_floor=floor, z=z, z_std=z_std)
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
-        values, rows = pipeline.outputs(fixes, settings.valid_max_std), len(job.fields)
+        values, rows = pipeline.outputs(fixes), len(job.fields)
         tensors = [_tensor(name, values[name], rows, binary) for name, binary in job.extra["asked"]]
         header = {"model_name": served.name, "model_version": str(served.version), "outputs": [t for t, _ in tensors]}
         if isinstance(job.extra["id"], str):
