@@ -11,17 +11,24 @@ the Cramer-Rao covariance at the fix. Then:
 
 - today's filter (`git show 5c00115:efiln/tracking.py`, per-axis, fed the
   localizer's per-axis std as the service does; copied below as the baseline),
-- the IMM filter (`efiln.tracking.TrackFilter`, fed the 3x3 covariance) and
-  the smoother over all of its per-fix states (`efiln.tracking.smooth`);
+- the IMM filter (`efiln.tracking.TrackFilter`) fed the fixes and their 3x3
+  covariance only ("on fixes": the service before the reading update),
+- the IMM filter fed each fix's reading too, as the service feeds it when a
+  noise is stated (it updates on the reading where the reading observes every
+  direction, on the fix elsewhere), and the smoother over all of its per-fix
+  states (`efiln.tracking.smooth`): "filtered" and "smoothed";
 
-per-axis MAE and RMSE of raw, baseline, filtered and smoothed fixes, the
-average NEES of the filtered fixes with their own `cov`, restarts after the
+per-axis MAE and RMSE of raw, baseline, on-fixes, filtered and smoothed fixes,
+the average NEES of the filtered fixes with their own `cov`, restarts after the
 first fix, and the PCRB of the trajectory: the information-form recursion
 J_{k+1} = (Q + F J_k^-1 F')^-1 + H' R_k^-1 H with R_k the Cramer-Rao
 covariance at the TRUE position and Q the IMM's quiet model (`process_noise`),
 J_0 from the first fix and the velocity prior. It shares nothing with the
 filter's code but the trajectory. The table shows the worst seed of each
-figure (the largest error, NEES farthest from 3).
+figure (the largest error, NEES farthest from 3). The survey's corners are
+instantaneous 90-degree turns, which the quiet model's PCRB does not bound (its
+truth is no constant-velocity path there): its ratio is also shown away from
+the corners (more than 5 s from one).
 
 --grid runs a few process-noise settings over all trajectories (the tuning,
 one setting for all of them) and prints the criteria of each.
@@ -42,10 +49,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from efiln import physics, trajectories, uncertainty  # noqa: E402
+from efiln import physics, tracking, trajectories, uncertainty  # noqa: E402
 from efiln.bundle import load_bundle  # noqa: E402
 from efiln.solver import Localizer  # noqa: E402
-from efiln.tracking import FilterParams, TrackFilter, smooth  # noqa: E402
+from efiln.tracking import FilterParams, Reading, TrackFilter, smooth  # noqa: E402
 
 NOISE, RATE, SPEED = 0.05, 10.0, 1.5
 BUNDLE = ROOT / "models" / "efiln" / "2"
@@ -126,6 +133,8 @@ class Flight:
     cov: np.ndarray  # (N, 3, 3) Cramer-Rao at the fix
     cov_truth: np.ndarray  # (N, 3, 3) Cramer-Rao at the truth (the PCRB's R_k)
     baseline: np.ndarray  # (N, 3) today's filter's positions
+    readings: list[Reading]  # (N,) what each fix was localized from, with the noise stated
+    away: np.ndarray  # (N,) bool: more than 5 s from a corner of the path
 
 
 def baseline(times: np.ndarray, fixes: np.ndarray, std: np.ndarray) -> np.ndarray:
@@ -150,8 +159,21 @@ def flights(seeds: int) -> dict[str, list[Flight]]:
             fixes = localizer.localize(readings, True, NOISE)
             cov = np.moveaxis(uncertainty.fisher_covariance(bundle.layout, fixes.positions.T.copy(), NOISE), -1, 0)
             base = baseline(times, fixes.positions, fixes.std)
-            out[name].append(Flight(times, truth, fixes.positions, fixes.std, cov, cov_truth, base))
+            stated = [Reading(bundle.layout, m, NOISE) for m in readings.tolist()]
+            out[name].append(
+                Flight(times, truth, fixes.positions, fixes.std, cov, cov_truth, base, stated, away(times, truth))
+            )
     return out
+
+
+def away(times: np.ndarray, truth: np.ndarray, margin_s: float = 5.0) -> np.ndarray:
+    """Which fixes are more than margin_s from a corner (a change of the true velocity's heading)."""
+    v = np.gradient(truth, times, axis=0)
+    heading = np.unwrap(np.arctan2(v[:, 1], v[:, 0]))
+    corners = times[np.abs(np.diff(heading, prepend=heading[0])) > 0.05]  # > ~3 degrees in one step
+    if not len(corners):
+        return np.ones(len(times), dtype=bool)
+    return np.abs(times[:, None] - corners[None, :]).min(axis=1) > margin_s
 
 
 def pcrb(flight: Flight, params: FilterParams) -> np.ndarray:
@@ -178,11 +200,14 @@ def errors(est: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> dict:
+    on_fixes = TrackFilter(params)
+    inputs = zip(flight.times.tolist(), flight.fixes, flight.cov, strict=True)
+    fixes_only = [on_fixes.update(t, z, c).position for t, z, c in inputs]
     track = TrackFilter(params)
     filtered, states = [], []
     started = time.perf_counter()
-    for t, z, c in zip(flight.times.tolist(), flight.fixes, flight.cov, strict=True):
-        filtered.append(track.update(t, z, c))
+    for t, z, c, m in zip(flight.times.tolist(), flight.fixes, flight.cov, flight.readings, strict=True):
+        filtered.append(track.update(t, z, c, m))
         states.append(track.state.to_dict())
     per_fix = (time.perf_counter() - started) / len(flight.times)
     smoothed = smooth(states, params)
@@ -192,6 +217,7 @@ def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> d
     out = {
         "raw": errors(flight.fixes, flight.truth),
         "baseline": errors(flight.baseline, flight.truth),
+        "on fixes": errors(np.array(fixes_only), flight.truth),
         "filtered": errors(pos, flight.truth),
         "smoothed": errors(np.array([s.position for s in smoothed]), flight.truth),
         "nees": float(nees.mean()),
@@ -203,13 +229,16 @@ def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> d
     if bound is not None:
         out["pcrb"] = np.sqrt(bound.mean(axis=0))
         out["ratio"] = out["filtered"]["rmse"] / out["pcrb"]
+        a = flight.away
+        out["ratio_away"] = np.sqrt((e[a] ** 2).mean(axis=0) / bound[a].mean(axis=0))
+        out["on_fixes_ratio"] = out["on fixes"]["rmse"] / out["pcrb"]
     return out
 
 
 def worst(runs: list[dict]) -> dict:
     """Per figure, the worst seed: largest errors and ratios, NEES farthest from 3, most resets."""
     w: dict = {}
-    for kind in ("raw", "baseline", "filtered", "smoothed"):
+    for kind in KINDS:
         w[kind] = {m: np.max([r[kind][m] for r in runs], axis=0) for m in ("mae", "rmse")}
     w["nees"] = max((r["nees"] for r in runs), key=lambda n: abs(n - 3))
     w["resets"] = max(r["resets"] for r in runs)
@@ -221,7 +250,12 @@ def worst(runs: list[dict]) -> dict:
         w["pcrb"] = np.min([r["pcrb"] for r in runs], axis=0)  # the same for every seed (truth only)
         w["ratio"] = np.max([r["ratio"] for r in runs], axis=0)
         w["ratio_min"] = np.min([r["ratio"] for r in runs], axis=0)
+        w["ratio_away"] = np.max([r["ratio_away"] for r in runs], axis=0)
+        w["on_fixes_ratio"] = np.max([r["on_fixes_ratio"] for r in runs], axis=0)
     return w
+
+
+KINDS = ("raw", "baseline", "on fixes", "filtered", "smoothed")
 
 
 def fmt(v: np.ndarray) -> str:
@@ -236,17 +270,18 @@ def report(params: FilterParams, data: dict[str, list[Flight]]) -> None:
         w = worst([measure(f, params, bound) for f in runs])
         print(f"\n{name} ({len(runs[0].times)} fixes, {w['us_per_fix']:.0f} us per filter step)")
         print("                     MAE x y z (m)          RMSE x y z (m)")
-        for kind in ("raw", "baseline", "filtered", "smoothed"):
+        for kind in KINDS:
             print(f"  {kind:<10} {fmt(w[kind]['mae']):>24}   {fmt(w[kind]['rmse']):>24}")
         print(f"  smoothed / filtered MAE: {fmt(w['smooth_share'])}")
         print(f"  PCRB (quiet model Q) RMS: {fmt(w['pcrb'])}; filtered RMSE / PCRB: {fmt(w['ratio'])} ")
-        print(f"     (best seed {fmt(w['ratio_min'])})")
+        print(f"     (best seed {fmt(w['ratio_min'])}; on fixes {fmt(w['on_fixes_ratio'])}; ", end="")
+        print(f"more than 5 s from a corner {fmt(w['ratio_away'])})")
         print(f"  average NEES (filtered, own cov): {w['nees']:.2f}; resets: {w['resets']}; gated: {w['gated']}")
 
 
 def grid(data: dict[str, list[Flight]]) -> None:
     data = {n: runs for n, runs in data.items() if n != "midplane"}  # degenerate: no bound to be near
-    settings = itertools.product((0.002, 0.005, 0.01, 0.02), (0.3, 1.0, 3.0), (30.0,), (2.0, 5.0))
+    settings = itertools.product((0.005, 0.01, 0.02), (0.3, 1.0, 3.0), (30.0, 120.0, 300.0), (2.0, 5.0))
     bounds: dict[float, dict[str, np.ndarray]] = {}
     print(
         "q_quiet q_manoeuvre sojourns | filtered RMSE/PCRB, NEES per trajectory | spiral smoothed/filtered | "
@@ -272,6 +307,7 @@ def main() -> None:
     parser.add_argument("--grid", action="store_true", help="run the tuning grid instead of the report")
     args = parser.parse_args()
     data = flights(args.seeds)
+    tracking.warm(load_bundle(BUNDLE).layout)  # compiled before the per-step times are taken
     if args.grid:
         grid(data)
     else:

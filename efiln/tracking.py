@@ -39,7 +39,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, Field
 
-from efiln.uncertainty import CHI2_GATE
+from efiln.physics import Layout, compiled, field_and_jacobian, loop_input, point_field
+from efiln.uncertainty import CHI2_GATE, CHI2_GATE_DEPTH, RELATIVE_GUARD, sigma
 
 # The project's one chi-square gate (3 degrees of freedom, p = 0.001), shared with the solver.
 DEFAULT_GATE = CHI2_GATE
@@ -53,7 +54,7 @@ class FilterParams(BaseModel):
     manoeuvre_noise: float = Field(
         1.0, gt=0, description="manoeuvre model: white-acceleration spectral density, m^2/s^3"
     )
-    quiet_sojourn_s: float = Field(30.0, gt=0, description="mean time in the quiet model before a manoeuvre, s")
+    quiet_sojourn_s: float = Field(120.0, gt=0, description="mean time in the quiet model before a manoeuvre, s")
     manoeuvre_sojourn_s: float = Field(5.0, gt=0, description="mean duration of a manoeuvre, s")
     initial_speed_std: float = Field(2.0, gt=0, description="prior std of each velocity component at a (re)start, m/s")
     gate: float = Field(DEFAULT_GATE, gt=0, description="Mahalanobis d^2 above which a fix is rejected as an outlier")
@@ -63,6 +64,13 @@ class FilterParams(BaseModel):
         1e-3,
         gt=0,
         description="floor on a fix's std along any direction, m (a noise-free fix is not infinitely precise)",
+    )
+    reading_max_std: float = Field(
+        20.0,
+        gt=0,
+        description="the filter updates on a fix's reading itself (its field, with the noise stated) where the "
+        "Cramer-Rao std at the predicted position, sqrt(trace), is under this, m; elsewhere (an unobserved "
+        "azimuth on the midplane) the reading's linearization means nothing, and it updates on the fix",
     )
     max_std: float = Field(
         50.0,
@@ -75,6 +83,26 @@ class FilterParams(BaseModel):
     def noises(self) -> tuple[float, float]:
         """The models' spectral densities, [quiet, manoeuvre]."""
         return (self.process_noise, self.manoeuvre_noise)
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What a fix was localized from, for the filter to update on directly: the bundle's layout and
+    relative guard (the solver's noise model), the measured field (3,) in V/m, its noise as the request
+    stated it (relative level, absolute floor in V/m) and a measured depth z with its std, m (NaN: none)."""
+
+    layout: Layout
+    field: Sequence[float]
+    level: float
+    noise_floor: float = 0.0
+    z: float = math.nan
+    z_std: float = math.nan
+    guard: float = RELATIVE_GUARD
+
+    @property
+    def usable(self) -> bool:
+        """A stated noise: a noise-free reading has no likelihood to update on (its fix is exact)."""
+        return self.level > 0 or self.noise_floor > 0
 
 
 @dataclass
@@ -197,11 +225,11 @@ def _symmetric(m: np.ndarray) -> np.ndarray:
 
 
 def _merge(weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and covariance of the Gaussian mixture sum_i w_i N(means_i, covs_i)."""
-    mean = weights @ means
-    spread = means - mean
-    cov = np.einsum("i,ijk->jk", weights, covs) + np.einsum("i,ij,ik->jk", weights, spread, spread)
-    return mean, _symmetric(cov)
+    """Mean and covariance of the Gaussian mixture sum_i w_i N(means_i, covs_i) (the compiled step's own
+    arithmetic, so a stored state's estimate is the one the step answered, to the bit)."""
+    out = np.empty((7, 6))
+    _merge_into(loop_input(weights), loop_input(means), loop_input(covs), out)
+    return out[0], out[1:]
 
 
 def effective_process_covariance(params: FilterParams, probabilities: np.ndarray, dt: float) -> np.ndarray:
@@ -234,75 +262,354 @@ def estimate_of(state: TrackState) -> Estimate:
 
 
 def _estimate(t: float, mean: np.ndarray, cov: np.ndarray, flags: tuple[str, ...], mode: float) -> Estimate:
-    var = np.diagonal(cov)
-    return Estimate(
-        float(t),
-        mean[:3].tolist(),
-        mean[3:].tolist(),
-        np.sqrt(var[:3]).tolist(),
-        np.sqrt(var[3:]).tolist(),
-        flags,
-        cov[:3, :3].tolist(),
-        mode,
-    )
+    x, c = mean.tolist(), cov.tolist()
+    sd = [math.sqrt(c[a][a]) for a in range(6)]
+    return Estimate(float(t), x[:3], x[3:], sd[:3], sd[3:], flags, [row[:3] for row in c[:3]], mode)
+
+
+# --- One IMM step: the readable version --------------------------------------------------
+#
+# A step is: mixing (each model j starts from the mixture of where the models i were),
+# per-model constant-velocity prediction, a linear(ized) measurement update (Joseph
+# form), and the models' probabilities from their innovations' likelihoods. The
+# measurement is either the fix (H = [I 0], R = its covariance) or the reading itself
+# (H = [dE/dp 0] at each model's predicted position, R = the noise model there: an
+# extended Kalman update). Fed the reading, the filter sees the physics' own likelihood:
+# the fix's error is not white along the track (the posterior median's bias at 5 % noise
+# moves slowly with the position), and no filter of fixes averages it away
+# (docs/tracking.md measures both).
+
+
+def mix_and_predict(means, covs, probabilities, pi, noises, dt):
+    """Each model's predicted mean (M, 6) and covariance (M, 6, 6), and the models' predicted
+    probabilities (M,), after mixing through pi (M, M) and a constant-velocity step of dt."""
+    joint = probabilities[:, None] * pi  # [i, j]: model i before, j after
+    predicted = joint.sum(axis=0)
+    mix = joint / predicted  # [i, j]: P(model i before | model j after)
+    m0 = mix.T @ means
+    spread = means[None, :, :] - m0[:, None, :]  # [j, i, :]
+    p0 = np.einsum("ij,ikl->jkl", mix, covs) + np.einsum("ij,jik,jil->jkl", mix, spread, spread)
+    f = transition(dt)
+    m = m0 @ f.T
+    p = _symmetric(f @ p0 @ f.T + np.multiply.outer(np.asarray(noises), process_covariance(1.0, dt)))
+    return m, p, predicted
+
+
+def reading_measurement(position, reading: Reading):
+    """The reading's linearization at a position (3,): H (k, 6), innovation (k,), R (k, k); k = 3, or 4
+    with a depth."""
+    e, jac = field_and_jacobian(reading.layout, np.asarray(position, dtype=np.float64)[None])
+    sd = sigma(e[0][:, None], reading.level, reading.guard, reading.noise_floor)[:, 0]
+    h = np.hstack([jac[0], np.zeros((3, 3))])
+    nu = np.asarray(reading.field, dtype=np.float64) - e[0]
+    r = np.diag(sd * sd)
+    if math.isfinite(reading.z):
+        h = np.vstack([h, [0, 0, 1, 0, 0, 0]])
+        nu = np.append(nu, reading.z - position[2])
+        r = np.diag([*np.diag(r), reading.z_std**2])
+    return h, nu, r
+
+
+def update_reference(m, p, predicted, h, nu, r):
+    """The measurement update of every model (h, nu, r per model: (M, k, 6), (M, k), (M, k, k)):
+    means, covs, probabilities, and each model's d^2 and log det of its innovation covariance."""
+    s = _symmetric(h @ p @ np.swapaxes(h, 1, 2) + r)
+    inverse = np.linalg.inv(s)
+    d2 = np.einsum("ja,jab,jb->j", nu, inverse, nu)
+    gain = p @ np.swapaxes(h, 1, 2) @ inverse  # P H' S^-1
+    keep = np.broadcast_to(np.eye(6), p.shape) - gain @ h  # I - K H
+    means = m + np.einsum("jab,jb->ja", gain, nu)
+    covs = _symmetric(keep @ p @ np.swapaxes(keep, 1, 2) + gain @ r @ np.swapaxes(gain, 1, 2))  # Joseph
+    logdet = np.linalg.slogdet(s)[1]
+    log_w = np.log(predicted) - 0.5 * (d2 + logdet)
+    w = np.exp(log_w - log_w.max())
+    return means, covs, w / w.sum(), d2, logdet
+
+
+# --- One IMM step: the compiled version (the filter runs this; tests hold it to the above) ---
+#
+# numpy spends ~0.2 ms a step dispatching operations on 6x6 arrays; compiled, a step is a
+# few microseconds, which ingest needs (a fleet posts tens of thousands of readings a
+# second). Small loops, no BLAS: the matrices are 6x6 and at most 4x4.
+
+MEASURE_FIX, MEASURE_READING = 0, 1
+_ZERO1, _ZERO3, _ZERO33, _NO_SOURCES = np.zeros(1), np.zeros(3), np.zeros((3, 3)), np.zeros((1, 3))
+
+
+@compiled
+def _cholesky_solve(s, b, x):
+    """x = s^-1 b for symmetric positive-definite s (k, k), b (k, n); returns log det s (NaN: s not SPD)."""
+    k = s.shape[0]
+    low = np.zeros((k, k))
+    logdet = 0.0
+    for i in range(k):
+        for j in range(i + 1):
+            acc = s[i, j]
+            for q in range(j):
+                acc -= low[i, q] * low[j, q]
+            if i == j:
+                if not acc > 0.0:
+                    return np.nan
+                low[i, i] = np.sqrt(acc)
+                logdet += 2.0 * np.log(low[i, i])
+            else:
+                low[i, j] = acc / low[j, j]
+    for c in range(b.shape[1]):
+        for i in range(k):  # forward: L y = b
+            acc = b[i, c]
+            for q in range(i):
+                acc -= low[i, q] * x[q, c]
+            x[i, c] = acc / low[i, i]
+        for i in range(k - 1, -1, -1):  # back: L' x = y
+            acc = x[i, c]
+            for q in range(i + 1, k):
+                acc -= low[q, i] * x[q, c]
+            x[i, c] = acc / low[i, i]
+    return logdet
+
+
+@compiled
+def _matmul(a, b, out, transpose_b):
+    """out = a b (or a b' with transpose_b)."""
+    n = b.shape[0] if transpose_b else b.shape[1]
+    for i in range(a.shape[0]):
+        for j in range(n):
+            acc = 0.0
+            for q in range(a.shape[1]):
+                acc += a[i, q] * (b[j, q] if transpose_b else b[q, j])
+            out[i, j] = acc
+
+
+@compiled
+def _symmetrize_into(a, out):
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[i, j] = 0.5 * (a[i, j] + a[j, i])
+
+
+@compiled
+def _merge_into(weights, means, covs, out):
+    """The mixture's mean into out[0] and covariance into out[1:7] (_merge's arithmetic)."""
+    for a in range(6):
+        acc = 0.0
+        for i in range(means.shape[0]):
+            acc += weights[i] * means[i, a]
+        out[0, a] = acc
+    cov = np.zeros((6, 6))
+    for i in range(means.shape[0]):
+        for a in range(6):
+            da = means[i, a] - out[0, a]
+            for b in range(6):
+                cov[a, b] += weights[i] * (covs[i, a, b] + da * (means[i, b] - out[0, b]))
+    _symmetrize_into(cov, out[1:7])
+
+
+@compiled
+def _imm_step(
+    means, covs, probabilities, pi, noises, dt, mode, z, r_fix, reading, level, floor, guard_share, depth,
+    depth_std, positions, coefficients, reading_limit, out_means, out_covs, out_probabilities, pred_means,
+    pred_covs, pred_probabilities, d2, merged,
+):  # fmt: skip
+    """One IMM step (mix_and_predict, then the update of `mode`) into the out_* and pred_* arrays.
+    merged (2, 7, 6): the moment-matched mean (row 0) and covariance (rows 1-6) of the updated models,
+    then of the predicted ones (for a coasted step). Returns the measurement's dimension, 0 where a
+    reading update does not apply (the Cramer-Rao std at some model's predicted position over
+    reading_limit: the caller updates on the fix), -1 for a fix covariance that is not positive-definite."""
+    n_models = means.shape[0]
+    for j in range(n_models):
+        c = 0.0
+        for i in range(n_models):
+            c += probabilities[i] * pi[i, j]
+        pred_probabilities[j] = c
+    f = np.eye(6)
+    f[0, 3] = f[1, 4] = f[2, 5] = dt
+    q1 = np.zeros((6, 6))
+    for a in range(3):
+        q1[a, a], q1[a, a + 3], q1[a + 3, a], q1[a + 3, a + 3] = dt**3 / 3, dt**2 / 2, dt**2 / 2, dt
+    mix = np.empty(n_models)
+    m0 = np.empty((1, 6))
+    fp = np.empty((6, 6))
+    p1 = np.empty((6, 6))
+    for j in range(n_models):
+        for i in range(n_models):
+            mix[i] = probabilities[i] * pi[i, j] / pred_probabilities[j]
+        mixed = np.empty((7, 6))
+        _merge_into(mix, means, covs, mixed)
+        m0[0] = mixed[0]
+        _matmul(m0, f, pred_means[j : j + 1], True)  # (F m0')'
+        _matmul(f, mixed[1:7], fp, False)
+        _matmul(fp, f, p1, True)
+        for a in range(6):
+            for b in range(6):
+                p1[a, b] += noises[j] * q1[a, b]
+        _symmetrize_into(p1, pred_covs[j])
+    k = 3 if mode == MEASURE_FIX or not np.isfinite(depth) else 4
+    log_w = np.empty(n_models)
+    h, nu, r = np.zeros((k, 6)), np.zeros((k, 1)), np.zeros((k, k))
+    pht, s, sol = np.empty((6, k)), np.empty((k, k)), np.empty((k, 7))
+    rhs, hp = np.empty((k, 7)), np.empty((k, 6))
+    gain, kh, keep = np.empty((6, k)), np.empty((6, 6)), np.eye(6)
+    kp, kr, cov = np.empty((6, 6)), np.empty((6, k)), np.empty((6, 6))
+    cov2 = np.empty((6, 6))
+    for j in range(n_models):
+        m, p = pred_means[j], pred_covs[j]
+        if mode == MEASURE_FIX:
+            for a in range(3):
+                h[a, a] = 1.0
+                nu[a, 0] = z[a] - m[a]
+                for b in range(3):
+                    r[a, b] = r_fix[a, b]
+        else:
+            ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(m[0], m[1], m[2], positions, coefficients)
+            guard = guard_share * np.sqrt(ex * ex + ey * ey + ez * ez)
+            e = (ex, ey, ez)
+            jac = ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
+            for a in range(3):
+                rel = level * max(abs(e[a]), guard)
+                r[a, a] = rel * rel + floor * floor
+                nu[a, 0] = reading[a] - e[a]
+                for b in range(3):
+                    h[a, b] = jac[a][b]
+            info = np.zeros((3, 3))
+            for a in range(3):
+                for b in range(3):
+                    for c in range(3):
+                        info[a, b] += h[c, a] * h[c, b] / r[c, c]
+            if k == 4:
+                h[3, 2] = 1.0
+                nu[3, 0] = depth - m[2]
+                r[3, 3] = depth_std * depth_std
+                info[2, 2] += 1.0 / r[3, 3]
+            # trace(info^-1), by cofactors; not finite or over the limit: the reading does not observe a direction
+            det = (
+                info[0, 0] * (info[1, 1] * info[2, 2] - info[1, 2] * info[2, 1])
+                - info[0, 1] * (info[1, 0] * info[2, 2] - info[1, 2] * info[2, 0])
+                + info[0, 2] * (info[1, 0] * info[2, 1] - info[1, 1] * info[2, 0])
+            )
+            trace = (
+                info[1, 1] * info[2, 2] - info[1, 2] * info[2, 1]
+                + info[0, 0] * info[2, 2] - info[0, 2] * info[2, 0]
+                + info[0, 0] * info[1, 1] - info[0, 1] * info[1, 0]
+            ) / det  # fmt: skip
+            if not (det > 0.0 and trace < reading_limit * reading_limit):
+                return 0
+        _matmul(p, h, pht, True)  # P H'
+        _matmul(h, pht, s, False)
+        for a in range(k):
+            for b in range(k):
+                s[a, b] += r[a, b]
+        _symmetrize_into(s, s)  # in place: symmetric up to rounding, and both halves end equal
+        _matmul(h, p, hp, False)
+        for a in range(k):
+            for b in range(6):
+                rhs[a, b] = hp[a, b]
+            rhs[a, 6] = nu[a, 0]
+        logdet = _cholesky_solve(s, rhs, sol)  # S^-1 [H P, nu]
+        if not np.isfinite(logdet):
+            return 0 if mode == MEASURE_READING else -1
+        d2[j] = 0.0
+        for a in range(k):
+            d2[j] += nu[a, 0] * sol[a, 6]
+            for b in range(6):
+                gain[b, a] = sol[a, b]  # K = P H' S^-1 = (S^-1 H P)'
+        for a in range(6):
+            acc = 0.0
+            for b in range(k):
+                acc += gain[a, b] * nu[b, 0]
+            out_means[j, a] = m[a] + acc
+        _matmul(gain, h, kh, False)
+        for a in range(6):
+            for b in range(6):
+                keep[a, b] = (1.0 if a == b else 0.0) - kh[a, b]
+        _matmul(keep, p, kp, False)
+        _matmul(kp, keep, cov, True)  # Joseph: (I - KH) P (I - KH)' + K R K'
+        _matmul(gain, r, kr, False)
+        _matmul(kr, gain, cov2, True)
+        for a in range(6):
+            for b in range(6):
+                cov[a, b] += cov2[a, b]
+        _symmetrize_into(cov, out_covs[j])
+        log_w[j] = np.log(pred_probabilities[j]) - 0.5 * (d2[j] + logdet)
+    top = log_w.max()
+    total = 0.0
+    for j in range(n_models):
+        out_probabilities[j] = np.exp(log_w[j] - top)
+        total += out_probabilities[j]
+    for j in range(n_models):
+        out_probabilities[j] /= total
+    _merge_into(out_probabilities, out_means, out_covs, merged[0])
+    _merge_into(pred_probabilities, pred_means, pred_covs, merged[1])
+    return k
 
 
 # --- The filter -----------------------------------------------------------------------
 
 
 class TrackFilter:
-    """The IMM filter over `state` (updated in place: its t is the last fix's)."""
+    """The IMM filter over `state` (updated in place: its t is the last fix's). With the bundle's
+    layout, it updates on each fix's reading where one comes (see `update`)."""
 
-    def __init__(self, params: FilterParams | None = None, state: TrackState | None = None):
+    def __init__(
+        self, params: FilterParams | None = None, state: TrackState | None = None, layout: Layout | None = None
+    ):
         self.params = params or FilterParams()
         self.state = state or TrackState()
+        self.layout = layout
+        self._zeros3 = np.zeros(3)
 
-    def update(self, t: float, position, cov) -> Estimate:
-        """Feed one fix: position (3,), its covariance (3, 3); time-ordered (t not older than the last)."""
+    def update(self, t: float, position, cov, reading: Reading | None = None) -> Estimate:
+        """Feed one fix: position (3,), its covariance (3, 3), and, if known, the reading it came from;
+        time-ordered (t not older than the last).
+
+        With a reading (its noise stated), the update is on the reading itself, where it
+        observes every direction at the predicted position (`reading_max_std`); elsewhere, and at a
+        (re)start, on the fix."""
         s, prm = self.state, self.params
         t = float(t)
         z = np.asarray(position, dtype=np.float64).reshape(3)
-        if not (np.isfinite(z).all() and math.isfinite(t)):
+        if not (math.isfinite(t) and all(map(math.isfinite, z.tolist()))):
             raise ValueError("a fix to filter must have a finite position and time")
-        r = measurement_covariance(cov, prm.min_std, prm.max_std)
         if s.t is not None and t < s.t:
             raise ValueError(f"fix at t={t} is older than the filter's state at t={s.t}")
         if s.t is None or t - s.t > prm.max_gap_s:
-            return self._restart(t, z, r)
+            return self._restart(t, z, measurement_covariance(cov, prm.min_std, prm.max_std))
         dt = t - s.t
-        # Mixing: each model j starts the step from the mixture of where the models i were.
-        joint = s.probabilities[:, None] * switching(prm, dt)  # [i, j]: model i before, j after
-        predicted = joint.sum(axis=0)
-        mix = joint / predicted  # [i, j]: P(model i before | model j after)
-        m0 = mix.T @ s.means
-        spread = s.means[None, :, :] - m0[:, None, :]  # [j, i, :]
-        p0 = np.einsum("ij,ikl->jkl", mix, s.covs) + np.einsum("ij,jik,jil->jkl", mix, spread, spread)
-        # Predict each model, and its innovation.
-        f = transition(dt)
-        m = m0 @ f.T
-        p = _symmetric(f @ p0 @ f.T + np.multiply.outer(np.array(prm.noises), process_covariance(1.0, dt)))
-        innovation = z - m[:, :3]
-        innovation_cov = _symmetric(p[:, :3, :3] + r)
-        inverse = np.linalg.inv(innovation_cov)
-        d2 = np.einsum("ja,jab,jb->j", innovation, inverse, innovation)
+        n_models = len(s.probabilities)
+        out_means, out_covs, out_p = np.empty((n_models, 6)), np.empty((n_models, 6, 6)), np.empty(n_models)
+        pred_means, pred_covs, pred_p = np.empty((n_models, 6)), np.empty((n_models, 6, 6)), np.empty(n_models)
+        d2, merged = np.empty(n_models), np.empty((2, 7, 6))
+        # The state's arrays are float64 in C order (from_dict and the step make them so), as the step takes them.
+        arrays = (s.means, s.covs, s.probabilities, switching(prm, dt), np.array(prm.noises), dt)
+        outputs = (out_means, out_covs, out_p, pred_means, pred_covs, pred_p, d2, merged)
+        k = 0
+        if reading is not None and reading.usable:
+            depth = (reading.z, reading.z_std) if math.isfinite(reading.z) else (math.nan, math.nan)
+            k = _imm_step(
+                *arrays, MEASURE_READING, _ZERO3, _ZERO33, np.asarray(reading.field, np.float64), reading.level,
+                reading.noise_floor, reading.guard, *depth, reading.layout.positions, reading.layout.coefficients,
+                prm.reading_max_std, *outputs,
+            )  # fmt: skip
+        if k == 0:
+            r = measurement_covariance(cov, prm.min_std, prm.max_std)
+            k = _imm_step(
+                *arrays, MEASURE_FIX, z, r, _ZERO3, 0.0, 0.0, 0.0, math.nan, math.nan, _NO_SOURCES, _ZERO1, 0.0,
+                *outputs,
+            )  # fmt: skip
+            if k < 0:
+                raise ValueError("a fix to filter must have a positive-definite covariance")
         s.t = t
-        if d2.min() > prm.gate:
+        # The gate is p = 0.001 at the measurement's degrees of freedom (a depth adds one).
+        gate = prm.gate if k == 3 else prm.gate * CHI2_GATE_DEPTH / CHI2_GATE
+        if min(d2.tolist()) > gate:
             s.rejected += 1
             if s.rejected >= prm.reset_after:
-                return self._restart(t, z, r)
+                return self._restart(t, z, measurement_covariance(cov, prm.min_std, prm.max_std))
             # Coast on the prediction: no fix, so the models' probabilities are the predicted ones.
-            s.means, s.covs, s.probabilities, s.flags = m, p, predicted, ("gated",)
-            return estimate_of(s)
+            s.means, s.covs, s.probabilities, s.flags = pred_means, pred_covs, pred_p, ("gated",)
+            return _estimate(t, merged[1, 0], merged[1, 1:], s.flags, float(pred_p[1]))
         s.rejected = 0
-        gain = p[:, :, :3] @ inverse  # P H' S^-1
-        keep = np.broadcast_to(np.eye(6), p.shape).copy()
-        keep[:, :, :3] -= gain  # I - K H
-        s.means = m + np.einsum("jab,jb->ja", gain, innovation)
-        s.covs = _symmetric(keep @ p @ np.swapaxes(keep, 1, 2) + gain @ r @ np.swapaxes(gain, 1, 2))  # Joseph
-        log_w = np.log(predicted) - 0.5 * (d2 + np.linalg.slogdet(innovation_cov)[1])
-        w = np.exp(log_w - log_w.max())
-        s.probabilities, s.flags = w / w.sum(), ()
-        return estimate_of(s)
+        s.means, s.covs, s.probabilities, s.flags = out_means, out_covs, out_p, ()
+        return _estimate(t, merged[0, 0], merged[0, 1:], s.flags, float(out_p[1]))
 
     def _restart(self, t: float, z: np.ndarray, r: np.ndarray) -> Estimate:
         s = self.state
@@ -315,6 +622,17 @@ class TrackFilter:
         s.means, s.covs = np.repeat(mean[None], modes, axis=0), np.repeat(cov[None], modes, axis=0)
         s.probabilities = np.array(START_PROBABILITIES)
         return estimate_of(s)
+
+
+def warm(layout: Layout) -> None:
+    """Compile the step before a service takes requests: numba compiles it on first use (seconds)."""
+    f = TrackFilter()
+    centre = np.array([0.0, 0.0, 1.0]) + layout.positions.mean(axis=0)
+    reading = Reading(layout, field_and_jacobian(layout, centre[None])[0][0].tolist(), 0.05)
+    for t in (0.0, 0.1, 0.2):
+        f.update(t, centre, np.eye(3), reading)
+    f.update(0.3, centre, np.eye(3))
+    smooth([f.state])
 
 
 class ConstantVelocityFilter:

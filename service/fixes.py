@@ -39,6 +39,8 @@ class Fix:
     mode_probability: float | None = None  # filtered and smoothed: the manoeuvre model's probability
     reading: list[float] | None = None  # raw: the field it was localized from, V/m (stored, not answered)
     state: dict[str, Any] | None = None  # filtered: TrackState.to_dict() after it (stored, not answered)
+    # raw: the reading's noise and depth as stated, [noise, noise_floor, z, z_std] (NaN: no depth), for the filter
+    stated: list[float] | None = None
 
     def to_json(self) -> dict[str, Any]:
         fix = {
@@ -69,7 +71,7 @@ class Fix:
 # What an answer adds to the stored record (schemas.Fix describes both), and
 # what of the record it leaves out.
 ANSWERED = ("valid", "geo")
-UNANSWERED = ("kind", "reading", "state")
+UNANSWERED = ("kind", "reading", "state", "stated")
 
 
 def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
@@ -99,15 +101,22 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
 
 
 def raw_fixes(
-    times: list[float], fixes: Fixes, model: str, cov: np.ndarray | None = None, readings: np.ndarray | None = None
+    times: list[float],
+    fixes: Fixes,
+    model: str,
+    cov: np.ndarray | None = None,
+    readings: np.ndarray | None = None,
+    stated: np.ndarray | None = None,
 ) -> list[Fix]:
-    """The solver's batch as one raw Fix per reading; with each one's 3x3 covariance (N, 3, 3) and reading (N, 3)."""
+    """The solver's batch as one raw Fix per reading; with each one's 3x3 covariance (N, 3, 3), reading (N, 3)
+    and stated noise and depth (N, 4)."""
     n = len(times)
     covs = [None] * n if cov is None else cov.tolist()
     fields = [None] * n if readings is None else readings.tolist()
+    noises = [None] * n if stated is None else stated.tolist()
     return [
-        Fix("raw", t, p, s, r, d, f, model, cov=c, reading=m)
-        for t, p, s, r, d, f, c, m in zip(
+        Fix("raw", t, p, s, r, d, f, model, cov=c, reading=m, stated=q)
+        for t, p, s, r, d, f, c, m, q in zip(
             times,
             fixes.positions.tolist(),
             fixes.std.tolist(),
@@ -116,6 +125,7 @@ def raw_fixes(
             fixes.flags,
             covs,
             fields,
+            noises,
             strict=True,
         )
     ]

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from efiln import physics
+from efiln import physics, tracking
 from efiln.bundle import Bundle, BundleError, find_bundles, is_version, load_bundle
 from efiln.solver import DEFAULT_VALID_MAX_STD, Localizer
 
@@ -176,6 +176,7 @@ class Registry:
             # depth aiding and a noise floor take loops of their own
             z = np.full(len(batch), (lo[2] + hi[2]) / 2)
             served.localizer.localize(batch, refine=True, noise=0.05, noise_floor=1e-9, z=z)
+        tracking.warm(served.bundle.layout)  # the tracking filter's step, compiled too
 
     def labels(self) -> set[str]:
         return {f"{name}@{v}" for name, versions in self.models.items() for v in versions}

@@ -105,6 +105,12 @@ class Settings(BaseSettings):
     track_max_std: float = Field(
         _filter("max_std"), gt=0, description="tracking filter: ceiling on a fix's std along any direction, m"
     )
+    track_reading_max_std: float = Field(
+        _filter("reading_max_std"),
+        gt=0,
+        description="tracking filter: it updates on the reading itself where the Cramer-Rao std at the "
+        "predicted position is under this, m, and on the fix elsewhere",
+    )
     track_gate: float = Field(
         _filter("gate"), gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier"
     )
@@ -192,6 +198,7 @@ class Settings(BaseSettings):
             quiet_sojourn_s=self.track_quiet_sojourn_s,
             manoeuvre_sojourn_s=self.track_manoeuvre_sojourn_s,
             max_std=self.track_max_std,
+            reading_max_std=self.track_reading_max_std,
             gate=self.track_gate,
             reset_after=self.track_reset_after,
             max_gap_s=self.track_max_gap_s,

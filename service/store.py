@@ -117,6 +117,11 @@ fixes = Table(
     Column("ex", Float(53)),  # raw: the reading, V/m (a rerun's residuals)
     Column("ey", Float(53)),
     Column("ez", Float(53)),
+    # Revision 0003: raw, the reading's noise as stated and its measured depth (a rerun's filter input).
+    Column("noise", Float(53)),
+    Column("noise_floor", Float(53)),
+    Column("depth", Float(53)),  # NULL: no depth measured
+    Column("depth_std", Float(53)),
     UniqueConstraint("target_id", "kind", "t", name="uq_efiln_fix_time"),
 )
 
@@ -152,7 +157,7 @@ class Rerun:
 
     after: float  # t of that filtered fix (-inf: none before, the rerun starts the track)
     state: dict[str, Any] | None  # its TrackState as JSON (None: none before)
-    raw: list[Fix]  # every stored raw fix after `after`, in time order (with cov and reading where stored)
+    raw: list[Fix]  # every stored raw fix after `after`, in time order (with cov, reading, stated noise where stored)
 
 
 class History:
@@ -429,6 +434,7 @@ def _row(target_id: str, fix: Fix, now: float) -> dict:
     velocity = fix.velocity or [None] * 3
     velocity_std = fix.velocity_std or [None] * 3
     reading = fix.reading or [None] * 3
+    stated = [None if v is None or math.isnan(v) else v for v in (fix.stated or [None] * 4)]
     return {
         "target_id": target_id,
         "kind": fix.kind,
@@ -458,13 +464,17 @@ def _row(target_id: str, fix: Fix, now: float) -> dict:
         "ex": reading[0],
         "ey": reading[1],
         "ez": reading[2],
+        "noise": stated[0],
+        "noise_floor": stated[1],
+        "depth": stated[2],
+        "depth_std": stated[3],
     }
 
 
 def _fix(row) -> Fix:
     """A stored row (a mapping of some or all of its columns) as a Fix."""
     filtered = row["kind"] == "filtered"
-    cov, state, ex = row.get("cov"), row.get("state"), row.get("ex")
+    cov, state, ex, noise = row.get("cov"), row.get("state"), row.get("ex"), row.get("noise")
     return Fix(
         kind=row["kind"],
         seq=row["seq"],
@@ -481,12 +491,19 @@ def _fix(row) -> Fix:
         mode_probability=row.get("mode_probability"),
         reading=None if ex is None else [ex, row["ey"], row["ez"]],
         state=None if state is None else orjson.loads(state),
+        stated=None if noise is None else [noise, row["noise_floor"], *_depth(row)],
     )
 
 
+def _depth(row) -> list[float]:
+    depth = row["depth"]
+    return [math.nan, math.nan] if depth is None else [depth, row["depth_std"]]
+
+
 FIX_COLUMNS = [column.name for column in fixes.columns]
-# What a page of a track reads: not the filter's state (~2 kB a fix) nor the reading.
-ANSWERED_COLUMNS = [c for c in fixes.columns if c.name not in ("state", "ex", "ey", "ez")]
+# What a page of a track reads: not the filter's state (~2 kB a fix) nor the reading and its noise.
+UNREAD = ("state", "ex", "ey", "ez", "noise", "noise_floor", "depth", "depth_std")
+ANSWERED_COLUMNS = [c for c in fixes.columns if c.name not in UNREAD]
 _fix_tuple = operator.itemgetter(*FIX_COLUMNS)
 
 

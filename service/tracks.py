@@ -31,7 +31,7 @@ from efiln.service.registry import Served
 from efiln.service.settings import Settings
 from efiln.service.store import Batch, History, Store
 from efiln.solver import DEFAULT_Z_STD, Localizer
-from efiln.tracking import Estimate, FilterParams, TrackFilter, TrackState, smooth
+from efiln.tracking import Estimate, FilterParams, Reading, TrackFilter, TrackState, smooth
 from efiln.uncertainty import fisher_covariance
 
 # How far past a page's last fix the smoother reads ahead, s of track time. The smoothed
@@ -116,6 +116,19 @@ def residuals(fixes: Sequence[Fix], positions: Sequence[list[float]], localizer_
     return out
 
 
+def reading_of(fix: Fix, bundle: LocalizerFor) -> Reading | None:
+    """What the filter updates a raw fix's track on: its reading with the noise stated, through the fix's own
+    bundle; None (the filter takes the fix) where any is gone: rows from before revision 0003, a bundle no
+    longer served."""
+    if fix.reading is None or fix.stated is None:
+        return None
+    localizer = bundle(fix.model)
+    if localizer is None:
+        return None
+    level, floor, z, z_std = fix.stated
+    return Reading(localizer.layout, fix.reading, level, floor, z, z_std, localizer.floor)
+
+
 def _filtered(raw: Fix, e: Estimate, kind: str, residual: float, state: dict | None = None) -> Fix:
     """The filter's (or the smoother's) estimate at `raw` as a Fix; a smoothed one keeps raw's seq and reading."""
     smoothed = kind == "smoothed"
@@ -172,7 +185,11 @@ def ingest(
     if z_sorted is not None:
         depth_std = np.where(np.isfinite(z_sorted), DEFAULT_Z_STD if std_sorted is None else std_sorted, np.nan)
     cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std)
-    raw = raw_fixes(t_sorted.tolist(), fixes, model, cov, m_sorted)
+    stated = np.empty((len(t_sorted), 4))
+    stated[:, 0], stated[:, 1] = noise, noise_floor
+    stated[:, 2] = np.nan if z_sorted is None else z_sorted
+    stated[:, 3] = np.nan if depth_std is None else depth_std
+    raw = raw_fixes(t_sorted.tolist(), fixes, model, cov, m_sorted, stated)
     item = {id(fix): int(i) for fix, i in zip(raw, order.tolist(), strict=True)}  # the request's own numbering
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 
@@ -207,7 +224,7 @@ def ingest(
         track = TrackFilter(params, state)
         estimates, states = [], []
         for fix in inputs:
-            estimates.append(track.update(fix.t, fix.position, fix.cov))
+            estimates.append(track.update(fix.t, fix.position, fix.cov, reading_of(fix, bundle)))
             states.append(track.state.to_dict())
         positions = [e.position for e in estimates]
         misses = residuals(inputs, positions, bundle)

@@ -15,6 +15,7 @@ from efiln.tracking import (
     smooth,
     transition,
 )
+from tests.conftest import ROOT
 
 # One model twice: the IMM is then exactly one Kalman filter (the same Q in both, so the
 # models never part), which the hand-written references below can be held against.
@@ -290,3 +291,102 @@ def test_the_smoother_splits_at_a_restart_and_ends_on_the_filtered_estimate():
     filtered = np.array([e.position for e in est])[:90]
     assert np.abs(pos - truth[:90]).mean() < 0.8 * np.abs(filtered - truth[:90]).mean()
     assert smooth([], f.params) == []
+
+
+# --- Updating on the reading itself --------------------------------------------------------
+
+
+def reading_run(path, seed=0, noise=0.05, depth_std=None, count=400):
+    """A flight of the paper's layout along `path` at 1.5 m/s and 10 Hz: times, truth, noisy readings,
+    the solver's fixes and their Cramer-Rao covariance (as ingest feeds them)."""
+    from efiln import physics
+    from efiln.bundle import load_bundle
+    from efiln.solver import Localizer
+    from efiln.uncertainty import fisher_covariance
+
+    bundle = load_bundle(ROOT / "models" / "efiln" / "2")
+    t, truth = trajectories.fly(path, bundle.domain, 1.5, 10.0)
+    t, truth = t[:count], truth[:count]
+    rng = np.random.default_rng(seed)
+    readings = physics.add_noise(physics.field(bundle.layout, truth), noise, rng)
+    z = None if depth_std is None else truth[:, 2] + depth_std * rng.standard_normal(len(t))
+    fixes = Localizer.from_bundle(bundle).localize(readings, True, noise)
+    cov = np.moveaxis(fisher_covariance(bundle.layout, fixes.positions.T.copy(), noise), -1, 0)
+    return bundle.layout, t, truth, readings, z, fixes.positions, cov
+
+
+def test_the_compiled_step_is_the_readable_one():
+    from efiln.tracking import (
+        Reading,
+        mix_and_predict,
+        reading_measurement,
+        switching,
+        update_reference,
+    )
+
+    layout, t, truth, readings, z, fixes, covs = reading_run(trajectories.spiral, depth_std=0.3, count=120)
+    params = FilterParams()
+    for with_depth in (False, True):
+        f = TrackFilter(params)
+        checked = 0
+        for k in range(len(t)):
+            reading = Reading(layout, readings[k].tolist(), 0.05, 1e-7, z[k] if with_depth else np.nan, 0.3)
+            before = TrackState.from_dict(f.state.to_dict())
+            e = f.update(t[k], fixes[k], covs[k], reading)
+            if before.t is None or "gated" in e.flags:
+                continue
+            m, p, predicted = mix_and_predict(
+                before.means,
+                before.covs,
+                before.probabilities,
+                switching(params, t[k] - before.t),
+                params.noises,
+                t[k] - before.t,
+            )
+            parts = [reading_measurement(m[j, :3], reading) for j in range(2)]
+            h, nu, r = (np.array([part[i] for part in parts]) for i in range(3))
+            assert h.shape[1] == (4 if with_depth else 3)
+            means, covs_ref, probabilities, _, _ = update_reference(m, p, predicted, h, nu, r)
+            np.testing.assert_allclose(f.state.means, means, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(f.state.covs, covs_ref, rtol=1e-7, atol=1e-12)
+            np.testing.assert_allclose(f.state.probabilities, probabilities, rtol=1e-9, atol=1e-12)
+            checked += 1
+        assert checked > 100
+
+
+def test_the_reading_update_beats_the_fix_update_and_its_covariance_is_honest():
+    """The fix's error is not white along the track (the posterior median's bias moves slowly with the
+    position); the reading's likelihood is, so a filter of readings does better, and its NEES is ~3."""
+    from efiln.tracking import Reading
+
+    layout, t, truth, readings, _, fixes, covs = reading_run(trajectories.circle, count=900)
+    on_fix, on_reading = TrackFilter(), TrackFilter()
+    a, b = [], []
+    for k in range(len(t)):
+        a.append(on_fix.update(t[k], fixes[k], covs[k]))
+        b.append(on_reading.update(t[k], fixes[k], covs[k], Reading(layout, readings[k].tolist(), 0.05)))
+    skip = 100  # the start: both converge from the first fix
+    err_fix = np.array([e.position for e in a])[skip:] - truth[skip:]
+    err = np.array([e.position for e in b])[skip:] - truth[skip:]
+    assert (np.abs(err).mean(axis=0) < np.abs(err_fix).mean(axis=0)).all()
+    nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(np.array([e.cov for e in b])[skip:]), err).mean()
+    assert 2.0 < nees < 4.5
+    assert not any("reset" in e.flags for e in b[1:])
+
+
+def test_where_a_reading_does_not_observe_a_direction_the_filter_takes_the_fix():
+    """On the midplane the azimuth is unobserved (the Cramer-Rao std there is ~1e3 m): linearized, the
+    reading would pull the track anywhere; the fix, which knows the domain, holds it."""
+    import functools
+
+    from efiln.tracking import Reading
+
+    path = functools.partial(trajectories.straight, z0=50.0, z1=50.0)
+    layout, t, truth, readings, _, fixes, covs = reading_run(path, count=300)
+    with_reading, without = TrackFilter(), TrackFilter()
+    for k in range(len(t)):
+        e = with_reading.update(t[k], fixes[k], covs[k], Reading(layout, readings[k].tolist(), 0.05))
+        f = without.update(t[k], fixes[k], covs[k])
+        assert e == f
+    # and a noise-free reading has no likelihood: the fix again
+    assert not Reading(layout, readings[0].tolist(), 0.0).usable

@@ -155,7 +155,7 @@ async def test_inline_thresholds_decide_where_a_request_is_solved(make_client, m
 def test_the_openapi_fix_describes_the_one_fix_record():
     from efiln.service.fixes import ANSWERED, UNANSWERED
 
-    assert set(UNANSWERED) == {"kind", "reading", "state"}  # what the store keeps and no answer shows
+    assert set(UNANSWERED) == {"kind", "reading", "state", "stated"}  # what the store keeps and no answer shows
     record = {f.name for f in dataclasses.fields(Fix)} - set(UNANSWERED)
     assert record | set(ANSWERED) == set(schemas.Fix.model_fields)
 
