@@ -242,18 +242,6 @@ def effective_process_covariance(params: FilterParams, probabilities: np.ndarray
     )
 
 
-def measurement_covariance(cov, min_std: float, max_std: float = math.inf) -> np.ndarray:
-    """A fix's 3x3 covariance, symmetrized, with every direction's std within [min_std, max_std]."""
-    r = _symmetric(np.asarray(cov, dtype=np.float64).reshape(3, 3))
-    if not np.isfinite(r).all():
-        raise ValueError("a fix to filter must have a finite covariance")
-    w, v = np.linalg.eigh(r)
-    floor, ceiling = min_std * min_std, max_std * max_std
-    if w.min() >= floor and w.max() <= ceiling:
-        return r
-    return _symmetric((v * np.clip(w, floor, ceiling)) @ v.T)
-
-
 def estimate_of(state: TrackState) -> Estimate:
     """The estimate a state stands for: the merged position, velocity and their uncertainty."""
     assert state.t is not None, "an estimate exists only once a fix has started the track"
@@ -334,6 +322,7 @@ def update_reference(m, p, predicted, h, nu, r):
 
 MEASURE_FIX, MEASURE_READING = 0, 1
 _ZERO1, _ZERO3, _ZERO33, _NO_SOURCES = np.zeros(1), np.zeros(3), np.zeros((3, 3)), np.zeros((1, 3))
+_NO_SOURCES.flags.writeable = _ZERO1.flags.writeable = False  # as a layout's arrays are: one compilation for both modes
 
 
 @compiled
@@ -542,86 +531,208 @@ def _imm_step(
     return k
 
 
+FLAG_NONE, FLAG_GATED, FLAG_RESET = 0, 1, 2
+FLAGS = {FLAG_NONE: (), FLAG_GATED: ("gated",), FLAG_RESET: ("reset",)}
+
+
+@compiled
+def _restart_into(z, r, speed_var, start, means, covs, probabilities):
+    """A (re)start at a fix: every model at the fix (covariance r) at rest, velocity variance speed_var."""
+    for j in range(means.shape[0]):
+        for a in range(6):
+            means[j, a] = z[a] if a < 3 else 0.0
+            for b in range(6):
+                covs[j, a, b] = r[a, b] if a < 3 and b < 3 else (speed_var if a == b else 0.0)
+        probabilities[j] = start[j]
+
+
+@compiled
+def _imm_run(
+    means, covs, probabilities, t_last, rejected, times, z, r, use_reading, readings, noise, guard, depth,
+    positions, coefficients, settings, start, out_means, out_covs, out_probabilities, out_flags, out_rejected,
+    out_merged,
+):  # fmt: skip
+    """The filter over fixes in time order, from the state (means, covs, probabilities, t_last: NaN for
+    none, rejected). Per fix i: position z[i], clamped covariance r[i], and where use_reading[i] its
+    reading (3,), noise [level, floor], guard, depth [z, z_std] (NaN: none). settings: q_quiet,
+    q_manoeuvre, quiet and manoeuvre sojourns, initial speed std, gate, reset_after, max_gap_s,
+    reading_max_std. Writes each fix's state, flag, rejected count and merged estimate (7, 6).
+    Returns -1, or the index of a fix whose covariance is not positive-definite (nothing after it written)."""
+    n_models = means.shape[0]
+    noises = settings[0:2].copy()
+    gate, reset_after, max_gap, limit = settings[5], settings[6], settings[7], settings[8]
+    speed_var = settings[4] * settings[4]
+    pi = np.empty((n_models, n_models))
+    m, p, w = means.copy(), covs.copy(), probabilities.copy()
+    d2 = np.empty(n_models)
+    merged = np.empty((2, 7, 6))
+    for i in range(times.shape[0]):
+        t = times[i]
+        flag = FLAG_NONE
+        if not np.isfinite(t_last) or t - t_last > max_gap:
+            _restart_into(z[i], r[i], speed_var, start, m, p, w)
+            rejected, flag = 0, FLAG_RESET
+        else:
+            dt = t - t_last
+            leave_quiet, leave_manoeuvre = -np.expm1(-dt / settings[2]), -np.expm1(-dt / settings[3])
+            pi[0, 0], pi[0, 1], pi[1, 0], pi[1, 1] = 1 - leave_quiet, leave_quiet, leave_manoeuvre, 1 - leave_manoeuvre
+            new_m, new_p, new_w = np.empty_like(m), np.empty_like(p), np.empty_like(w)
+            pred_m, pred_p, pred_w = np.empty_like(m), np.empty_like(p), np.empty_like(w)
+            # One call site (one compilation): the reading where it applies, the fix where it does not.
+            mode = MEASURE_READING if use_reading[i] else MEASURE_FIX
+            while True:
+                k = _imm_step(
+                    m, p, w, pi, noises, dt, mode, z[i], r[i], readings[i], noise[i, 0], noise[i, 1], guard[i],
+                    depth[i, 0], depth[i, 1], positions, coefficients, limit, new_m, new_p, new_w, pred_m, pred_p,
+                    pred_w, d2, merged,
+                )  # fmt: skip
+                if k != 0:
+                    break
+                mode = MEASURE_FIX
+            if k < 0:
+                return i
+            # The gate is p = 0.001 at the measurement's degrees of freedom (a depth adds one).
+            if d2.min() > (gate if k == 3 else gate * CHI2_GATE_DEPTH / CHI2_GATE):
+                rejected += 1
+                if rejected >= reset_after:
+                    _restart_into(z[i], r[i], speed_var, start, m, p, w)
+                    rejected, flag = 0, FLAG_RESET
+                else:  # coast on the prediction: no fix, so the models' probabilities are the predicted ones
+                    m, p, w, flag = pred_m, pred_p, pred_w, FLAG_GATED
+            else:
+                m, p, w, rejected = new_m, new_p, new_w, 0
+        t_last = t
+        out_means[i], out_covs[i], out_probabilities[i] = m, p, w
+        out_flags[i], out_rejected[i] = flag, rejected
+        _merge_into(w, m, p, out_merged[i])
+    return -1
+
+
+def measurement_covariances(covs, min_std: float, max_std: float = math.inf) -> np.ndarray:
+    """Fixes' 3x3 covariances (N, 3, 3), symmetrized, every direction's std within [min_std, max_std]."""
+    r = _symmetric(np.asarray(covs, dtype=np.float64).reshape(-1, 3, 3))
+    if not np.isfinite(r).all():
+        raise ValueError("a fix to filter must have a finite covariance")
+    w, v = np.linalg.eigh(r)
+    floor, ceiling = min_std * min_std, max_std * max_std
+    clamp = (w.min(axis=1) < floor) | (w.max(axis=1) > ceiling)
+    if clamp.any():
+        vc = v[clamp]
+        r[clamp] = _symmetric((vc * np.clip(w[clamp], floor, ceiling)[:, None, :]) @ np.swapaxes(vc, 1, 2))
+    return np.ascontiguousarray(r)
+
+
+def measurement_covariance(cov, min_std: float, max_std: float = math.inf) -> np.ndarray:
+    """One fix's 3x3 covariance, clamped as `measurement_covariances` does."""
+    return measurement_covariances(cov, min_std, max_std)[0]
+
+
 # --- The filter -----------------------------------------------------------------------
 
 
 class TrackFilter:
-    """The IMM filter over `state` (updated in place: its t is the last fix's). With the bundle's
-    layout, it updates on each fix's reading where one comes (see `update`)."""
+    """The IMM filter over `state` (updated in place: its t is the last fix's)."""
 
-    def __init__(
-        self, params: FilterParams | None = None, state: TrackState | None = None, layout: Layout | None = None
-    ):
+    def __init__(self, params: FilterParams | None = None, state: TrackState | None = None):
         self.params = params or FilterParams()
         self.state = state or TrackState()
-        self.layout = layout
-        self._zeros3 = np.zeros(3)
 
     def update(self, t: float, position, cov, reading: Reading | None = None) -> Estimate:
         """Feed one fix: position (3,), its covariance (3, 3), and, if known, the reading it came from;
-        time-ordered (t not older than the last).
+        time-ordered (t not older than the last). See `run`."""
+        return self.run([t], [position], [cov], [reading])[0][0]
 
-        With a reading (its noise stated), the update is on the reading itself, where it
-        observes every direction at the predicted position (`reading_max_std`); elsewhere, and at a
-        (re)start, on the fix."""
+    def run(
+        self, times: Sequence[float], positions, covs, readings: Sequence[Reading | None]
+    ) -> tuple[list[Estimate], list[dict]]:
+        """Feed fixes in time order (times (N,), positions (N, 3), covs (N, 3, 3), the readings they came
+        from or None): each one's estimate, and the state after it as `TrackState.to_dict()`.
+
+        With a reading (its noise stated), a step updates on the reading itself, where it observes every
+        direction at the predicted position (`reading_max_std`); elsewhere, at a (re)start, and without
+        a reading, on the fix. The fixes go through the compiled loop in runs of one layout."""
         s, prm = self.state, self.params
-        t = float(t)
-        z = np.asarray(position, dtype=np.float64).reshape(3)
-        if not (math.isfinite(t) and all(map(math.isfinite, z.tolist()))):
+        if not len(times):
+            return [], []
+        t = np.asarray(times, dtype=np.float64).reshape(-1)
+        z = np.ascontiguousarray(np.asarray(positions, dtype=np.float64).reshape(-1, 3))
+        if len(z) != len(t) or len(covs) != len(t) or len(readings) != len(t):
+            raise ValueError("times, positions, covariances and readings must be as many")
+        if not (np.isfinite(t).all() and np.isfinite(z).all()):
             raise ValueError("a fix to filter must have a finite position and time")
-        if s.t is not None and t < s.t:
-            raise ValueError(f"fix at t={t} is older than the filter's state at t={s.t}")
-        if s.t is None or t - s.t > prm.max_gap_s:
-            return self._restart(t, z, measurement_covariance(cov, prm.min_std, prm.max_std))
-        dt = t - s.t
-        n_models = len(s.probabilities)
-        out_means, out_covs, out_p = np.empty((n_models, 6)), np.empty((n_models, 6, 6)), np.empty(n_models)
-        pred_means, pred_covs, pred_p = np.empty((n_models, 6)), np.empty((n_models, 6, 6)), np.empty(n_models)
-        d2, merged = np.empty(n_models), np.empty((2, 7, 6))
-        # The state's arrays are float64 in C order (from_dict and the step make them so), as the step takes them.
-        arrays = (s.means, s.covs, s.probabilities, switching(prm, dt), np.array(prm.noises), dt)
-        outputs = (out_means, out_covs, out_p, pred_means, pred_covs, pred_p, d2, merged)
-        k = 0
-        if reading is not None and reading.usable:
-            depth = (reading.z, reading.z_std) if math.isfinite(reading.z) else (math.nan, math.nan)
-            k = _imm_step(
-                *arrays, MEASURE_READING, _ZERO3, _ZERO33, np.asarray(reading.field, np.float64), reading.level,
-                reading.noise_floor, reading.guard, *depth, reading.layout.positions, reading.layout.coefficients,
-                prm.reading_max_std, *outputs,
-            )  # fmt: skip
-        if k == 0:
-            r = measurement_covariance(cov, prm.min_std, prm.max_std)
-            k = _imm_step(
-                *arrays, MEASURE_FIX, z, r, _ZERO3, 0.0, 0.0, 0.0, math.nan, math.nan, _NO_SOURCES, _ZERO1, 0.0,
-                *outputs,
-            )  # fmt: skip
-            if k < 0:
-                raise ValueError("a fix to filter must have a positive-definite covariance")
-        s.t = t
-        # The gate is p = 0.001 at the measurement's degrees of freedom (a depth adds one).
-        gate = prm.gate if k == 3 else prm.gate * CHI2_GATE_DEPTH / CHI2_GATE
-        if min(d2.tolist()) > gate:
-            s.rejected += 1
-            if s.rejected >= prm.reset_after:
-                return self._restart(t, z, measurement_covariance(cov, prm.min_std, prm.max_std))
-            # Coast on the prediction: no fix, so the models' probabilities are the predicted ones.
-            s.means, s.covs, s.probabilities, s.flags = pred_means, pred_covs, pred_p, ("gated",)
-            return _estimate(t, merged[1, 0], merged[1, 1:], s.flags, float(pred_p[1]))
-        s.rejected = 0
-        s.means, s.covs, s.probabilities, s.flags = out_means, out_covs, out_p, ()
-        return _estimate(t, merged[0, 0], merged[0, 1:], s.flags, float(out_p[1]))
+        order = np.diff(t, prepend=-math.inf if s.t is None else s.t)
+        if (order < 0).any():
+            bad = int(np.argmax(order < 0))
+            newest = s.t if bad == 0 else t[bad - 1]
+            raise ValueError(f"fix at t={t[bad]} is older than the filter's state at t={newest}")
+        r = measurement_covariances(covs, prm.min_std, prm.max_std)
+        estimates: list[Estimate] = []
+        states: list[dict] = []
+        start = 0
+        while start < len(t):  # runs of fixes whose readings share one layout (or have none)
+            layout, stop = _layout_of(readings[start]), start + 1
+            while stop < len(t):
+                other = _layout_of(readings[stop])
+                if other is not None and other is not layout:
+                    if layout is not None:
+                        break
+                    layout = other
+                stop += 1
+            self._run(t[start:stop], z[start:stop], r[start:stop], readings[start:stop], layout, estimates, states)
+            start = stop
+        return estimates, states
 
-    def _restart(self, t: float, z: np.ndarray, r: np.ndarray) -> Estimate:
-        s = self.state
-        cov = np.zeros((6, 6))
-        cov[:3, :3] = r
-        cov[3:, 3:] = np.eye(3) * self.params.initial_speed_std**2
-        mean = np.concatenate([z, np.zeros(3)])
-        modes = len(START_PROBABILITIES)
-        s.t, s.rejected, s.flags = t, 0, ("reset",)
-        s.means, s.covs = np.repeat(mean[None], modes, axis=0), np.repeat(cov[None], modes, axis=0)
-        s.probabilities = np.array(START_PROBABILITIES)
-        return estimate_of(s)
+    def _run(self, t, z, r, readings, layout, estimates, states) -> None:
+        s, prm = self.state, self.params
+        n, n_models = len(t), len(s.probabilities)
+        use = np.zeros(n, dtype=np.bool_)
+        fields, noise, guard = np.zeros((n, 3)), np.zeros((n, 2)), np.zeros(n)
+        depth = np.full((n, 2), np.nan)
+        for i, reading in enumerate(readings):
+            if reading is not None and (reading.level > 0 or reading.noise_floor > 0):
+                use[i] = True
+                fields[i], noise[i], guard[i] = reading.field, (reading.level, reading.noise_floor), reading.guard
+                if math.isfinite(reading.z):
+                    depth[i] = reading.z, reading.z_std
+        sources = (layout.positions, layout.coefficients) if layout is not None else (_NO_SOURCES, _ZERO1)
+        settings = np.array(
+            [*prm.noises, prm.quiet_sojourn_s, prm.manoeuvre_sojourn_s, prm.initial_speed_std, prm.gate,
+             prm.reset_after, prm.max_gap_s, prm.reading_max_std]
+        )  # fmt: skip
+        out_means, out_covs, out_p = np.empty((n, n_models, 6)), np.empty((n, n_models, 6, 6)), np.empty((n, n_models))
+        out_flags, out_rejected, out_merged = np.empty(n, np.int64), np.empty(n, np.int64), np.empty((n, 7, 6))
+        bad = _imm_run(
+            s.means, s.covs, s.probabilities, math.nan if s.t is None else s.t, s.rejected, t, z, r, use, fields,
+            noise, guard, depth, *sources, settings, np.array(START_PROBABILITIES), out_means, out_covs, out_p,
+            out_flags, out_rejected, out_merged,
+        )  # fmt: skip
+        if bad >= 0:
+            raise ValueError("a fix to filter must have a positive-definite covariance")
+        times, flags, rejected = t.tolist(), out_flags.tolist(), out_rejected.tolist()
+        means, covs, probabilities = out_means.tolist(), out_covs.tolist(), out_p.tolist()
+        for i, (mean, *cov) in enumerate(out_merged.tolist()):
+            sd = [math.sqrt(cov[a][a]) for a in range(6)]
+            named = FLAGS[flags[i]]
+            position_cov = [row[:3] for row in cov[:3]]
+            estimates.append(
+                Estimate(times[i], mean[:3], mean[3:], sd[:3], sd[3:], named, position_cov, probabilities[i][1])
+            )
+            states.append(
+                {
+                    "format": STATE_FORMAT,
+                    "t": times[i],
+                    "modes": [{"mean": mj, "cov": cj} for mj, cj in zip(means[i], covs[i], strict=True)],
+                    "probabilities": probabilities[i],
+                    "rejected": rejected[i],
+                    "flags": list(named),
+                }
+            )
+        s.t, s.rejected, s.flags = times[-1], rejected[-1], FLAGS[flags[-1]]
+        s.means, s.covs, s.probabilities = out_means[-1].copy(), out_covs[-1].copy(), out_p[-1].copy()
+
+
+def _layout_of(reading: Reading | None) -> Layout | None:
+    return None if reading is None or not reading.usable else reading.layout
 
 
 def warm(layout: Layout) -> None:

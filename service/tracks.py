@@ -222,10 +222,12 @@ def ingest(
             again = [fix for fix in rerun.raw if "late" not in fix.flags]
             inputs = sorted(again + [f for f in fresh if "late" not in f.flags], key=lambda f: f.t)
         track = TrackFilter(params, state)
-        estimates, states = [], []
-        for fix in inputs:
-            estimates.append(track.update(fix.t, fix.position, fix.cov, reading_of(fix, bundle)))
-            states.append(track.state.to_dict())
+        estimates, states = track.run(
+            [f.t for f in inputs],
+            [f.position for f in inputs],
+            [f.cov for f in inputs],
+            [reading_of(f, bundle) for f in inputs],
+        )
         positions = [e.position for e in estimates]
         misses = residuals(inputs, positions, bundle)
         for fix, miss in zip(inputs, misses, strict=True):

@@ -183,7 +183,7 @@ async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_tr
 
     monkeypatch.setattr(Store, "_ingest", watching)
     monkeypatch.setattr(
-        tracks.TrackFilter, "update", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer"))
+        tracks.TrackFilter, "run", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer"))
     )
     later = {"readings": [{"t": 2.0, "field": fields(1, seed=3)[0]}]}
     r = await client.post("/v1/targets/v1/fixes", json=later)
