@@ -424,7 +424,8 @@ def _imm_step(
             mix[i] = probabilities[i] * pi[i, j] / pred_probabilities[j]
         mixed = np.empty((7, 6))
         _merge_into(mix, means, covs, mixed)
-        m0[0] = mixed[0]
+        for a in range(6):
+            m0[0, a] = mixed[0, a]
         _matmul(m0, f, pred_means[j : j + 1], True)  # (F m0')'
         _matmul(f, mixed[1:7], fp, False)
         _matmul(fp, f, p1, True)
@@ -451,14 +452,14 @@ def _imm_step(
         else:
             ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(m[0], m[1], m[2], positions, coefficients)
             guard = guard_share * np.sqrt(ex * ex + ey * ey + ez * ez)
-            e = (ex, ey, ez)
-            jac = ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
+            e = np.empty(3)
+            e[0], e[1], e[2] = ex, ey, ez
+            h[0, 0], h[0, 1], h[0, 2], h[1, 1], h[1, 2], h[2, 2] = xx, xy, xz, yy, yz, zz
+            h[1, 0], h[2, 0], h[2, 1] = xy, xz, yz
             for a in range(3):
-                rel = level * max(abs(e[a]), guard)
+                rel = level * (abs(e[a]) if abs(e[a]) > guard else guard)
                 r[a, a] = rel * rel + floor * floor
                 nu[a, 0] = reading[a] - e[a]
-                for b in range(3):
-                    h[a, b] = jac[a][b]
             info = np.zeros((3, 3))
             for a in range(3):
                 for b in range(3):
@@ -519,7 +520,9 @@ def _imm_step(
                 cov[a, b] += cov2[a, b]
         _symmetrize_into(cov, out_covs[j])
         log_w[j] = np.log(pred_probabilities[j]) - 0.5 * (d2[j] + logdet)
-    top = log_w.max()
+    top = log_w[0]
+    for j in range(1, n_models):
+        top = log_w[j] if log_w[j] > top else top
     total = 0.0
     for j in range(n_models):
         out_probabilities[j] = np.exp(log_w[j] - top)
@@ -592,7 +595,10 @@ def _imm_run(
             if k < 0:
                 return i
             # The gate is p = 0.001 at the measurement's degrees of freedom (a depth adds one).
-            if d2.min() > (gate if k == 3 else gate * CHI2_GATE_DEPTH / CHI2_GATE):
+            nearest = d2[0]
+            for j in range(1, n_models):
+                nearest = d2[j] if d2[j] < nearest else nearest
+            if nearest > (gate if k == 3 else gate * CHI2_GATE_DEPTH / CHI2_GATE):
                 rejected += 1
                 if rejected >= reset_after:
                     _restart_into(z[i], r[i], speed_var, start, m, p, w)
@@ -602,7 +608,13 @@ def _imm_run(
             else:
                 m, p, w, rejected = new_m, new_p, new_w, 0
         t_last = t
-        out_means[i], out_covs[i], out_probabilities[i] = m, p, w
+        # element by element: an array assignment compiles a shape check with a formatted message (seconds)
+        for j in range(n_models):
+            out_probabilities[i, j] = w[j]
+            for a in range(6):
+                out_means[i, j, a] = m[j, a]
+                for b in range(6):
+                    out_covs[i, j, a, b] = p[j, a, b]
         out_flags[i], out_rejected[i] = flag, rejected
         _merge_into(w, m, p, out_merged[i])
     return -1
