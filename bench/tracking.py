@@ -9,7 +9,7 @@
    timestamps each time, spread over 4 targets per wrk thread: 8 targets
    for wrk's 2 threads) over --connections connections into the SQLite
    store for --duration seconds; readings/s and latency. `--only ingest`
-   runs this section alone.
+   runs this section alone; with `--checkout DIR`, against that checkout's code.
 3. Out of order: the spiral's readings posted in batches of 10, once in
    time order and once with each batch up to 3 batches (3 s) late, within
    EFILN_TRACK_REORDER_S; the wall time of each and the largest difference
@@ -128,12 +128,15 @@ def main() -> None:
     parser.add_argument("--duration", type=int, default=15)
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--only", choices=["ingest"], help="run one section alone")
+    parser.add_argument(
+        "--checkout", type=Path, default=ROOT, help="serve another checkout's code (ingest only: an A/B on one machine)"
+    )
     args = parser.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
     if args.only == "ingest":
-        with serve(env) as (url, _):
+        with serve(env, checkout=args.checkout) as (url, _):
             ingest(url, tmp, args.duration, args.connections)
         shutil.rmtree(tmp, ignore_errors=True)
         return
