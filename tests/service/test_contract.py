@@ -182,9 +182,7 @@ async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_tr
             raise
 
     monkeypatch.setattr(Store, "_ingest", watching)
-    monkeypatch.setattr(
-        tracks.TrackFilter, "run", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer"))
-    )
+    monkeypatch.setattr(tracks.TrackFilter, "run", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer")))
     later = {"readings": [{"t": 2.0, "field": fields(1, seed=3)[0]}]}
     r = await client.post("/v1/targets/v1/fixes", json=later)
     assert r.status_code == 422 and "'readings' item 0" in r.json()["detail"]
