@@ -55,6 +55,7 @@ from efiln.solver import Localizer  # noqa: E402
 from efiln.tracking import FilterParams, Reading, TrackFilter, smooth  # noqa: E402
 
 NOISE, RATE, SPEED = 0.05, 10.0, 1.5
+INGEST_BATCH = 100  # fixes per TrackFilter.run, as a vehicle posts them
 BUNDLE = ROOT / "models" / "efiln" / "2"
 PATHS = {
     "spiral": trajectories.spiral,
@@ -206,9 +207,11 @@ def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> d
     track = TrackFilter(params)
     filtered, states = [], []
     started = time.perf_counter()
-    for t, z, c, m in zip(flight.times.tolist(), flight.fixes, flight.cov, flight.readings, strict=True):
-        filtered.append(track.update(t, z, c, m))
-        states.append(track.state.to_dict())
+    for k in range(0, len(flight.times), INGEST_BATCH):  # in batches, as ingest runs it
+        part = slice(k, k + INGEST_BATCH)
+        estimates, after = track.run(flight.times[part], flight.fixes[part], flight.cov[part], flight.readings[part])
+        filtered += estimates
+        states += after
     per_fix = (time.perf_counter() - started) / len(flight.times)
     smoothed = smooth(states, params)
     pos = np.array([e.position for e in filtered])

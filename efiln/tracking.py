@@ -672,11 +672,11 @@ class TrackFilter:
             raise ValueError("times, positions, covariances and readings must be as many")
         if not (np.isfinite(t).all() and np.isfinite(z).all()):
             raise ValueError("a fix to filter must have a finite position and time")
-        order = np.diff(t, prepend=-math.inf if s.t is None else s.t)
-        if (order < 0).any():
-            bad = int(np.argmax(order < 0))
-            newest = s.t if bad == 0 else t[bad - 1]
-            raise ValueError(f"fix at t={t[bad]} is older than the filter's state at t={newest}")
+        if s.t is not None and t[0] < s.t:
+            raise ValueError(f"fix at t={t[0]} is older than the filter's state at t={s.t}")
+        if len(t) > 1 and (t[1:] < t[:-1]).any():
+            bad = int(np.argmax(t[1:] < t[:-1])) + 1
+            raise ValueError(f"fix at t={t[bad]} is older than the filter's state at t={t[bad - 1]}")
         r = measurement_covariances(covs, prm.min_std, prm.max_std)
         estimates: list[Estimate] = []
         states: list[dict] = []
