@@ -215,9 +215,16 @@ def process_covariance(q: float, dt: float) -> np.ndarray:
 
 def switching(params: FilterParams, dt: float) -> np.ndarray:
     """Pi (2, 2): Pi[i, j] = P(model j at the end of a step of dt | model i at its start)."""
-    leave_quiet = -math.expm1(-dt / params.quiet_sojourn_s)
-    leave_manoeuvre = -math.expm1(-dt / params.manoeuvre_sojourn_s)
-    return np.array([[1 - leave_quiet, leave_quiet], [leave_manoeuvre, 1 - leave_manoeuvre]])
+    pi = np.empty((2, 2))
+    _switching_into(dt, params.quiet_sojourn_s, params.manoeuvre_sojourn_s, pi)
+    return pi
+
+
+@compiled
+def _switching_into(dt, quiet_sojourn_s, manoeuvre_sojourn_s, pi):
+    """`switching` into pi (2, 2); the compiled filter loop calls it too."""
+    leave_quiet, leave_manoeuvre = -np.expm1(-dt / quiet_sojourn_s), -np.expm1(-dt / manoeuvre_sojourn_s)
+    pi[0, 0], pi[0, 1], pi[1, 0], pi[1, 1] = 1 - leave_quiet, leave_quiet, leave_manoeuvre, 1 - leave_manoeuvre
 
 
 def _symmetric(m: np.ndarray) -> np.ndarray:
@@ -321,8 +328,9 @@ def update_reference(m, p, predicted, h, nu, r):
 # second). Small loops, no BLAS: the matrices are 6x6 and at most 4x4.
 
 MEASURE_FIX, MEASURE_READING = 0, 1
-_ZERO1, _ZERO3, _ZERO33, _NO_SOURCES = np.zeros(1), np.zeros(3), np.zeros((3, 3)), np.zeros((1, 3))
-_NO_SOURCES.flags.writeable = _ZERO1.flags.writeable = False  # as a layout's arrays are: one compilation for both modes
+# Sources for a run with no reading: read-only, as a layout's arrays are, so both share one compilation.
+_ZERO1, _NO_SOURCES = np.zeros(1), np.zeros((1, 3))
+_NO_SOURCES.flags.writeable = _ZERO1.flags.writeable = False
 
 
 @compiled
@@ -397,11 +405,10 @@ def _merge_into(weights, means, covs, out):
 def _imm_step(
     means, covs, probabilities, pi, noises, dt, mode, z, r_fix, reading, level, floor, guard_share, depth,
     depth_std, positions, coefficients, reading_limit, out_means, out_covs, out_probabilities, pred_means,
-    pred_covs, pred_probabilities, d2, merged,
+    pred_covs, pred_probabilities, d2,
 ):  # fmt: skip
     """One IMM step (mix_and_predict, then the update of `mode`) into the out_* and pred_* arrays.
-    merged (2, 7, 6): the moment-matched mean (row 0) and covariance (rows 1-6) of the updated models,
-    then of the predicted ones (for a coasted step). Returns the measurement's dimension, 0 where a
+    Returns the measurement's dimension, 0 where a
     reading update does not apply (the Cramer-Rao std at some model's predicted position over
     reading_limit: the caller updates on the fix), -1 for a fix covariance that is not positive-definite."""
     n_models = means.shape[0]
@@ -529,8 +536,6 @@ def _imm_step(
         total += out_probabilities[j]
     for j in range(n_models):
         out_probabilities[j] /= total
-    _merge_into(out_probabilities, out_means, out_covs, merged[0])
-    _merge_into(pred_probabilities, pred_means, pred_covs, merged[1])
     return k
 
 
@@ -568,7 +573,6 @@ def _imm_run(
     pi = np.empty((n_models, n_models))
     m, p, w = means.copy(), covs.copy(), probabilities.copy()
     d2 = np.empty(n_models)
-    merged = np.empty((2, 7, 6))
     for i in range(times.shape[0]):
         t = times[i]
         flag = FLAG_NONE
@@ -577,8 +581,7 @@ def _imm_run(
             rejected, flag = 0, FLAG_RESET
         else:
             dt = t - t_last
-            leave_quiet, leave_manoeuvre = -np.expm1(-dt / settings[2]), -np.expm1(-dt / settings[3])
-            pi[0, 0], pi[0, 1], pi[1, 0], pi[1, 1] = 1 - leave_quiet, leave_quiet, leave_manoeuvre, 1 - leave_manoeuvre
+            _switching_into(dt, settings[2], settings[3], pi)
             new_m, new_p, new_w = np.empty_like(m), np.empty_like(p), np.empty_like(w)
             pred_m, pred_p, pred_w = np.empty_like(m), np.empty_like(p), np.empty_like(w)
             # One call site (one compilation): the reading where it applies, the fix where it does not.
@@ -587,7 +590,7 @@ def _imm_run(
                 k = _imm_step(
                     m, p, w, pi, noises, dt, mode, z[i], r[i], readings[i], noise[i, 0], noise[i, 1], guard[i],
                     depth[i, 0], depth[i, 1], positions, coefficients, limit, new_m, new_p, new_w, pred_m, pred_p,
-                    pred_w, d2, merged,
+                    pred_w, d2,
                 )  # fmt: skip
                 if k != 0:
                     break
@@ -632,11 +635,6 @@ def measurement_covariances(covs, min_std: float, max_std: float = math.inf) -> 
         vc = v[clamp]
         r[clamp] = _symmetric((vc * np.clip(w[clamp], floor, ceiling)[:, None, :]) @ np.swapaxes(vc, 1, 2))
     return np.ascontiguousarray(r)
-
-
-def measurement_covariance(cov, min_std: float, max_std: float = math.inf) -> np.ndarray:
-    """One fix's 3x3 covariance, clamped as `measurement_covariances` does."""
-    return measurement_covariances(cov, min_std, max_std)[0]
 
 
 # --- The filter -----------------------------------------------------------------------
@@ -701,7 +699,7 @@ class TrackFilter:
         fields, noise, guard = np.zeros((n, 3)), np.zeros((n, 2)), np.zeros(n)
         depth = np.full((n, 2), np.nan)
         for i, reading in enumerate(readings):
-            if reading is not None and (reading.level > 0 or reading.noise_floor > 0):
+            if reading is not None and reading.usable:
                 use[i] = True
                 fields[i], noise[i], guard[i] = reading.field, (reading.level, reading.noise_floor), reading.guard
                 if math.isfinite(reading.z):
