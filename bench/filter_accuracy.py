@@ -201,9 +201,8 @@ def errors(est: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> dict:
-    on_fixes = TrackFilter(params)
-    inputs = zip(flight.times.tolist(), flight.fixes, flight.cov, strict=True)
-    fixes_only = [on_fixes.update(t, z, c).position for t, z, c in inputs]
+    no_readings = [None] * len(flight.times)
+    fixes_only = [e.position for e in TrackFilter(params).run(flight.times, flight.fixes, flight.cov, no_readings)[0]]
     track = TrackFilter(params)
     filtered, states = [], []
     started = time.perf_counter()

@@ -20,6 +20,7 @@ stored raw, flagged "late", and not filtered (nor is it by a later rerun).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -193,6 +194,7 @@ def ingest(
     item = {id(fix): int(i) for fix, i in zip(raw, order.tolist(), strict=True)}  # the request's own numbering
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 
+    @functools.cache  # one resolution per model a batch: a rerun asks for each of its fixes
     def bundle(name: str) -> Localizer | None:
         if name == model:
             return served.localizer
