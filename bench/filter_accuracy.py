@@ -202,15 +202,15 @@ def errors(est: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
 
 def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> dict:
     no_readings = [None] * len(flight.times)
-    fixes_only = [e.position for e in TrackFilter(params).run(flight.times, flight.fixes, flight.cov, no_readings)[0]]
+    fixes_only = TrackFilter(params).run(flight.times, flight.fixes, flight.cov, no_readings).mean[:, :3]
     track = TrackFilter(params)
     filtered, states = [], []
     started = time.perf_counter()
     for k in range(0, len(flight.times), INGEST_BATCH):  # in batches, as ingest runs it
         part = slice(k, k + INGEST_BATCH)
-        estimates, after = track.run(flight.times[part], flight.fixes[part], flight.cov[part], flight.readings[part])
-        filtered += estimates
-        states += after
+        run = track.run(flight.times[part], flight.fixes[part], flight.cov[part], flight.readings[part])
+        filtered += run.estimates()
+        states += run.states()
     per_fix = (time.perf_counter() - started) / len(flight.times)
     smoothed = smooth(states, params)
     pos = np.array([e.position for e in filtered])

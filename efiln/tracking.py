@@ -17,8 +17,8 @@ over `gate`, 3 degrees of freedom) is rejected as an outlier and the track
 coasts; after `reset_after` rejections in a row, or a gap longer than
 `max_gap_s`, the filter restarts from the next fix.
 
-Stored per fix, a `TrackState` (JSON through `to_dict`, floats exact through
-`json.dumps`/`json.loads`) is everything the filter carries to the next fix:
+Stored per fix, a `TrackState` (packed as float64 bytes by `to_bytes`, or
+JSON through `to_dict`; both reload exactly) is everything the filter carries to the next fix:
 a filter rebuilt from it continues bit for bit as the one that wrote it, so
 a late reading is filtered by rerunning from the state just before it. The
 same states, in time order, are what `smooth` needs: a Rauch-Tung-Striebel
@@ -45,6 +45,7 @@ from efiln.uncertainty import CHI2_GATE, CHI2_GATE_DEPTH, RELATIVE_GUARD, sigma
 # The project's one chi-square gate (3 degrees of freedom, p = 0.001), shared with the solver.
 DEFAULT_GATE = CHI2_GATE
 STATE_FORMAT = 2  # TrackState.to_dict's "format"; the former filter's states have none
+PACKED = np.dtype("<f8")  # TrackState.to_bytes: the same on every machine
 # Mode probabilities at a (re)start, and of a converted former state: [quiet, manoeuvre].
 START_PROBABILITIES = (0.5, 0.5)
 
@@ -158,6 +159,35 @@ class TrackState:
             "rejected": self.rejected,
             "flags": list(self.flags),
         }
+
+    def to_bytes(self) -> bytes:
+        """Packed little-endian float64 (`PACKED`): [t (NaN: none), rejected, flag, probabilities (M),
+        means (M*6), covs (M*36)]; a tenth of to_dict's JSON, and exact."""
+        head = [math.nan if self.t is None else self.t, self.rejected, FLAG_CODES[self.flags]]
+        parts = (np.array(head), self.probabilities, self.means.reshape(-1), self.covs.reshape(-1))
+        return np.concatenate(parts).astype(PACKED).tobytes()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> TrackState:
+        v = np.frombuffer(data, dtype=PACKED).astype(np.float64)  # a copy, native and writable
+        m = (len(v) - 3) // 43  # per model: a probability, a mean (6), a covariance (36)
+        if len(v) != 3 + 43 * m or m < 1:
+            raise ValueError(f"a packed filter state of {len(data)} bytes is not one")
+        return cls(
+            None if math.isnan(v[0]) else float(v[0]),
+            v[3 + m : 3 + 7 * m].reshape(m, 6),
+            v[3 + 7 * m :].reshape(m, 6, 6),
+            v[3 : 3 + m],
+            int(v[1]),
+            FLAGS[int(v[2])],
+        )
+
+    @classmethod
+    def load(cls, data: TrackState | bytes | dict) -> TrackState:
+        """A state as stored: packed (`to_bytes`), or JSON (`to_dict`, and the former filter's)."""
+        if isinstance(data, TrackState):
+            return data
+        return cls.from_bytes(data) if isinstance(data, bytes | bytearray | memoryview) else cls.from_dict(data)
 
     @classmethod
     def from_dict(cls, data: dict) -> TrackState:
@@ -541,6 +571,7 @@ def _imm_step(
 
 FLAG_NONE, FLAG_GATED, FLAG_RESET = 0, 1, 2
 FLAGS = {FLAG_NONE: (), FLAG_GATED: ("gated",), FLAG_RESET: ("reset",)}
+FLAG_CODES = {named: code for code, named in FLAGS.items()}
 
 
 @compiled
@@ -650,20 +681,18 @@ class TrackFilter:
     def update(self, t: float, position, cov, reading: Reading | None = None) -> Estimate:
         """Feed one fix: position (3,), its covariance (3, 3), and, if known, the reading it came from;
         time-ordered (t not older than the last). See `run`."""
-        return self.run([t], [position], [cov], [reading])[0][0]
+        return self.run([t], [position], [cov], [reading]).estimates()[0]
 
-    def run(
-        self, times: Sequence[float], positions, covs, readings: Sequence[Reading | None]
-    ) -> tuple[list[Estimate], list[dict]]:
+    def run(self, times: Sequence[float], positions, covs, readings: Sequence[Reading | None]) -> Filtered:
         """Feed fixes in time order (times (N,), positions (N, 3), covs (N, 3, 3), the readings they came
-        from or None): each one's estimate, and the state after it as `TrackState.to_dict()`.
+        from or None): each one's estimate and the state after it, as arrays (`Filtered`).
 
         With a reading (its noise stated), a step updates on the reading itself, where it observes every
         direction at the predicted position (`reading_max_std`); elsewhere, at a (re)start, and without
         a reading, on the fix. The fixes go through the compiled loop in runs of one layout."""
         s, prm = self.state, self.params
         if not len(times):
-            return [], []
+            return Filtered.empty(len(s.probabilities))
         t = np.asarray(times, dtype=np.float64).reshape(-1)
         z = np.ascontiguousarray(np.asarray(positions, dtype=np.float64).reshape(-1, 3))
         if len(z) != len(t) or len(covs) != len(t) or len(readings) != len(t):
@@ -676,8 +705,7 @@ class TrackFilter:
             bad = int(np.argmax(t[1:] < t[:-1])) + 1
             raise ValueError(f"fix at t={t[bad]} is older than the filter's state at t={t[bad - 1]}")
         r = measurement_covariances(covs, prm.min_std, prm.max_std)
-        estimates: list[Estimate] = []
-        states: list[dict] = []
+        parts: list[Filtered] = []
         start = 0
         while start < len(t):  # runs of fixes whose readings share one layout (or have none)
             layout, stop = _layout_of(readings[start]), start + 1
@@ -688,11 +716,11 @@ class TrackFilter:
                         break
                     layout = other
                 stop += 1
-            self._run(t[start:stop], z[start:stop], r[start:stop], readings[start:stop], layout, estimates, states)
+            parts.append(self._run(t[start:stop], z[start:stop], r[start:stop], readings[start:stop], layout))
             start = stop
-        return estimates, states
+        return parts[0] if len(parts) == 1 else Filtered.concatenate(parts)
 
-    def _run(self, t, z, r, readings, layout, estimates, states) -> None:
+    def _run(self, t, z, r, readings, layout) -> Filtered:
         s, prm = self.state, self.params
         n, n_models = len(t), len(s.probabilities)
         use = np.zeros(n, dtype=np.bool_)
@@ -719,27 +747,65 @@ class TrackFilter:
         )  # fmt: skip
         if bad >= 0:
             raise ValueError("a fix to filter must have a positive-definite covariance")
-        times, flags, rejected = t.tolist(), out_flags.tolist(), out_rejected.tolist()
-        means, covs, probabilities = out_means.tolist(), out_covs.tolist(), out_p.tolist()
-        for i, (mean, *cov) in enumerate(out_merged.tolist()):
-            sd = [math.sqrt(cov[a][a]) for a in range(6)]
-            named = FLAGS[flags[i]]
-            position_cov = [row[:3] for row in cov[:3]]
-            estimates.append(
-                Estimate(times[i], mean[:3], mean[3:], sd[:3], sd[3:], named, position_cov, probabilities[i][1])
-            )
-            states.append(
-                {
-                    "format": STATE_FORMAT,
-                    "t": times[i],
-                    "modes": [{"mean": mj, "cov": cj} for mj, cj in zip(means[i], covs[i], strict=True)],
-                    "probabilities": probabilities[i],
-                    "rejected": rejected[i],
-                    "flags": list(named),
-                }
-            )
-        s.t, s.rejected, s.flags = times[-1], rejected[-1], FLAGS[flags[-1]]
+        # Each fix's state, laid out as TrackState.to_bytes packs one.
+        packed = np.empty((n, 3 + 43 * n_models), dtype=PACKED)
+        packed[:, 0], packed[:, 1], packed[:, 2], packed[:, 3 : 3 + n_models] = t, out_rejected, out_flags, out_p
+        packed[:, 3 + n_models : 3 + 7 * n_models] = out_means.reshape(n, -1)
+        packed[:, 3 + 7 * n_models :] = out_covs.reshape(n, -1)
+        s.t, s.rejected, s.flags = float(t[-1]), int(out_rejected[-1]), FLAGS[int(out_flags[-1])]
         s.means, s.covs, s.probabilities = out_means[-1].copy(), out_covs[-1].copy(), out_p[-1].copy()
+        return Filtered(t.copy(), out_merged[:, 0], out_merged[:, 1:], out_p[:, 1].copy(), out_flags, packed)
+
+
+@dataclass
+class Filtered:
+    """What a run gives, as arrays over its n fixes: each one's merged estimate (mean (n, 6), covariance
+    (n, 6, 6)), the manoeuvre model's probability, its flag (a FLAGS code) and the state after it, packed
+    (n, 3 + 43 M) as `TrackState.to_bytes` lays one out. Ingest builds its answers and rows from the
+    arrays; `estimates` is the same as a list."""
+
+    t: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    mode_probability: np.ndarray
+    flags: np.ndarray
+    packed: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @classmethod
+    def empty(cls, n_models: int) -> Filtered:
+        return cls(np.empty(0), np.empty((0, 6)), np.empty((0, 6, 6)), np.empty(0), np.empty(0, np.int64),
+                   np.empty((0, 3 + 43 * n_models), dtype=PACKED))  # fmt: skip
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[Filtered]) -> Filtered:
+        return cls(*(np.concatenate([getattr(p, name) for p in parts]) for name in FILTERED_FIELDS))
+
+    def std(self) -> np.ndarray:
+        """(n, 6): position then velocity."""
+        return np.sqrt(np.diagonal(self.cov, axis1=1, axis2=2))
+
+    def named_flags(self) -> list[tuple[str, ...]]:
+        return [FLAGS[code] for code in self.flags.tolist()]
+
+    def states(self) -> list[bytes]:
+        """Each fix's state, as TrackState.from_bytes (and the store) take it."""
+        return [row.tobytes() for row in self.packed]
+
+    def estimates(self) -> list[Estimate]:
+        sd = self.std()
+        return [
+            Estimate(t, mean[:3], mean[3:], s[:3], s[3:], named, cov, mode)
+            for t, mean, s, named, cov, mode in zip(
+                self.t.tolist(), self.mean.tolist(), sd.tolist(), self.named_flags(),
+                self.cov[:, :3, :3].tolist(), self.mode_probability.tolist(), strict=True,
+            )
+        ]  # fmt: skip
+
+
+FILTERED_FIELDS = ("t", "mean", "cov", "mode_probability", "flags", "packed")
 
 
 def _layout_of(reading: Reading | None) -> Layout | None:
@@ -781,16 +847,16 @@ class ConstantVelocityFilter:
 # --- The smoother ---------------------------------------------------------------------
 
 
-def smooth(states: Iterable[TrackState | dict], params: FilterParams | None = None) -> list[Estimate]:
+def smooth(states: Iterable[TrackState | bytes | dict], params: FilterParams | None = None) -> list[Estimate]:
     """Rauch-Tung-Striebel smoothed estimates at the fixes of `states` (the filter's, one per
-    filtered fix, in time order, as `TrackState` or `to_dict()`), over that window alone.
+    filtered fix, in time order, as `TrackState`, `to_bytes()` or `to_dict()`), over that window alone.
 
     The pass runs on the moment-matched IMM estimates, with each step's process noise the
     mode-weighted sum_j c_j Q_j (`effective_process_covariance`); a restart ("reset") begins
     a new segment, which is smoothed on its own.
     """
     prm = params or FilterParams()
-    window = [s if isinstance(s, TrackState) else TrackState.from_dict(s) for s in states]
+    window = [TrackState.load(s) for s in states]
     out: list[Estimate] = []
     start = 0
     for k in range(1, len(window) + 1):

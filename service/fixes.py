@@ -38,7 +38,9 @@ class Fix:
     cov: list[list[float]] | None = None  # 3x3 position covariance, m^2 (raw: the one the filter was fed)
     mode_probability: float | None = None  # filtered and smoothed: the manoeuvre model's probability
     reading: list[float] | None = None  # raw: the field it was localized from, V/m (stored, not answered)
-    state: dict[str, Any] | None = None  # filtered: TrackState.to_dict() after it (stored, not answered)
+    # filtered: the TrackState after it (stored, not answered): TrackState.to_bytes(), or to_dict() in rows
+    # stored before revision 0004
+    state: bytes | dict[str, Any] | None = None
     # raw: the reading's noise and depth as stated, [noise, noise_floor, z, z_std] (NaN: no depth), for the filter
     stated: list[float] | None = None
 

@@ -27,11 +27,9 @@ new fix exactly once, late and replacing ones included.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
-import operator
 import threading
 import time
 from collections.abc import Callable
@@ -46,6 +44,7 @@ from sqlalchemy import (
     Float,
     ForeignKey,
     Integer,
+    LargeBinary,
     MetaData,
     String,
     Table,
@@ -122,6 +121,9 @@ fixes = Table(
     Column("noise_floor", Float(53)),
     Column("depth", Float(53)),  # NULL: no depth measured
     Column("depth_std", Float(53)),
+    # Revision 0004: filtered, the TrackState after it packed (TrackState.to_bytes); `state` is the JSON of
+    # rows stored before it.
+    Column("packed_state", LargeBinary),
     UniqueConstraint("target_id", "kind", "t", name="uq_efiln_fix_time"),
 )
 
@@ -152,11 +154,21 @@ class Batch:
 
 
 @dataclass
+class _Write:
+    """A write queued for the next group commit, and what came of it once `done`."""
+
+    work: Callable[[Connection], Any]
+    done: bool = False
+    result: Any = None
+    error: Exception | None = None
+
+
+@dataclass
 class Rerun:
     """Where a rerun of the filter starts: the stored filtered fix just before a time, and the raw fixes after it."""
 
     after: float  # t of that filtered fix (-inf: none before, the rerun starts the track)
-    state: dict[str, Any] | None  # its TrackState as JSON (None: none before)
+    state: bytes | dict[str, Any] | None  # its TrackState as stored, packed or JSON (None: none before)
     raw: list[Fix]  # every stored raw fix after `after`, in time order (with cov, reading, stated noise where stored)
 
 
@@ -172,16 +184,17 @@ class History:
         """The rerun for a reading at t; None when the filtered fix before t was stored with no state."""
         where = (fixes.c.target_id == self.target_id, fixes.c.kind == "filtered", fixes.c.t < t)
         before = self.conn.execute(
-            select(fixes.c.t, fixes.c.state).where(*where).order_by(fixes.c.t.desc()).limit(1)
+            select(fixes.c.t, fixes.c.state, fixes.c.packed_state).where(*where).order_by(fixes.c.t.desc()).limit(1)
         ).first()
-        if before is not None and before.state is None:
+        state = None if before is None else _state(before.packed_state, before.state)
+        if before is not None and state is None:
             return None
         after = -math.inf if before is None else float(before[0])  # (Row.t is the row itself, not column t)
         query = select(fixes).where(fixes.c.target_id == self.target_id, fixes.c.kind == "raw")
         if before is not None:
             query = query.where(fixes.c.t > after)
         rows = self.conn.execute(query.order_by(fixes.c.t)).mappings().all()
-        return Rerun(after, None if before is None else orjson.loads(before.state), [_fix(r) for r in rows])
+        return Rerun(after, state, [_fix(r) for r in rows])
 
 
 # Given what it may read of the target, the batch to write. It runs inside the
@@ -218,10 +231,12 @@ class Store:
         self.engine = create_engine(url, **kwargs)
         if self.is_sqlite:
             _sqlite_pragmas(self.engine)
-        # SQLite has one writer at a time anyway; queueing writers here, not
-        # in SQLite's busy handler (which sleeps and retries), keeps ingest
-        # latency flat under concurrent batches.
-        self._writer = threading.Lock() if self.is_sqlite else contextlib.nullcontext()
+        # SQLite has one writer at a time anyway: writers queue here, not in
+        # SQLite's busy handler (which sleeps and retries), and whoever holds
+        # the lock commits every write queued behind it at once (`_write`).
+        self._writer = threading.Lock()
+        self._queued: list[_Write] = []
+        self._queue_lock = threading.Lock()
         self.schema_ready = False
         self._schema_lock = threading.Lock()
         self.last_error: str | None = None
@@ -275,12 +290,61 @@ class Store:
     def _run(self, work, write: bool = False):
         """Run `work(conn)` in one transaction; database faults become StoreUnavailable."""
         self.ensure_schema()
+        if write and self.is_sqlite:
+            return self._write(work)
         try:
-            with self._writer if write else contextlib.nullcontext():
-                with self.engine.connect().execution_options(write=write) as conn, conn.begin():
-                    return work(conn)
+            with self.engine.connect().execution_options(write=write) as conn, conn.begin():
+                return work(conn)
         except UNAVAILABLE as exc:  # unreachable, failed over, or locked past the timeout
             raise self._unavailable(exc) from None
+
+    def _write(self, work):
+        """SQLite's group commit: `work(conn)` in a savepoint of one transaction with every write queued
+        behind the writer lock, committed once (one fsync for them all); it returns only after that commit.
+
+        Whoever takes the lock with its own write still queued leads: it takes the whole queue and
+        commits it. A write that raises rolls back its savepoint alone (the others are committed); a
+        database fault, or a failed commit, fails every write of the group. Under load the queue grows
+        while a group commits, so the fsync is shared by as many writes as arrive meanwhile."""
+        mine = _Write(work)
+        with self._queue_lock:
+            self._queued.append(mine)
+        with self._writer:
+            if not mine.done:  # no leader took it: lead
+                with self._queue_lock:
+                    group, self._queued = self._queued, []
+                self._commit(group)
+        if mine.error is not None:
+            raise mine.error
+        return mine.result
+
+    def _commit(self, group: list[_Write]) -> None:
+        committed = False
+        try:
+            with self.engine.connect().execution_options(write=True) as conn, conn.begin():
+                for write in group:
+                    try:
+                        with conn.begin_nested():
+                            write.result = write.work(conn)
+                    except UNAVAILABLE:
+                        raise
+                    except Exception as exc:  # the write's own fault: its savepoint is rolled back
+                        write.error = exc
+            committed = True
+        except UNAVAILABLE as exc:  # unreachable, locked past the timeout, or the commit failed
+            self._fail(group, self._unavailable(exc))
+        except Exception as exc:
+            self._fail(group, exc)
+        finally:
+            if not committed:  # however it ended, no write of the group is acknowledged
+                self._fail([w for w in group if w.error is None], RuntimeError("the group commit did not finish"))
+            for write in group:
+                write.done = True
+
+    @staticmethod
+    def _fail(group: list[_Write], error: Exception) -> None:
+        for write in group:
+            write.result, write.error = None, error
 
     # -- writes -----------------------------------------------------------
 
@@ -392,7 +456,7 @@ class Store:
         end: float | None,
         limit: int,
         horizon_s: float,
-    ) -> tuple[list[Fix], list[tuple[float, dict | None]], int]:
+    ) -> tuple[list[Fix], list[tuple[float, bytes | dict | None]], int]:
         """What a page of the smoothed track needs: the page of filtered fixes (as `track` finds them, with
         their readings), the stored states (t, state) of every filtered fix from the page's earliest t
         to horizon_s past its latest, not past `end`, in time order; and the next cursor."""
@@ -413,11 +477,11 @@ class Store:
             for fix in page:
                 fix.reading = by_t.get(fix.t)
             rows = conn.execute(
-                select(fixes.c.t, fixes.c.state)
+                select(fixes.c.t, fixes.c.packed_state, fixes.c.state)
                 .where(*mine, fixes.c.kind == "filtered", fixes.c.t <= until)
                 .order_by(fixes.c.t)
             )
-            states = [(t, None if state is None else orjson.loads(state)) for t, state in rows]
+            states = [(t, _state(packed, state)) for t, packed, state in rows]
             return page, states, cursor
 
         return self._run(work)
@@ -430,51 +494,46 @@ def _stored_fix(text: str | None) -> Fix | None:
     return Fix.from_json(orjson.loads(text)) if text else None
 
 
-def _row(target_id: str, fix: Fix, now: float) -> dict:
-    velocity = fix.velocity or [None] * 3
-    velocity_std = fix.velocity_std or [None] * 3
-    reading = fix.reading or [None] * 3
-    stated = [None if v is None or math.isnan(v) else v for v in (fix.stated or [None] * 4)]
-    return {
-        "target_id": target_id,
-        "kind": fix.kind,
-        "seq": fix.seq,
-        "t": fix.t,
-        "x": fix.position[0],
-        "y": fix.position[1],
-        "z": fix.position[2],
-        "sx": fix.std[0],
-        "sy": fix.std[1],
-        "sz": fix.std[2],
-        "vx": velocity[0],
-        "vy": velocity[1],
-        "vz": velocity[2],
-        "svx": velocity_std[0],
-        "svy": velocity_std[1],
-        "svz": velocity_std[2],
-        "residual": fix.residual,
-        "in_domain": fix.in_domain,
-        "flags": ",".join(fix.flags),
-        "model": fix.model,
-        "received": now,
-        "cov": None if fix.cov is None else orjson.dumps(fix.cov).decode(),
-        "mode_probability": fix.mode_probability,
-        # orjson writes floats shortest-round-trip, so the state loads back bit for bit.
-        "state": None if fix.state is None else orjson.dumps(fix.state).decode(),
-        "ex": reading[0],
-        "ey": reading[1],
-        "ez": reading[2],
-        "noise": stated[0],
-        "noise_floor": stated[1],
-        "depth": stated[2],
-        "depth_std": stated[3],
-    }
+def _state(packed: bytes | None, text: str | None) -> bytes | dict | None:
+    """A filtered row's state as stored: packed (revision 0004), else JSON (before it), else none."""
+    if packed is not None:
+        return bytes(packed)  # psycopg hands BYTEA as memoryview
+    return None if text is None else orjson.loads(text)
+
+
+# The order `_row` lays a fix out in; the insert names them (the table's own order is the migrations').
+ROW_COLUMNS = (
+    "target_id", "kind", "seq", "t", "x", "y", "z", "sx", "sy", "sz", "vx", "vy", "vz", "svx", "svy", "svz",
+    "residual", "in_domain", "flags", "model", "received", "cov", "mode_probability", "state", "ex", "ey", "ez",
+    "noise", "noise_floor", "depth", "depth_std", "packed_state",
+)  # fmt: skip
+NONE3, NONE4 = (None,) * 3, (None,) * 4
+
+
+def _row(target_id: str, fix: Fix, now: float) -> tuple:
+    """A fix as the tuple `_insert_fixes` writes, in ROW_COLUMNS order."""
+    x, y, z = fix.position
+    sx, sy, sz = fix.std
+    vx, vy, vz = fix.velocity or NONE3
+    svx, svy, svz = fix.velocity_std or NONE3
+    ex, ey, ez = fix.reading or NONE3
+    noise, floor, depth, depth_std = (None if v != v else v for v in fix.stated) if fix.stated else NONE4  # NaN: none
+    state = fix.state
+    packed = state if isinstance(state, bytes) else None
+    # orjson writes floats shortest-round-trip, so a JSON state (a rerun keeps none) loads back bit for bit.
+    text = orjson.dumps(state).decode() if isinstance(state, dict) else None
+    cov = None if fix.cov is None else orjson.dumps(fix.cov).decode()
+    return (
+        target_id, fix.kind, fix.seq, fix.t, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, fix.residual,
+        fix.in_domain, ",".join(fix.flags), fix.model, now, cov, fix.mode_probability, text, ex, ey, ez, noise,
+        floor, depth, depth_std, packed,
+    )  # fmt: skip
 
 
 def _fix(row) -> Fix:
     """A stored row (a mapping of some or all of its columns) as a Fix."""
     filtered = row["kind"] == "filtered"
-    cov, state, ex, noise = row.get("cov"), row.get("state"), row.get("ex"), row.get("noise")
+    cov, ex, noise = row.get("cov"), row.get("ex"), row.get("noise")
     return Fix(
         kind=row["kind"],
         seq=row["seq"],
@@ -490,7 +549,7 @@ def _fix(row) -> Fix:
         cov=None if cov is None else orjson.loads(cov),
         mode_probability=row.get("mode_probability"),
         reading=None if ex is None else [ex, row["ey"], row["ez"]],
-        state=None if state is None else orjson.loads(state),
+        state=_state(row.get("packed_state"), row.get("state")),
         stated=None if noise is None else [noise, row["noise_floor"], *_depth(row)],
     )
 
@@ -500,18 +559,17 @@ def _depth(row) -> list[float]:
     return [math.nan, math.nan] if depth is None else [depth, row["depth_std"]]
 
 
-FIX_COLUMNS = [column.name for column in fixes.columns]
-# What a page of a track reads: not the filter's state (~2 kB a fix) nor the reading and its noise.
-UNREAD = ("state", "ex", "ey", "ez", "noise", "noise_floor", "depth", "depth_std")
+assert sorted(ROW_COLUMNS) == sorted(c.name for c in fixes.columns), "_row must lay out every column"
+# What a page of a track reads: not the filter's state nor the reading and its noise.
+UNREAD = ("state", "packed_state", "ex", "ey", "ez", "noise", "noise_floor", "depth", "depth_std")
 ANSWERED_COLUMNS = [c for c in fixes.columns if c.name not in UNREAD]
-_fix_tuple = operator.itemgetter(*FIX_COLUMNS)
 
 
-def _insert_fixes(conn: Connection, rows: list[dict]) -> None:
+def _insert_fixes(conn: Connection, rows: list[tuple]) -> None:
     """One executemany at the driver with plain tuples: SQLAlchemy's per-row
     parameter processing of a compiled insert costs more than SQLite's own insert."""
     if not rows:
         return
     marker = "?" if conn.dialect.paramstyle == "qmark" else "%s"
-    sql = f"INSERT INTO {fixes.name} ({', '.join(FIX_COLUMNS)}) VALUES ({', '.join([marker] * len(FIX_COLUMNS))})"
-    conn.exec_driver_sql(sql, list(map(_fix_tuple, rows)))
+    sql = f"INSERT INTO {fixes.name} ({', '.join(ROW_COLUMNS)}) VALUES ({', '.join([marker] * len(ROW_COLUMNS))})"
+    conn.exec_driver_sql(sql, rows)

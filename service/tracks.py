@@ -32,7 +32,7 @@ from efiln.service.registry import Served
 from efiln.service.settings import Settings
 from efiln.service.store import Batch, History, Store
 from efiln.solver import DEFAULT_Z_STD, Localizer
-from efiln.tracking import Estimate, FilterParams, Reading, TrackFilter, TrackState, smooth
+from efiln.tracking import Estimate, Filtered, FilterParams, Reading, TrackFilter, TrackState, smooth
 from efiln.uncertainty import fisher_covariance
 
 # How far past a page's last fix the smoother reads ahead, s of track time. The smoothed
@@ -130,26 +130,48 @@ def reading_of(fix: Fix, bundle: LocalizerFor) -> Reading | None:
     return Reading(localizer.layout, fix.reading, level, floor, z, z_std, localizer.floor)
 
 
-def _filtered(raw: Fix, e: Estimate, kind: str, residual: float, state: dict | None = None) -> Fix:
-    """The filter's (or the smoother's) estimate at `raw` as a Fix; a smoothed one keeps raw's seq and reading."""
-    smoothed = kind == "smoothed"
+def _smoothed(filtered: Fix, e: Estimate) -> Fix:
+    """The smoother's estimate at a filtered fix, as a Fix with its seq and reading."""
     return Fix(
-        kind,
+        "smoothed",
         float(e.t),
         list(e.position),
         list(e.std),
-        float(residual),
-        raw.in_domain,
+        filtered.residual,
+        filtered.in_domain,
         tuple(e.flags),
-        raw.model,
+        filtered.model,
         list(e.velocity),
         list(e.velocity_std),
-        raw.seq if smoothed else 0,
+        filtered.seq,
         e.cov,
         float(e.mode_probability),
-        raw.reading if smoothed else None,
-        state,
+        filtered.reading,
     )
+
+
+def filtered_fixes(inputs: Sequence[Fix], run: Filtered, positions: list, misses: list[float]) -> list[Fix]:
+    """The filter's estimate at each raw fix of `inputs` as a filtered Fix, built from the run's arrays,
+    with the state after it, packed."""
+    sd = run.std()
+    return [
+        Fix("filtered", t, position, s[:3], miss, raw.in_domain, flags, raw.model, v[3:], s[3:], 0, cov, mode,
+            None, state)
+        for raw, t, position, v, s, miss, flags, cov, mode, state in zip(
+            inputs, run.t.tolist(), positions, run.mean.tolist(), sd.tolist(), misses, run.named_flags(),
+            run.cov[:, :3, :3].tolist(), run.mode_probability.tolist(), run.states(), strict=True,
+        )
+    ]  # fmt: skip
+
+
+@dataclass
+class Localized:
+    """One batch localized, before its transaction: its raw fixes in time order, repeats left out."""
+
+    served: Served
+    raw: list[Fix]
+    item: dict[int, int]  # id(raw fix) -> its item in the request
+    repeats: list[dict]  # readings whose time the batch repeats, skipped
 
 
 def ingest(
@@ -167,6 +189,20 @@ def ingest(
     localizer_for: LocalizerFor | None = None,
 ) -> Ingested:
     """Localize one batch (checked readings, any order), filter it onto the target's track and store both."""
+    batch = localize(served, times, fields, noise, noise_floor, z, z_std)
+    return record(store, params, target_id, batch, reorder_s, localizer_for)
+
+
+def localize(
+    served: Served,
+    times: np.ndarray,
+    fields: np.ndarray,
+    noise: float,
+    noise_floor: float = 0.0,
+    z: np.ndarray | None = None,
+    z_std: np.ndarray | None = None,
+) -> Localized:
+    """A batch's raw fixes (checked readings, any order): each with its covariance, reading and stated noise."""
     # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
     order = np.argsort(times, kind="stable")
     keep = np.ones(len(order), dtype=bool)
@@ -192,6 +228,20 @@ def ingest(
     stated[:, 3] = np.nan if depth_std is None else depth_std
     raw = raw_fixes(t_sorted.tolist(), fixes, model, cov, m_sorted, stated)
     item = {id(fix): int(i) for fix, i in zip(raw, order.tolist(), strict=True)}  # the request's own numbering
+    return Localized(served, raw, item, repeats)
+
+
+def record(
+    store: Store,
+    params: FilterParams,
+    target_id: str,
+    localized: Localized,
+    reorder_s: float = 0.0,
+    localizer_for: LocalizerFor | None = None,
+) -> Ingested:
+    """Filter a localized batch onto the target's track and store both, in one transaction."""
+    served, raw, item = localized.served, localized.raw, localized.item
+    model = f"{served.name}@{served.version}"
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 
     @functools.cache  # one resolution per model a batch: a rerun asks for each of its fixes
@@ -220,31 +270,28 @@ def ingest(
         if rerun is None:
             inputs = [fix for fix in fresh if fix.t > newest]
         else:
-            state = TrackState() if rerun.state is None else TrackState.from_dict(rerun.state)
+            state = TrackState() if rerun.state is None else TrackState.load(rerun.state)
             again = [fix for fix in rerun.raw if "late" not in fix.flags]
             inputs = sorted(again + [f for f in fresh if "late" not in f.flags], key=lambda f: f.t)
         track = TrackFilter(params, state)
-        estimates, states = track.run(
+        run = track.run(
             [f.t for f in inputs],
             [f.position for f in inputs],
             [f.cov for f in inputs],
             [reading_of(f, bundle) for f in inputs],
         )
-        positions = [e.position for e in estimates]
+        positions = run.mean[:, :3].tolist()
         misses = residuals(inputs, positions, bundle)
         for fix, miss in zip(inputs, misses, strict=True):
             if not math.isfinite(miss):  # found by fuzzing: a reading of ~1e-150 V/m
                 if id(fix) not in item:
                     continue  # a stored fix's: it was finite when stored, so the bundle changed; keep it
                 raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
-        filtered = [
-            _filtered(fix, e, "filtered", miss, s)
-            for fix, e, miss, s in zip(inputs, estimates, misses, states, strict=True)
-        ]
+        filtered = filtered_fixes(inputs, run, positions, misses)
         return Batch(fresh, filtered, track.state.to_dict(), None if rerun is None else rerun.after)
 
-    batch = store.ingest(target_id, float(t_sorted[0]), float(t_sorted[-1]), plan)
-    return Ingested(target_id, len(raw), batch, repeats + stored)
+    batch = store.ingest(target_id, raw[0].t, raw[-1].t, plan)
+    return Ingested(target_id, len(raw), batch, localized.repeats + stored)
 
 
 def smoothed_track(
@@ -269,7 +316,7 @@ def smoothed_track(
             continue
         estimates.update((e.t, e) for e in smooth(run, params))
         run = []
-    out = [_filtered(fix, estimates[fix.t], "smoothed", fix.residual) if fix.t in estimates else fix for fix in page]
+    out = [_smoothed(fix, estimates[fix.t]) if fix.t in estimates else fix for fix in page]
     moved = [i for i, (fix, source) in enumerate(zip(out, page, strict=True)) if fix is not source]
     misses = residuals([out[i] for i in moved], [out[i].position for i in moved], localizer_for)
     for i, miss in zip(moved, misses, strict=True):

@@ -123,28 +123,17 @@ async def ingest(
         aiding["z"], aiding["z_std"] = reading_depths(payload["readings"], settings.site_for(served.name))
         return served, times, fields, noise, aiding
 
-    # A large body is decoded in a worker thread too. A few batches at a time
-    # (EFILN_INGEST_CONCURRENCY): more would only fight over the GIL.
+    # A large body is decoded in a worker thread too. A few batches are localized at a time
+    # (EFILN_INGEST_CONCURRENCY): more would only fight over the GIL. Their writes queue
+    # behind that, where the store commits whatever has queued at once.
     decoded = None if pipeline.is_large(raw, request) else decode(raw)
     async with request.app.state.ingest_slots:
         if decoded is None:
             decoded = await run_in_threadpool(decode, raw)
         served, times, fields, noise, aiding = decoded
-        params, reorder_s, others = settings.filter_params, settings.track_reorder_s, localizers(registry)
-        result = await in_store(
-            lambda: tracks.ingest(
-                store,
-                params,
-                target_id,
-                served,
-                times,
-                fields,
-                noise,
-                **aiding,
-                reorder_s=reorder_s,
-                localizer_for=others,
-            )
-        )
+        localized = await in_store(lambda: tracks.localize(served, times, fields, noise, **aiding))
+    params, reorder_s, others = settings.filter_params, settings.track_reorder_s, localizers(registry)
+    result = await in_store(lambda: tracks.record(store, params, target_id, localized, reorder_s, others))
     request.scope["efiln.rows"] = result.readings
     return answer(result.to_json(settings), status_code=201)
 

@@ -212,6 +212,26 @@ def test_a_state_survives_json_exactly_and_a_rebuilt_filter_reruns_to_the_bit():
     assert estimate_of(TrackState.from_dict(states[30])) == estimates[30]
 
 
+def test_a_packed_state_is_exact_and_a_run_packs_each_fix_s_state_as_to_bytes_does():
+    t, _, fixes, covs = correlated_fixes(60, seed=6)
+    whole = TrackFilter().run(t, fixes, covs, [None] * len(t))
+    one_by_one = TrackFilter()
+    for k, (tk, z, c) in enumerate(zip(t.tolist(), fixes, covs, strict=True)):
+        assert one_by_one.update(tk, z, c) == whole.estimates()[k]
+        packed = whole.states()[k]
+        assert packed == one_by_one.state.to_bytes()
+        loaded = TrackState.from_bytes(packed)
+        assert loaded.to_dict() == one_by_one.state.to_dict()  # every float, bit for bit
+        assert TrackState.load(packed).to_bytes() == packed
+    k = 25
+    rebuilt = TrackFilter(FilterParams(), TrackState.from_bytes(whole.states()[k]))
+    rest = rebuilt.run(t[k + 1 :], fixes[k + 1 :], covs[k + 1 :], [None] * (len(t) - k - 1))
+    assert rest.states() == whole.states()[k + 1 :]
+    assert TrackState.from_bytes(TrackState().to_bytes()).t is None
+    with pytest.raises(ValueError, match="not one"):
+        TrackState.from_bytes(b"\0" * 80)
+
+
 def test_a_state_stored_by_the_former_filter_loads_and_tracks_on():
     former = {
         "t": 10.0,

@@ -13,7 +13,8 @@ from efiln import physics
 from efiln.service import migrate
 from efiln.service.store import fixes, metadata, schema_info, targets
 
-# The columns of revision 0001; 0002 adds cov, mode_probability, state and the reading, 0003 its stated noise.
+# The columns of revision 0001; 0002 adds cov, mode_probability, state and the reading, 0003 its stated
+# noise, 0004 the packed state.
 FIRST_COLUMNS = (
     "target_id kind seq t x y z sx sy sz vx vy vz svx svy svz residual in_domain flags model received".split()
 )
@@ -81,7 +82,7 @@ def write_as_the_first_revision(engine, count: int = 6) -> None:
 
 def test_an_empty_store_is_migrated_to_exactly_the_models_schema(store_url):
     engine = create_engine(store_url)
-    assert migrate.upgrade(engine) == migrate.head() == "0003"
+    assert migrate.upgrade(engine) == migrate.head() == "0004"
     with engine.connect() as conn:
         assert migrate.current(conn) == migrate.head()
         assert compare_metadata(MigrationContext.configure(conn), metadata) == []  # the revisions are the models

@@ -1,0 +1,104 @@
+"""The SQLite store's group commit: writes queued behind the writer lock share one transaction and one
+fsync, each answered only after that commit; a write that fails rolls back alone, a failed commit fails
+them all."""
+
+import threading
+import time
+
+import pytest
+from sqlalchemy import event
+from sqlalchemy.exc import OperationalError
+
+from efiln.service.fixes import Fix
+from efiln.service.store import Batch, Store, StoreUnavailable
+
+WRITERS = 6
+
+
+def plan_for(t0: float, slow: float = 0.0, fail: bool = False):
+    def plan(history):
+        time.sleep(slow)  # the leader's write: long enough for the others to queue behind it
+        if fail:
+            raise ValueError("this batch is refused")
+        raw = [Fix("raw", t0 + i, [1.0, 2.0, 3.0], [0.1] * 3, 0.0, True, (), "efiln@1") for i in range(3)]
+        return Batch(raw, [], {"t": None})
+
+    return plan
+
+
+def write_concurrently(store: Store, failing: set[int]) -> dict[int, object]:
+    """WRITERS threads ingest one batch each into targets w0..w5; writer 0 leads and holds the lock a while."""
+    outcome: dict[int, object] = {}
+
+    def writer(k: int) -> None:
+        try:
+            outcome[k] = store.ingest(f"w{k}", 0.0, 2.0, plan_for(0.0, 0.5 if k == 0 else 0.0, k in failing))
+        except Exception as exc:
+            outcome[k] = exc
+
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(WRITERS)]
+    threads[0].start()
+    time.sleep(0.1)  # writer 0 is in its transaction
+    for thread in threads[1:]:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    return outcome
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = Store(f"sqlite:///{tmp_path}/store.sqlite3")
+    s.ensure_schema()
+    yield s
+    s.dispose()
+
+
+def commits(store: Store) -> list[int]:
+    seen: list[int] = []
+    event.listen(store.engine, "commit", lambda conn: seen.append(1))
+    return seen
+
+
+def test_writes_queued_behind_the_lock_commit_together_and_one_that_fails_rolls_back_alone(store):
+    seen = commits(store)
+    outcome = write_concurrently(store, failing={3})
+    assert isinstance(outcome[3], ValueError)
+    for k in set(range(WRITERS)) - {3}:
+        assert isinstance(outcome[k], Batch), outcome[k]
+        assert [f.seq for f in outcome[k].raw] == [1, 2, 3]
+    assert len(seen) == 2  # writer 0 alone, then the five queued behind it in one transaction
+    stored = {target: count for target, count, _ in store.list_targets()}
+    assert stored == {f"w{k}": 3 for k in range(WRITERS) if k != 3}  # nothing of the refused batch
+
+
+def test_a_failed_commit_acknowledges_no_write_of_its_group(store):
+    failing = threading.Event()
+
+    @event.listens_for(store.engine, "commit")
+    def refuse(conn):
+        if failing.is_set():
+            raise OperationalError("COMMIT", {}, Exception("disk I/O error"))
+
+    def arm(history):  # writer 0 leads, and from its commit on every commit fails
+        failing.set()
+        return plan_for(0.0, slow=0.5)(history)
+
+    outcome: dict[int, object] = {}
+
+    def writer(k: int) -> None:
+        try:
+            outcome[k] = store.ingest(f"w{k}", 0.0, 2.0, arm if k == 0 else plan_for(0.0))
+        except Exception as exc:
+            outcome[k] = exc
+
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(WRITERS)]
+    threads[0].start()
+    time.sleep(0.1)
+    for thread in threads[1:]:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    assert all(isinstance(outcome[k], StoreUnavailable) for k in range(WRITERS)), outcome
+    failing.clear()
+    assert store.list_targets() == []
