@@ -27,6 +27,7 @@ new fix exactly once, late and replacing ones included.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -54,9 +55,7 @@ from sqlalchemy import (
     delete,
     event,
     select,
-    update,
 )
-from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError, InterfaceError, InternalError, OperationalError, ProgrammingError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
@@ -353,19 +352,15 @@ class Store:
         return self._run(lambda conn: self._ingest(conn, target_id, first_t, last_t, plan), write=True)
 
     def _ingest(self, conn: Connection, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
-        dialect = postgresql if conn.dialect.name == "postgresql" else sqlite
+        # The statements of every batch are written out for the driver (`_driver_sql`): built and
+        # compiled by SQLAlchemy each time, they cost more than SQLite takes to run them.
+        sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
         # Two first batches of a new target may race: whoever inserts second does nothing.
-        conn.execute(dialect.insert(targets).values(id=target_id, raw_count=0, last_seq=0).on_conflict_do_nothing())
-        row = conn.execute(select(targets).where(targets.c.id == target_id).with_for_update()).one()
+        conn.exec_driver_sql(sql.new_target, (target_id,))
+        raw_count, filter_state, last_raw, last_seq = conn.exec_driver_sql(sql.read_target, (target_id,)).one()
         # One range query finds any time of the batch already stored.
-        stored_times = set(
-            conn.execute(
-                select(fixes.c.t).where(
-                    fixes.c.target_id == target_id, fixes.c.kind == "raw", fixes.c.t.between(first_t, last_t)
-                )
-            ).scalars()
-        )
-        state = json.loads(row.filter_state) if row.filter_state else None
+        stored_times = set(conn.exec_driver_sql(sql.stored_times, (target_id, first_t, last_t)).scalars())
+        state = json.loads(filter_state) if filter_state else None
         batch = plan(History(conn, target_id, state, stored_times))
         if batch.replace_after is not None:
             gone = delete(fixes).where(fixes.c.target_id == target_id, fixes.c.kind == "filtered")
@@ -374,22 +369,25 @@ class Store:
             conn.execute(gone)
         now = time.time()
         # Sequence numbers are the target's own, handed out under its row lock.
-        for seq, fix in enumerate(batch.raw + batch.filtered, start=row.last_seq + 1):
+        written = batch.raw + batch.filtered
+        for seq, fix in enumerate(written, start=last_seq + 1):
             fix.seq = seq
-        _insert_fixes(conn, [_row(target_id, fix, now) for fix in batch.raw + batch.filtered])
+        _insert_fixes(conn, [_row(target_id, fix, now) for fix in written])
 
-        values: dict[str, Any] = {
-            "raw_count": row.raw_count + len(batch.raw),
-            "filter_state": json.dumps(batch.filter_state),
-        }
-        if batch.filtered:  # in time order, and a rerun reaches the newest: the last one is the newest
-            values["last_filtered"] = orjson.dumps(batch.filtered[-1].to_json()).decode()
+        # in time order, and a rerun reaches the newest: the last filtered one is the newest
+        newest_filtered = orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None
         newest_raw = max(batch.raw, key=lambda f: f.t, default=None)
-        previous_raw = json.loads(row.last_raw) if row.last_raw else None
-        if newest_raw and (previous_raw is None or newest_raw.t > previous_raw["t"]):
-            values["last_raw"] = orjson.dumps(newest_raw.to_json()).decode()
-        values["last_seq"] = row.last_seq + len(batch.raw) + len(batch.filtered)
-        conn.execute(update(targets).where(targets.c.id == target_id).values(**values))
+        if newest_raw and last_raw and newest_raw.t <= orjson.loads(last_raw)["t"]:
+            newest_raw = None  # an older reading: the stored newest stays
+        values = (
+            raw_count + len(batch.raw),
+            json.dumps(batch.filter_state),  # floats by repr: they load back exactly
+            newest_filtered,
+            None if newest_raw is None else orjson.dumps(newest_raw.to_json()).decode(),
+            last_seq + len(written),
+            target_id,
+        )
+        conn.exec_driver_sql(sql.update_target, values)
         return batch
 
     # -- reads ------------------------------------------------------------
@@ -563,6 +561,35 @@ assert sorted(ROW_COLUMNS) == sorted(c.name for c in fixes.columns), "_row must 
 # What a page of a track reads: not the filter's state nor the reading and its noise.
 UNREAD = ("state", "packed_state", "ex", "ey", "ez", "noise", "noise_floor", "depth", "depth_std")
 ANSWERED_COLUMNS = [c for c in fixes.columns if c.name not in UNREAD]
+
+
+@dataclass(frozen=True)
+class _IngestSql:
+    new_target: str
+    read_target: str
+    stored_times: str
+    update_target: str
+
+
+@functools.cache
+def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
+    """An ingest's statements in the driver's own SQL (both dialects take ON CONFLICT; FOR UPDATE is
+    PostgreSQL's row lock, SQLite's writer holds the whole file), with its parameter markers."""
+
+    def marked(text: str) -> str:
+        return text if paramstyle == "qmark" else text.replace("?", "%s")
+
+    t, f = targets.name, fixes.name
+    return _IngestSql(
+        marked(f"INSERT INTO {t} (id, raw_count, last_seq) VALUES (?, 0, 0) ON CONFLICT (id) DO NOTHING"),
+        marked(f"SELECT raw_count, filter_state, last_raw, last_seq FROM {t} WHERE id = ?")
+        + (" FOR UPDATE" if postgresql else ""),
+        marked(f"SELECT t FROM {f} WHERE target_id = ? AND kind = 'raw' AND t BETWEEN ? AND ?"),
+        marked(
+            f"UPDATE {t} SET raw_count = ?, filter_state = ?, last_filtered = COALESCE(?, last_filtered), "
+            "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ?"
+        ),
+    )
 
 
 def _insert_fixes(conn: Connection, rows: list[tuple]) -> None:
