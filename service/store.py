@@ -322,6 +322,9 @@ class Store:
         try:
             with self.engine.connect().execution_options(write=True) as conn, conn.begin():
                 for write in group:
+                    if len(group) == 1:  # alone, it needs no savepoint: what it raises rolls back the whole
+                        write.result = write.work(conn)
+                        continue
                     try:
                         with conn.begin_nested():
                             write.result = write.work(conn)

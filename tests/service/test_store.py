@@ -102,3 +102,10 @@ def test_a_failed_commit_acknowledges_no_write_of_its_group(store):
     assert all(isinstance(outcome[k], StoreUnavailable) for k in range(WRITERS)), outcome
     failing.clear()
     assert store.list_targets() == []
+
+
+def test_a_write_alone_that_fails_stores_nothing(store):
+    with pytest.raises(ValueError, match="refused"):
+        store.ingest("alone", 0.0, 2.0, plan_for(0.0, fail=True))
+    assert store.list_targets() == []  # not even the target's row, which the write had inserted
+    assert store.ingest("alone", 0.0, 2.0, plan_for(0.0)).raw[-1].seq == 3
