@@ -136,8 +136,8 @@ class Settings(BaseSettings):
     ingest_concurrency: int = Field(
         2,
         ge=1,
-        description="ingest batches computed at once; more wait their turn (concurrent batches on few cores fight "
-        "over the GIL)",
+        description="ingest batches localized at once; more wait their turn (concurrent batches on few cores fight "
+        "over the GIL); their writes then queue for the store, which on SQLite commits all queued at once",
     )
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
     valid_max_std: float = Field(
