@@ -86,7 +86,7 @@ class FilterParams(BaseModel):
         return (self.process_noise, self.manoeuvre_noise)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Reading:
     """What a fix was localized from, for the filter to update on directly: the bundle's layout and
     relative guard (the solver's noise model), the measured field (3,) in V/m, its noise as the request
@@ -723,15 +723,19 @@ class TrackFilter:
     def _run(self, t, z, r, readings, layout) -> Filtered:
         s, prm = self.state, self.params
         n, n_models = len(t), len(s.probabilities)
-        use = np.zeros(n, dtype=np.bool_)
-        fields, noise, guard = np.zeros((n, 3)), np.zeros((n, 2)), np.zeros(n)
-        depth = np.full((n, 2), np.nan)
-        for i, reading in enumerate(readings):
-            if reading is not None and reading.usable:
-                use[i] = True
-                fields[i], noise[i], guard[i] = reading.field, (reading.level, reading.noise_floor), reading.guard
-                if math.isfinite(reading.z):
-                    depth[i] = reading.z, reading.z_std
+        # Per fix: whether to update on its reading, and the reading's field, noise, guard and depth (rows of
+        # zeros, and NaN depths, where it has none), gathered in one pass.
+        usable = [r is not None and r.usable for r in readings]
+        none = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, math.nan, math.nan)
+        rows = np.array(
+            [(*r.field, r.level, r.noise_floor, r.guard, r.z, r.z_std) if u else none
+             for r, u in zip(readings, usable, strict=True)],
+            dtype=np.float64,
+        ).reshape(n, 8)  # fmt: skip
+        use = np.array(usable, dtype=np.bool_)
+        fields, noise, guard = rows[:, 0:3].copy(), rows[:, 3:5].copy(), rows[:, 5].copy()
+        depth = rows[:, 6:8].copy()
+        depth[~np.isfinite(depth[:, 0])] = np.nan  # a depth is its z; no z, no std either
         sources = (layout.positions, layout.coefficients) if layout is not None else (_NO_SOURCES, _ZERO1)
         settings = np.array(
             [*prm.noises, prm.quiet_sojourn_s, prm.manoeuvre_sojourn_s, prm.initial_speed_std, prm.gate,
