@@ -174,25 +174,6 @@ class Localized:
     repeats: list[dict]  # readings whose time the batch repeats, skipped
 
 
-def ingest(
-    store: Store,
-    params: FilterParams,
-    target_id: str,
-    served: Served,
-    times: np.ndarray,
-    fields: np.ndarray,
-    noise: float,
-    noise_floor: float = 0.0,
-    z: np.ndarray | None = None,
-    z_std: np.ndarray | None = None,
-    reorder_s: float = 0.0,
-    localizer_for: LocalizerFor | None = None,
-) -> Ingested:
-    """Localize one batch (checked readings, any order), filter it onto the target's track and store both."""
-    batch = localize(served, times, fields, noise, noise_floor, z, z_std)
-    return record(store, params, target_id, batch, reorder_s, localizer_for)
-
-
 def localize(
     served: Served,
     times: np.ndarray,
