@@ -18,6 +18,10 @@ LATENCY = Histogram(
     buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
 )
 ROWS = Counter("efiln_rows_total", "Readings localized or positions forwarded", ["route", "model"])
+# How many writes (ingest batches) each SQLite commit carried: the store's group commit, under load.
+GROUP_COMMIT = Histogram(
+    "efiln_store_group_writes", "Writes committed together by one SQLite commit", buckets=(1, 2, 4, 8, 16, 32, 64)
+)
 
 
 class MetricsMiddleware:

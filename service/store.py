@@ -62,6 +62,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from efiln.service import migrate
 from efiln.service.fixes import Fix
+from efiln.service.metrics import GROUP_COMMIT
 
 # Faults of the database or the way to it, not of the request: 503, retry later.
 # (InternalError: e.g. a read-only standby after a failover; PoolTimeout: every
@@ -313,6 +314,7 @@ class Store:
                 with self._queue_lock:
                     group, self._queued = self._queued, []
                 self._commit(group)
+                GROUP_COMMIT.observe(len(group))
         if mine.error is not None:
             raise mine.error
         return mine.result

@@ -6,6 +6,7 @@ import threading
 import time
 
 import pytest
+from prometheus_client import REGISTRY
 from sqlalchemy import event
 from sqlalchemy.exc import OperationalError
 
@@ -60,14 +61,20 @@ def commits(store: Store) -> list[int]:
     return seen
 
 
+def group_metric(name: str) -> float:
+    return REGISTRY.get_sample_value(f"efiln_store_group_writes_{name}") or 0.0
+
+
 def test_writes_queued_behind_the_lock_commit_together_and_one_that_fails_rolls_back_alone(store):
     seen = commits(store)
+    groups, writes = group_metric("count"), group_metric("sum")
     outcome = write_concurrently(store, failing={3})
     assert isinstance(outcome[3], ValueError)
     for k in set(range(WRITERS)) - {3}:
         assert isinstance(outcome[k], Batch), outcome[k]
         assert [f.seq for f in outcome[k].raw] == [1, 2, 3]
     assert len(seen) == 2  # writer 0 alone, then the five queued behind it in one transaction
+    assert (group_metric("count") - groups, group_metric("sum") - writes) == (2, WRITERS)  # as /metrics says
     stored = {target: count for target, count, _ in store.list_targets()}
     assert stored == {f"w{k}": 3 for k in range(WRITERS) if k != 3}  # nothing of the refused batch
 
