@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -775,9 +775,6 @@ class Filtered:
     flags: np.ndarray
     packed: np.ndarray
 
-    def __len__(self) -> int:
-        return len(self.t)
-
     @classmethod
     def empty(cls, n_models: int) -> Filtered:
         return cls(np.empty(0), np.empty((0, 6)), np.empty((0, 6, 6)), np.empty(0), np.empty(0, np.int64),
@@ -785,7 +782,7 @@ class Filtered:
 
     @classmethod
     def concatenate(cls, parts: Sequence[Filtered]) -> Filtered:
-        return cls(*(np.concatenate([getattr(p, name) for p in parts]) for name in FILTERED_FIELDS))
+        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
 
     def std(self) -> np.ndarray:
         """(n, 6): position then velocity."""
@@ -807,9 +804,6 @@ class Filtered:
                 self.cov[:, :3, :3].tolist(), self.mode_probability.tolist(), strict=True,
             )
         ]  # fmt: skip
-
-
-FILTERED_FIELDS = ("t", "mean", "cov", "mode_probability", "flags", "packed")
 
 
 def _layout_of(reading: Reading | None) -> Layout | None:

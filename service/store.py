@@ -377,7 +377,8 @@ class Store:
         written = batch.raw + batch.filtered
         for seq, fix in enumerate(written, start=last_seq + 1):
             fix.seq = seq
-        _insert_fixes(conn, [_row(target_id, fix, now) for fix in written])
+        if written:
+            conn.exec_driver_sql(sql.insert_fixes, [_row(target_id, fix, now) for fix in written])
 
         # in time order, and a rerun reaches the newest: the last filtered one is the newest
         newest_filtered = orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None
@@ -514,7 +515,7 @@ NONE3, NONE4 = (None,) * 3, (None,) * 4
 
 
 def _row(target_id: str, fix: Fix, now: float) -> tuple:
-    """A fix as the tuple `_insert_fixes` writes, in ROW_COLUMNS order."""
+    """A fix as the tuple the batch's insert (`_driver_sql`) writes, in ROW_COLUMNS order."""
     x, y, z = fix.position
     sx, sy, sz = fix.std
     vx, vy, vz = fix.velocity or NONE3
@@ -574,12 +575,15 @@ class _IngestSql:
     read_target: str
     stored_times: str
     update_target: str
+    insert_fixes: str
 
 
 @functools.cache
 def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
     """An ingest's statements in the driver's own SQL (both dialects take ON CONFLICT; FOR UPDATE is
-    PostgreSQL's row lock, SQLite's writer holds the whole file), with its parameter markers."""
+    PostgreSQL's row lock, SQLite's writer holds the whole file), with its parameter markers. The fixes
+    go in by one executemany of plain tuples: SQLAlchemy's per-row parameter processing of a compiled
+    insert costs more than SQLite's own insert."""
 
     def marked(text: str) -> str:
         return text if paramstyle == "qmark" else text.replace("?", "%s")
@@ -594,14 +598,5 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
             f"UPDATE {t} SET raw_count = ?, filter_state = ?, last_filtered = COALESCE(?, last_filtered), "
             "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ?"
         ),
+        marked(f"INSERT INTO {f} ({', '.join(ROW_COLUMNS)}) VALUES ({', '.join(['?'] * len(ROW_COLUMNS))})"),
     )
-
-
-def _insert_fixes(conn: Connection, rows: list[tuple]) -> None:
-    """One executemany at the driver with plain tuples: SQLAlchemy's per-row
-    parameter processing of a compiled insert costs more than SQLite's own insert."""
-    if not rows:
-        return
-    marker = "?" if conn.dialect.paramstyle == "qmark" else "%s"
-    sql = f"INSERT INTO {fixes.name} ({', '.join(ROW_COLUMNS)}) VALUES ({', '.join([marker] * len(ROW_COLUMNS))})"
-    conn.exec_driver_sql(sql, rows)

@@ -150,17 +150,12 @@ def _smoothed(filtered: Fix, e: Estimate) -> Fix:
     )
 
 
-def filtered_fixes(inputs: Sequence[Fix], run: Filtered, positions: list, misses: list[float]) -> list[Fix]:
-    """The filter's estimate at each raw fix of `inputs` as a filtered Fix, built from the run's arrays,
-    with the state after it, packed."""
-    sd = run.std()
+def filtered_fixes(inputs: Sequence[Fix], run: Filtered, estimates: list[Estimate], misses: list[float]) -> list[Fix]:
+    """The filter's estimate at each raw fix of `inputs` as a filtered Fix, with the state after it, packed."""
     return [
-        Fix("filtered", t, position, s[:3], miss, raw.in_domain, flags, raw.model, v[3:], s[3:], 0, cov, mode,
-            None, state)
-        for raw, t, position, v, s, miss, flags, cov, mode, state in zip(
-            inputs, run.t.tolist(), positions, run.mean.tolist(), sd.tolist(), misses, run.named_flags(),
-            run.cov[:, :3, :3].tolist(), run.mode_probability.tolist(), run.states(), strict=True,
-        )
+        Fix("filtered", e.t, e.position, e.std, miss, raw.in_domain, e.flags, raw.model, e.velocity,
+            e.velocity_std, 0, e.cov, e.mode_probability, None, state)
+        for raw, e, miss, state in zip(inputs, estimates, misses, run.states(), strict=True)
     ]  # fmt: skip
 
 
@@ -261,14 +256,14 @@ def record(
             [f.cov for f in inputs],
             [reading_of(f, bundle) for f in inputs],
         )
-        positions = run.mean[:, :3].tolist()
-        misses = residuals(inputs, positions, bundle)
+        estimates = run.estimates()
+        misses = residuals(inputs, [e.position for e in estimates], bundle)
         for fix, miss in zip(inputs, misses, strict=True):
             if not math.isfinite(miss):  # found by fuzzing: a reading of ~1e-150 V/m
                 if id(fix) not in item:
                     continue  # a stored fix's: it was finite when stored, so the bundle changed; keep it
                 raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
-        filtered = filtered_fixes(inputs, run, positions, misses)
+        filtered = filtered_fixes(inputs, run, estimates, misses)
         return Batch(fresh, filtered, track.state.to_dict(), None if rerun is None else rerun.after)
 
     batch = store.ingest(target_id, raw[0].t, raw[-1].t, plan)
