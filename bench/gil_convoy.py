@@ -1,0 +1,104 @@
+"""A batch's insert into the SQLite store, alone and beside a busy Python thread.
+
+    python bench/gil_convoy.py [--batches 40]
+
+The sqlite3 driver releases the GIL around each statement it steps and takes it
+back after. Beside a thread running Python, taking it back waits (up to the
+switch interval, 5 ms): per row with `executemany`, once per statement with one
+insert of many rows. Both write the same 200 rows (a batch of 100 readings: raw
+and filtered fixes, the store's own columns and widths) into the store's own
+schema, committing each batch, side by side in one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sqlite3
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from efiln.service.fixes import Fix  # noqa: E402
+from efiln.service.store import ROW_COLUMNS, Store, _row  # noqa: E402
+
+ROWS = 200
+NAN = float("nan")
+
+
+def batch(k: int, rng: np.random.Generator) -> list[tuple]:
+    """Target t{k % 8}'s batch k: 100 raw fixes and 100 filtered, as `_row` lays them out."""
+    out = []
+    for i in range(ROWS):
+        raw = i < ROWS // 2
+        cov = (rng.normal(size=(3, 3)) * 0.1).tolist()
+        fix = Fix("raw" if raw else "filtered", 1e9 + k * 10 + (i % 100) * 0.1, rng.normal(size=3).tolist(),
+                  rng.random(3).tolist(), 1e-3, True, (), "efiln@3",
+                  None if raw else rng.normal(size=3).tolist(), None if raw else rng.random(3).tolist(),
+                  k * ROWS + i + 1, cov, None if raw else 0.1, rng.normal(size=3).tolist() if raw else None,
+                  None if raw else os.urandom(712), [0.05, 0.0, NAN, NAN] if raw else None)  # fmt: skip
+        out.append(_row(f"t{k % 8}", fix, time.time()))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batches", type=int, default=20)
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    tmp = Path(tempfile.mkdtemp(prefix="efiln-convoy-"))
+    path = tmp / "store.sqlite3"
+    Store(f"sqlite:///{path}").ensure_schema()
+    db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    for pragma in ("journal_mode=WAL", "synchronous=FULL", "foreign_keys=ON"):
+        db.execute(f"PRAGMA {pragma}")
+    targets = [(f"t{k}",) for k in range(8)]
+    db.executemany("INSERT INTO efiln_targets (id, raw_count, last_seq) VALUES (?, 0, 0)", targets)
+    one = "(" + ", ".join("?" * len(ROW_COLUMNS)) + ")"
+    head = f"INSERT INTO efiln_fixes ({', '.join(ROW_COLUMNS)}) VALUES "
+    batches = iter(batch(k, rng) for k in range(8 * args.batches))
+
+    def executemany(rows):
+        db.executemany(head + one, rows)
+
+    def multirow(rows):
+        db.execute(head + ", ".join([one] * len(rows)), tuple(v for row in rows for v in row))
+
+    busy = threading.Event()
+
+    def spin() -> None:
+        while busy.is_set():
+            pass
+
+    def run(insert, beside: bool) -> float:
+        work = [next(batches) for _ in range(args.batches)]
+        spinner = threading.Thread(target=spin)
+        if beside:
+            busy.set()
+            spinner.start()
+        start = time.perf_counter()
+        for rows in work:
+            db.execute("BEGIN IMMEDIATE")
+            insert(rows)
+            db.execute("COMMIT")
+        elapsed = (time.perf_counter() - start) / args.batches
+        busy.clear()
+        if beside:
+            spinner.join()
+        return elapsed * 1e3
+
+    print(f"SQLite {sqlite3.sqlite_version}, {ROWS} rows a batch, ms per batch (insert + commit), "
+          f"switch interval {sys.getswitchinterval() * 1e3:g} ms")  # fmt: skip
+    for name, insert in (("executemany", executemany), ("one statement", multirow)):
+        alone, beside = run(insert, False), run(insert, True)
+        print(f"  {name:14s} alone {alone:7.2f}   beside a busy thread {beside:7.2f}   ({beside / alone:.1f}x)")
+
+
+if __name__ == "__main__":
+    main()
