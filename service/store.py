@@ -377,8 +377,10 @@ class Store:
         written = batch.raw + batch.filtered
         for seq, fix in enumerate(written, start=last_seq + 1):
             fix.seq = seq
-        if written:
-            conn.exec_driver_sql(sql.insert_fixes, [_row(target_id, fix, now) for fix in written])
+        rows = [_row(target_id, fix, now) for fix in written]
+        for start in range(0, len(rows), INSERT_CHUNK):
+            part = rows[start : start + INSERT_CHUNK]
+            conn.exec_driver_sql(sql.insert_fixes(len(part)), tuple(value for row in part for value in row))
 
         # in time order, and a rerun reaches the newest: the last filtered one is the newest
         newest_filtered = orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None
@@ -569,13 +571,27 @@ UNREAD = ("state", "packed_state", "ex", "ey", "ez", "noise", "noise_floor", "de
 ANSWERED_COLUMNS = [c for c in fixes.columns if c.name not in UNREAD]
 
 
+# Rows per insert statement. One statement of many rows, not an executemany: the driver gives up
+# the GIL around every statement it steps, and a thread that must take it back from one running
+# Python waits up to the switch interval (5 ms), per row with executemany (bench/gil_convoy.py).
+# A batch of 100 readings (200 rows) is one statement; 200 x 32 parameters stay well inside
+# SQLite's and PostgreSQL's limits (32,766 and 65,535).
+INSERT_CHUNK = 200
+
+
 @dataclass(frozen=True)
 class _IngestSql:
     new_target: str
     read_target: str
     stored_times: str
     update_target: str
-    insert_fixes: str
+    insert_row: str  # one row's "(?, ?, ...)"
+    insert_into: str
+
+    @functools.cache  # noqa: B019 (two instances, a handful of sizes each)
+    def insert_fixes(self, rows: int) -> str:
+        """The insert of `rows` fixes, their values flattened in ROW_COLUMNS order."""
+        return self.insert_into + ", ".join([self.insert_row] * rows)
 
 
 @functools.cache
@@ -598,5 +614,6 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
             f"UPDATE {t} SET raw_count = ?, filter_state = ?, last_filtered = COALESCE(?, last_filtered), "
             "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ?"
         ),
-        marked(f"INSERT INTO {f} ({', '.join(ROW_COLUMNS)}) VALUES ({', '.join(['?'] * len(ROW_COLUMNS))})"),
+        marked(f"({', '.join(['?'] * len(ROW_COLUMNS))})"),
+        f"INSERT INTO {f} ({', '.join(ROW_COLUMNS)}) VALUES ",
     )

@@ -11,7 +11,7 @@ from sqlalchemy import event
 from sqlalchemy.exc import OperationalError
 
 from efiln.service.fixes import Fix
-from efiln.service.store import Batch, Store, StoreUnavailable
+from efiln.service.store import INSERT_CHUNK, Batch, Store, StoreUnavailable
 
 WRITERS = 6
 
@@ -116,3 +116,21 @@ def test_a_write_alone_that_fails_stores_nothing(store):
         store.ingest("alone", 0.0, 2.0, plan_for(0.0, fail=True))
     assert store.list_targets() == []  # not even the target's row, which the write had inserted
     assert store.ingest("alone", 0.0, 2.0, plan_for(0.0)).raw[-1].seq == 3
+
+
+def test_a_batch_larger_than_one_insert_statement_is_stored_whole(store_url):
+    """More rows than INSERT_CHUNK go in as several statements, each row once and in order, on both stores."""
+    s = Store(store_url)
+    n = INSERT_CHUNK + INSERT_CHUNK // 2 + 1
+
+    def plan(history):
+        raw = [Fix("raw", float(i), [1.0, 2.0, float(i)], [0.1] * 3, 0.0, True, (), "efiln@1") for i in range(n)]
+        return Batch(raw, [], {"t": None})
+
+    try:
+        assert s.ingest("big", 0.0, float(n), plan).raw[-1].seq == n
+        fixes, cursor = s.track("big", "raw", 0, None, None, 10_000)
+        assert cursor == n
+        assert [(f.seq, f.t, f.position[2]) for f in fixes] == [(i + 1, float(i), float(i)) for i in range(n)]
+    finally:
+        s.dispose()
