@@ -163,9 +163,9 @@ class TrackState:
     def to_bytes(self) -> bytes:
         """Packed little-endian float64 (`PACKED`): [t (NaN: none), rejected, flag, probabilities (M),
         means (M*6), covs (M*36)]; a tenth of to_dict's JSON, and exact."""
-        head = [math.nan if self.t is None else self.t, self.rejected, FLAG_CODES[self.flags]]
-        parts = (np.array(head), self.probabilities, self.means.reshape(-1), self.covs.reshape(-1))
-        return np.concatenate(parts).astype(PACKED).tobytes()
+        t = math.nan if self.t is None else self.t
+        return _pack(t, self.rejected, FLAG_CODES[self.flags], self.probabilities[None], self.means[None],
+                     self.covs[None]).tobytes()  # fmt: skip
 
     @classmethod
     def from_bytes(cls, data: bytes) -> TrackState:
@@ -574,6 +574,17 @@ FLAGS = {FLAG_NONE: (), FLAG_GATED: ("gated",), FLAG_RESET: ("reset",)}
 FLAG_CODES = {named: code for code, named in FLAGS.items()}
 
 
+def _pack(t, rejected, flags, probabilities, means, covs) -> np.ndarray:
+    """States as rows of `TrackState.to_bytes`' layout (n, 3 + 43 M), from n of each part: t, rejected and
+    flag code (n,), probabilities (n, M), means (n, M, 6), covs (n, M, 6, 6)."""
+    n, m = len(probabilities), probabilities.shape[1]
+    packed = np.empty((n, 3 + 43 * m), dtype=PACKED)
+    packed[:, 0], packed[:, 1], packed[:, 2], packed[:, 3 : 3 + m] = t, rejected, flags, probabilities
+    packed[:, 3 + m : 3 + 7 * m] = means.reshape(n, -1)
+    packed[:, 3 + 7 * m :] = covs.reshape(n, -1)
+    return packed
+
+
 @compiled
 def _restart_into(z, r, speed_var, start, means, covs, probabilities):
     """A (re)start at a fix: every model at the fix (covariance r) at rest, velocity variance speed_var."""
@@ -751,11 +762,7 @@ class TrackFilter:
         )  # fmt: skip
         if bad >= 0:
             raise ValueError("a fix to filter must have a positive-definite covariance")
-        # Each fix's state, laid out as TrackState.to_bytes packs one.
-        packed = np.empty((n, 3 + 43 * n_models), dtype=PACKED)
-        packed[:, 0], packed[:, 1], packed[:, 2], packed[:, 3 : 3 + n_models] = t, out_rejected, out_flags, out_p
-        packed[:, 3 + n_models : 3 + 7 * n_models] = out_means.reshape(n, -1)
-        packed[:, 3 + 7 * n_models :] = out_covs.reshape(n, -1)
+        packed = _pack(t, out_rejected, out_flags, out_p, out_means, out_covs)  # each fix's state
         s.t, s.rejected, s.flags = float(t[-1]), int(out_rejected[-1]), FLAGS[int(out_flags[-1])]
         s.means, s.covs, s.probabilities = out_means[-1].copy(), out_covs[-1].copy(), out_p[-1].copy()
         return Filtered(t.copy(), out_merged[:, 0], out_merged[:, 1:], out_p[:, 1].copy(), out_flags, packed)
@@ -765,8 +772,7 @@ class TrackFilter:
 class Filtered:
     """What a run gives, as arrays over its n fixes: each one's merged estimate (mean (n, 6), covariance
     (n, 6, 6)), the manoeuvre model's probability, its flag (a FLAGS code) and the state after it, packed
-    (n, 3 + 43 M) as `TrackState.to_bytes` lays one out. Ingest builds its answers and rows from the
-    arrays; `estimates` is the same as a list."""
+    (n, 3 + 43 M) as `TrackState.to_bytes` lays one out; `estimates` is the same as a list."""
 
     t: np.ndarray
     mean: np.ndarray
