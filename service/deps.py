@@ -37,7 +37,7 @@ def resolve_model(request: Request, selector: str | None) -> Served:
         served = request.app.state.registry.resolve(selector)
     except UnknownModel as exc:
         raise ApiError(404, str(exc)) from None
-    request.scope["efiln.model"] = f"{served.name}@{served.version}"
+    request.scope["efiln.model"] = served.model
     return served
 
 

@@ -55,6 +55,11 @@ class Served:
     def version(self) -> int:
         return self.bundle.version
 
+    @property
+    def model(self) -> str:
+        """name@version: what a fix, a metric and a selector call this bundle."""
+        return f"{self.name}@{self.version}"
+
 
 @dataclass
 class Registry:

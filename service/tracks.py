@@ -193,7 +193,6 @@ def localize(
     bad = fixes.first_unanswerable()
     if bad is not None:
         raise Unanswerable(int(order[bad]), "answer in float64")
-    model = f"{served.name}@{served.version}"
     depth_std = None
     if z_sorted is not None:
         depth_std = np.where(np.isfinite(z_sorted), DEFAULT_Z_STD if std_sorted is None else std_sorted, np.nan)
@@ -202,7 +201,7 @@ def localize(
     stated[:, 0], stated[:, 1] = noise, noise_floor
     stated[:, 2] = np.nan if z_sorted is None else z_sorted
     stated[:, 3] = np.nan if depth_std is None else depth_std
-    raw = raw_fixes(t_sorted.tolist(), fixes, model, cov, m_sorted, stated)
+    raw = raw_fixes(t_sorted.tolist(), fixes, served.model, cov, m_sorted, stated)
     item = {id(fix): int(i) for fix, i in zip(raw, order.tolist(), strict=True)}  # the request's own numbering
     return Localized(served, raw, item, repeats)
 
@@ -217,12 +216,11 @@ def record(
 ) -> Ingested:
     """Filter a localized batch onto the target's track and store both, in one transaction."""
     served, raw, item = localized.served, localized.raw, localized.item
-    model = f"{served.name}@{served.version}"
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 
     @functools.cache  # one resolution per model a batch: a rerun asks for each of its fixes
     def bundle(name: str) -> Localizer | None:
-        if name == model:
+        if name == served.model:
             return served.localizer
         return localizer_for(name) if localizer_for else None
 
