@@ -598,8 +598,8 @@ class _IngestSql:
 def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
     """An ingest's statements in the driver's own SQL (both dialects take ON CONFLICT; FOR UPDATE is
     PostgreSQL's row lock, SQLite's writer holds the whole file), with its parameter markers. The fixes
-    go in by one executemany of plain tuples: SQLAlchemy's per-row parameter processing of a compiled
-    insert costs more than SQLite's own insert."""
+    go in as plain tuples flattened into multi-row inserts (`INSERT_CHUNK`): SQLAlchemy's per-row
+    parameter processing of a compiled insert costs more than SQLite's own insert."""
 
     def marked(text: str) -> str:
         return text if paramstyle == "qmark" else text.replace("?", "%s")
