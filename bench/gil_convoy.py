@@ -5,9 +5,12 @@
 The sqlite3 driver releases the GIL around each statement it steps and takes it
 back after. Beside a thread running Python, taking it back waits (up to the
 switch interval, 5 ms): per row with `executemany`, once per statement with one
-insert of many rows. Both write the same 200 rows (a batch of 100 readings: raw
-and filtered fixes, the store's own columns and widths) into the store's own
-schema, committing each batch, side by side in one run.
+insert of many rows. And it binds a None (like a bool or bytes) only after
+looking for an adapter for its type, holding the GIL: the store's insert writes
+the columns a kind of fix never has as NULL literals instead. All three write
+the same 200 rows (a batch of 100 readings: raw and filtered fixes, the store's
+own columns and widths) into the store's own schema, committing each batch,
+side by side in one run.
 """
 
 from __future__ import annotations
@@ -26,14 +29,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from efiln.service.fixes import Fix  # noqa: E402
-from efiln.service.store import ROW_COLUMNS, Store, _row  # noqa: E402
+from efiln.service.store import FILTERED_COLUMNS, RAW_COLUMNS, ROW_COLUMNS, Store, _driver_sql, _row  # noqa: E402
 
 ROWS = 200
 NAN = float("nan")
 
 
 def batch(k: int, rng: np.random.Generator) -> list[tuple]:
-    """Target t{k % 8}'s batch k: 100 raw fixes and 100 filtered, as `_row` lays them out."""
+    """Target t{k % 8}'s batch k: 100 raw fixes and 100 filtered, as `_row` lays them out for the store's insert."""
     out = []
     for i in range(ROWS):
         raw = i < ROWS // 2
@@ -64,11 +67,19 @@ def main() -> None:
     head = f"INSERT INTO efiln_fixes ({', '.join(ROW_COLUMNS)}) VALUES "
     batches = iter(batch(k, rng) for k in range(8 * args.batches))
 
-    def executemany(rows):
-        db.executemany(head + one, rows)
+    def every_column(rows):  # each row as all columns, None where its kind has none (before `_row` left them out)
+        named = [dict(zip(RAW_COLUMNS if r[1] == "raw" else FILTERED_COLUMNS, r, strict=True)) for r in rows]
+        return [tuple(row.get(c) for c in ROW_COLUMNS) for row in named]
 
-    def multirow(rows):
-        db.execute(head + ", ".join([one] * len(rows)), tuple(v for row in rows for v in row))
+    def executemany(rows, full):
+        db.executemany(head + one, full)
+
+    def multirow(rows, full):
+        db.execute(head + ", ".join([one] * len(full)), tuple(v for row in full for v in row))
+
+    def store_insert(rows, full):
+        raw = sum(row[1] == "raw" for row in rows)
+        db.execute(_driver_sql("qmark", False).insert_fixes(raw, len(rows) - raw), tuple(v for r in rows for v in r))
 
     busy = threading.Event()
 
@@ -77,15 +88,15 @@ def main() -> None:
             pass
 
     def run(insert, beside: bool) -> float:
-        work = [next(batches) for _ in range(args.batches)]
+        work = [(rows, every_column(rows)) for rows in (next(batches) for _ in range(args.batches))]
         spinner = threading.Thread(target=spin)
         if beside:
             busy.set()
             spinner.start()
         start = time.perf_counter()
-        for rows in work:
+        for rows, full in work:
             db.execute("BEGIN IMMEDIATE")
-            insert(rows)
+            insert(rows, full)
             db.execute("COMMIT")
         elapsed = (time.perf_counter() - start) / args.batches
         busy.clear()
@@ -95,9 +106,10 @@ def main() -> None:
 
     print(f"SQLite {sqlite3.sqlite_version}, {ROWS} rows a batch, ms per batch (insert + commit), "
           f"switch interval {sys.getswitchinterval() * 1e3:g} ms")  # fmt: skip
-    for name, insert in (("executemany", executemany), ("one statement", multirow)):
+    variants = (("executemany", executemany), ("one statement", multirow), ("+ NULL literals", store_insert))
+    for name, insert in variants:
         alone, beside = run(insert, False), run(insert, True)
-        print(f"  {name:14s} alone {alone:7.2f}   beside a busy thread {beside:7.2f}   ({beside / alone:.1f}x)")
+        print(f"  {name:15s} alone {alone:7.2f}   beside a busy thread {beside:7.2f}   ({beside / alone:.1f}x)")
 
 
 if __name__ == "__main__":

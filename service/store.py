@@ -28,6 +28,7 @@ new fix exactly once, late and replacing ones included.
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import logging
 import math
@@ -377,10 +378,11 @@ class Store:
         written = batch.raw + batch.filtered
         for seq, fix in enumerate(written, start=last_seq + 1):
             fix.seq = seq
-        rows = [_row(target_id, fix, now) for fix in written]
-        for start in range(0, len(rows), INSERT_CHUNK):
-            part = rows[start : start + INSERT_CHUNK]
-            conn.exec_driver_sql(sql.insert_fixes(len(part)), tuple(value for row in part for value in row))
+        for start in range(0, len(written), INSERT_CHUNK):
+            part = written[start : start + INSERT_CHUNK]  # its raw fixes, then its filtered ones
+            kinds = tuple(fix.kind == "filtered" for fix in part)
+            values = tuple(itertools.chain.from_iterable(_row(target_id, fix, now) for fix in part))
+            conn.exec_driver_sql(sql.insert_fixes(kinds.count(False), kinds.count(True)), values)
 
         # in time order, and a rerun reaches the newest: the last filtered one is the newest
         newest_filtered = orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None
@@ -507,32 +509,46 @@ def _state(packed: bytes | None, text: str | None) -> bytes | dict | None:
     return None if text is None else orjson.loads(text)
 
 
-# The order `_row` lays a fix out in; the insert names them (the table's own order is the migrations').
+# The columns of the table, in the order the insert names them (the table's own order is the migrations').
 ROW_COLUMNS = (
     "target_id", "kind", "seq", "t", "x", "y", "z", "sx", "sy", "sz", "vx", "vy", "vz", "svx", "svy", "svz",
     "residual", "in_domain", "flags", "model", "received", "cov", "mode_probability", "state", "ex", "ey", "ez",
     "noise", "noise_floor", "depth", "depth_std", "packed_state",
 )  # fmt: skip
+# What each kind of fix has: the insert writes NULL for the others as literals. A None bound as a
+# parameter costs the sqlite3 driver ~0.5 us (it looks for an adapter, holding the GIL), more than a
+# float's whole insert; a batch would bind ~1,900 (bench/gil_convoy.py --nulls).
+RAW_COLUMNS = (
+    "target_id", "kind", "seq", "t", "x", "y", "z", "sx", "sy", "sz", "residual", "in_domain", "flags", "model",
+    "received", "cov", "ex", "ey", "ez", "noise", "noise_floor", "depth", "depth_std",
+)  # fmt: skip
+FILTERED_COLUMNS = (
+    "target_id", "kind", "seq", "t", "x", "y", "z", "sx", "sy", "sz", "vx", "vy", "vz", "svx", "svy", "svz",
+    "residual", "in_domain", "flags", "model", "received", "cov", "mode_probability", "packed_state",
+)  # fmt: skip
 NONE3, NONE4 = (None,) * 3, (None,) * 4
 
 
 def _row(target_id: str, fix: Fix, now: float) -> tuple:
-    """A fix as the tuple the batch's insert (`_driver_sql`) writes, in ROW_COLUMNS order."""
+    """A fix as the values the batch's insert (`_driver_sql`) binds for it: RAW_COLUMNS' or FILTERED_COLUMNS'.
+
+    Stored fixes are written once and never again, so a raw fix has no velocity nor state, and a filtered
+    one no reading nor stated noise (the filtered fix at the same t keeps the raw one's)."""
     x, y, z = fix.position
     sx, sy, sz = fix.std
-    vx, vy, vz = fix.velocity or NONE3
-    svx, svy, svz = fix.velocity_std or NONE3
+    cov = None if fix.cov is None else orjson.dumps(fix.cov).decode()
+    if fix.kind == "filtered":
+        vx, vy, vz = fix.velocity
+        svx, svy, svz = fix.velocity_std
+        return (
+            target_id, "filtered", fix.seq, fix.t, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, fix.residual,
+            fix.in_domain, ",".join(fix.flags), fix.model, now, cov, fix.mode_probability, fix.state,
+        )  # fmt: skip
     ex, ey, ez = fix.reading or NONE3
     noise, floor, depth, depth_std = (None if v != v else v for v in fix.stated) if fix.stated else NONE4  # NaN: none
-    state = fix.state
-    packed = state if isinstance(state, bytes) else None
-    # orjson writes floats shortest-round-trip, so a JSON state (a rerun keeps none) loads back bit for bit.
-    text = orjson.dumps(state).decode() if isinstance(state, dict) else None
-    cov = None if fix.cov is None else orjson.dumps(fix.cov).decode()
     return (
-        target_id, fix.kind, fix.seq, fix.t, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, fix.residual,
-        fix.in_domain, ",".join(fix.flags), fix.model, now, cov, fix.mode_probability, text, ex, ey, ez, noise,
-        floor, depth, depth_std, packed,
+        target_id, "raw", fix.seq, fix.t, x, y, z, sx, sy, sz, fix.residual, fix.in_domain, ",".join(fix.flags),
+        fix.model, now, cov, ex, ey, ez, noise, floor, depth, depth_std,
     )  # fmt: skip
 
 
@@ -565,7 +581,9 @@ def _depth(row) -> list[float]:
     return [math.nan, math.nan] if depth is None else [depth, row["depth_std"]]
 
 
-assert sorted(ROW_COLUMNS) == sorted(c.name for c in fixes.columns), "_row must lay out every column"
+assert sorted(ROW_COLUMNS) == sorted(c.name for c in fixes.columns), "the insert must name every column"
+assert [c for c in ROW_COLUMNS if c in RAW_COLUMNS] == list(RAW_COLUMNS), "in ROW_COLUMNS order"
+assert [c for c in ROW_COLUMNS if c in FILTERED_COLUMNS] == list(FILTERED_COLUMNS), "in ROW_COLUMNS order"
 # What a page of a track reads: not the filter's state nor the reading and its noise.
 UNREAD = ("state", "packed_state", "ex", "ey", "ez", "noise", "noise_floor", "depth", "depth_std")
 ANSWERED_COLUMNS = [c for c in fixes.columns if c.name not in UNREAD]
@@ -585,13 +603,15 @@ class _IngestSql:
     read_target: str
     stored_times: str
     update_target: str
-    insert_row: str  # one row's "(?, ?, ...)"
+    raw_row: str  # one raw fix's "(?, ?, NULL, ...)", in ROW_COLUMNS order
+    filtered_row: str
     insert_into: str
 
-    @functools.cache  # noqa: B019 (two instances, a handful of sizes each)
-    def insert_fixes(self, rows: int) -> str:
-        """The insert of `rows` fixes, their values flattened in ROW_COLUMNS order."""
-        return self.insert_into + ", ".join([self.insert_row] * rows)
+    @functools.lru_cache(maxsize=64)  # noqa: B019 (two instances; a batch of 100 readings is always (100, 100))
+    def insert_fixes(self, raw: int, filtered: int) -> str:
+        """The insert of `raw` raw fixes then `filtered` filtered ones, their values flattened as `_row` lays
+        each out."""
+        return self.insert_into + ", ".join([self.raw_row] * raw + [self.filtered_row] * filtered)
 
 
 @functools.cache
@@ -604,6 +624,9 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
     def marked(text: str) -> str:
         return text if paramstyle == "qmark" else text.replace("?", "%s")
 
+    def row(columns: tuple[str, ...]) -> str:
+        return marked(f"({', '.join('?' if c in columns else 'NULL' for c in ROW_COLUMNS)})")
+
     t, f = targets.name, fixes.name
     return _IngestSql(
         marked(f"INSERT INTO {t} (id, raw_count, last_seq) VALUES (?, 0, 0) ON CONFLICT (id) DO NOTHING"),
@@ -614,6 +637,7 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
             f"UPDATE {t} SET raw_count = ?, filter_state = ?, last_filtered = COALESCE(?, last_filtered), "
             "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ?"
         ),
-        marked(f"({', '.join(['?'] * len(ROW_COLUMNS))})"),
+        row(RAW_COLUMNS),
+        row(FILTERED_COLUMNS),
         f"INSERT INTO {f} ({', '.join(ROW_COLUMNS)}) VALUES ",
     )
