@@ -2,6 +2,10 @@
 
     python bench/gil_convoy.py [--batches 40]
 
+First, what binding one value costs the driver, by its type: 200 rows of 4
+values into a bare table, against the same rows with 2 of the 4 as NULL
+literals.
+
 The sqlite3 driver releases the GIL around each statement it steps and takes it
 back after. Beside a thread running Python, taking it back waits (up to the
 switch interval, 5 ms): per row with `executemany`, once per statement with one
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import sqlite3
+import statistics
 import sys
 import tempfile
 import threading
@@ -50,6 +55,34 @@ def batch(k: int, rng: np.random.Generator) -> list[tuple]:
     return out
 
 
+def binding(db: sqlite3.Connection, reps: int = 300) -> None:
+    """Microseconds a bound value of each type adds to a 200-row insert of 4 columns, over 4 floats."""
+    db.execute("CREATE TABLE bare (a, b, c, d)")
+    blob = os.urandom(712)
+    cases = {  # the row's template and its bound values
+        "4 floats": ("(?, ?, ?, ?)", (1.0, 2.0, 3.0, 4.0)),
+        "2 floats, 2 None": ("(?, ?, ?, ?)", (1.0, 2.0, None, None)),
+        "2 floats, 2 NULL literals": ("(?, ?, NULL, NULL)", (1.0, 2.0)),
+        "3 floats, a bool": ("(?, ?, ?, ?)", (1.0, 2.0, 3.0, True)),
+        "3 floats, 712 bytes": ("(?, ?, ?, ?)", (1.0, 2.0, 3.0, blob)),
+        "3 floats, 712 as a bytearray": ("(?, ?, ?, ?)", (1.0, 2.0, 3.0, bytearray(blob))),
+    }
+    times = {}
+    for name, (template, row) in cases.items():
+        statement, values = "INSERT INTO bare VALUES " + ", ".join([template] * ROWS), row * ROWS
+        spans = []
+        for _ in range(reps):
+            db.execute("BEGIN")
+            start = time.perf_counter()
+            db.execute(statement, values)
+            spans.append(time.perf_counter() - start)
+            db.execute("ROLLBACK")
+        times[name] = statistics.median(spans) * 1e6
+    print(f"binding, us per insert of {ROWS} rows (median of {reps}):")
+    for name, us in times.items():
+        print(f"  {name:30s} {us:7.1f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", type=int, default=20)
@@ -61,6 +94,7 @@ def main() -> None:
     db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
     for pragma in ("journal_mode=WAL", "synchronous=FULL", "foreign_keys=ON"):
         db.execute(f"PRAGMA {pragma}")
+    binding(db)
     targets = [(f"t{k}",) for k in range(8)]
     db.executemany("INSERT INTO efiln_targets (id, raw_count, last_seq) VALUES (?, 0, 0)", targets)
     one = "(" + ", ".join("?" * len(ROW_COLUMNS)) + ")"

@@ -515,9 +515,9 @@ ROW_COLUMNS = (
     "residual", "in_domain", "flags", "model", "received", "cov", "mode_probability", "state", "ex", "ey", "ez",
     "noise", "noise_floor", "depth", "depth_std", "packed_state",
 )  # fmt: skip
-# What each kind of fix has: the insert writes NULL for the others as literals. A None bound as a
-# parameter costs the sqlite3 driver ~0.5 us (it looks for an adapter, holding the GIL), more than a
-# float's whole insert; a batch would bind ~1,900 (bench/gil_convoy.py --nulls).
+# What each kind of fix has: the insert writes NULL for the others as literals. The sqlite3 driver
+# binds a None only after looking for an adapter for it, holding the GIL, at several times a float's
+# cost, and most of a row's columns are None for one kind or the other (bench/gil_convoy.py).
 RAW_COLUMNS = (
     "target_id", "kind", "seq", "t", "x", "y", "z", "sx", "sy", "sz", "residual", "in_domain", "flags", "model",
     "received", "cov", "ex", "ey", "ez", "noise", "noise_floor", "depth", "depth_std",
