@@ -532,8 +532,9 @@ NONE3, NONE4 = (None,) * 3, (None,) * 4
 def _row(target_id: str, fix: Fix, now: float) -> tuple:
     """A fix as the values the batch's insert (`_driver_sql`) binds for it: RAW_COLUMNS' or FILTERED_COLUMNS'.
 
-    Stored fixes are written once and never again, so a raw fix has no velocity nor state, and a filtered
-    one no reading nor stated noise (the filtered fix at the same t keeps the raw one's)."""
+    A raw fix has no velocity, mode probability nor state; a filtered one no reading nor stated noise (the
+    raw fix at its t keeps them), and its state is packed (a JSON state is only read: from rows stored
+    before revision 0004)."""
     x, y, z = fix.position
     sx, sy, sz = fix.std
     cov = None if fix.cov is None else orjson.dumps(fix.cov).decode()
@@ -607,7 +608,7 @@ class _IngestSql:
     filtered_row: str
     insert_into: str
 
-    @functools.lru_cache(maxsize=64)  # noqa: B019 (two instances; a batch of 100 readings is always (100, 100))
+    @functools.lru_cache(maxsize=64)  # noqa: B019 (two instances; a fleet's batches repeat a few sizes)
     def insert_fixes(self, raw: int, filtered: int) -> str:
         """The insert of `raw` raw fixes then `filtered` filtered ones, their values flattened as `_row` lays
         each out."""

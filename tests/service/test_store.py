@@ -134,3 +134,63 @@ def test_a_batch_larger_than_one_insert_statement_is_stored_whole(store_url):
         assert [(f.seq, f.t, f.position[2]) for f in fixes] == [(i + 1, float(i), float(i)) for i in range(n)]
     finally:
         s.dispose()
+
+
+def test_each_kind_of_fix_keeps_its_own_columns_across_statements(store_url):
+    """Raw and filtered fixes in one batch, split over two inserts mid-kind: each row keeps every value its
+    kind has, and NULL where its kind has none (the insert writes those as literals)."""
+    from sqlalchemy import select
+
+    from efiln.service.store import FILTERED_COLUMNS, RAW_COLUMNS, fixes
+
+    s = Store(store_url)
+    n = INSERT_CHUNK // 2 + INSERT_CHUNK // 8  # per kind: the first insert ends among the filtered fixes
+    cov = [[1.0, 0.5, 0.0], [0.5, 2.0, 0.0], [0.0, 0.0, 3.0]]
+
+    def plan(history):
+        raw = [
+            Fix(
+                "raw",
+                float(i),
+                [1.0, 2.0, float(i)],
+                [0.1, 0.2, 0.3],
+                1e-3,
+                True,
+                ("far",),
+                "efiln@1",
+                cov=cov,
+                reading=[4.0, 5.0, float(i)],
+                stated=[0.05, 1e-6, 7.0, 0.5],
+            )
+            for i in range(n)
+        ]
+        filtered = [Fix("filtered", float(i), [1.5, 2.5, float(i)], [0.4, 0.5, 0.6], 2e-3, False, (), "efiln@1",
+                        [0.1, 0.2, 0.3], [0.01, 0.02, 0.03], cov=cov, mode_probability=0.25,
+                        state=bytes([i % 256]) * 16) for i in range(n)]  # fmt: skip
+        return Batch(raw, filtered, {"t": None})
+
+    try:
+        s.ingest("kinds", 0.0, float(n), plan)
+        with s.engine.connect() as conn:
+            rows = conn.execute(select(fixes).where(fixes.c.target_id == "kinds").order_by(fixes.c.seq)).mappings()
+            rows = [dict(r) for r in rows]
+        assert [r["kind"] for r in rows] == ["raw"] * n + ["filtered"] * n
+        assert [r["seq"] for r in rows] == list(range(1, 2 * n + 1))
+        for r in rows:
+            has = RAW_COLUMNS if r["kind"] == "raw" else FILTERED_COLUMNS
+            assert [c for c, v in r.items() if v is None] == [c for c in r if c not in has]
+        raw, filtered = rows[n - 1], rows[-1]
+        assert (raw["ez"], raw["noise"], raw["noise_floor"], raw["depth"], raw["depth_std"]) == (
+            n - 1,
+            0.05,
+            1e-6,
+            7.0,
+            0.5,
+        )
+        assert (raw["flags"], bool(raw["in_domain"]), raw["residual"]) == ("far", True, 1e-3)
+        assert (filtered["vz"], filtered["svz"], filtered["mode_probability"]) == (0.3, 0.03, 0.25)
+        assert bytes(filtered["packed_state"]) == bytes([(n - 1) % 256]) * 16 and not filtered["in_domain"]
+        page, _ = s.track("kinds", "filtered", 0, None, None, 10_000)
+        assert page[-1].cov == cov and page[-1].velocity == [0.1, 0.2, 0.3]
+    finally:
+        s.dispose()
