@@ -379,10 +379,10 @@ class Store:
         for seq, fix in enumerate(written, start=last_seq + 1):
             fix.seq = seq
         for start in range(0, len(written), INSERT_CHUNK):
-            part = written[start : start + INSERT_CHUNK]  # its raw fixes, then its filtered ones
-            kinds = tuple(fix.kind == "filtered" for fix in part)
+            part = written[start : start + INSERT_CHUNK]
+            raw = min(max(len(batch.raw) - start, 0), len(part))  # `written` is the raw fixes, then the filtered
             values = tuple(itertools.chain.from_iterable(_row(target_id, fix, now) for fix in part))
-            conn.exec_driver_sql(sql.insert_fixes(kinds.count(False), kinds.count(True)), values)
+            conn.exec_driver_sql(sql.insert_fixes(raw, len(part) - raw), values)
 
         # in time order, and a rerun reaches the newest: the last filtered one is the newest
         newest_filtered = orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None
