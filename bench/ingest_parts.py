@@ -4,9 +4,12 @@
 
 Each batch is what bench/tracking.py's wrk posts (100 readings, 5 % noise
 stated, 8 targets in turn, fresh times), taken through what the ingest route
-calls: `tracks.localize`, `tracks.record` into a fresh SQLite store (one
-writer, so each batch is its own group commit: one fsync), then the answer
-built and encoded. Per part: the 10th percentile and the median over the
+calls: `tracks.localize`, the batch planned (`Store.plan_ahead`: the filter
+and the rows, in a read transaction; the route does this on the event loop),
+then written (`Store.write`) into a fresh SQLite store (one writer, so each
+batch is its own group commit: one fsync), then the answer built and
+encoded. A checkout from before plan_ahead times its `tracks.record` as the
+write (plan 0). Per part: the 10th percentile and the median over the
 batches, after 20 to warm up; and the thread's CPU time a batch. With
 several --checkout, each round runs every checkout once, in turn, in a
 process of its own (that checkout's code): an A/B on one machine.
@@ -25,7 +28,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PARTS = ("localize", "record", "answer built", "answer encoded", "total", "thread CPU")
+PARTS = ("localize", "plan", "write", "answer built", "answer encoded", "total", "thread CPU")
 WARM = 20
 
 
@@ -61,14 +64,28 @@ def measure(batches: int) -> dict[str, list[float]]:
         cpu, start = time.thread_time(), time.perf_counter()
         localized = tracks.localize(served, times, fields, 0.05)
         localized_at = time.perf_counter()
-        result = tracks.record(store, params, f"bench-{i % 8}", localized, settings.track_reorder_s, others)
+        target = f"bench-{i % 8}"
+        if hasattr(store, "plan_ahead"):  # the route's two steps: on the event loop, then the writer's
+            r = tracks.recording(params, target, localized, settings.track_reorder_s, others)
+            ahead = store.plan_ahead(target, r.first_t, r.last_t, r.plan)
+            planned_at = time.perf_counter()
+            result = r.ingested(store.write(target, r.first_t, r.last_t, r.plan, ahead))
+        else:  # a checkout from before plan_ahead: the whole record is the write
+            planned_at = time.perf_counter()
+            result = tracks.record(store, params, target, localized, settings.track_reorder_s, others)
         recorded_at = time.perf_counter()
         content = result.to_json(settings)
         built_at = time.perf_counter()
         answer(content, status_code=201)
         end = time.perf_counter()
         if i >= WARM:
-            spans = (localized_at - start, recorded_at - localized_at, built_at - recorded_at, end - built_at)
+            spans = (
+                localized_at - start,
+                planned_at - localized_at,
+                recorded_at - planned_at,
+                built_at - recorded_at,
+                end - built_at,
+            )
             for part, value in zip(PARTS, (*spans, end - start, time.thread_time() - cpu), strict=True):
                 out[part].append(value)
     blas.restore_original_limits()

@@ -27,6 +27,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.registry = Registry(settings.default_model, settings.models_dir)  # empty until the lifespan has loaded
     app.state.store = Store(settings.database_url, settings.migrate_on_start)  # connects on first use
     app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
+    app.state.ingest_turns = targets.Turns()
     app.state.localize_slots = asyncio.Semaphore(settings.localize_concurrency)
     errors.install(app)
     if settings.cors_origins:

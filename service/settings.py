@@ -136,8 +136,16 @@ class Settings(BaseSettings):
     ingest_concurrency: int = Field(
         2,
         ge=1,
-        description="ingest batches localized at once; more wait their turn (concurrent batches on few cores fight "
-        "over the GIL); their writes then queue for the store, which on SQLite commits all queued at once",
+        description="ingest batches over ingest_inline_bytes localized and filtered at once in worker threads; more "
+        "wait their turn (concurrent batches on few cores fight over the GIL); their writes then queue for the "
+        "store, which on SQLite commits all queued at once",
+    )
+    ingest_inline_bytes: int = Field(
+        16384,
+        ge=0,
+        description="ingest bodies up to this size (~160 readings) are localized and filtered on the event loop, "
+        "a few ms each, and only their writes leave it (cheaper than handing the GIL between threads); larger "
+        "ones in a worker thread",
     )
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
     valid_max_std: float = Field(

@@ -12,7 +12,11 @@ answers 201 only after the commit returns, so an acknowledged fix is on
 disk. Writers to one
 target are serialized by a row lock (PostgreSQL: SELECT ... FOR UPDATE;
 SQLite: BEGIN IMMEDIATE, one writer at a time), so two concurrent batches
-for the same vehicle cannot both advance its filter from the same state.
+for the same vehicle cannot both advance its filter from the same state. On
+SQLite a stored target's batch is planned ahead, in a read transaction (WAL:
+readers never wait for the writer), and the write stores it only if the
+target's last_seq is still the one it was planned from; else it plans again
+inside the write. The writer's lock then covers only the statements.
 
 Timestamps: within a target, a (kind, t) pair is unique. A reading whose t is
 already stored is a duplicate (a vehicle resending a batch whose answer it
@@ -27,6 +31,7 @@ new fix exactly once, late and replacing ones included.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
 import json
@@ -34,6 +39,7 @@ import logging
 import math
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -165,6 +171,16 @@ class _Write:
 
 
 @dataclass
+class Planned:
+    """A batch planned from its target's stored row, with its statements' values: the fixes' inserts, and
+    the target's update, which names the last_seq planned from (no row updated: someone wrote since)."""
+
+    batch: Batch
+    inserts: list[tuple[str, tuple]]
+    update: tuple
+
+
+@dataclass
 class Rerun:
     """Where a rerun of the filter starts: the stored filtered fix just before a time, and the raw fixes after it."""
 
@@ -238,6 +254,8 @@ class Store:
         self._writer = threading.Lock()
         self._queued: list[_Write] = []
         self._queue_lock = threading.Lock()
+        self._turns: weakref.WeakValueDictionary[str, threading.Lock] = weakref.WeakValueDictionary()
+        self._turns_lock = threading.Lock()
         self.schema_ready = False
         self._schema_lock = threading.Lock()
         self.last_error: str | None = None
@@ -354,51 +372,117 @@ class Store:
     # -- writes -----------------------------------------------------------
 
     def ingest(self, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
-        """Write the batch that `plan` makes for one target, atomically; the fixes come back with their seq."""
-        return self._run(lambda conn: self._ingest(conn, target_id, first_t, last_t, plan), write=True)
+        """Write the batch that `plan` makes for one target, atomically; the fixes come back with their seq.
+
+        Planned ahead where it can be (`plan_ahead`), in the target's turn in this process: one batch of a
+        target at a time, from its plan to its commit."""
+        with self._turn(target_id):
+            return self.write(target_id, first_t, last_t, plan, self.plan_ahead(target_id, first_t, last_t, plan))
+
+    def plan_ahead(self, target_id: str, first_t: float, last_t: float, plan: Plan) -> Planned | None:
+        """On SQLite, a stored target's batch planned in a read transaction, outside the writer's lock, with
+        its rows; `write` then stores them if nobody wrote the target in between. None for a target not
+        stored yet, and on PostgreSQL (its replicas write concurrently, each target under its row lock):
+        `write` plans those inside the write transaction."""
+        if not self.is_sqlite:
+            return None
+        return self._run(lambda conn: self._plan_ahead(conn, target_id, first_t, last_t, plan))
+
+    def write(self, target_id: str, first_t: float, last_t: float, plan: Plan, ahead: Planned | None) -> Batch:
+        """Store the batch planned ahead if the target's last_seq is still the one it was planned from; else
+        (another writer came between, or nothing was planned ahead) plan it inside the write transaction."""
+
+        def work(conn: Connection) -> Batch:
+            if ahead is not None and self._put(conn, target_id, ahead):
+                return ahead.batch
+            return self._ingest(conn, target_id, first_t, last_t, plan)
+
+        return self._run(work, write=True)
+
+    @contextlib.contextmanager
+    def _turn(self, target_id: str):
+        """One batch of a target at a time in this process, from its plan to its commit."""
+        with self._turns_lock:
+            turn = self._turns.get(target_id)
+            if turn is None:
+                turn = self._turns[target_id] = threading.Lock()
+        with turn:
+            yield
 
     def _ingest(self, conn: Connection, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
-        # The statements of every batch are written out for the driver (`_driver_sql`): built and
-        # compiled by SQLAlchemy each time, they cost more than SQLite takes to run them.
+        """Plan and write a batch inside the write transaction, under the target's lock."""
         sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
         # Two first batches of a new target may race: whoever inserts second does nothing.
         conn.exec_driver_sql(sql.new_target, (target_id,))
-        raw_count, filter_state, last_raw, last_seq = conn.exec_driver_sql(sql.read_target, (target_id,)).one()
+        planned = self._plan(
+            conn, target_id, conn.exec_driver_sql(sql.read_target, (target_id,)).one(), first_t, last_t, plan
+        )
+        self._put(conn, target_id, planned)  # under the lock, nobody can have written the target since
+        return planned.batch
+
+    def _plan_ahead(
+        self, conn: Connection, target_id: str, first_t: float, last_t: float, plan: Plan
+    ) -> Planned | None:
+        """A stored target's batch, planned in a read transaction; None for a target not stored yet."""
+        sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
+        head = conn.exec_driver_sql(sql.read_target, (target_id,)).first()
+        return None if head is None else self._plan(conn, target_id, head, first_t, last_t, plan)
+
+    @staticmethod
+    def _plan(conn: Connection, target_id: str, head, first_t: float, last_t: float, plan: Plan) -> Planned:
+        """The batch `plan` makes from the target's stored row (`head`), with the values of its statements."""
+        # The statements of every batch are written out for the driver (`_driver_sql`): built and
+        # compiled by SQLAlchemy each time, they cost more than SQLite takes to run them.
+        sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
+        raw_count, filter_state, last_raw, last_seq = head
         # One range query finds any time of the batch already stored.
         stored_times = set(conn.exec_driver_sql(sql.stored_times, (target_id, first_t, last_t)).scalars())
         state = json.loads(filter_state) if filter_state else None
         batch = plan(History(conn, target_id, state, stored_times))
-        if batch.replace_after is not None:
-            gone = delete(fixes).where(fixes.c.target_id == target_id, fixes.c.kind == "filtered")
-            if math.isfinite(batch.replace_after):
-                gone = gone.where(fixes.c.t > batch.replace_after)
-            conn.execute(gone)
         now = time.time()
-        # Sequence numbers are the target's own, handed out under its row lock.
+        # Sequence numbers are the target's own, handed out from its stored last_seq (which the write checks).
         written = batch.raw + batch.filtered
         for seq, fix in enumerate(written, start=last_seq + 1):
             fix.seq = seq
+        inserts = []
         for start in range(0, len(written), INSERT_CHUNK):
             part = written[start : start + INSERT_CHUNK]
             raw = min(max(len(batch.raw) - start, 0), len(part))  # `written` is the raw fixes, then the filtered
             values = tuple(itertools.chain.from_iterable(_row(target_id, fix, now) for fix in part))
-            conn.exec_driver_sql(sql.insert_fixes(raw, len(part) - raw), values)
+            inserts.append((sql.insert_fixes(raw, len(part) - raw), values))
 
         # in time order, and a rerun reaches the newest: the last filtered one is the newest
         newest_filtered = orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None
         newest_raw = max(batch.raw, key=lambda f: f.t, default=None)
         if newest_raw and last_raw and newest_raw.t <= orjson.loads(last_raw)["t"]:
             newest_raw = None  # an older reading: the stored newest stays
-        values = (
+        update = (
             raw_count + len(batch.raw),
             json.dumps(batch.filter_state),  # floats by repr: they load back exactly
             newest_filtered,
             None if newest_raw is None else orjson.dumps(newest_raw.to_json()).decode(),
             last_seq + len(written),
             target_id,
+            last_seq,
         )
-        conn.exec_driver_sql(sql.update_target, values)
-        return batch
+        return Planned(batch, inserts, update)
+
+    @staticmethod
+    def _put(conn: Connection, target_id: str, planned: Planned) -> bool:
+        """Write a planned batch, if the target's last_seq is still the one it was planned from (else write
+        nothing and say so)."""
+        sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
+        if conn.exec_driver_sql(sql.update_target, planned.update).rowcount != 1:
+            return False
+        batch = planned.batch
+        if batch.replace_after is not None:
+            gone = delete(fixes).where(fixes.c.target_id == target_id, fixes.c.kind == "filtered")
+            if math.isfinite(batch.replace_after):
+                gone = gone.where(fixes.c.t > batch.replace_after)
+            conn.execute(gone)
+        for statement, values in planned.inserts:
+            conn.exec_driver_sql(statement, values)
+        return True
 
     # -- reads ------------------------------------------------------------
 
@@ -636,7 +720,7 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
         marked(f"SELECT t FROM {f} WHERE target_id = ? AND kind = 'raw' AND t BETWEEN ? AND ?"),
         marked(
             f"UPDATE {t} SET raw_count = ?, filter_state = ?, last_filtered = COALESCE(?, last_filtered), "
-            "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ?"
+            "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ? AND last_seq = ?"
         ),
         row(RAW_COLUMNS),
         row(FILTERED_COLUMNS),

@@ -1,12 +1,14 @@
 """Ingest of one target's readings: localize, run the tracking filter, persist; and its smoothed track.
 
 The readings are localized first (outside any transaction). The filter then
-runs inside the store's write transaction, under the target's lock, because
-it advances from the state the previous batch left: two concurrent batches
-for one vehicle must not both start from the same state, and sequence numbers
-are handed out there too. Nothing here knows HTTP: faults are domain
-exceptions, which the route maps to answers; raised inside the transaction,
-they store nothing.
+advances from the state the previous batch left, so it runs as the store's
+plan (`Recording.plan`): two concurrent batches for one vehicle must not both
+start from the same state, and sequence numbers are handed out there too. On
+SQLite the store plans a stored target's batch ahead, in a read transaction,
+and writes it only if nobody wrote the target since; otherwise, and on
+PostgreSQL, the plan runs inside the write transaction, under the target's
+lock (store.py). Nothing here knows HTTP: faults are domain exceptions, which
+the route maps to answers; raised in a plan, they store nothing.
 
 Out-of-order readings. A reading older than the filter's newest state but
 within `reorder_s` of it is filtered in time order: the filter reruns from
@@ -30,7 +32,7 @@ import numpy as np
 from efiln.service.fixes import Fix, answers, raw_fixes
 from efiln.service.registry import Served
 from efiln.service.settings import Settings
-from efiln.service.store import Batch, History, Store
+from efiln.service.store import Batch, History, Plan, Store
 from efiln.solver import DEFAULT_Z_STD, Localizer
 from efiln.tracking import Estimate, Filtered, FilterParams, Reading, TrackFilter, TrackState, smooth
 from efiln.uncertainty import fisher_covariance
@@ -206,6 +208,18 @@ def localize(
     return Localized(served, raw, item, repeats)
 
 
+@dataclass
+class Recording:
+    """A localized batch on its way into the store: the plan that filters it onto the track from what is
+    stored (`Store.plan_ahead`, `Store.write`), and what the stored batch answers (`ingested`)."""
+
+    target_id: str
+    first_t: float
+    last_t: float
+    plan: Plan
+    ingested: Callable[[Batch], Ingested]
+
+
 def record(
     store: Store,
     params: FilterParams,
@@ -215,6 +229,18 @@ def record(
     localizer_for: LocalizerFor | None = None,
 ) -> Ingested:
     """Filter a localized batch onto the target's track and store both, in one transaction."""
+    r = recording(params, target_id, localized, reorder_s, localizer_for)
+    return r.ingested(store.ingest(target_id, r.first_t, r.last_t, r.plan))
+
+
+def recording(
+    params: FilterParams,
+    target_id: str,
+    localized: Localized,
+    reorder_s: float = 0.0,
+    localizer_for: LocalizerFor | None = None,
+) -> Recording:
+    """The plan of a localized batch (see Recording)."""
     served, raw, item = localized.served, localized.raw, localized.item
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 
@@ -224,7 +250,12 @@ def record(
             return served.localizer
         return localizer_for(name) if localizer_for else None
 
+    flags = [fix.flags for fix in raw]
+
     def plan(history: History) -> Batch:
+        # The store may plan twice (another process wrote the target between the two): start afresh.
+        for fix, own in zip(raw, flags, strict=True):
+            fix.flags = own
         stored[:] = [{"t": fix.t, "reason": "duplicate"} for fix in raw if fix.t in history.stored_times]
         fresh = [fix for fix in raw if fix.t not in history.stored_times]
         state = TrackState.from_dict(history.filter_state) if history.filter_state else TrackState()
@@ -264,8 +295,10 @@ def record(
         filtered = filtered_fixes(inputs, run, estimates, misses)
         return Batch(fresh, filtered, track.state.to_dict(), None if rerun is None else rerun.after)
 
-    batch = store.ingest(target_id, raw[0].t, raw[-1].t, plan)
-    return Ingested(target_id, len(raw), batch, localized.repeats + stored)
+    def ingested(batch: Batch) -> Ingested:
+        return Ingested(target_id, len(raw), batch, localized.repeats + stored)
+
+    return Recording(target_id, raw[0].t, raw[-1].t, plan, ingested)
 
 
 def smoothed_track(

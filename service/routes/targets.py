@@ -8,7 +8,10 @@ kept on the target's row, tracks are read by cursor.
 
 from __future__ import annotations
 
+import asyncio
 import time
+import weakref
+from contextlib import contextmanager
 from typing import Annotated, Literal
 
 import numpy as np
@@ -32,7 +35,7 @@ from efiln.service.schemas import (
     Track,
     request_body,
 )
-from efiln.service.store import StoreUnavailable, UnknownTarget
+from efiln.service.store import Planned, StoreUnavailable, UnknownTarget
 from efiln.solver import DEFAULT_Z_STD, Localizer, check_readings
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
@@ -80,16 +83,38 @@ def localizers(registry: Registry):
     return localizer_for
 
 
-async def in_store(work, *args):
-    """Run a store call off the event loop; an unreachable store is a 503, never a 500."""
+@contextmanager
+def store_faults():
+    """The store's and the track's faults as answers: an unreachable store is a 503, never a 500."""
     try:
-        return await run_in_threadpool(work, *args)
+        yield
     except StoreUnavailable as exc:
         raise ApiError(503, f"the store is unavailable: {exc}", {"Retry-After": RETRY_AFTER_S}) from None
     except UnknownTarget as exc:
         raise ApiError(404, str(exc)) from None
     except tracks.Unanswerable as exc:
         raise ApiError(422, str(exc)) from None
+
+
+async def in_store(work, *args):
+    """Run a store call off the event loop, its faults as answers."""
+    with store_faults():
+        return await run_in_threadpool(work, *args)
+
+
+class Turns:
+    """One ingest of a target at a time in this process, from its plan to its commit. A second batch of
+    the target waits for the first, and plans from what the first stored; planned from the same state, it
+    would only be planned again inside its write (Store.write)."""
+
+    def __init__(self) -> None:
+        self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
+
+    def __call__(self, target_id: str) -> asyncio.Lock:
+        lock = self._locks.get(target_id)
+        if lock is None:  # only the event loop's thread asks: no race
+            lock = self._locks[target_id] = asyncio.Lock()
+        return lock
 
 
 @router.post(
@@ -123,17 +148,28 @@ async def ingest(
         aiding["z"], aiding["z_std"] = reading_depths(payload["readings"], settings.site_for(served.name))
         return served, times, fields, noise, aiding
 
-    # A large body is decoded in a worker thread too. A few batches are localized at a time
-    # (EFILN_INGEST_CONCURRENCY): more would only fight over the GIL. Their writes queue
-    # behind that, where the store commits whatever has queued at once.
-    decoded = None if pipeline.is_large(raw, request) else decode(raw)
-    async with request.app.state.ingest_slots:
-        if decoded is None:
-            decoded = await run_in_threadpool(decode, raw)
-        served, times, fields, noise, aiding = decoded
-        localized = await in_store(lambda: tracks.localize(served, times, fields, noise, **aiding))
     params, reorder_s, others = settings.filter_params, settings.track_reorder_s, localizers(registry)
-    result = await in_store(lambda: tracks.record(store, params, target_id, localized, reorder_s, others))
+
+    def plan(raw: bytes) -> tuple[tracks.Recording, Planned | None]:
+        served, times, fields, noise, aiding = decode(raw)
+        localized = tracks.localize(served, times, fields, noise, **aiding)
+        recording = tracks.recording(params, target_id, localized, reorder_s, others)
+        return recording, store.plan_ahead(target_id, recording.first_t, recording.last_t, recording.plan)
+
+    # A batch of up to EFILN_INGEST_INLINE_BYTES is decoded, localized and filtered on the event loop
+    # (SQLite's WAL readers never wait for its writer), and only its write leaves the loop, for the store's
+    # writer, which commits every write queued at once. Python spread over many threads spends its time
+    # handing the GIL between them; so does the writer, which takes the GIL back after every statement.
+    # A larger batch is planned in a worker thread, a few at a time (EFILN_INGEST_CONCURRENCY).
+    async with request.app.state.ingest_turns(target_id):
+        if len(raw) <= settings.ingest_inline_bytes and store.schema_ready:
+            with store_faults():
+                recording, ahead = plan(raw)
+        else:
+            async with request.app.state.ingest_slots:
+                recording, ahead = await in_store(plan, raw)
+        batch = await in_store(store.write, target_id, recording.first_t, recording.last_t, recording.plan, ahead)
+    result = recording.ingested(batch)
     request.scope["efiln.rows"] = result.readings
     return answer(result.to_json(settings), status_code=201)
 

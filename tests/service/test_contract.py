@@ -171,17 +171,17 @@ async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_tr
     assert (await client.post("/v1/targets/v1/fixes", json=good)).status_code == 201
     before = (await client.get("/v1/targets/v1/track", params={"kind": "raw"})).json()
 
-    raised_inside = []
-    original = Store._ingest
+    raised_inside = []  # by the plan: in a read transaction ahead of the write (SQLite), or inside it
+    original = Store._plan
 
-    def watching(self, *args):
+    def watching(*args):
         try:
-            return original(self, *args)
+            return original(*args)
         except Exception as exc:
             raised_inside.append(exc)
             raise
 
-    monkeypatch.setattr(Store, "_ingest", watching)
+    monkeypatch.setattr(Store, "_plan", staticmethod(watching))
     monkeypatch.setattr(tracks.TrackFilter, "run", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer")))
     later = {"readings": [{"t": 2.0, "field": fields(1, seed=3)[0]}]}
     r = await client.post("/v1/targets/v1/fixes", json=later)

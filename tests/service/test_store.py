@@ -56,8 +56,9 @@ def store(tmp_path):
 
 
 def commits(store: Store) -> list[int]:
+    """The store's write transactions committed from now on (not the reads a batch is planned in)."""
     seen: list[int] = []
-    event.listen(store.engine, "commit", lambda conn: seen.append(1))
+    event.listen(store.engine, "commit", lambda conn: conn.get_execution_options().get("write") and seen.append(1))
     return seen
 
 
@@ -194,3 +195,66 @@ def test_each_kind_of_fix_keeps_its_own_columns_across_statements(store_url):
         assert page[-1].cov == cov and page[-1].velocity == [0.1, 0.2, 0.3]
     finally:
         s.dispose()
+
+
+def counting_plan(t0: float, seen: list):
+    """plan_for's batch less the times already stored (as tracks.record skips them), each call noting the
+    filter state and the stored times it was planned from."""
+
+    def plan(history):
+        seen.append((history.filter_state, sorted(history.stored_times)))
+        times = [t0 + i for i in range(3) if t0 + i not in history.stored_times]
+        raw = [Fix("raw", t, [1.0, 2.0, 3.0], [0.1] * 3, 0.0, True, (), "efiln@1") for t in times]
+        return Batch(raw, [], {"t": t0 + 2})
+
+    return plan
+
+
+def test_a_stored_target_is_planned_while_another_batch_is_being_written(store):
+    """A batch of a target already stored is planned in a read transaction: SQLite's WAL readers do not
+    wait for the open write of another batch (here, one that holds the writer until told to go on)."""
+    store.ingest("a", 0.0, 2.0, plan_for(0.0))
+    store.ingest("b", 0.0, 2.0, plan_for(0.0))
+    writing, go_on = threading.Event(), threading.Event()
+
+    def held(history):
+        writing.set()
+        assert go_on.wait(10)
+        return plan_for(10.0)(history)
+
+    other = threading.Thread(target=store.ingest, args=("b", 10.0, 12.0, held))
+    other.start()
+    try:
+        assert writing.wait(10)
+        seen: list = []
+        ahead = store.plan_ahead("a", 10.0, 12.0, counting_plan(10.0, seen))
+        assert ahead is not None and seen == [({"t": None}, [])]  # planned from what a's first batch stored
+        assert [f.seq for f in ahead.batch.raw] == [4, 5, 6]
+    finally:
+        go_on.set()
+        other.join(10)
+    assert store.write("a", 10.0, 12.0, counting_plan(10.0, seen), ahead).raw[-1].seq == 6
+    assert len(seen) == 1  # nobody wrote a in between: stored as planned
+    assert {target: count for target, count, _ in store.list_targets()} == {"a": 6, "b": 6}
+
+
+def test_a_batch_planned_ahead_is_planned_again_if_another_writer_came_between(store, tmp_path):
+    """Another process (here a second Store on the same file) writes the target between a batch's plan
+    and its write: the write finds the target's last_seq moved, stores nothing of the stale plan, and
+    plans again inside its transaction, from what the other wrote (here the same readings: a vehicle
+    resending a batch to another replica, so the plan stored would have doubled them)."""
+    store.ingest("t", 0.0, 2.0, plan_for(0.0))
+    seen: list = []
+    plan = counting_plan(10.0, seen)
+    ahead = store.plan_ahead("t", 10.0, 12.0, plan)
+    other = Store(store.url)
+    try:
+        other.ingest("t", 10.0, 12.0, counting_plan(10.0, []))  # the same readings, sent to the other replica
+    finally:
+        other.dispose()
+    assert [f.seq for f in ahead.batch.raw] == [4, 5, 6]  # as the other handed them out too
+    batch = store.write("t", 10.0, 12.0, plan, ahead)
+    assert seen == [({"t": None}, []), ({"t": 12.0}, [10.0, 11.0, 12.0])]  # planned again, seeing the other's
+    assert batch.raw == []  # all three already stored: skipped
+    fixes, cursor = store.track("t", "raw", 0, None, None, 100)
+    assert cursor == 6 and [(f.seq, f.t) for f in fixes] == [(i + 1, t) for i, t in enumerate([0, 1, 2, 10, 11, 12])]

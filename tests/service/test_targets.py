@@ -212,3 +212,20 @@ async def test_fixes_carry_the_crb_shaped_covariance_scaled_to_their_std(make_cl
         assert 0.0 <= f["mode_probability"] <= 1.0
     stored = (await client.get("/v1/targets/auv-1/track")).json()["fixes"]
     assert [f["cov"] for f in stored] == [f["cov"] for f in filtered]  # stored as answered, exactly
+
+
+async def test_a_batch_planned_on_the_event_loop_or_in_a_thread_gets_the_same_answer(make_client, tmp_path):
+    """Bodies up to ingest_inline_bytes are localized and filtered on the event loop, larger ones in a
+    worker thread: the answers and the stored track are the same either way (0 sends every one to a thread)."""
+    t, truth = flight(60)
+    tracks = []
+    for inline, name in ((1 << 20, "loop"), (0, "thread")):
+        client = await make_client(database_url=f"sqlite:///{tmp_path}/{name}.sqlite3", ingest_inline_bytes=inline)
+        answers = [
+            (await client.post("/v1/targets/auv-1/fixes", json=batch(t[i : i + 20], truth[i : i + 20], seed=i))).json()
+            for i in (0, 20, 40)
+        ]
+        stored = (await client.get("/v1/targets/auv-1/track", params={"limit": 1000})).json()["fixes"]
+        tracks.append((answers, stored))
+    assert tracks[0] == tracks[1]
+    assert [f["seq"] for f in tracks[0][1]] == [s for i in range(3) for s in range(40 * i + 21, 40 * i + 41)]
