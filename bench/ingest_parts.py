@@ -117,7 +117,7 @@ def main() -> None:
             child = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
             result = json.loads(child.stdout.strip().splitlines()[-1])
             cells = " ".join(f"{summary(result[part]):>15s}" for part in PARTS)
-            print(f"{round_:<5d} {checkout.name[:24]:24s} {cells}", flush=True)
+            print(f"{round_:<5d} {checkout.resolve().name[:24]:24s} {cells}", flush=True)
 
 
 if __name__ == "__main__":

@@ -670,13 +670,35 @@ def measurement_covariances(covs, min_std: float, max_std: float = math.inf) -> 
     r = _symmetric(np.asarray(covs, dtype=np.float64).reshape(-1, 3, 3))
     if not np.isfinite(r).all():
         raise ValueError("a fix to filter must have a finite covariance")
-    w, v = np.linalg.eigh(r)
     floor, ceiling = min_std * min_std, max_std * max_std
-    clamp = (w.min(axis=1) < floor) | (w.max(axis=1) > ceiling)
-    if clamp.any():
-        vc = v[clamp]
-        r[clamp] = _symmetric((vc * np.clip(w[clamp], floor, ceiling)[:, None, :]) @ np.swapaxes(vc, 1, 2))
+    # Only rows that may have an eigenvalue outside [floor, ceiling] are decomposed: a batched eigh of
+    # 3x3s costs several times the whole test. A row passes when r - floor I and ceiling I - r are
+    # clearly positive definite (a margin of CLAMP_MARGIN over the bound, far above the rounding of
+    # the minors); one near a bound goes to eigh and is clamped, or not, exactly as eigh says.
+    maybe = ~(
+        _positive_definite(r, floor * (1 + CLAMP_MARGIN)) & _positive_definite(r, ceiling * (1 - CLAMP_MARGIN), -1)
+    )
+    if maybe.any():
+        rows = np.flatnonzero(maybe)
+        w, v = np.linalg.eigh(r[rows])
+        clamp = (w.min(axis=1) < floor) | (w.max(axis=1) > ceiling)
+        if clamp.any():
+            vc = v[clamp]
+            r[rows[clamp]] = _symmetric((vc * np.clip(w[clamp], floor, ceiling)[:, None, :]) @ np.swapaxes(vc, 1, 2))
     return np.ascontiguousarray(r)
+
+
+CLAMP_MARGIN = 1e-6
+
+
+def _positive_definite(r: np.ndarray, shift: float, sign: float = 1.0) -> np.ndarray:
+    """(N,) whether sign (r - shift I) is positive definite, by its leading minors (Sylvester); an infinite
+    shift (no ceiling) holds for every row."""
+    if math.isinf(shift):
+        return np.full(len(r), sign * shift < 0)
+    a = sign * (r - shift * np.eye(3))
+    m1, m2 = a[:, 0, 0], a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+    return (m1 > 0) & (m2 > 0) & (np.linalg.det(a) > 0)
 
 
 # --- The filter -----------------------------------------------------------------------
