@@ -410,3 +410,25 @@ def test_where_a_reading_does_not_observe_a_direction_the_filter_takes_the_fix()
         assert e == f
     # and a noise-free reading has no likelihood: the fix again
     assert not Reading(layout, readings[0].tolist(), 0.0).usable
+
+
+def test_measurement_covariances_clamp_exactly_the_rows_an_eigendecomposition_would():
+    """Rows are decomposed only where the minors test cannot rule a clamp out; the result is the same as
+    decomposing every row, over six decades of scale, near-singular rows and rows right at the bounds."""
+    from efiln.tracking import _symmetric, measurement_covariances
+
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(3000, 3, 3))
+    covs = a @ np.swapaxes(a, 1, 2) * rng.choice([1e-8, 1e-6, 1e-2, 1.0, 1e2, 1e4], size=(3000, 1, 1))
+    covs[:100] = np.eye(3) * 0.001**2  # exactly at the floor
+    covs[100:200] = np.eye(3) * 50.0**2  # exactly at the ceiling
+    covs[200:300, 2, :] = covs[200:300, 0, :] = covs[200:300, 0, :] + 1e-9  # rank-deficient, nearly
+    covs[200:300, :, 2] = covs[200:300, :, 0]
+    for min_std, max_std in ((0.001, 50.0), (0.01, float("inf")), (1.0, 10.0)):
+        r = _symmetric(covs.copy())
+        w, v = np.linalg.eigh(r)
+        floor, ceiling = min_std**2, max_std**2
+        clamp = (w.min(axis=1) < floor) | (w.max(axis=1) > ceiling)
+        r[clamp] = _symmetric((v[clamp] * np.clip(w[clamp], floor, ceiling)[:, None, :]) @ np.swapaxes(v[clamp], 1, 2))
+        assert clamp.any() and not clamp.all()
+        np.testing.assert_array_equal(measurement_covariances(covs.tolist(), min_std, max_std), r)
