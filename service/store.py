@@ -64,7 +64,14 @@ from sqlalchemy import (
     select,
 )
 from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import IntegrityError, InterfaceError, InternalError, OperationalError, ProgrammingError
+from sqlalchemy.exc import (
+    DBAPIError,
+    IntegrityError,
+    InterfaceError,
+    InternalError,
+    OperationalError,
+    ProgrammingError,
+)
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from efiln.service import migrate
@@ -413,9 +420,9 @@ class Store:
         """Plan and write a batch inside the write transaction, under the target's lock."""
         sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
         # Two first batches of a new target may race: whoever inserts second does nothing.
-        conn.exec_driver_sql(sql.new_target, (target_id,))
+        _execute(conn, sql.new_target, (target_id,))
         planned = self._plan(
-            conn, target_id, conn.exec_driver_sql(sql.read_target, (target_id,)).one(), first_t, last_t, plan
+            conn, target_id, _execute(conn, sql.read_target, (target_id,)).fetchone(), first_t, last_t, plan
         )
         self._put(conn, target_id, planned)  # under the lock, nobody can have written the target since
         return planned.batch
@@ -425,18 +432,16 @@ class Store:
     ) -> Planned | None:
         """A stored target's batch, planned in a read transaction; None for a target not stored yet."""
         sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
-        head = conn.exec_driver_sql(sql.read_target, (target_id,)).first()
+        head = _execute(conn, sql.read_target, (target_id,)).fetchone()
         return None if head is None else self._plan(conn, target_id, head, first_t, last_t, plan)
 
     @staticmethod
     def _plan(conn: Connection, target_id: str, head, first_t: float, last_t: float, plan: Plan) -> Planned:
         """The batch `plan` makes from the target's stored row (`head`), with the values of its statements."""
-        # The statements of every batch are written out for the driver (`_driver_sql`): built and
-        # compiled by SQLAlchemy each time, they cost more than SQLite takes to run them.
         sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
         raw_count, filter_state, last_raw, last_seq = head
         # One range query finds any time of the batch already stored.
-        stored_times = set(conn.exec_driver_sql(sql.stored_times, (target_id, first_t, last_t)).scalars())
+        stored_times = {t for (t,) in _execute(conn, sql.stored_times, (target_id, first_t, last_t))}
         state = json.loads(filter_state) if filter_state else None
         batch = plan(History(conn, target_id, state, stored_times))
         now = time.time()
@@ -472,7 +477,7 @@ class Store:
         """Write a planned batch, if the target's last_seq is still the one it was planned from (else write
         nothing and say so)."""
         sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
-        if conn.exec_driver_sql(sql.update_target, planned.update).rowcount != 1:
+        if _execute(conn, sql.update_target, planned.update).rowcount != 1:
             return False
         batch = planned.batch
         if batch.replace_after is not None:
@@ -481,7 +486,7 @@ class Store:
                 gone = gone.where(fixes.c.t > batch.replace_after)
             conn.execute(gone)
         for statement, values in planned.inserts:
-            conn.exec_driver_sql(statement, values)
+            _execute(conn, statement, values)
         return True
 
     # -- reads ------------------------------------------------------------
@@ -697,6 +702,20 @@ class _IngestSql:
         """The insert of `raw` raw fixes then `filtered` filtered ones, their values flattened as `_row` lays
         each out."""
         return self.insert_into + ", ".join([self.raw_row] * raw + [self.filtered_row] * filtered)
+
+
+def _execute(conn: Connection, statement: str, values: tuple):
+    """One of `_driver_sql`'s statements, run by the driver itself in the connection's transaction; its
+    cursor. Built and compiled by SQLAlchemy each time, a batch's statements cost more than SQLite takes
+    to run them, and even `exec_driver_sql` costs ~20 us a statement in result handling. The driver's
+    errors are raised as SQLAlchemy's (an OperationalError is still a 503)."""
+    dbapi, driver = conn.dialect.loaded_dbapi, conn.connection.driver_connection
+    if driver is None:  # invalidated: the database went away
+        raise OperationalError(statement, values, ConnectionError("the connection was invalidated"))
+    try:
+        return driver.execute(statement, values)
+    except dbapi.Error as exc:
+        raise DBAPIError.instance(statement, values, exc, dbapi.Error, dialect=conn.dialect) from None
 
 
 @functools.cache
