@@ -78,11 +78,28 @@ def serve(env: dict[str, str], port: int | None = None, checkout: Path = ROOT):
     server = subprocess.Popen(
         [sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env, cwd=checkout
     )
+    SERVERS[url] = server.pid
     try:
         yield url, wait_ready(url)
     finally:
+        SERVERS.pop(url, None)
         server.terminate()
         server.wait(timeout=30)
+
+
+SERVERS: dict[str, int] = {}  # url -> pid of the service `serve` runs there
+
+
+def cpu_seconds(url: str) -> tuple[float, float]:
+    """CPU seconds the service at `url` has used so far: the whole process, and its main thread (the event
+    loop), from /proc (Linux). Unlike throughput, these barely move when a neighbour takes the machine."""
+    pid, tick = SERVERS[url], os.sysconf("SC_CLK_TCK")
+
+    def used(stat: str) -> float:
+        fields = Path(stat).read_text().rpartition(")")[2].split()
+        return (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+
+    return used(f"/proc/{pid}/stat"), used(f"/proc/{pid}/task/{pid}/stat")
 
 
 def parse_wrk(output: str) -> dict:

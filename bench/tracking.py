@@ -8,7 +8,8 @@
 2. Ingest: wrk posts batches of 100 readings with 5 % noise stated (fresh
    timestamps each time, spread over 4 targets per wrk thread: 8 targets
    for wrk's 2 threads) over --connections connections into the SQLite
-   store for --duration seconds; readings/s and latency. `--only ingest`
+   store for --duration seconds; readings/s, latency, and the server's CPU a
+   batch (the process's, and its event loop's). `--only ingest`
    runs this section alone; with `--checkout DIR`, against that checkout's code.
 3. Out of order: the spiral's readings posted in batches of 10, once in
    time order and once with each batch up to 3 batches (3 s) late, within
@@ -33,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from loadgen import default_model, serve, wrk  # noqa: E402
+from loadgen import cpu_seconds, default_model, serve, wrk  # noqa: E402
 
 from efiln import physics  # noqa: E402
 from efiln.service.simulator import simulate  # noqa: E402
@@ -112,12 +113,16 @@ def ingest(url: str, tmp: Path, duration: int, connections: int) -> int:
     fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
     script = tmp / "ingest.lua"
     script.write_text(INGEST_SCRIPT.format(fields=", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())))
+    before = cpu_seconds(url)
     result = wrk(f"{url}/v1/targets", duration, connections, script)
+    process, loop = (b - a for a, b in zip(before, cpu_seconds(url), strict=True))
     print(
         f"2. ingest, batches of {BATCH} at 5 % noise, 8 targets, SQLite, wrk -t2 -c{connections} -d{duration}s: "
         f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 "
         f"{result['p50'] * 1e3:.1f} ms, "
-        f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}"
+        f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}; "
+        f"server CPU {process * 1e3 / result['requests']:.2f} ms a batch "
+        f"(event loop {loop * 1e3 / result['requests']:.2f})"
     )
     return (result["requests"] - result["non_2xx"]) * BATCH
 
