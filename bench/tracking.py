@@ -10,7 +10,9 @@
    for wrk's 2 threads) over --connections connections into the SQLite
    store for --duration seconds; readings/s, latency, and the server's CPU a
    batch (the process's, and its event loop's). `--only ingest`
-   runs this section alone; with `--checkout DIR`, against that checkout's code.
+   runs this section alone; with `--checkout DIR`, against that checkout's code;
+   with `--checkout A --checkout B`, both at the same time, for `--rounds`
+   rounds, with B's readings over A's (the fair A/B on a noisy machine).
 3. Out of order: the spiral's readings posted in batches of 10, once in
    time order and once with each batch up to 3 batches (3 s) late, within
    EFILN_TRACK_REORDER_S; the wall time of each and the largest difference
@@ -25,7 +27,9 @@ import argparse
 import shutil
 import sys
 import tempfile
+import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import httpx
@@ -57,7 +61,7 @@ end
 function request()
   counter = counter + 1
   local target = "bench-" .. tid .. "-" .. (counter % 4)
-  local t0 = 1765600000 + counter * 10
+  local t0 = {base} + counter * 10
   local parts = {{}}
   for i, f in ipairs(fields) do
     parts[i] = string.format('{{"t":%.2f,"field":%s}}', t0 + i * 0.1, f)
@@ -106,25 +110,53 @@ def out_of_order(url: str, layout, domain, seed: int = 0) -> None:
     print(f"   {late} of {len(chunks)} batches arrived after a newer one; max |shuffled - in order| = {difference} m")
 
 
-def ingest(url: str, tmp: Path, duration: int, connections: int) -> int:
-    """Section 2; returns the readings acknowledged."""
+def ingest(url: str, tmp: Path, duration: int, connections: int, label: str = "", base: float = 1765600000) -> int:
+    """Section 2; returns the readings acknowledged. `base`: the first batch's time (a later run on the same
+    store needs a later one, or its readings are all repeats)."""
     layout, domain = default_model(url)
     rng = np.random.default_rng(0)
     fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
-    script = tmp / "ingest.lua"
-    script.write_text(INGEST_SCRIPT.format(fields=", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())))
+    script = tmp / f"ingest-{url.rpartition(':')[2]}.lua"
+    listed = ", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())
+    script.write_text(INGEST_SCRIPT.format(fields=listed, base=repr(base)))
     before = cpu_seconds(url)
     result = wrk(f"{url}/v1/targets", duration, connections, script)
     process, loop = (b - a for a, b in zip(before, cpu_seconds(url), strict=True))
     print(
-        f"2. ingest, batches of {BATCH} at 5 % noise, 8 targets, SQLite, wrk -t2 -c{connections} -d{duration}s: "
-        f"{result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 "
+        f"2. ingest{label}, batches of {BATCH} at 5 % noise, 8 targets, SQLite, wrk -t2 -c{connections} "
+        f"-d{duration}s: {result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 "
         f"{result['p50'] * 1e3:.1f} ms, "
         f"p99 {result['p99'] * 1e3:.1f} ms, non-2xx {result['non_2xx']} {result['socket_errors']}; "
         f"server CPU {process * 1e3 / result['requests']:.2f} ms a batch "
-        f"(event loop {loop * 1e3 / result['requests']:.2f})"
+        f"(event loop {loop * 1e3 / result['requests']:.2f})",
+        flush=True,
     )
     return (result["requests"] - result["non_2xx"]) * BATCH
+
+
+def ingest_at_once(checkouts: list[Path], tmp: Path, duration: int, connections: int, rounds: int) -> None:
+    """Section 2 for several checkouts at the same time, each its own server and wrk, for `rounds` rounds:
+    a slow spell of the machine falls on all alike, so their ratio holds where one after the other does not
+    (two servers share the 2 cores, so this compares their CPU a batch, not what one gets alone)."""
+    with ExitStack() as stack:
+        urls = []
+        for i, checkout in enumerate(checkouts):
+            env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store{i}.sqlite3"}
+            urls.append(stack.enter_context(serve(env, checkout=checkout))[0])
+        for r in range(1, rounds + 1):
+            got: dict[int, int] = {}
+
+            def drive(i: int, url: str, r: int = r, got: dict[int, int] = got) -> None:
+                label, base = f" (round {r}, {checkouts[i].resolve().name})", 1765600000 + 1e7 * r
+                got[i] = ingest(url, tmp, duration, connections, label, base)
+
+            threads = [threading.Thread(target=drive, args=(i, url)) for i, url in enumerate(urls)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+            ratios = ", ".join(f"{got[i] / got[0]:.3f}" for i in range(1, len(urls)))
+            print(f"   round {r}: readings acknowledged, each against the first: {ratios}", flush=True)
 
 
 def main() -> None:
@@ -134,14 +166,23 @@ def main() -> None:
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--only", choices=["ingest"], help="run one section alone")
     parser.add_argument(
-        "--checkout", type=Path, default=ROOT, help="serve another checkout's code (ingest only: an A/B on one machine)"
+        "--checkout",
+        type=Path,
+        action="append",
+        help="serve another checkout's code (ingest only: an A/B on one machine); given more than once, the "
+        "checkouts' ingests run at the same time (see ingest_at_once)",
     )
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of ingests at the same time")
     args = parser.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
+    if args.only == "ingest" and args.checkout and len(args.checkout) > 1:
+        ingest_at_once(args.checkout, tmp, args.duration, args.connections, args.rounds)
+        shutil.rmtree(tmp, ignore_errors=True)
+        return
     if args.only == "ingest":
-        with serve(env, checkout=args.checkout) as (url, _):
+        with serve(env, checkout=(args.checkout or [ROOT])[0]) as (url, _):
             ingest(url, tmp, args.duration, args.connections)
         shutil.rmtree(tmp, ignore_errors=True)
         return
