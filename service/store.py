@@ -31,7 +31,6 @@ new fix exactly once, late and replacing ones included.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import itertools
 import json
@@ -39,7 +38,6 @@ import logging
 import math
 import threading
 import time
-import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -261,8 +259,6 @@ class Store:
         self._writer = threading.Lock()
         self._queued: list[_Write] = []
         self._queue_lock = threading.Lock()
-        self._turns: weakref.WeakValueDictionary[str, threading.Lock] = weakref.WeakValueDictionary()
-        self._turns_lock = threading.Lock()
         self.schema_ready = False
         self._schema_lock = threading.Lock()
         self.last_error: str | None = None
@@ -380,11 +376,8 @@ class Store:
 
     def ingest(self, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
         """Write the batch that `plan` makes for one target, atomically; the fixes come back with their seq.
-
-        Planned ahead where it can be (`plan_ahead`), in the target's turn in this process: one batch of a
-        target at a time, from its plan to its commit."""
-        with self._turn(target_id):
-            return self.write(target_id, first_t, last_t, plan, self.plan_ahead(target_id, first_t, last_t, plan))
+        `plan_ahead`, then `write`, in the calling thread (the ingest route runs the two apart)."""
+        return self.write(target_id, first_t, last_t, plan, self.plan_ahead(target_id, first_t, last_t, plan))
 
     def plan_ahead(self, target_id: str, first_t: float, last_t: float, plan: Plan) -> Planned | None:
         """On SQLite, a stored target's batch planned in a read transaction, outside the writer's lock, with
@@ -405,16 +398,6 @@ class Store:
             return self._ingest(conn, target_id, first_t, last_t, plan)
 
         return self._run(work, write=True)
-
-    @contextlib.contextmanager
-    def _turn(self, target_id: str):
-        """One batch of a target at a time in this process, from its plan to its commit."""
-        with self._turns_lock:
-            turn = self._turns.get(target_id)
-            if turn is None:
-                turn = self._turns[target_id] = threading.Lock()
-        with turn:
-            yield
 
     def _ingest(self, conn: Connection, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
         """Plan and write a batch inside the write transaction, under the target's lock."""

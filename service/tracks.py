@@ -210,27 +210,15 @@ def localize(
 
 @dataclass
 class Recording:
-    """A localized batch on its way into the store: the plan that filters it onto the track from what is
-    stored (`Store.plan_ahead`, `Store.write`), and what the stored batch answers (`ingested`)."""
+    """A localized batch on its way into the store: the plan that filters it onto the target's track from
+    what is stored (run by `Store.plan_ahead` in a read transaction, or by `Store.write` inside its own),
+    and what the stored batch answers (`ingested`)."""
 
     target_id: str
     first_t: float
     last_t: float
     plan: Plan
     ingested: Callable[[Batch], Ingested]
-
-
-def record(
-    store: Store,
-    params: FilterParams,
-    target_id: str,
-    localized: Localized,
-    reorder_s: float = 0.0,
-    localizer_for: LocalizerFor | None = None,
-) -> Ingested:
-    """Filter a localized batch onto the target's track and store both, in one transaction."""
-    r = recording(params, target_id, localized, reorder_s, localizer_for)
-    return r.ingested(store.ingest(target_id, r.first_t, r.last_t, r.plan))
 
 
 def recording(
@@ -240,7 +228,8 @@ def recording(
     reorder_s: float = 0.0,
     localizer_for: LocalizerFor | None = None,
 ) -> Recording:
-    """The plan of a localized batch (see Recording)."""
+    """How a localized batch is filtered onto the target's track and stored, raw and filtered fixes in one
+    write (see Recording)."""
     served, raw, item = localized.served, localized.raw, localized.item
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 

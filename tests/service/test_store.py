@@ -198,7 +198,7 @@ def test_each_kind_of_fix_keeps_its_own_columns_across_statements(store_url):
 
 
 def counting_plan(t0: float, seen: list):
-    """plan_for's batch less the times already stored (as tracks.record skips them), each call noting the
+    """plan_for's batch less the times already stored (as the ingest's plan skips them), each call noting the
     filter state and the stored times it was planned from."""
 
     def plan(history):
