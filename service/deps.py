@@ -2,7 +2,7 @@
 
 They are `async def` on purpose: FastAPI runs a plain `def` dependency in a
 worker thread, a hop that costs more than a small localization. POST
-/v1/localize resolves none (a PlainRoute): it calls `resolve_model` itself.
+/v1/localize and target ingest resolve none (PlainRoutes): they call `resolve_model` themselves.
 """
 
 from __future__ import annotations

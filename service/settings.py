@@ -67,9 +67,9 @@ class Settings(BaseSettings):
     )
     plain_route: bool = Field(
         True,
-        description="POST /v1/localize skips FastAPI's request handling (dependencies, body and response "
-        "validation) and parses and answers itself, a measurable share of a small request; false: through "
-        "FastAPI's handler, same answers",
+        description="POST /v1/localize and target ingest skip FastAPI's request handling (dependencies, body and "
+        "response validation) and parse and answer themselves, a measurable share of a small request; false: "
+        "through FastAPI's handler, same answers",
     )
     database_url: str = Field(
         "sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db"

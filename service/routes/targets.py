@@ -9,6 +9,7 @@ kept on the target's row, tracks are read by cursor.
 from __future__ import annotations
 
 import asyncio
+import re
 import time
 import weakref
 from contextlib import contextmanager
@@ -19,9 +20,9 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from efiln.service import body, pipeline, tracks
-from efiln.service.auth import READ_KEY, WRITE_KEY
+from efiln.service.auth import READ_KEY, require_write_key
 from efiln.service.body import ApiError, answer
-from efiln.service.deps import RegistryDep, ResolverDep, SettingsDep, StoreDep
+from efiln.service.deps import ModelResolver, RegistryDep, SettingsDep, StoreDep
 from efiln.service.fixes import answers
 from efiln.service.registry import Registry, Served, UnknownModel
 from efiln.service.schemas import (
@@ -40,7 +41,17 @@ from efiln.solver import DEFAULT_Z_STD, Localizer, check_readings
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
-TargetId = Annotated[str, Path(pattern=r"^[A-Za-z0-9._:-]{1,128}$", description="letters, digits and . _ : -")]
+TARGET_ID, TARGET_ID_RULE = re.compile(r"^[A-Za-z0-9._:-]{1,128}$"), "letters, digits and . _ : -"
+TargetId = Annotated[str, Path(pattern=TARGET_ID.pattern, description=TARGET_ID_RULE)]
+# The path parameter as FastAPI writes it for the routes that declare TargetId (ingest, a PlainRoute,
+# declares none).
+TARGET_ID_PARAMETER = {
+    "name": "target_id",
+    "in": "path",
+    "required": True,
+    "schema": {"type": "string", "pattern": TARGET_ID.pattern, "description": TARGET_ID_RULE, "title": "Target Id"},
+    "description": TARGET_ID_RULE,
+}
 Kind = Annotated[Literal["raw", "filtered"], Query(description="raw fixes or the filtered track")]
 TrackKind = Annotated[
     Literal["raw", "filtered", "smoothed"],
@@ -117,23 +128,15 @@ class Turns:
         return lock
 
 
-@router.post(
-    "/v1/targets/{target_id}/fixes",
-    status_code=201,
-    response_model=IngestResponse,
-    responses=ERRORS | STORE_ERRORS,
-    openapi_extra=request_body(IngestRequest),
-    dependencies=[WRITE_KEY],
-)
-async def ingest(
-    target_id: TargetId,
-    request: Request,
-    resolve: ResolverDep,
-    settings: SettingsDep,
-    store: StoreDep,
-    registry: RegistryDep,
-):
+async def ingest(request: Request) -> Response:
     """Localize and store a batch of one target's readings, and advance its track."""
+    # A PlainRoute (see body.py) resolves no dependencies: what they gave, read here.
+    state = request.app.state
+    settings, store, registry, resolve = state.settings, state.store, state.registry, ModelResolver(request)
+    await require_write_key(request)
+    target_id = request.path_params["target_id"]
+    if not TARGET_ID.fullmatch(target_id):
+        raise ApiError(422, f"path.target_id: {TARGET_ID_RULE}")
     raw = await pipeline.read_body(request)
 
     def decode(raw: bytes) -> tuple[Served, np.ndarray, np.ndarray, float, dict]:
@@ -172,6 +175,18 @@ async def ingest(
     result = recording.ingested(batch)
     request.scope["efiln.rows"] = result.readings
     return answer(result.to_json(settings), status_code=201)
+
+
+router.add_api_route(
+    "/v1/targets/{target_id}/fixes",
+    ingest,
+    methods=["POST"],
+    status_code=201,
+    response_model=IngestResponse,
+    responses=ERRORS | STORE_ERRORS,
+    openapi_extra=request_body(IngestRequest) | {"parameters": [TARGET_ID_PARAMETER]},
+    route_class_override=body.PlainRoute,  # FastAPI's request handling costs a share of a batch's CPU
+)
 
 
 @router.get("/v1/targets", response_model=TargetList, responses=STORE_ERRORS, dependencies=[READ_KEY])

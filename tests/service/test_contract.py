@@ -125,6 +125,13 @@ async def test_the_fast_path_settings_change_no_answer(make_client, client, over
         ).content
     bad = await other.post("/v1/localize", json={"fields": [[0, 0, 0]]})
     assert bad.status_code == 422 and "zero field" in bad.json()["detail"]
+    # ingest (a PlainRoute too), each client into a target of its own of the one store
+    readings = {"readings": [{"t": 1.0 + i, "field": f} for i, f in enumerate(fields(20, seed=5))], "noise": 0.05}
+    ingested = [
+        (await c.post(f"/v1/targets/{name}/fixes", json=readings)).json() for c, name in ((client, "a"), (other, "b"))
+    ]
+    assert [answer.pop("target_id") for answer in ingested] == ["a", "b"]
+    assert ingested[0] == ingested[1] and len(ingested[0]["filtered"]) == 20
 
 
 async def test_inline_thresholds_decide_where_a_request_is_solved(make_client, monkeypatch):
@@ -199,3 +206,16 @@ async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_tr
     assert (await client.get("/v1/targets/v1/track", params={"kind": "raw"})).json() == before
     assert (await client.get("/v1/targets")).json()["targets"][0]["count"] == 1
     assert (await client.get("/v1/targets/nope/latest")).status_code == 404
+
+
+def test_ingest_documents_its_target_id_as_the_other_target_routes_do():
+    """Ingest reads its path parameter itself (a PlainRoute declares none); its OpenAPI entry is the one
+    FastAPI writes for the routes that declare it."""
+    from efiln.service.main import create_app
+
+    paths = create_app(Settings()).openapi()["paths"]
+
+    def target_id(path: str, method: str) -> dict:
+        return next(p for p in paths[path][method]["parameters"] if p["name"] == "target_id")
+
+    assert target_id("/v1/targets/{target_id}/fixes", "post") == target_id("/v1/targets/{target_id}/latest", "get")
