@@ -123,8 +123,8 @@ def parse_wrk(output: str) -> dict:
     }
 
 
-def wrk(url: str, duration: int, connections: int, script: Path | None = None) -> dict:
-    cmd = ["wrk", "-t2", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
+def wrk(url: str, duration: int, connections: int, script: Path | None = None, threads: int = 2) -> dict:
+    cmd = ["wrk", f"-t{threads}", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
     if script:
         cmd += ["-s", str(script)]
     out = subprocess.run(cmd + [url], capture_output=True, text=True, check=True).stdout

@@ -12,7 +12,8 @@
    batch (the process's, and its event loop's). `--only ingest`
    runs this section alone; with `--checkout DIR`, against that checkout's code;
    with `--checkout A --checkout B`, both at the same time, for `--rounds`
-   rounds, with B's readings over A's (the fair A/B on a noisy machine).
+   rounds, with B's readings over A's (the fair A/B on a noisy machine);
+   with `--healthz`, a client polling /healthz meanwhile and how long it waited.
 3. Out of order: the spiral's readings posted in batches of 10, once in
    time order and once with each batch up to 3 batches (3 s) late, within
    EFILN_TRACK_REORDER_S; the wall time of each and the largest difference
@@ -110,18 +111,38 @@ def out_of_order(url: str, layout, domain, seed: int = 0) -> None:
     print(f"   {late} of {len(chunks)} batches arrived after a newer one; max |shuffled - in order| = {difference} m")
 
 
-def ingest(url: str, tmp: Path, duration: int, connections: int, label: str = "", base: float = 1765600000) -> int:
+def ingest(
+    url: str,
+    tmp: Path,
+    duration: int,
+    connections: int,
+    label: str = "",
+    base: float = 1765600000,
+    healthz: bool = False,
+) -> int:
     """Section 2; returns the readings acknowledged. `base`: the first batch's time (a later run on the same
-    store needs a later one, or its readings are all repeats)."""
+    store needs a later one, or its readings are all repeats). `healthz`: also GET /healthz on one more
+    connection meanwhile (from 1 s in to 1 s before the end), and say how long it waited."""
     layout, domain = default_model(url)
     rng = np.random.default_rng(0)
     fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
     script = tmp / f"ingest-{url.rpartition(':')[2]}.lua"
     listed = ", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())
     script.write_text(INGEST_SCRIPT.format(fields=listed, base=repr(base)))
+    beside: dict[str, dict] = {}
+
+    def poll() -> None:
+        time.sleep(1)
+        beside["healthz"] = wrk(f"{url}/healthz", duration - 2, 1, threads=1)
+
+    poller = threading.Thread(target=poll)
+    if healthz:
+        poller.start()
     before = cpu_seconds(url)
     result = wrk(f"{url}/v1/targets", duration, connections, script)
     process, loop = (b - a for a, b in zip(before, cpu_seconds(url), strict=True))
+    if healthz:
+        poller.join()
     print(
         f"2. ingest{label}, batches of {BATCH} at 5 % noise, 8 targets, SQLite, wrk -t2 -c{connections} "
         f"-d{duration}s: {result['rps'] * BATCH:,.0f} readings/s ({result['rps']:.1f} batches/s), p50 "
@@ -131,6 +152,13 @@ def ingest(url: str, tmp: Path, duration: int, connections: int, label: str = ""
         f"(event loop {loop * 1e3 / result['requests']:.2f})",
         flush=True,
     )
+    if healthz:
+        h = beside["healthz"]
+        print(
+            f"   /healthz beside it, 1 connection: p50 {h['p50'] * 1e3:.2f} ms, p90 {h['p90'] * 1e3:.2f} ms, "
+            f"p99 {h['p99'] * 1e3:.2f} ms, {h['rps']:,.0f} /s",
+            flush=True,
+        )
     return (result["requests"] - result["non_2xx"]) * BATCH
 
 
@@ -173,6 +201,9 @@ def main() -> None:
         "checkouts' ingests run at the same time (see ingest_at_once)",
     )
     parser.add_argument("--rounds", type=int, default=3, help="rounds of ingests at the same time")
+    parser.add_argument(
+        "--healthz", action="store_true", help="ingest alone: also poll /healthz meanwhile, and give its latency"
+    )
     args = parser.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
@@ -183,7 +214,7 @@ def main() -> None:
         return
     if args.only == "ingest":
         with serve(env, checkout=(args.checkout or [ROOT])[0]) as (url, _):
-            ingest(url, tmp, args.duration, args.connections)
+            ingest(url, tmp, args.duration, args.connections, healthz=args.healthz)
         shutil.rmtree(tmp, ignore_errors=True)
         return
     with serve(env) as (url, _):
