@@ -386,7 +386,13 @@ class Store:
         `write` plans those inside the write transaction."""
         if not self.is_sqlite:
             return None
-        return self._run(lambda conn: self._plan_ahead(conn, target_id, first_t, last_t, plan))
+
+        def work(conn: Connection) -> Planned | None:
+            sql = _driver_sql(conn.dialect.paramstyle, False)
+            head = _execute(conn, sql.read_target, (target_id,)).fetchone()
+            return None if head is None else self._plan(conn, target_id, head, first_t, last_t, plan)
+
+        return self._run(work)
 
     def write(self, target_id: str, first_t: float, last_t: float, plan: Plan, ahead: Planned | None) -> Batch:
         """Store the batch planned ahead if the target's last_seq is still the one it was planned from; else
@@ -409,14 +415,6 @@ class Store:
         )
         self._put(conn, target_id, planned)  # under the lock, nobody can have written the target since
         return planned.batch
-
-    def _plan_ahead(
-        self, conn: Connection, target_id: str, first_t: float, last_t: float, plan: Plan
-    ) -> Planned | None:
-        """A stored target's batch, planned in a read transaction; None for a target not stored yet."""
-        sql = _driver_sql(conn.dialect.paramstyle, conn.dialect.name == "postgresql")
-        head = _execute(conn, sql.read_target, (target_id,)).fetchone()
-        return None if head is None else self._plan(conn, target_id, head, first_t, last_t, plan)
 
     @staticmethod
     def _plan(conn: Connection, target_id: str, head, first_t: float, last_t: float, plan: Plan) -> Planned:

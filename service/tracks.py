@@ -214,7 +214,6 @@ class Recording:
     what is stored (run by `Store.plan_ahead` in a read transaction, or by `Store.write` inside its own),
     and what the stored batch answers (`ingested`)."""
 
-    target_id: str
     first_t: float
     last_t: float
     plan: Plan
@@ -287,7 +286,7 @@ def recording(
     def ingested(batch: Batch) -> Ingested:
         return Ingested(target_id, len(raw), batch, localized.repeats + stored)
 
-    return Recording(target_id, raw[0].t, raw[-1].t, plan, ingested)
+    return Recording(raw[0].t, raw[-1].t, plan, ingested)
 
 
 def smoothed_track(

@@ -164,12 +164,12 @@ async def ingest(request: Request) -> Response:
     # writer, which commits every write queued at once. Python spread over many threads spends its time
     # handing the GIL between them; so does the writer, which takes the GIL back after every statement.
     # A larger batch is planned in a worker thread, a few at a time (EFILN_INGEST_CONCURRENCY).
-    async with request.app.state.ingest_turns(target_id):
+    async with state.ingest_turns(target_id):
         if len(raw) <= settings.ingest_inline_bytes and store.schema_ready:
             with store_faults():
                 recording, ahead = plan(raw)
         else:
-            async with request.app.state.ingest_slots:
+            async with state.ingest_slots:
                 recording, ahead = await in_store(plan, raw)
         batch = await in_store(store.write, target_id, recording.first_t, recording.last_t, recording.plan, ahead)
     result = recording.ingested(batch)
