@@ -24,9 +24,24 @@ import numpy as np
 from efiln.physics import compiled, loop_input
 
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
+
+
+def tanh(x: np.ndarray) -> np.ndarray:
+    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's exp is vectorized where its tanh is
+    not, and this takes about half the time (the serving network's largest cost). Within ~1e-15 of
+    np.tanh, absolutely; |x| past 20 is +-1 in float64 either way, so clipping there keeps exp finite."""
+    out = np.clip(x, -20.0, 20.0)
+    out *= 2.0
+    np.exp(out, out=out)
+    out += 1.0
+    np.divide(-2.0, out, out=out)
+    out += 1.0
+    return out
+
+
 # The activations as functions of numpy arrays, for mlp(); training holds the
 # torch modules of the same names.
-ACTIVATIONS = {"tanh": np.tanh, "silu": lambda x: x * (0.5 + 0.5 * np.tanh(0.5 * x))}  # x sigmoid(x), overflow-free
+ACTIVATIONS = {"tanh": tanh, "silu": lambda x: x * (0.5 + 0.5 * np.tanh(0.5 * x))}  # x sigmoid(x), overflow-free
 
 
 def mlp(x, layers, activation):

@@ -10,6 +10,7 @@ from efiln.network import (
     Predictor,
     field_features,
     layer_names,
+    tanh,
 )
 
 
@@ -129,3 +130,14 @@ def test_amortized_head_covers_only_what_it_was_trained_for():
     assert not head.covers(0.05, noise_floor=1e-3) and not head.covers(0.05, depth=True)
     aided = AmortizedPredictor(tensors, arch, unit, MinMax((-2.0,), (-1.0,)), unit, (0.04, 0.11), (0.0, 1.0), True)
     assert aided.covers(0.05, noise_floor=0.5, depth=True) and not aided.covers(0.05, noise_floor=2.0)
+
+
+@pytest.mark.parametrize("dtype, atol", [(np.float64, 2e-15), (np.float32, 4e-7)])
+def test_the_serving_tanh_is_numpys_to_rounding_and_leaves_its_input(dtype, atol):
+    x = np.concatenate([np.linspace(-30, 30, 20_001), [0.0, -0.0, 1e-300, -1e-300, 710.0, -710.0, 3e38]])
+    x = x.astype(dtype)
+    before = x.copy()
+    got = tanh(x)
+    assert got.dtype == dtype and np.isfinite(got).all()
+    np.testing.assert_allclose(got, np.tanh(x), rtol=0, atol=atol)
+    np.testing.assert_array_equal(x, before)
