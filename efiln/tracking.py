@@ -107,6 +107,25 @@ class Reading:
 
 
 @dataclass
+class Readings:
+    """The readings of a run of fixes as arrays, all through one layout, for `TrackFilter.run` to take
+    without a `Reading` a fix: fields (n, 3) in V/m, the noise stated, level and noise_floor (n,), and
+    a measured depth z and z_std (n,) (NaN: none); guard: the bundle's relative guard. A row with no
+    noise stated is not updated on (`Reading.usable`)."""
+
+    layout: Layout
+    fields: np.ndarray
+    level: np.ndarray
+    noise_floor: np.ndarray
+    z: np.ndarray
+    z_std: np.ndarray
+    guard: float = RELATIVE_GUARD
+
+    def __len__(self) -> int:
+        return len(self.fields)
+
+
+@dataclass
 class Estimate:
     """One filtered (or smoothed) fix: the state at time t."""
 
@@ -716,9 +735,12 @@ class TrackFilter:
         time-ordered (t not older than the last). See `run`."""
         return self.run([t], [position], [cov], [reading]).estimates()[0]
 
-    def run(self, times: Sequence[float], positions, covs, readings: Sequence[Reading | None]) -> Filtered:
+    def run(
+        self, times: Sequence[float] | np.ndarray, positions, covs, readings: Sequence[Reading | None] | Readings
+    ) -> Filtered:
         """Feed fixes in time order (times (N,), positions (N, 3), covs (N, 3, 3), the readings they came
-        from or None): each one's estimate and the state after it, as arrays (`Filtered`).
+        from or None, or all of them as `Readings`): each one's estimate and the state after it, as arrays
+        (`Filtered`).
 
         With a reading (its noise stated), a step updates on the reading itself, where it observes every
         direction at the predicted position (`reading_max_std`); elsewhere, at a (re)start, and without
@@ -738,6 +760,8 @@ class TrackFilter:
             bad = int(np.argmax(t[1:] < t[:-1])) + 1
             raise ValueError(f"fix at t={t[bad]} is older than the filter's state at t={t[bad - 1]}")
         r = measurement_covariances(covs, prm.min_std, prm.max_std)
+        if isinstance(readings, Readings):
+            return self._run(t, z, r, readings.layout, _reading_rows(readings))
         parts: list[Filtered] = []
         start = 0
         while start < len(t):  # runs of fixes whose readings share one layout (or have none)
@@ -749,26 +773,15 @@ class TrackFilter:
                         break
                     layout = other
                 stop += 1
-            parts.append(self._run(t[start:stop], z[start:stop], r[start:stop], readings[start:stop], layout))
+            rows = _reading_rows(readings[start:stop])
+            parts.append(self._run(t[start:stop], z[start:stop], r[start:stop], layout, rows))
             start = stop
         return parts[0] if len(parts) == 1 else Filtered.concatenate(parts)
 
-    def _run(self, t, z, r, readings, layout) -> Filtered:
+    def _run(self, t, z, r, layout, rows: tuple[np.ndarray, ...]) -> Filtered:
         s, prm = self.state, self.params
         n, n_models = len(t), len(s.probabilities)
-        # Per fix: whether to update on its reading, and the reading's field, noise, guard and depth (rows of
-        # zeros, and NaN depths, where it has none), gathered in one pass.
-        usable = [r is not None and r.usable for r in readings]
-        none = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, math.nan, math.nan)
-        rows = np.array(
-            [(*r.field, r.level, r.noise_floor, r.guard, r.z, r.z_std) if u else none
-             for r, u in zip(readings, usable, strict=True)],
-            dtype=np.float64,
-        ).reshape(n, 8)  # fmt: skip
-        use = np.array(usable, dtype=np.bool_)
-        fields, noise, guard = rows[:, 0:3].copy(), rows[:, 3:5].copy(), rows[:, 5].copy()
-        depth = rows[:, 6:8].copy()
-        depth[~np.isfinite(depth[:, 0])] = np.nan  # a depth is its z; no z, no std either
+        use, fields, noise, guard, depth = rows
         sources = (layout.positions, layout.coefficients) if layout is not None else (_NO_SOURCES, _ZERO1)
         settings = np.array(
             [*prm.noises, prm.quiet_sojourn_s, prm.manoeuvre_sojourn_s, prm.initial_speed_std, prm.gate,
@@ -836,6 +849,31 @@ class Filtered:
 
 def _layout_of(reading: Reading | None) -> Layout | None:
     return None if reading is None or not reading.usable else reading.layout
+
+
+NO_READING = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, math.nan, math.nan)
+
+
+def _reading_rows(readings: Sequence[Reading | None] | Readings) -> tuple[np.ndarray, ...]:
+    """What the compiled loop takes of a run's readings: whether to update on each (n,), and its field
+    (n, 3), noise [level, floor] (n, 2), guard (n,) and depth [z, z_std] (n, 2); zeros, and NaN depths,
+    where a fix has no usable reading."""
+    if isinstance(readings, Readings):
+        use = (readings.level > 0) | (readings.noise_floor > 0)
+        guard = np.full(len(readings), readings.guard)
+        columns = (readings.fields, readings.level, readings.noise_floor, guard, readings.z, readings.z_std)
+        rows = np.column_stack(columns).astype(np.float64)
+        rows[~use] = NO_READING
+    else:
+        usable = [r if r is not None and r.usable else None for r in readings]
+        rows = np.array(
+            [NO_READING if r is None else (*r.field, r.level, r.noise_floor, r.guard, r.z, r.z_std) for r in usable],
+            dtype=np.float64,
+        ).reshape(len(readings), 8)
+        use = np.array([r is not None for r in usable], dtype=np.bool_)
+    depth = rows[:, 6:8].copy()
+    depth[~np.isfinite(depth[:, 0])] = np.nan  # a depth is its z; no z, no std either
+    return use, rows[:, 0:3].copy(), rows[:, 3:5].copy(), rows[:, 5].copy(), depth
 
 
 def warm(layout: Layout) -> None:

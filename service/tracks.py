@@ -34,7 +34,7 @@ from efiln.service.registry import Served
 from efiln.service.settings import Settings
 from efiln.service.store import Batch, History, Plan, Store
 from efiln.solver import DEFAULT_Z_STD, Localizer
-from efiln.tracking import Estimate, Filtered, FilterParams, Reading, TrackFilter, TrackState, smooth
+from efiln.tracking import Estimate, Filtered, FilterParams, Reading, Readings, TrackFilter, TrackState, smooth
 from efiln.uncertainty import fisher_covariance
 
 # How far past a page's last fix the smoother reads ahead, s of track time. The smoothed
@@ -152,23 +152,33 @@ def _smoothed(filtered: Fix, e: Estimate) -> Fix:
     )
 
 
-def filtered_fixes(inputs: Sequence[Fix], run: Filtered, estimates: list[Estimate], misses: list[float]) -> list[Fix]:
-    """The filter's estimate at each raw fix of `inputs` as a filtered Fix, with the state after it, packed."""
+def filtered_fixes(inputs: Sequence[Fix], run: Filtered, misses: list[float]) -> list[Fix]:
+    """The filter's estimate at each raw fix of `inputs` as a filtered Fix, with the state after it, packed
+    (what `run.estimates()` holds, read from its arrays at once)."""
+    sd = run.std()
     return [
-        Fix("filtered", e.t, e.position, e.std, miss, raw.in_domain, e.flags, raw.model, e.velocity,
-            e.velocity_std, 0, e.cov, e.mode_probability, None, state)
-        for raw, e, miss, state in zip(inputs, estimates, misses, run.states(), strict=True)
+        Fix("filtered", t, mean[:3], s[:3], miss, raw.in_domain, flags, raw.model, mean[3:], s[3:], 0, cov, mode,
+            None, state)
+        for raw, t, mean, s, flags, cov, mode, miss, state in zip(
+            inputs, run.t.tolist(), run.mean.tolist(), sd.tolist(), run.named_flags(), run.cov[:, :3, :3].tolist(),
+            run.mode_probability.tolist(), misses, run.states(), strict=True,
+        )
     ]  # fmt: skip
 
 
 @dataclass
 class Localized:
-    """One batch localized, before its transaction: its raw fixes in time order, repeats left out."""
+    """One batch localized, before its transaction: its raw fixes in time order, repeats left out, and
+    what they hold as arrays, row for row (for the filter to take a batch that is all new in one go)."""
 
     served: Served
     raw: list[Fix]
     item: dict[int, int]  # id(raw fix) -> its item in the request
     repeats: list[dict]  # readings whose time the batch repeats, skipped
+    t: np.ndarray  # (n,)
+    positions: np.ndarray  # (n, 3)
+    cov: np.ndarray  # (n, 3, 3)
+    readings: Readings
 
 
 def localize(
@@ -205,7 +215,9 @@ def localize(
     stated[:, 3] = np.nan if depth_std is None else depth_std
     raw = raw_fixes(t_sorted.tolist(), fixes, served.model, cov, m_sorted, stated)
     item = {id(fix): int(i) for fix, i in zip(raw, order.tolist(), strict=True)}  # the request's own numbering
-    return Localized(served, raw, item, repeats)
+    level, floor, z_stated, z_std_stated = stated.T
+    readings = Readings(served.localizer.layout, m_sorted, level, floor, z_stated, z_std_stated, served.localizer.floor)
+    return Localized(served, raw, item, repeats, t_sorted, fixes.positions, cov, readings)
 
 
 @dataclass
@@ -267,20 +279,23 @@ def recording(
             again = [fix for fix in rerun.raw if "late" not in fix.flags]
             inputs = sorted(again + [f for f in fresh if "late" not in f.flags], key=lambda f: f.t)
         track = TrackFilter(params, state)
-        run = track.run(
-            [f.t for f in inputs],
-            [f.position for f in inputs],
-            [f.cov for f in inputs],
-            [reading_of(f, bundle) for f in inputs],
-        )
-        estimates = run.estimates()
-        misses = residuals(inputs, [e.position for e in estimates], bundle)
+        if rerun is None and len(inputs) == len(raw):  # the batch, all of it new (as a fleet posts): its arrays
+            run = track.run(localized.t, localized.positions, localized.cov, localized.readings)
+            misses = served.localizer.misfit(run.mean[:, :3], localized.readings.fields).tolist()
+        else:  # fix by fix: a rerun takes stored fixes, maybe of other bundles
+            run = track.run(
+                [f.t for f in inputs],
+                [f.position for f in inputs],
+                [f.cov for f in inputs],
+                [reading_of(f, bundle) for f in inputs],
+            )
+            misses = residuals(inputs, run.mean[:, :3].tolist(), bundle)
         for fix, miss in zip(inputs, misses, strict=True):
             if not math.isfinite(miss):  # found by fuzzing: a reading of ~1e-150 V/m
                 if id(fix) not in item:
                     continue  # a stored fix's: it was finite when stored, so the bundle changed; keep it
                 raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
-        filtered = filtered_fixes(inputs, run, estimates, misses)
+        filtered = filtered_fixes(inputs, run, misses)
         return Batch(fresh, filtered, track.state.to_dict(), None if rerun is None else rerun.after)
 
     def ingested(batch: Batch) -> Ingested:

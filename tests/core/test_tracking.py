@@ -432,3 +432,24 @@ def test_measurement_covariances_clamp_exactly_the_rows_an_eigendecomposition_wo
         r[clamp] = _symmetric((v[clamp] * np.clip(w[clamp], floor, ceiling)[:, None, :]) @ np.swapaxes(v[clamp], 1, 2))
         assert clamp.any() and not clamp.all()
         np.testing.assert_array_equal(measurement_covariances(covs.tolist(), min_std, max_std), r)
+
+
+def test_readings_as_arrays_filter_as_reading_by_reading():
+    """`Readings` (what ingest passes for a batch that is all new) against a `Reading` a fix, the same
+    run to the bit: some rows with no noise stated (updated on the fix), some with a depth."""
+    from efiln.tracking import Reading, Readings
+
+    layout, t, _, readings, z, fixes, covs = reading_run(trajectories.spiral, depth_std=0.3, count=150)
+    n = len(t)
+    level = np.where(np.arange(n) % 7 == 3, 0.0, 0.05)
+    floor = np.zeros(n)
+    depth = np.where(np.arange(n) % 3 == 0, z, np.nan)
+    depth_std = np.where(np.isfinite(depth), 0.3, np.nan)
+    one_by_one = [
+        Reading(layout, readings[i].tolist(), level[i], floor[i], depth[i], depth_std[i], 1e-3) for i in range(n)
+    ]
+    as_arrays = Readings(layout, readings, level, floor, depth, depth_std, 1e-3)
+    a = TrackFilter(FilterParams()).run(t.tolist(), fixes.tolist(), covs.tolist(), one_by_one)
+    b = TrackFilter(FilterParams()).run(t, fixes, covs, as_arrays)
+    for name in ("t", "mean", "cov", "mode_probability", "flags", "packed"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
