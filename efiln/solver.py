@@ -168,6 +168,9 @@ class Fixes:
     answerable: np.ndarray  # (N,) bool: position, std and residual all finite in float64
     valid: np.ndarray  # (N,) bool: `valid(in_domain, flags, std, max_std)`, the Localizer's max_std
     posterior: list[str]  # the path each answer took, one of POSTERIOR_PATHS (shared strings)
+    # (N, 3, 3) or None: a covariance with the Cramer-Rao shape at each answer, at any positive scale, where
+    # the path computed one there anyway (the amortized head's, with no floor nor depth); NaN rows where not
+    crb_shape: np.ndarray | None = None
 
     def rows(self, start: int, end: int) -> Fixes:
         return Fixes(
@@ -179,12 +182,15 @@ class Fixes:
             self.answerable[start:end],
             self.valid[start:end],
             self.posterior[start:end],
+            None if self.crb_shape is None else self.crb_shape[start:end],
         )
 
     def put(self, index: np.ndarray, other: Fixes) -> None:
         """Overwrite the rows `index` (ascending row numbers) with `other`'s, in order."""
         for name in ("positions", "std", "residual", "in_domain", "answerable", "valid"):
             getattr(self, name)[index] = getattr(other, name)
+        if self.crb_shape is not None:
+            self.crb_shape[index] = np.nan if other.crb_shape is None else other.crb_shape
         for row, flags, path in zip(index.tolist(), other.flags, other.posterior, strict=True):
             self.flags[row], self.posterior[row] = flags, path
 
@@ -294,6 +300,7 @@ class Localizer:
         std = noise * np.sqrt(diagonal(cov))
         converged = np.ones(m.shape[1], dtype=bool)
         fixes = self._fixes(p, std, relative_miss(e, m), cov, converged, m, noise, 0.0, None, [AMORTIZED] * m.shape[1])
+        fixes.crb_shape = np.moveaxis(cov, -1, 0).copy()  # per unit noise, at the answer
         rejected = np.flatnonzero(~(chi2 <= CHI2_GATE) | ~fixes.answerable)
         if rejected.size:
             fixes.put(rejected, self._localize(readings[rejected], True, noise, 0.0, None))

@@ -79,6 +79,7 @@ def fix_covariance(
     noise: float,
     noise_floor: float = 0.0,
     z_std: np.ndarray | None = None,
+    crb_shape: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each fix's 3x3 covariance (N, 3, 3): the Cramer-Rao covariance's correlations at the fix, scaled to
     the fix's own std (cov_ij = corr_ij std_i std_j).
@@ -88,17 +89,26 @@ def fix_covariance(
     azimuth, correlated in x and y), and the CRB at the fix, with the request's noise, floor and depth, has
     that shape. Its own scale is the linearization's, which overstates a direction the domain cuts off
     (~1e3 m on the midplane) and ignores the posterior; so the shape is the CRB's and the size the answer's.
-    z_std (N,): a measured depth's std where a row has one, NaN where not.
+    z_std (N,): a measured depth's std where a row has one, NaN where not. crb_shape: the solver's
+    `Fixes.crb_shape`, used where it has a row (it has none with a floor or a depth); the rest is computed.
     """
+    crb = np.full((len(positions), 3, 3), np.nan)
+    if crb_shape is not None and noise_floor == 0 and z_std is None:
+        crb[:] = crb_shape
+    todo = ~np.isfinite(crb).all(axis=(1, 2))
     information = None if z_std is None else np.where(np.isfinite(z_std), 1.0 / (z_std * z_std), 0.0)
     with np.errstate(all="ignore"):
-        crb = fisher_covariance(
-            localizer.layout, np.ascontiguousarray(positions.T), noise, localizer.floor, noise_floor, information
-        )  # (3, 3, N), any positive scale: only its correlations are kept
-        scale = np.sqrt(np.einsum("iin->in", crb))  # (3, N)
-        corr = crb / (scale[:, None, :] * scale[None, :, :])
-    corr = np.where(np.isfinite(corr), corr, np.eye(3)[:, :, None])  # a degenerate row: uncorrelated
-    return np.ascontiguousarray(np.transpose(corr, (2, 0, 1))) * std[:, :, None] * std[:, None, :]
+        if todo.any():
+            rows = np.ascontiguousarray(positions[todo].T)
+            crb[todo] = np.moveaxis(
+                fisher_covariance(localizer.layout, rows, noise, localizer.floor, noise_floor,
+                                  None if information is None else information[todo]),
+                -1, 0,
+            )  # fmt: skip
+        scale = np.sqrt(np.einsum("nii->ni", crb))  # (N, 3); any positive scale: only the correlations are kept
+        corr = crb / (scale[:, :, None] * scale[:, None, :])
+    corr = np.where(np.isfinite(corr), corr, np.eye(3))  # a degenerate row: uncorrelated
+    return corr * std[:, :, None] * std[:, None, :]
 
 
 def residuals(fixes: Sequence[Fix], positions: Sequence[list[float]], localizer_for: LocalizerFor) -> list[float]:
@@ -208,7 +218,7 @@ def localize(
     depth_std = None
     if z_sorted is not None:
         depth_std = np.where(np.isfinite(z_sorted), DEFAULT_Z_STD if std_sorted is None else std_sorted, np.nan)
-    cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std)
+    cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std, fixes.crb_shape)
     stated = np.empty((len(t_sorted), 4))
     stated[:, 0], stated[:, 1] = noise, noise_floor
     stated[:, 2] = np.nan if z_sorted is None else z_sorted

@@ -229,3 +229,32 @@ async def test_a_batch_planned_on_the_event_loop_or_in_a_thread_gets_the_same_an
         tracks.append((answers, stored))
     assert tracks[0] == tracks[1]
     assert [f["seq"] for f in tracks[0][1]] == [s for i in range(3) for s in range(40 * i + 21, 40 * i + 41)]
+
+
+def test_a_fixs_covariance_reuses_the_amortized_heads_crb_shape_and_computes_the_rest():
+    """The amortized path hands its Cramer-Rao covariance per unit noise (`Fixes.crb_shape`); the
+    fix's covariance from it is the one computed afresh, to rounding; rows without it are computed."""
+    from efiln.bundle import load_bundle
+    from efiln.service.tracks import fix_covariance
+    from efiln.solver import Localizer
+    from tests.conftest import ROOT
+
+    localizer = Localizer.from_bundle(load_bundle(ROOT / "models" / "efiln" / "3"))
+    rng = np.random.default_rng(5)
+    readings = physics.add_noise(physics.field(localizer.layout, localizer.domain.sample(300, rng)), 0.05, rng)
+    fixes = localizer.localize(readings, True, 0.05)
+    assert fixes.crb_shape is not None and set(fixes.posterior) >= {"amortized"}
+    shape = fixes.crb_shape.copy()
+    shape[::7] = np.nan  # as for rows the sampler answered
+    fresh = fix_covariance(localizer, fixes.positions, fixes.std, 0.05)
+    for given in (fixes.crb_shape, shape):
+        reused = fix_covariance(localizer, fixes.positions, fixes.std, 0.05, crb_shape=given)
+        np.testing.assert_allclose(reused, fresh, rtol=1e-9, atol=1e-12 * np.abs(fresh).max())
+    np.testing.assert_array_equal(fix_covariance(localizer, fixes.positions, fixes.std, 0.05, crb_shape=shape)[::7],
+                                  fresh[::7])  # fmt: skip
+    # with a floor or a depth the shape is not the head's: computed afresh
+    depth = np.full(len(readings), 0.5)
+    np.testing.assert_array_equal(
+        fix_covariance(localizer, fixes.positions, fixes.std, 0.05, 0.0, depth, fixes.crb_shape),
+        fix_covariance(localizer, fixes.positions, fixes.std, 0.05, 0.0, depth),
+    )
