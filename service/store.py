@@ -239,7 +239,8 @@ def _sqlite_pragmas(engine: Engine) -> None:
     def on_begin(conn):
         # A writer takes the write lock up front, so two writers never both
         # read a filter state and then race to write it back.
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN")
+        # (on the driver itself, as the ingest's statements: exec_driver_sql costs ~25 us more a transaction)
+        _execute(conn, "BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN", ())
 
 
 class Store:
@@ -349,13 +350,17 @@ class Store:
                     if len(group) == 1:  # alone, it needs no savepoint: what it raises rolls back the whole
                         write.result = write.work(conn)
                         continue
+                    # A savepoint a write, on the driver (SQLAlchemy's begin_nested costs ~0.13 ms a write,
+                    # holding the GIL the event loop waits for).
+                    _execute(conn, "SAVEPOINT efiln_write", ())
                     try:
-                        with conn.begin_nested():
-                            write.result = write.work(conn)
+                        write.result = write.work(conn)
                     except UNAVAILABLE:
                         raise
                     except Exception as exc:  # the write's own fault: its savepoint is rolled back
+                        _execute(conn, "ROLLBACK TO efiln_write", ())
                         write.error = exc
+                    _execute(conn, "RELEASE efiln_write", ())
             committed = True
         except UNAVAILABLE as exc:  # unreachable, locked past the timeout, or the commit failed
             self._fail(group, self._unavailable(exc))
