@@ -428,7 +428,7 @@ class Store:
         raw_count, filter_state, last_raw, last_seq = head
         # One range query finds any time of the batch already stored.
         stored_times = {t for (t,) in _execute(conn, sql.stored_times, (target_id, first_t, last_t))}
-        state = json.loads(filter_state) if filter_state else None
+        state = _state_from_json(filter_state) if filter_state else None
         batch = plan(History(conn, target_id, state, stored_times))
         now = time.time()
         # Sequence numbers are the target's own, handed out from its stored last_seq (which the write checks).
@@ -449,7 +449,7 @@ class Store:
             newest_raw = None  # an older reading: the stored newest stays
         update = (
             raw_count + len(batch.raw),
-            json.dumps(batch.filter_state),  # floats by repr: they load back exactly
+            _state_json(batch.filter_state),
             newest_filtered,
             None if newest_raw is None else orjson.dumps(newest_raw.to_json()).decode(),
             last_seq + len(written),
@@ -626,6 +626,20 @@ def _row(target_id: str, fix: Fix, now: float) -> tuple:
         target_id, "raw", fix.seq, fix.t, x, y, z, sx, sy, sz, fix.residual, fix.in_domain, ",".join(fix.flags),
         fix.model, now, cov, ex, ey, ez, noise, floor, depth, depth_std,
     )  # fmt: skip
+
+
+def _state_json(state: dict[str, Any]) -> str:
+    """A filter state as JSON that loads back exactly: orjson's (shortest round-trip floats, as repr), and
+    json's where orjson wrote a null, which a None or a non-finite float both give (json writes NaN)."""
+    text = orjson.dumps(state).decode()
+    return json.dumps(state) if "null" in text else text
+
+
+def _state_from_json(text: str) -> dict[str, Any]:
+    try:
+        return orjson.loads(text)
+    except orjson.JSONDecodeError:  # a NaN or an Infinity, which json writes and orjson does not read
+        return json.loads(text)
 
 
 def _fix(row) -> Fix:

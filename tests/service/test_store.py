@@ -258,3 +258,24 @@ def test_a_batch_planned_ahead_is_planned_again_if_another_writer_came_between(s
     assert batch.raw == []  # all three already stored: skipped
     fixes, cursor = store.track("t", "raw", 0, None, None, 100)
     assert cursor == 6 and [(f.seq, f.t) for f in fixes] == [(i + 1, t) for i, t in enumerate([0, 1, 2, 10, 11, 12])]
+
+
+def test_a_filter_state_is_stored_as_json_that_loads_back_exactly():
+    import json
+    import math
+
+    import numpy as np
+
+    from efiln.service.store import _state_from_json, _state_json
+    from efiln.tracking import TrackState
+
+    rng = np.random.default_rng(3)
+    state = TrackState(1765600000.1, rng.standard_normal((2, 6)) * 1e-7, rng.standard_normal((2, 6, 6)) * 1e5,
+                       np.array([0.3, 0.7]), 2, ("gated",)).to_dict()  # fmt: skip
+    text = _state_json(state)
+    assert text != json.dumps(state) and _state_from_json(text) == state  # orjson's, exact
+    odd = {"t": None, "x": [math.nan, math.inf, 0.1]}
+    text = _state_json(odd)
+    assert text == json.dumps(odd)  # a None or a non-finite float: json's, which keeps them
+    back = _state_from_json(text)
+    assert back["t"] is None and math.isnan(back["x"][0]) and back["x"][1:] == [math.inf, 0.1]
