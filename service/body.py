@@ -144,11 +144,14 @@ def timed_vectors(
     """body[key] as a list of {"t": seconds, vector_key: [a, b, c]} (and any of `optional`):
     (N,) times and (N, 3) vectors."""
     value = _rows(body, key, max_rows, f'{{"t": ..., "{vector_key}": [x, y, z]}} objects')
-    expected = {"t", vector_key}
-    for i, item in enumerate(value):
-        if not isinstance(item, dict) or not expected <= item.keys() <= expected | optional:
-            also = f" (and optionally {', '.join(map(repr, sorted(optional)))})" if optional else ""
-            raise ApiError(422, f"{key!r} item {i} must be an object with the keys 't' and {vector_key!r}{also}")
+    expected, allowed = {"t", vector_key}, {"t", vector_key} | optional
+    # Judged once for each set of keys the items have (a fleet's batch has one or two), item by item only
+    # to name the first one refused.
+    if set(map(type, value)) != {dict} or not all(expected <= keys <= allowed for keys in set(map(frozenset, value))):
+        for i, item in enumerate(value):
+            if not isinstance(item, dict) or not expected <= item.keys() <= allowed:
+                also = f" (and optionally {', '.join(map(repr, sorted(optional)))})" if optional else ""
+                raise ApiError(422, f"{key!r} item {i} must be an object with the keys 't' and {vector_key!r}{also}")
     times = [item["t"] for item in value]
     kinds = set(map(type, times))
     if not kinds <= NUMBER_TYPES:

@@ -63,7 +63,7 @@ AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may c
 
 def reading_depths(readings: list[dict], site) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Each reading's own z or depth (NaN where it has none) and std; (None, None) when none has one."""
-    if not any(AIDING & item.keys() for item in readings):
+    if AIDING.isdisjoint(set().union(*readings)):  # every key of every reading, in one pass
         return None, None
     z, std = np.full(len(readings), np.nan), np.full(len(readings), DEFAULT_Z_STD)
     for i, item in enumerate(readings):

@@ -138,6 +138,14 @@ async def test_concurrent_batches_of_one_target_are_serialized(make_client, stor
     [
         ({"readings": []}, 422, "non-empty"),
         ({"readings": [{"t": 1.0}]}, 422, "with the keys 't' and 'field'"),
+        # the first item refused is named, whatever the others hold
+        ({"readings": [{"t": 1.0, "field": [1, 2, 3]}, [1, 2], {"t": 2.0}]}, 422, "'readings' item 1 must be"),
+        (
+            {"readings": [{"t": 1.0, "field": [1, 2, 3]}, {"t": 2.0, "field": [1, 2, 3], "zz": 1}]},
+            422,
+            "'readings' item 1 must be an object with the keys 't' and 'field' (and optionally",
+        ),  # fmt: skip
+        ({"readings": [{"t": 1.0, "field": [1, 2, 3], "z": 1.0, "depth": 2.0}]}, 422, "item 0: give 'z'"),
         ({"readings": [{"t": "now", "field": [1, 2, 3]}]}, 422, "must be a number"),
         ({"readings": [{"t": 1.0, "field": [1, 2]}]}, 422, "3 numbers"),
         ({"readings": [{"t": 1.0, "field": [0, 0, 0]}]}, 422, "zero field"),
