@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -81,21 +82,21 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
     out = [fix.to_json() for fix in fixes]
     if not fixes:
         return out
+    n = len(fixes)
     ok = valid(
-        np.fromiter((f.in_domain for f in fixes), dtype=bool, count=len(fixes)),
+        np.array([f.in_domain for f in fixes], dtype=bool),
         [f.flags for f in fixes],
-        np.array([f.std for f in fixes], dtype=np.float64),
+        np.fromiter(chain.from_iterable([f.std for f in fixes]), dtype=np.float64, count=3 * n).reshape(n, 3),
         settings.valid_max_std,
     )
     for answer, is_valid in zip(out, ok.tolist(), strict=True):
         answer["valid"] = is_valid
-    by_model: dict[str, list[int]] = {}
-    for i, fix in enumerate(fixes):
-        by_model.setdefault(fix.model.rpartition("@")[0] or fix.model, []).append(i)
-    for name, rows in by_model.items():
-        site = settings.site_for(name)
+    # A page holds a model or two: their sites looked up once (most have none: no geo at all).
+    sites = {model: settings.site_for(model.rpartition("@")[0] or model) for model in {f.model for f in fixes}}
+    for model, site in sites.items():
         if site is None:
             continue
+        rows = [i for i, fix in enumerate(fixes) if fix.model == model]
         geo = site.to_geodetic(np.array([fixes[i].position for i in rows], dtype=np.float64))
         for i, (lat, lon, depth) in zip(rows, geo.tolist(), strict=True):
             out[i]["geo"] = {"lat": lat, "lon": lon, "depth": depth}
