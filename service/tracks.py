@@ -164,14 +164,14 @@ def _smoothed(filtered: Fix, e: Estimate) -> Fix:
 
 def filtered_fixes(inputs: Sequence[Fix], run: Filtered, misses: list[float]) -> list[Fix]:
     """The filter's estimate at each raw fix of `inputs` as a filtered Fix, with the state after it, packed
-    (what `run.estimates()` holds, read from its arrays at once)."""
+    (what `run.estimates()` holds, each part read from the run's arrays at once)."""
     sd = run.std()
     return [
-        Fix("filtered", t, mean[:3], s[:3], miss, raw.in_domain, flags, raw.model, mean[3:], s[3:], 0, cov, mode,
-            None, state)
-        for raw, t, mean, s, flags, cov, mode, miss, state in zip(
-            inputs, run.t.tolist(), run.mean.tolist(), sd.tolist(), run.named_flags(), run.cov[:, :3, :3].tolist(),
-            run.mode_probability.tolist(), misses, run.states(), strict=True,
+        Fix("filtered", t, p, s, miss, raw.in_domain, flags, raw.model, v, sv, 0, cov, mode, None, state)
+        for raw, t, p, s, v, sv, flags, cov, mode, miss, state in zip(
+            inputs, run.t.tolist(), run.mean[:, :3].tolist(), sd[:, :3].tolist(), run.mean[:, 3:].tolist(),
+            sd[:, 3:].tolist(), run.named_flags(), run.cov[:, :3, :3].tolist(), run.mode_probability.tolist(),
+            misses, run.states(), strict=True,
         )
     ]  # fmt: skip
 

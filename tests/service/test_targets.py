@@ -266,3 +266,31 @@ def test_a_fixs_covariance_reuses_the_amortized_heads_crb_shape_and_computes_the
         fix_covariance(localizer, fixes.positions, fixes.std, 0.05, 0.0, depth, fixes.crb_shape),
         fix_covariance(localizer, fixes.positions, fixes.std, 0.05, 0.0, depth),
     )
+
+
+def test_filtered_fixes_hold_what_the_runs_estimates_hold():
+    """`filtered_fixes` reads the run's arrays at once; `Filtered.estimates` (what `TrackFilter.update`
+    answers) builds an Estimate a fix: the same values, to the bit."""
+    from efiln.service.fixes import Fix
+    from efiln.service.tracks import filtered_fixes
+    from efiln.tracking import FilterParams, TrackFilter
+
+    t, truth = flight(60)
+    rng = np.random.default_rng(2)
+    positions = truth + rng.normal(0, 0.5, truth.shape)
+    covs = np.repeat(np.eye(3)[None] * 0.25, len(t), axis=0)
+    run = TrackFilter(FilterParams()).run(t, positions, covs, [None] * len(t))
+    inputs = [
+        Fix("raw", float(ti), p, [0.5] * 3, 0.0, True, (), "efiln@3")
+        for ti, p in zip(t, positions.tolist(), strict=True)
+    ]
+    misses = [0.001 * i for i in range(len(t))]
+    for fix, e, miss, state in zip(
+        filtered_fixes(inputs, run, misses), run.estimates(), misses, run.states(), strict=True
+    ):
+        assert (fix.t, fix.position, fix.std, fix.velocity, fix.velocity_std) == (
+            e.t, e.position, e.std, e.velocity, e.velocity_std
+        )  # fmt: skip
+        assert (fix.flags, fix.cov, fix.mode_probability, fix.residual, fix.state) == (
+            e.flags, e.cov, e.mode_probability, miss, state
+        )  # fmt: skip
