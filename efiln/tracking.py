@@ -694,9 +694,8 @@ def measurement_covariances(covs, min_std: float, max_std: float = math.inf) -> 
     # 3x3s costs several times the whole test. A row passes when r - floor I and ceiling I - r are
     # clearly positive definite (a margin of CLAMP_MARGIN over the bound, far above the rounding of
     # the minors); one near a bound goes to eigh and is clamped, or not, exactly as eigh says.
-    maybe = ~(
-        _positive_definite(r, floor * (1 + CLAMP_MARGIN)) & _positive_definite(r, ceiling * (1 - CLAMP_MARGIN), -1)
-    )
+    maybe = np.empty(len(r), dtype=np.bool_)
+    _near_bounds(r, floor * (1 + CLAMP_MARGIN), ceiling * (1 - CLAMP_MARGIN), maybe)
     if maybe.any():
         rows = np.flatnonzero(maybe)
         w, v = np.linalg.eigh(r[rows])
@@ -710,14 +709,24 @@ def measurement_covariances(covs, min_std: float, max_std: float = math.inf) -> 
 CLAMP_MARGIN = 1e-6
 
 
-def _positive_definite(r: np.ndarray, shift: float, sign: float = 1.0) -> np.ndarray:
-    """(N,) whether sign (r - shift I) is positive definite, by its leading minors (Sylvester); an infinite
-    shift (no ceiling) holds for every row."""
-    if math.isinf(shift):
-        return np.full(len(r), sign * shift < 0)
-    a = sign * (r - shift * np.eye(3))
-    m1, m2 = a[:, 0, 0], a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
-    return (m1 > 0) & (m2 > 0) & (np.linalg.det(a) > 0)
+@compiled
+def _near_bounds(r, low, high, out):
+    """out[n]: whether row n of r (N, 3, 3) may have an eigenvalue under `low` or over `high`: it does not
+    when r - low I and high I - r are both positive definite, by their leading minors (Sylvester); an
+    infinite `high` (no ceiling) bounds nothing. One pass, compiled: in numpy the two tests took ten
+    array operations (a batch's determinants among them), several times this."""
+    for n in range(r.shape[0]):
+        out[n] = not (_minors_positive(r[n], low, 1.0) and (np.isinf(high) or _minors_positive(r[n], high, -1.0)))
+
+
+@compiled
+def _minors_positive(m, shift, sign):
+    """Whether sign (m - shift I) has positive leading minors (1x1, 2x2 and its determinant)."""
+    a00, a01, a02 = sign * (m[0, 0] - shift), sign * m[0, 1], sign * m[0, 2]
+    a10, a11, a12 = sign * m[1, 0], sign * (m[1, 1] - shift), sign * m[1, 2]
+    a20, a21, a22 = sign * m[2, 0], sign * m[2, 1], sign * (m[2, 2] - shift)
+    det = a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20) + a02 * (a10 * a21 - a11 * a20)
+    return a00 > 0 and a00 * a11 - a01 * a10 > 0 and det > 0
 
 
 # --- The filter -----------------------------------------------------------------------
