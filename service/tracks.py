@@ -183,7 +183,7 @@ class Localized:
 
     served: Served
     raw: list[Fix]
-    item: dict[int, int]  # id(raw fix) -> its item in the request
+    order: list[int]  # each raw fix's item in the request (the request's own numbering)
     repeats: list[dict]  # readings whose time the batch repeats, skipped
     t: np.ndarray  # (n,)
     positions: np.ndarray  # (n, 3)
@@ -224,10 +224,9 @@ def localize(
     stated[:, 2] = np.nan if z_sorted is None else z_sorted
     stated[:, 3] = np.nan if depth_std is None else depth_std
     raw = raw_fixes(t_sorted.tolist(), fixes, served.model, cov, m_sorted, stated)
-    item = {id(fix): int(i) for fix, i in zip(raw, order.tolist(), strict=True)}  # the request's own numbering
     level, floor, z_stated, z_std_stated = stated.T
     readings = Readings(served.localizer.layout, m_sorted, level, floor, z_stated, z_std_stated, served.localizer.floor)
-    return Localized(served, raw, item, repeats, t_sorted, fixes.positions, cov, readings)
+    return Localized(served, raw, order.tolist(), repeats, t_sorted, fixes.positions, cov, readings)
 
 
 @dataclass
@@ -251,7 +250,7 @@ def recording(
 ) -> Recording:
     """How a localized batch is filtered onto the target's track and stored, raw and filtered fixes in one
     write (see Recording)."""
-    served, raw, item = localized.served, localized.raw, localized.item
+    served, raw = localized.served, localized.raw
     stored: list[dict] = []  # readings whose time is already stored (a resent batch)
 
     @functools.cache  # one resolution per model a batch: a rerun asks for each of its fixes
@@ -300,11 +299,13 @@ def recording(
                 [reading_of(f, bundle) for f in inputs],
             )
             misses = residuals(inputs, run.mean[:, :3].tolist(), bundle)
-        for fix, miss in zip(inputs, misses, strict=True):
-            if not math.isfinite(miss):  # found by fuzzing: a reading of ~1e-150 V/m
-                if id(fix) not in item:
-                    continue  # a stored fix's: it was finite when stored, so the bundle changed; keep it
-                raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
+        if not all(map(math.isfinite, misses)):  # found by fuzzing: a reading of ~1e-150 V/m
+            item = {id(fix): i for fix, i in zip(raw, localized.order, strict=True)}
+            for fix, miss in zip(inputs, misses, strict=True):
+                if not math.isfinite(miss):
+                    if id(fix) not in item:
+                        continue  # a stored fix's: it was finite when stored, so the bundle changed; keep it
+                    raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
         filtered = filtered_fixes(inputs, run, misses)
         return Batch(fresh, filtered, track.state.to_dict(), None if rerun is None else rerun.after)
 

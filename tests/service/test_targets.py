@@ -294,3 +294,14 @@ def test_filtered_fixes_hold_what_the_runs_estimates_hold():
         assert (fix.flags, fix.cov, fix.mode_probability, fix.residual, fix.state) == (
             e.flags, e.cov, e.mode_probability, miss, state
         )  # fmt: skip
+
+
+async def test_a_reading_without_a_finite_residual_names_its_item_on_a_stored_target_too(client):
+    """Planned ahead (the target is stored), the bad reading is named by its item in the request."""
+    t, truth = flight(20)
+    assert (await client.post("/v1/targets/a/fixes", json=batch(t, truth))).status_code == 201
+    good = batch(t + 10, truth)["readings"][:2]
+    bad = {"field": [0.0, -3.8786867283955927e-208, -2.8086504273672695e-151], "t": float(t[-1] + 1)}
+    r = await client.post("/v1/targets/a/fixes", json={"readings": [*good, bad], "noise": 0.05})
+    assert r.status_code == 422 and "'readings' item 2 has no finite" in r.json()["detail"], r.json()
+    assert (await client.get("/v1/targets")).json()["targets"][0]["count"] == 20
