@@ -11,7 +11,8 @@ back after. Beside a thread running Python, taking it back waits (up to the
 switch interval, 5 ms): per row with `executemany`, once per statement with one
 insert of many rows. And it binds a None (like a bool or bytes) only after
 looking for an adapter for its type, holding the GIL: the store's insert writes
-the columns a kind of fix never has as NULL literals instead. All three write
+the columns a kind of fix never has, and a raw fix's missing depth, as NULL
+literals instead, in_domain as 0 or 1, and a packed state as a bytearray. All three write
 the same 200 rows (a batch of 100 readings: raw and filtered fixes, the store's
 own columns and widths) into the store's own schema, committing each batch,
 side by side in one run.
@@ -20,6 +21,7 @@ side by side in one run.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sqlite3
 import statistics
@@ -34,13 +36,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from efiln.service.fixes import Fix  # noqa: E402
-from efiln.service.store import FILTERED_COLUMNS, RAW_COLUMNS, ROW_COLUMNS, Store, _driver_sql, _row  # noqa: E402
+from efiln.service.store import ROW_COLUMNS, SHAPES, Store, _driver_sql, _row  # noqa: E402
 
 ROWS = 200
 NAN = float("nan")
 
 
-def batch(k: int, rng: np.random.Generator) -> list[tuple]:
+def batch(k: int, rng: np.random.Generator) -> list[tuple[str, tuple]]:
     """Target t{k % 8}'s batch k: 100 raw fixes and 100 filtered, as `_row` lays them out for the store's insert."""
     out = []
     for i in range(ROWS):
@@ -52,7 +54,7 @@ def batch(k: int, rng: np.random.Generator) -> list[tuple]:
                   k * ROWS + i + 1, cov, None if raw else 0.1, rng.normal(size=3).tolist() if raw else None,
                   None if raw else os.urandom(712), [0.05, 0.0, NAN, NAN] if raw else None)  # fmt: skip
         out.append(_row(f"t{k % 8}", fix, time.time()))
-    return out
+    return out  # (shape, values) a row
 
 
 def binding(db: sqlite3.Connection, reps: int = 300) -> None:
@@ -102,7 +104,7 @@ def main() -> None:
     batches = iter(batch(k, rng) for k in range(8 * args.batches))
 
     def every_column(rows):  # each row as all columns, None where its kind has none (before `_row` left them out)
-        named = [dict(zip(RAW_COLUMNS if r[1] == "raw" else FILTERED_COLUMNS, r, strict=True)) for r in rows]
+        named = [dict(zip(SHAPES[shape], r, strict=True)) for shape, r in rows]
         return [tuple(row.get(c) for c in ROW_COLUMNS) for row in named]
 
     def executemany(rows, full):
@@ -112,8 +114,8 @@ def main() -> None:
         db.execute(head + ", ".join([one] * len(full)), tuple(v for row in full for v in row))
 
     def store_insert(rows, full):
-        raw = sum(row[1] == "raw" for row in rows)
-        db.execute(_driver_sql("qmark", False).insert_fixes(raw, len(rows) - raw), tuple(v for r in rows for v in r))
+        runs = tuple((shape, len(list(group))) for shape, group in itertools.groupby(shape for shape, _ in rows))
+        db.execute(_driver_sql("qmark", False).insert_fixes(runs), tuple(v for _, r in rows for v in r))
 
     busy = threading.Event()
 

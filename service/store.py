@@ -437,10 +437,10 @@ class Store:
             fix.seq = seq
         inserts = []
         for start in range(0, len(written), INSERT_CHUNK):
-            part = written[start : start + INSERT_CHUNK]
-            raw = min(max(len(batch.raw) - start, 0), len(part))  # `written` is the raw fixes, then the filtered
-            values = tuple(itertools.chain.from_iterable(_row(target_id, fix, now) for fix in part))
-            inserts.append((sql.insert_fixes(raw, len(part) - raw), values))
+            rows = [_row(target_id, fix, now) for fix in written[start : start + INSERT_CHUNK]]
+            # the statement: each row's template (its shape), run by run of one shape
+            runs = tuple((shape, len(list(group))) for shape, group in itertools.groupby(shape for shape, _ in rows))
+            inserts.append((sql.insert_fixes(runs), tuple(itertools.chain.from_iterable(v for _, v in rows))))
 
         # in time order, and a rerun reaches the newest: the last filtered one is the newest
         newest_filtered = orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None
@@ -601,31 +601,42 @@ FILTERED_COLUMNS = (
     "target_id", "kind", "seq", "t", "x", "y", "z", "sx", "sy", "sz", "vx", "vy", "vz", "svx", "svy", "svz",
     "residual", "in_domain", "flags", "model", "received", "cov", "mode_probability", "packed_state",
 )  # fmt: skip
+# A raw fix with no depth measured (most): its depth and depth_std are NULL literals too.
+RAW_PLAIN_COLUMNS = tuple(c for c in RAW_COLUMNS if c not in ("depth", "depth_std"))
+SHAPES = {"raw": RAW_COLUMNS, "raw_plain": RAW_PLAIN_COLUMNS, "filtered": FILTERED_COLUMNS}
 NONE3, NONE4 = (None,) * 3, (None,) * 4
 
 
-def _row(target_id: str, fix: Fix, now: float) -> tuple:
-    """A fix as the values the batch's insert (`_driver_sql`) binds for it: RAW_COLUMNS' or FILTERED_COLUMNS'.
+def _row(target_id: str, fix: Fix, now: float) -> tuple[str, tuple]:
+    """A fix as its shape (a key of SHAPES) and the values the batch's insert (`_driver_sql`) binds for it,
+    in that shape's columns.
 
     A raw fix has no velocity, mode probability nor state; a filtered one no reading nor stated noise (the
     raw fix at its t keeps them), and its state is packed (a JSON state is only read: from rows stored
-    before revision 0004)."""
+    before revision 0004). The values are of the types the sqlite3 driver binds without looking for an
+    adapter, holding the GIL (bench/gil_convoy.py): in_domain as 0 or 1 (a bool is looked up), the state
+    as a bytearray (bytes are), and no None where the template can write NULL (a raw fix with no depth)."""
     x, y, z = fix.position
     sx, sy, sz = fix.std
     cov = None if fix.cov is None else orjson.dumps(fix.cov).decode()
+    in_domain = 1 if fix.in_domain else 0
     if fix.kind == "filtered":
         vx, vy, vz = fix.velocity
         svx, svy, svz = fix.velocity_std
-        return (
+        state = bytearray(fix.state) if isinstance(fix.state, bytes) else fix.state
+        return "filtered", (
             target_id, "filtered", fix.seq, fix.t, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, fix.residual,
-            fix.in_domain, ",".join(fix.flags), fix.model, now, cov, fix.mode_probability, fix.state,
+            in_domain, ",".join(fix.flags), fix.model, now, cov, fix.mode_probability, state,
         )  # fmt: skip
     ex, ey, ez = fix.reading or NONE3
     noise, floor, depth, depth_std = (None if v != v else v for v in fix.stated) if fix.stated else NONE4  # NaN: none
-    return (
-        target_id, "raw", fix.seq, fix.t, x, y, z, sx, sy, sz, fix.residual, fix.in_domain, ",".join(fix.flags),
-        fix.model, now, cov, ex, ey, ez, noise, floor, depth, depth_std,
+    head = (
+        target_id, "raw", fix.seq, fix.t, x, y, z, sx, sy, sz, fix.residual, in_domain, ",".join(fix.flags),
+        fix.model, now, cov, ex, ey, ez, noise, floor,
     )  # fmt: skip
+    if depth is None and depth_std is None:
+        return "raw_plain", head
+    return "raw", (*head, depth, depth_std)
 
 
 def _state_json(state: dict[str, Any]) -> str:
@@ -693,15 +704,14 @@ class _IngestSql:
     read_target: str
     stored_times: str
     update_target: str
-    raw_row: str  # one raw fix's "(?, ?, NULL, ...)", in ROW_COLUMNS order
-    filtered_row: str
+    rows: tuple[tuple[str, str], ...]  # (shape, its row "(?, ?, NULL, ...)" in ROW_COLUMNS order) for SHAPES
     insert_into: str
 
     @functools.lru_cache(maxsize=64)  # noqa: B019 (two instances; a fleet's batches repeat a few sizes)
-    def insert_fixes(self, raw: int, filtered: int) -> str:
-        """The insert of `raw` raw fixes then `filtered` filtered ones, their values flattened as `_row` lays
-        each out."""
-        return self.insert_into + ", ".join([self.raw_row] * raw + [self.filtered_row] * filtered)
+    def insert_fixes(self, runs: tuple[tuple[str, int], ...]) -> str:
+        """The insert of runs of (shape, count) rows, their values flattened as `_row` lays each out."""
+        row = dict(self.rows)
+        return self.insert_into + ", ".join(", ".join([row[shape]] * count) for shape, count in runs)
 
 
 def _execute(conn: Connection, statement: str, values: tuple):
@@ -729,7 +739,9 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
         return text if paramstyle == "qmark" else text.replace("?", "%s")
 
     def row(columns: tuple[str, ...]) -> str:
-        return marked(f"({', '.join('?' if c in columns else 'NULL' for c in ROW_COLUMNS)})")
+        # in_domain comes as 0 or 1 (see _row): a boolean to PostgreSQL
+        marker = {"in_domain": "(? <> 0)"} if postgresql else {}
+        return marked(f"({', '.join(marker.get(c, '?') if c in columns else 'NULL' for c in ROW_COLUMNS)})")
 
     t, f = targets.name, fixes.name
     return _IngestSql(
@@ -741,7 +753,6 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
             f"UPDATE {t} SET raw_count = ?, filter_state = ?, last_filtered = COALESCE(?, last_filtered), "
             "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ? AND last_seq = ?"
         ),
-        row(RAW_COLUMNS),
-        row(FILTERED_COLUMNS),
+        tuple((shape, row(columns)) for shape, columns in SHAPES.items()),
         f"INSERT INTO {f} ({', '.join(ROW_COLUMNS)}) VALUES ",
     )

@@ -139,7 +139,10 @@ def test_a_batch_larger_than_one_insert_statement_is_stored_whole(store_url):
 
 def test_each_kind_of_fix_keeps_its_own_columns_across_statements(store_url):
     """Raw and filtered fixes in one batch, split over two inserts mid-kind: each row keeps every value its
-    kind has, and NULL where its kind has none (the insert writes those as literals)."""
+    kind has, and NULL where its kind has none (the insert writes those as literals), raw fixes with and
+    without a depth mixed."""
+    import math
+
     from sqlalchemy import select
 
     from efiln.service.store import FILTERED_COLUMNS, RAW_COLUMNS, fixes
@@ -161,7 +164,7 @@ def test_each_kind_of_fix_keeps_its_own_columns_across_statements(store_url):
                 "efiln@1",
                 cov=cov,
                 reading=[4.0, 5.0, float(i)],
-                stated=[0.05, 1e-6, 7.0, 0.5],
+                stated=[0.05, 1e-6, 7.0, 0.5] if i % 3 else [0.05, 1e-6, math.nan, math.nan],  # no depth: NULL
             )
             for i in range(n)
         ]
@@ -179,7 +182,10 @@ def test_each_kind_of_fix_keeps_its_own_columns_across_statements(store_url):
         assert [r["seq"] for r in rows] == list(range(1, 2 * n + 1))
         for r in rows:
             has = RAW_COLUMNS if r["kind"] == "raw" else FILTERED_COLUMNS
+            if r["kind"] == "raw" and r["t"] % 3 == 0:
+                has = tuple(c for c in has if c not in ("depth", "depth_std"))
             assert [c for c, v in r.items() if v is None] == [c for c in r if c not in has]
+            assert r["in_domain"] in (True, False, 0, 1) and bool(r["in_domain"]) == (r["kind"] == "raw")
         raw, filtered = rows[n - 1], rows[-1]
         assert (raw["ez"], raw["noise"], raw["noise_floor"], raw["depth"], raw["depth_std"]) == (
             n - 1,
