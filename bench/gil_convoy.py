@@ -36,7 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from efiln.service.fixes import Fix  # noqa: E402
-from efiln.service.store import ROW_COLUMNS, SHAPES, Store, _driver_sql, _row  # noqa: E402
+from efiln.service.store import BOUND, KIND_OF, ROW_COLUMNS, Store, _driver_sql, _row  # noqa: E402
 
 ROWS = 200
 NAN = float("nan")
@@ -104,7 +104,7 @@ def main() -> None:
     batches = iter(batch(k, rng) for k in range(8 * args.batches))
 
     def every_column(rows):  # each row as all columns, None where its kind has none (before `_row` left them out)
-        named = [dict(zip(SHAPES[shape], r, strict=True)) for shape, r in rows]
+        named = [dict(zip(BOUND[shape], r, strict=True)) | {"kind": KIND_OF[shape]} for shape, r in rows]
         return [tuple(row.get(c) for c in ROW_COLUMNS) for row in named]
 
     def executemany(rows, full):

@@ -604,12 +604,14 @@ FILTERED_COLUMNS = (
 # A raw fix with no depth measured (most): its depth and depth_std are NULL literals too.
 RAW_PLAIN_COLUMNS = tuple(c for c in RAW_COLUMNS if c not in ("depth", "depth_std"))
 SHAPES = {"raw": RAW_COLUMNS, "raw_plain": RAW_PLAIN_COLUMNS, "filtered": FILTERED_COLUMNS}
+KIND_OF = {"raw": "raw", "raw_plain": "raw", "filtered": "filtered"}  # a literal in the shape's row
+BOUND = {shape: tuple(c for c in columns if c != "kind") for shape, columns in SHAPES.items()}  # `_row`'s values
 NONE3, NONE4 = (None,) * 3, (None,) * 4
 
 
 def _row(target_id: str, fix: Fix, now: float) -> tuple[str, tuple]:
     """A fix as its shape (a key of SHAPES) and the values the batch's insert (`_driver_sql`) binds for it,
-    in that shape's columns.
+    in that shape's columns (`BOUND`: its kind is a literal).
 
     A raw fix has no velocity, mode probability nor state; a filtered one no reading nor stated noise (the
     raw fix at its t keeps them), and its state is packed (a JSON state is only read: from rows stored
@@ -625,13 +627,13 @@ def _row(target_id: str, fix: Fix, now: float) -> tuple[str, tuple]:
         svx, svy, svz = fix.velocity_std
         state = bytearray(fix.state) if isinstance(fix.state, bytes) else fix.state
         return "filtered", (
-            target_id, "filtered", fix.seq, fix.t, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, fix.residual,
+            target_id, fix.seq, fix.t, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, fix.residual,
             in_domain, ",".join(fix.flags), fix.model, now, cov, fix.mode_probability, state,
         )  # fmt: skip
     ex, ey, ez = fix.reading or NONE3
     noise, floor, depth, depth_std = (None if v != v else v for v in fix.stated) if fix.stated else NONE4  # NaN: none
     head = (
-        target_id, "raw", fix.seq, fix.t, x, y, z, sx, sy, sz, fix.residual, in_domain, ",".join(fix.flags),
+        target_id, fix.seq, fix.t, x, y, z, sx, sy, sz, fix.residual, in_domain, ",".join(fix.flags),
         fix.model, now, cov, ex, ey, ez, noise, floor,
     )  # fmt: skip
     if depth is None and depth_std is None:
@@ -738,9 +740,10 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
     def marked(text: str) -> str:
         return text if paramstyle == "qmark" else text.replace("?", "%s")
 
-    def row(columns: tuple[str, ...]) -> str:
-        # in_domain comes as 0 or 1 (see _row): a boolean to PostgreSQL
-        marker = {"in_domain": "(? <> 0)"} if postgresql else {}
+    def row(shape: str) -> str:
+        # The kind is the shape's, a literal; in_domain comes as 0 or 1 (see _row), a boolean to PostgreSQL.
+        marker = {"kind": f"'{KIND_OF[shape]}'"} | ({"in_domain": "(? <> 0)"} if postgresql else {})
+        columns = SHAPES[shape]
         return marked(f"({', '.join(marker.get(c, '?') if c in columns else 'NULL' for c in ROW_COLUMNS)})")
 
     t, f = targets.name, fixes.name
@@ -753,6 +756,6 @@ def _driver_sql(paramstyle: str, postgresql: bool) -> _IngestSql:
             f"UPDATE {t} SET raw_count = ?, filter_state = ?, last_filtered = COALESCE(?, last_filtered), "
             "last_raw = COALESCE(?, last_raw), last_seq = ? WHERE id = ? AND last_seq = ?"
         ),
-        tuple((shape, row(columns)) for shape, columns in SHAPES.items()),
+        tuple((shape, row(shape)) for shape in SHAPES),
         f"INSERT INTO {f} ({', '.join(ROW_COLUMNS)}) VALUES ",
     )
