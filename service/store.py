@@ -631,14 +631,19 @@ def _row(target_id: str, fix: Fix, now: float) -> tuple[str, tuple]:
             in_domain, ",".join(fix.flags), fix.model, now, cov, fix.mode_probability, state,
         )  # fmt: skip
     ex, ey, ez = fix.reading or NONE3
-    noise, floor, depth, depth_std = (None if v != v else v for v in fix.stated) if fix.stated else NONE4  # NaN: none
+    noise, floor, depth, depth_std = fix.stated or NONE4
     head = (
         target_id, fix.seq, fix.t, x, y, z, sx, sy, sz, fix.residual, in_domain, ",".join(fix.flags),
-        fix.model, now, cov, ex, ey, ez, noise, floor,
+        fix.model, now, cov, ex, ey, ez, _none_for_nan(noise), _none_for_nan(floor),
     )  # fmt: skip
+    depth, depth_std = _none_for_nan(depth), _none_for_nan(depth_std)  # NaN: none measured
     if depth is None and depth_std is None:
         return "raw_plain", head
     return "raw", (*head, depth, depth_std)
+
+
+def _none_for_nan(value: float | None) -> float | None:
+    return None if value != value else value
 
 
 def _state_json(state: dict[str, Any]) -> str:
