@@ -27,9 +27,10 @@ INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 
 
 def tanh(x: np.ndarray) -> np.ndarray:
-    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's exp is vectorized where its tanh is
-    not, and this takes about half the time (the serving network's largest cost). Within ~1e-15 of
-    np.tanh, absolutely; |x| past 20 is +-1 in float64 either way, so clipping there keeps exp finite."""
+    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's float64 exp is vectorized on these
+    CPUs where its tanh is not, and the activations are the serving network's largest cost
+    (bench/ingest_micro.py). Within rounding of np.tanh (a test); |x| past 20 is +-1 in float64 either
+    way, so clipping there keeps exp finite."""
     out = np.clip(x, -20.0, 20.0)
     out *= 2.0
     np.exp(out, out=out)

@@ -118,7 +118,7 @@ def raw_fixes(
     fields = [None] * n if readings is None else readings.tolist()
     noises = [None] * n if stated is None else stated.tolist()
     return [
-        Fix("raw", t, p, s, r, d, f, model, None, None, 0, c, None, m, None, q)  # positional: ~40 % cheaper
+        Fix("raw", t, p, s, r, d, f, model, None, None, 0, c, None, m, None, q)  # positional: cheaper than keywords
         for t, p, s, r, d, f, c, m, q in zip(
             times,
             fixes.positions.tolist(),

@@ -239,7 +239,7 @@ def _sqlite_pragmas(engine: Engine) -> None:
     def on_begin(conn):
         # A writer takes the write lock up front, so two writers never both
         # read a filter state and then race to write it back.
-        # (on the driver itself, as the ingest's statements: exec_driver_sql costs ~25 us more a transaction)
+        # (on the driver itself, as the ingest's statements: exec_driver_sql costs more than the BEGIN)
         _execute(conn, "BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN", ())
 
 
@@ -350,8 +350,8 @@ class Store:
                     if len(group) == 1:  # alone, it needs no savepoint: what it raises rolls back the whole
                         write.result = write.work(conn)
                         continue
-                    # A savepoint a write, on the driver (SQLAlchemy's begin_nested costs ~0.13 ms a write,
-                    # holding the GIL the event loop waits for).
+                    # A savepoint a write, on the driver: SQLAlchemy's begin_nested holds the GIL, which
+                    # the event loop waits for, many times longer (bench/ingest_micro.py).
                     _execute(conn, "SAVEPOINT efiln_write", ())
                     try:
                         write.result = write.work(conn)
