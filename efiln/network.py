@@ -27,8 +27,8 @@ INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 
 
 def tanh(x: np.ndarray) -> np.ndarray:
-    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's float64 exp is vectorized on these
-    CPUs where its tanh is not, and the activations are the serving network's largest cost
+    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's float64 exp is several times faster
+    than its tanh on these CPUs, and the activations are the serving network's largest cost
     (bench/ingest_micro.py). Within rounding of np.tanh (a test); |x| past 20 is +-1 in float64 either
     way, so clipping there keeps exp finite."""
     out = np.clip(x, -20.0, 20.0)
