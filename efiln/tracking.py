@@ -102,8 +102,13 @@ class Reading:
 
     @property
     def usable(self) -> bool:
-        """A stated noise: a noise-free reading has no likelihood to update on (its fix is exact)."""
-        return self.level > 0 or self.noise_floor > 0
+        return bool(noise_stated(self.level, self.noise_floor))
+
+
+def noise_stated(level, noise_floor):
+    """Whether a reading can be updated on (numbers or arrays of them): a noise is stated. A noise-free
+    reading has no likelihood to update on (its fix is exact)."""
+    return (level > 0) | (noise_floor > 0)
 
 
 @dataclass
@@ -111,7 +116,7 @@ class Readings:
     """The readings of a run of fixes as arrays, all through one layout, for `TrackFilter.run` to take
     without a `Reading` a fix: fields (n, 3) in V/m, the noise stated, level and noise_floor (n,), and
     a measured depth z and z_std (n,) (NaN: none); guard: the bundle's relative guard. A row with no
-    noise stated is not updated on (`Reading.usable`)."""
+    noise stated is not updated on (`noise_stated`, as `Reading.usable`)."""
 
     layout: Layout
     fields: np.ndarray
@@ -868,10 +873,10 @@ def _reading_rows(readings: Sequence[Reading | None] | Readings) -> tuple[np.nda
     (n, 3), noise [level, floor] (n, 2), guard (n,) and depth [z, z_std] (n, 2); zeros, and NaN depths,
     where a fix has no usable reading."""
     if isinstance(readings, Readings):
-        use = (readings.level > 0) | (readings.noise_floor > 0)
+        use = noise_stated(readings.level, readings.noise_floor)
         guard = np.full(len(readings), readings.guard)
         columns = (readings.fields, readings.level, readings.noise_floor, guard, readings.z, readings.z_std)
-        rows = np.column_stack(columns).astype(np.float64)
+        rows = np.column_stack(columns).astype(np.float64, copy=False)  # a new array already
         rows[~use] = NO_READING
     else:
         usable = [r if r is not None and r.usable else None for r in readings]

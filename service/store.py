@@ -724,7 +724,7 @@ class _IngestSql:
 def _execute(conn: Connection, statement: str, values: tuple):
     """One of `_driver_sql`'s statements, run by the driver itself in the connection's transaction; its
     cursor. Built and compiled by SQLAlchemy each time, a batch's statements cost more than SQLite takes
-    to run them, and even `exec_driver_sql` costs ~20 us a statement in result handling. The driver's
+    to run them, and even `exec_driver_sql` adds its result handling to every statement. The driver's
     errors are raised as SQLAlchemy's (an OperationalError is still a 503)."""
     dbapi, driver = conn.dialect.loaded_dbapi, conn.connection.driver_connection
     if driver is None:  # invalidated: the database went away
