@@ -377,9 +377,10 @@ def update_reference(m, p, predicted, h, nu, r):
 
 # --- One IMM step: the compiled version (the filter runs this; tests hold it to the above) ---
 #
-# numpy spends ~0.2 ms a step dispatching operations on 6x6 arrays; compiled, a step is a
-# few microseconds, which ingest needs (a fleet posts tens of thousands of readings a
-# second). Small loops, no BLAS: the matrices are 6x6 and at most 4x4.
+# numpy would spend a step's time dispatching operations on 6x6 arrays, and ingest runs a
+# step for every reading a fleet posts. Small loops, no BLAS: the matrices are 6x6 and at
+# most 4x4, and the loops follow the model's zeros (F's blocks, H's position columns)
+# rather than multiply them (docs/benchmarks.md).
 
 MEASURE_FIX, MEASURE_READING = 0, 1
 # Sources for a run with no reading: read-only, as a layout's arrays are, so both share one compilation.
@@ -420,18 +421,6 @@ def _cholesky_solve(s, b, x):
 
 
 @compiled
-def _matmul(a, b, out, transpose_b):
-    """out = a b (or a b' with transpose_b)."""
-    n = b.shape[0] if transpose_b else b.shape[1]
-    for i in range(a.shape[0]):
-        for j in range(n):
-            acc = 0.0
-            for q in range(a.shape[1]):
-                acc += a[i, q] * (b[j, q] if transpose_b else b[q, j])
-            out[i, j] = acc
-
-
-@compiled
 def _symmetrize_into(a, out):
     for i in range(a.shape[0]):
         for j in range(a.shape[1]):
@@ -464,71 +453,77 @@ def _imm_step(
     """One IMM step (mix_and_predict, then the update of `mode`) into the out_* and pred_* arrays.
     Returns the measurement's dimension, 0 where a
     reading update does not apply (the Cramer-Rao std at some model's predicted position over
-    reading_limit: the caller updates on the fix), -1 for a fix covariance that is not positive-definite."""
+    reading_limit: the caller updates on the fix), -1 for a fix covariance that is not positive-definite.
+
+    Written for the model's structure, not as general matrix products: F = [[I, dt I], [0, I]], and a
+    measurement H = [Hp, 0] observes the position only (the fix; the reading's Jacobian; a depth)."""
     n_models = means.shape[0]
     for j in range(n_models):
         c = 0.0
         for i in range(n_models):
             c += probabilities[i] * pi[i, j]
         pred_probabilities[j] = c
-    f = np.eye(6)
-    f[0, 3] = f[1, 4] = f[2, 5] = dt
-    q1 = np.zeros((6, 6))
-    for a in range(3):
-        q1[a, a], q1[a, a + 3], q1[a + 3, a], q1[a + 3, a + 3] = dt**3 / 3, dt**2 / 2, dt**2 / 2, dt
+    q_pp, q_pv, q_vv = dt**3 / 3, dt**2 / 2, dt  # the white-acceleration Q's blocks, per unit noise
     mix = np.empty(n_models)
-    m0 = np.empty((1, 6))
-    fp = np.empty((6, 6))
-    p1 = np.empty((6, 6))
+    mixed = np.empty((7, 6))
     for j in range(n_models):
         for i in range(n_models):
             mix[i] = probabilities[i] * pi[i, j] / pred_probabilities[j]
-        mixed = np.empty((7, 6))
         _merge_into(mix, means, covs, mixed)
-        for a in range(6):
-            m0[0, a] = mixed[0, a]
-        _matmul(m0, f, pred_means[j : j + 1], True)  # (F m0')'
-        _matmul(f, mixed[1:7], fp, False)
-        _matmul(fp, f, p1, True)
-        for a in range(6):
-            for b in range(6):
-                p1[a, b] += noises[j] * q1[a, b]
-        _symmetrize_into(p1, pred_covs[j])
+        x, pc, q = mixed[0], mixed[1:7], noises[j]
+        for a in range(3):
+            pred_means[j, a] = x[a] + dt * x[a + 3]
+            pred_means[j, a + 3] = x[a + 3]
+        # F P F' by blocks, P = [[A, B], [B', C]]: [[A + dt (B + B') + dt^2 C, B + dt C], [B' + dt C, C]],
+        # each entry from its upper triangle's terms, so the result is symmetric exactly
+        out = pred_covs[j]
+        for a in range(3):
+            for b in range(a, 3):
+                v = pc[a, b] + dt * (pc[a, b + 3] + pc[b, a + 3]) + dt * dt * pc[a + 3, b + 3]
+                w = pc[a + 3, b + 3]
+                if a == b:
+                    v += q * q_pp
+                    w += q * q_vv
+                out[a, b] = out[b, a] = v
+                out[a + 3, b + 3] = out[b + 3, a + 3] = w
+            for b in range(3):
+                v = pc[a, b + 3] + dt * pc[a + 3, b + 3]
+                if a == b:
+                    v += q * q_pv
+                out[a, b + 3] = out[b + 3, a] = v
     k = 3 if mode == MEASURE_FIX or not np.isfinite(depth) else 4
     log_w = np.empty(n_models)
-    h, nu, r = np.zeros((k, 6)), np.zeros((k, 1)), np.zeros((k, k))
-    pht, s, sol = np.empty((6, k)), np.empty((k, k)), np.empty((k, 7))
-    rhs, hp = np.empty((k, 7)), np.empty((k, 6))
-    gain, kh, keep = np.empty((6, k)), np.empty((6, 6)), np.eye(6)
-    kp, kr, cov = np.empty((6, 6)), np.empty((6, k)), np.empty((6, 6))
-    cov2 = np.empty((6, 6))
+    hp, nu, r = np.zeros((k, 3)), np.zeros(k), np.zeros((k, k))
+    pht, s, sol, rhs = np.empty((6, k)), np.empty((k, k)), np.empty((k, 7)), np.empty((k, 7))
+    gain, xp, xh, kr = np.empty((6, k)), np.empty((6, 6)), np.empty((6, k)), np.empty((6, k))
+    e, info = np.empty(3), np.empty((3, 3))
     for j in range(n_models):
         m, p = pred_means[j], pred_covs[j]
         if mode == MEASURE_FIX:
             for a in range(3):
-                h[a, a] = 1.0
-                nu[a, 0] = z[a] - m[a]
+                hp[a, a] = 1.0
+                nu[a] = z[a] - m[a]
                 for b in range(3):
                     r[a, b] = r_fix[a, b]
         else:
             ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(m[0], m[1], m[2], positions, coefficients)
             guard = guard_share * np.sqrt(ex * ex + ey * ey + ez * ez)
-            e = np.empty(3)
             e[0], e[1], e[2] = ex, ey, ez
-            h[0, 0], h[0, 1], h[0, 2], h[1, 1], h[1, 2], h[2, 2] = xx, xy, xz, yy, yz, zz
-            h[1, 0], h[2, 0], h[2, 1] = xy, xz, yz
+            hp[0, 0], hp[0, 1], hp[0, 2], hp[1, 1], hp[1, 2], hp[2, 2] = xx, xy, xz, yy, yz, zz
+            hp[1, 0], hp[2, 0], hp[2, 1] = xy, xz, yz
             for a in range(3):
                 rel = level * (abs(e[a]) if abs(e[a]) > guard else guard)
                 r[a, a] = rel * rel + floor * floor
-                nu[a, 0] = reading[a] - e[a]
-            info = np.zeros((3, 3))
+                nu[a] = reading[a] - e[a]
             for a in range(3):
                 for b in range(3):
+                    acc = 0.0
                     for c in range(3):
-                        info[a, b] += h[c, a] * h[c, b] / r[c, c]
+                        acc += hp[c, a] * hp[c, b] / r[c, c]
+                    info[a, b] = acc
             if k == 4:
-                h[3, 2] = 1.0
-                nu[3, 0] = depth - m[2]
+                hp[3, 2] = 1.0
+                nu[3] = depth - m[2]
                 r[3, 3] = depth_std * depth_std
                 info[2, 2] += 1.0 / r[3, 3]
             # trace(info^-1), by cofactors; not finite or over the limit: the reading does not observe a direction
@@ -544,42 +539,58 @@ def _imm_step(
             ) / det  # fmt: skip
             if not (det > 0.0 and trace < reading_limit * reading_limit):
                 return 0
-        _matmul(p, h, pht, True)  # P H'
-        _matmul(h, pht, s, False)
-        for a in range(k):
-            for b in range(k):
-                s[a, b] += r[a, b]
+        for a in range(6):  # P H' = P[:, :3] Hp'
+            for c in range(k):
+                acc = 0.0
+                for b in range(3):
+                    acc += p[a, b] * hp[c, b]
+                pht[a, c] = acc
+        for c in range(k):  # S = H P H' + R, and the right-hand side [H P, nu] (H P = (P H')', P symmetric)
+            for d in range(k):
+                acc = 0.0
+                for b in range(3):
+                    acc += hp[c, b] * pht[b, d]
+                s[c, d] = acc + r[c, d]
+            for a in range(6):
+                rhs[c, a] = pht[a, c]
+            rhs[c, 6] = nu[c]
         _symmetrize_into(s, s)  # in place: symmetric up to rounding, and both halves end equal
-        _matmul(h, p, hp, False)
-        for a in range(k):
-            for b in range(6):
-                rhs[a, b] = hp[a, b]
-            rhs[a, 6] = nu[a, 0]
         logdet = _cholesky_solve(s, rhs, sol)  # S^-1 [H P, nu]
         if not np.isfinite(logdet):
             return 0 if mode == MEASURE_READING else -1
         d2[j] = 0.0
-        for a in range(k):
-            d2[j] += nu[a, 0] * sol[a, 6]
-            for b in range(6):
-                gain[b, a] = sol[a, b]  # K = P H' S^-1 = (S^-1 H P)'
+        for c in range(k):
+            d2[j] += nu[c] * sol[c, 6]
+            for a in range(6):
+                gain[a, c] = sol[c, a]  # K = P H' S^-1 = (S^-1 H P)'
         for a in range(6):
             acc = 0.0
-            for b in range(k):
-                acc += gain[a, b] * nu[b, 0]
+            for c in range(k):
+                acc += gain[a, c] * nu[c]
             out_means[j, a] = m[a] + acc
-        _matmul(gain, h, kh, False)
+        # Joseph: (I - KH) P (I - KH)' + K R K' = X - (X H') K' + K R K', X = (I - KH) P = P - K (H P)
         for a in range(6):
             for b in range(6):
-                keep[a, b] = (1.0 if a == b else 0.0) - kh[a, b]
-        _matmul(keep, p, kp, False)
-        _matmul(kp, keep, cov, True)  # Joseph: (I - KH) P (I - KH)' + K R K'
-        _matmul(gain, r, kr, False)
-        _matmul(kr, gain, cov2, True)
+                acc = p[a, b]
+                for c in range(k):
+                    acc -= gain[a, c] * pht[b, c]
+                xp[a, b] = acc
         for a in range(6):
-            for b in range(6):
-                cov[a, b] += cov2[a, b]
-        _symmetrize_into(cov, out_covs[j])
+            for c in range(k):
+                acc, acc_r = 0.0, 0.0
+                for b in range(3):
+                    acc += xp[a, b] * hp[c, b]
+                for d in range(k):
+                    acc_r += gain[a, d] * r[d, c]
+                xh[a, c], kr[a, c] = acc, acc_r
+        cov = out_covs[j]
+        for a in range(6):
+            for b in range(a, 6):
+                upper, lower = xp[a, b], xp[b, a]
+                for c in range(k):
+                    upper += kr[a, c] * gain[b, c] - xh[a, c] * gain[b, c]
+                    lower += kr[b, c] * gain[a, c] - xh[b, c] * gain[a, c]
+                cov[a, b] = cov[b, a] = 0.5 * (upper + lower)
         log_w[j] = np.log(pred_probabilities[j]) - 0.5 * (d2[j] + logdet)
     top = log_w[0]
     for j in range(1, n_models):
