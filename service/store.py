@@ -16,7 +16,7 @@ for the same vehicle cannot both advance its filter from the same state. On
 SQLite a stored target's batch is planned ahead, in a read transaction (WAL:
 readers never wait for the writer), and the write stores it only if the
 target's last_seq is still the one it was planned from; else it plans again
-inside the write. The writer's lock then covers only the statements.
+inside the write. The writer's transaction then runs only the statements.
 
 Timestamps: within a target, a (kind, t) pair is unique. A reading whose t is
 already stored is a duplicate (a vehicle resending a batch whose answer it
@@ -31,6 +31,7 @@ new fix exactly once, late and replacing ones included.
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import itertools
 import json
@@ -42,6 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import anyio
 import orjson
 from sqlalchemy import (
     BigInteger,
@@ -167,12 +169,27 @@ class Batch:
 
 @dataclass
 class _Write:
-    """A write queued for the next group commit, and what came of it once `done`."""
+    """A write queued for the writer thread's next group commit, what came of it, and who waits: a thread
+    (`finished` is set once it is known) or a coroutine (its `future`, of the event loop `loop`)."""
 
     work: Callable[[Connection], Any]
-    done: bool = False
     result: Any = None
     error: Exception | None = None
+    finished: threading.Event | None = None
+    loop: asyncio.AbstractEventLoop | None = None
+    future: asyncio.Future | None = None
+
+
+def _settle(writes: list[_Write]) -> None:
+    """On the event loop: each awaited write's outcome into its future (a cancelled one is left alone)."""
+    for write in writes:
+        assert write.future is not None
+        if write.future.cancelled():
+            continue
+        if write.error is not None:
+            write.future.set_exception(write.error)
+        else:
+            write.future.set_result(write.result)
 
 
 @dataclass
@@ -254,12 +271,13 @@ class Store:
         self.engine = create_engine(url, **kwargs)
         if self.is_sqlite:
             _sqlite_pragmas(self.engine)
-        # SQLite has one writer at a time anyway: writers queue here, not in
-        # SQLite's busy handler (which sleeps and retries), and whoever holds
-        # the lock commits every write queued behind it at once (`_write`).
-        self._writer = threading.Lock()
+        # SQLite has one writer at a time anyway: writes queue here, not in
+        # SQLite's busy handler (which sleeps and retries), and one thread of
+        # the store's own commits every write queued at once (`_write_loop`).
         self._queued: list[_Write] = []
-        self._queue_lock = threading.Lock()
+        self._queue_ready = threading.Condition()
+        self._writer: threading.Thread | None = None
+        self._closing = False
         self.schema_ready = False
         self._schema_lock = threading.Lock()
         self.last_error: str | None = None
@@ -322,25 +340,78 @@ class Store:
             raise self._unavailable(exc) from None
 
     def _write(self, work):
-        """SQLite's group commit: `work(conn)` in a savepoint of one transaction with every write queued
-        behind the writer lock, committed once (one fsync for them all); it returns only after that commit.
-
-        Whoever takes the lock with its own write still queued leads: it takes the whole queue and
-        commits it. A write that raises rolls back its savepoint alone (the others are committed); a
-        database fault, or a failed commit, fails every write of the group. Under load the queue grows
-        while a group commits, so the fsync is shared by as many writes as arrive meanwhile."""
-        mine = _Write(work)
-        with self._queue_lock:
-            self._queued.append(mine)
-        with self._writer:
-            if not mine.done:  # no leader took it: lead
-                with self._queue_lock:
-                    group, self._queued = self._queued, []
-                self._commit(group)
-                GROUP_COMMIT.observe(len(group))
+        """SQLite's group commit, from a thread: `work(conn)` queued for the writer thread, which runs it in
+        a savepoint of one transaction with every write queued meanwhile and commits once (one fsync for
+        them all); it returns only after that commit. A write that raises rolls back its savepoint alone
+        (the others are committed); a database fault, or a failed commit, fails every write of the group.
+        Under load the queue grows while a group commits, so the fsync is shared by as many writes as
+        arrive meanwhile."""
+        mine = _Write(work, finished=threading.Event())
+        self._enqueue(mine)
+        mine.finished.wait()
         if mine.error is not None:
             raise mine.error
         return mine.result
+
+    def _enqueue(self, write: _Write) -> None:
+        with self._queue_ready:
+            self._queued.append(write)
+            self._queue_ready.notify()
+            if self._writer is None or not self._writer.is_alive():
+                self._start_writer()
+
+    def _start_writer(self) -> None:  # holding _queue_ready
+        self._writer = threading.Thread(target=self._write_loop, name="efiln-sqlite-writer", daemon=True)
+        self._writer.start()
+
+    def _write_loop(self) -> None:
+        """The writer thread: commits what is queued, as one group, and tells each write's waiter, until
+        the store is disposed (what was queued by then is committed first).
+
+        One thread of its own, not each writer in turn: a thread waiting on the commit is one more
+        that the GIL is handed to, and every write would wake one; this thread wakes once a group, and
+        the event loop hears of a group once (`loop.call_soon_threadsafe`)."""
+        while True:
+            with self._queue_ready:
+                while not self._queued and not self._closing:
+                    self._queue_ready.wait()
+                if not self._queued:
+                    return
+                group, self._queued = self._queued, []
+            try:
+                self.ensure_schema()
+                self._commit(group)  # never raises: each write ends with its result or its error
+                GROUP_COMMIT.observe(len(group))
+            except StoreUnavailable as exc:  # the schema is out of reach: no write of the group was tried
+                self._fail(group, exc)
+            finally:
+                self._answer(group)
+
+    @staticmethod
+    def _answer(group: list[_Write]) -> None:
+        awaited: dict[asyncio.AbstractEventLoop, list[_Write]] = {}
+        for write in group:
+            if write.loop is None:
+                assert write.finished is not None
+                write.finished.set()
+            else:
+                awaited.setdefault(write.loop, []).append(write)
+        for loop, writes in awaited.items():
+            try:
+                loop.call_soon_threadsafe(_settle, writes)
+            except RuntimeError:  # that loop is closed: nobody awaits these any more
+                pass
+
+    def _stop_writer(self) -> None:
+        with self._queue_ready:
+            writer, self._closing = self._writer, True
+            self._queue_ready.notify()
+        if writer is not None:
+            writer.join()
+        with self._queue_ready:
+            self._writer, self._closing = None, False
+            if self._queued:  # queued as the writer was leaving: a writer of its own
+                self._start_writer()
 
     def _commit(self, group: list[_Write]) -> None:
         committed = False
@@ -369,8 +440,6 @@ class Store:
         finally:
             if not committed:  # however it ended, no write of the group is acknowledged
                 self._fail([w for w in group if w.error is None], RuntimeError("the group commit did not finish"))
-            for write in group:
-                write.done = True
 
     @staticmethod
     def _fail(group: list[_Write], error: Exception) -> None:
@@ -402,13 +471,27 @@ class Store:
     def write(self, target_id: str, first_t: float, last_t: float, plan: Plan, ahead: Planned | None) -> Batch:
         """Store the batch planned ahead if the target's last_seq is still the one it was planned from; else
         (another writer came between, or nothing was planned ahead) plan it inside the write transaction."""
+        return self._run(self._write_work(target_id, first_t, last_t, plan, ahead), write=True)
 
+    async def write_async(
+        self, target_id: str, first_t: float, last_t: float, plan: Plan, ahead: Planned | None
+    ) -> Batch:
+        """`write`, awaited on the event loop: on SQLite queued for the writer thread straight from the loop
+        (no worker thread waits on the commit), elsewhere in a worker thread."""
+        if not self.is_sqlite:
+            return await anyio.to_thread.run_sync(self.write, target_id, first_t, last_t, plan, ahead)
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[Batch] = loop.create_future()
+        self._enqueue(_Write(self._write_work(target_id, first_t, last_t, plan, ahead), loop=loop, future=future))
+        return await future
+
+    def _write_work(self, target_id: str, first_t: float, last_t: float, plan: Plan, ahead: Planned | None):
         def work(conn: Connection) -> Batch:
             if ahead is not None and self._put(conn, target_id, ahead):
                 return ahead.batch
             return self._ingest(conn, target_id, first_t, last_t, plan)
 
-        return self._run(work, write=True)
+        return work
 
     def _ingest(self, conn: Connection, target_id: str, first_t: float, last_t: float, plan: Plan) -> Batch:
         """Plan and write a batch inside the write transaction, under the target's lock."""
@@ -570,6 +653,7 @@ class Store:
         return self._run(work)
 
     def dispose(self) -> None:
+        self._stop_writer()
         self.engine.dispose()
 
 

@@ -161,8 +161,8 @@ async def ingest(request: Request) -> Response:
 
     # A batch of up to EFILN_INGEST_INLINE_BYTES is decoded, localized and filtered on the event loop
     # (SQLite's WAL readers never wait for its writer), and only its write leaves the loop, for the store's
-    # writer, which commits every write queued at once. Python spread over many threads spends its time
-    # handing the GIL between them; so does the writer, which takes the GIL back after every statement.
+    # writer thread, which commits every write queued at once. Python spread over many threads spends its
+    # time handing the GIL between them; so does the writer, which takes the GIL back after every statement.
     # A larger batch is planned in a worker thread, a few at a time (EFILN_INGEST_CONCURRENCY).
     async with state.ingest_turns(target_id):
         if len(raw) <= settings.ingest_inline_bytes and store.schema_ready:
@@ -171,7 +171,8 @@ async def ingest(request: Request) -> Response:
         else:
             async with state.ingest_slots:
                 recording, ahead = await in_store(plan, raw)
-        batch = await in_store(store.write, target_id, recording.first_t, recording.last_t, recording.plan, ahead)
+        with store_faults():
+            batch = await store.write_async(target_id, recording.first_t, recording.last_t, recording.plan, ahead)
     result = recording.ingested(batch)
     request.scope["efiln.rows"] = result.readings
     return answer(result.to_json(settings), status_code=201)

@@ -1,7 +1,8 @@
-"""The SQLite store's group commit: writes queued behind the writer lock share one transaction and one
+"""The SQLite store's group commit: writes queued for the writer thread share one transaction and one
 fsync, each answered only after that commit; a write that fails rolls back alone, a failed commit fails
 them all."""
 
+import asyncio
 import threading
 import time
 
@@ -18,7 +19,7 @@ WRITERS = 6
 
 def plan_for(t0: float, slow: float = 0.0, fail: bool = False):
     def plan(history):
-        time.sleep(slow)  # the leader's write: long enough for the others to queue behind it
+        time.sleep(slow)  # the first write: long enough for the others to queue behind it
         if fail:
             raise ValueError("this batch is refused")
         raw = [Fix("raw", t0 + i, [1.0, 2.0, 3.0], [0.1] * 3, 0.0, True, (), "efiln@1") for i in range(3)]
@@ -28,7 +29,8 @@ def plan_for(t0: float, slow: float = 0.0, fail: bool = False):
 
 
 def write_concurrently(store: Store, failing: set[int]) -> dict[int, object]:
-    """WRITERS threads ingest one batch each into targets w0..w5; writer 0 leads and holds the lock a while."""
+    """WRITERS threads ingest one batch each into targets w0..w5; writer 0's batch is written first, alone,
+    and holds the writer thread a while."""
     outcome: dict[int, object] = {}
 
     def writer(k: int) -> None:
@@ -88,7 +90,7 @@ def test_a_failed_commit_acknowledges_no_write_of_its_group(store):
         if failing.is_set():
             raise OperationalError("COMMIT", {}, Exception("disk I/O error"))
 
-    def arm(history):  # writer 0 leads, and from its commit on every commit fails
+    def arm(history):  # writer 0's batch goes first, and from its commit on every commit fails
         failing.set()
         return plan_for(0.0, slow=0.5)(history)
 
@@ -117,6 +119,56 @@ def test_a_write_alone_that_fails_stores_nothing(store):
         store.ingest("alone", 0.0, 2.0, plan_for(0.0, fail=True))
     assert store.list_targets() == []  # not even the target's row, which the write had inserted
     assert store.ingest("alone", 0.0, 2.0, plan_for(0.0)).raw[-1].seq == 3
+
+
+def test_writes_awaited_on_an_event_loop_share_the_writer_threads_group_commit(store):
+    """The ingest route's path: `write_async` queues each write straight from the event loop, and every
+    coroutine hears of its own outcome after the one commit its group shares (here: a first write holds
+    the writer thread while five more are queued; one of them is refused and rolls back alone)."""
+    seen = commits(store)
+
+    async def ingest_all() -> list[object]:
+        first = asyncio.ensure_future(store.write_async("w0", 0.0, 2.0, plan_for(0.0, slow=0.5), None))
+        await asyncio.sleep(0.1)  # w0 is being written
+        rest = [store.write_async(f"w{k}", 0.0, 2.0, plan_for(0.0, fail=k == 3), None) for k in range(1, WRITERS)]
+        return await asyncio.gather(first, *rest, return_exceptions=True)
+
+    outcome = asyncio.run(ingest_all())
+    assert isinstance(outcome[3], ValueError)
+    assert all(isinstance(outcome[k], Batch) for k in set(range(WRITERS)) - {3}), outcome
+    assert len(seen) == 2  # w0 alone, then the five queued meanwhile
+    stored = {target: count for target, count, _ in store.list_targets()}
+    assert stored == {f"w{k}": 3 for k in range(WRITERS) if k != 3}
+
+
+def test_a_write_whose_coroutine_is_cancelled_is_still_committed_and_disturbs_no_other(store):
+    async def cancel_one() -> tuple[object, object]:
+        gone = asyncio.ensure_future(store.write_async("gone", 0.0, 2.0, plan_for(0.0, slow=0.3), None))
+        await asyncio.sleep(0.05)
+        gone.cancel()
+        kept = store.write_async("kept", 0.0, 2.0, plan_for(0.0), None)
+        return await asyncio.gather(gone, kept, return_exceptions=True)
+
+    gone, kept = asyncio.run(cancel_one())
+    assert isinstance(gone, asyncio.CancelledError) and isinstance(kept, Batch)
+    # the cancelled caller is not answered, but what was handed to the writer is written whole
+    assert {target: count for target, count, _ in store.list_targets()} == {"gone": 3, "kept": 3}
+
+
+def test_dispose_stops_the_writer_thread_after_what_was_queued_and_a_later_write_starts_another(store):
+    def writers() -> list[threading.Thread]:
+        return [t for t in threading.enumerate() if t.name == "efiln-sqlite-writer" and t.is_alive()]
+
+    done: dict[str, object] = {}
+    slow = threading.Thread(target=lambda: done.update(a=store.ingest("a", 0.0, 2.0, plan_for(0.0, slow=0.3))))
+    slow.start()
+    time.sleep(0.1)
+    during = len(writers())  # this store's writer among them, writing a
+    store.dispose()  # waits for the write in progress, which is committed
+    slow.join(10)
+    assert isinstance(done["a"], Batch) and len(writers()) == during - 1
+    assert store.ingest("b", 0.0, 2.0, plan_for(0.0)).raw[-1].seq == 3
+    assert {target: count for target, count, _ in store.list_targets()} == {"a": 3, "b": 3}
 
 
 def test_a_batch_larger_than_one_insert_statement_is_stored_whole(store_url):
