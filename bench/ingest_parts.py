@@ -7,10 +7,12 @@ stated, 8 targets in turn, fresh times), taken through what the ingest route
 calls: `tracks.localize`, the batch planned (`Store.plan_ahead`: the filter
 and the rows, in a read transaction; the route does this on the event loop),
 then written (`Store.write`) into a fresh SQLite store (one writer, so each
-batch is its own group commit: one fsync), then the answer built and
+batch is its own group commit: one fsync; since the store's writer thread,
+the write is handed to that thread and waited for), then the answer built and
 encoded. A checkout from before plan_ahead times its `tracks.record` as the
 write (plan 0). Per part: the 10th percentile and the median over the
-batches, after 20 to warm up; and the thread's CPU time a batch. With
+batches, after 20 to warm up; the calling thread's CPU time a batch, and the
+process's (every thread's: the writer thread's too). With
 several --checkout, each round runs every checkout once, in turn, in a
 process of its own (that checkout's code): an A/B on one machine.
 """
@@ -28,7 +30,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PARTS = ("localize", "plan", "write", "answer built", "answer encoded", "total", "thread CPU")
+PARTS = ("localize", "plan", "write", "answer built", "answer encoded", "total", "thread CPU", "process CPU")
 WARM = 20
 
 
@@ -61,7 +63,7 @@ def measure(batches: int) -> dict[str, list[float]]:
     out: dict[str, list[float]] = {part: [] for part in PARTS}
     for i in range(batches):
         times = 1765600000.0 + i * 10 + 0.1 * np.arange(1, 101)
-        cpu, start = time.thread_time(), time.perf_counter()
+        cpu, process, start = time.thread_time(), time.process_time(), time.perf_counter()
         localized = tracks.localize(served, times, fields, 0.05)
         localized_at = time.perf_counter()
         target = f"bench-{i % 8}"
@@ -86,7 +88,8 @@ def measure(batches: int) -> dict[str, list[float]]:
                 built_at - recorded_at,
                 end - built_at,
             )
-            for part, value in zip(PARTS, (*spans, end - start, time.thread_time() - cpu), strict=True):
+            cpus = (time.thread_time() - cpu, time.process_time() - process)
+            for part, value in zip(PARTS, (*spans, end - start, *cpus), strict=True):
                 out[part].append(value)
     blas.restore_original_limits()
     return out
