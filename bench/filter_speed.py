@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from loadgen import in_checkout
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = 100
@@ -64,17 +63,11 @@ def main() -> None:
         print(json.dumps(measure()))
         return
     checkouts = args.checkout or [ROOT]
-    for checkout in checkouts:
-        if not (checkout / "efiln" / "tracking.py").is_file():
-            parser.error(f"{checkout} is not a checkout of this project")
     print(f"µs a run of {RUN} fixes (median over the spiral, best of 5)")
     for round_ in range(1, args.rounds + 1):
         cells = []
         for checkout in checkouts:
-            env = {**os.environ, "PYTHONPATH": str(checkout.resolve())}
-            command = [sys.executable, __file__, "--child"]
-            child = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
-            cells.append(f"{checkout.resolve().name}: {json.loads(child.stdout.strip().splitlines()[-1]):.0f}")
+            cells.append(f"{checkout.resolve().name}: {in_checkout(__file__, checkout):.0f}")
         print(f"round {round_}: " + ", ".join(cells), flush=True)
 
 

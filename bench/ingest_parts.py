@@ -23,11 +23,11 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
+
+from loadgen import in_checkout
 
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("localize", "plan", "write", "answer built", "answer encoded", "total", "thread CPU", "process CPU")
@@ -115,10 +115,7 @@ def main() -> None:
     print(f"{'round':5s} {'checkout':24s} " + " ".join(f"{part:>15s}" for part in PARTS))
     for round_ in range(1, args.rounds + 1):
         for checkout in checkouts:
-            env = {**os.environ, "PYTHONPATH": str(checkout.resolve()), "EFILN_LOG_LEVEL": "warning"}
-            command = [sys.executable, __file__, "--child", "--batches", str(args.batches)]
-            child = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
-            result = json.loads(child.stdout.strip().splitlines()[-1])
+            result = in_checkout(__file__, checkout, "--batches", str(args.batches), env={"EFILN_LOG_LEVEL": "warning"})
             cells = " ".join(f"{summary(result[part]):>15s}" for part in PARTS)
             print(f"{round_:<5d} {checkout.resolve().name[:24]:24s} {cells}", flush=True)
 

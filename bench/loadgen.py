@@ -123,6 +123,20 @@ def parse_wrk(output: str) -> dict:
     }
 
 
+def in_checkout(script: str, checkout: Path, *args: str, env: dict[str, str] | None = None):
+    """Run the bench `script` as `script --child *args` with `checkout`'s code (PYTHONPATH) in a process of
+    its own, and return what it printed last, as JSON: an in-process A/B between checkouts on one machine.
+    A folder that is not a checkout is refused (PYTHONPATH would quietly fall back to the installed code)."""
+    checkout = checkout.resolve()
+    if not (checkout / "efiln" / "__init__.py").is_file():
+        raise SystemExit(f"{checkout} is not a checkout of this project")
+    full_env = {**os.environ, **(env or {}), "PYTHONPATH": str(checkout)}
+    child = subprocess.run(
+        [sys.executable, script, "--child", *args], env=full_env, capture_output=True, text=True, check=True
+    )
+    return orjson.loads(child.stdout.strip().splitlines()[-1])
+
+
 def wrk(url: str, duration: int, connections: int, script: Path | None = None, threads: int = 2) -> dict:
     cmd = ["wrk", f"-t{threads}", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
     if script:
