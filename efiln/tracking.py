@@ -554,7 +554,7 @@ def _imm_step(
             for a in range(6):
                 rhs[c, a] = pht[a, c]
             rhs[c, 6] = nu[c]
-        _symmetrize_into(s, s)  # in place: symmetric up to rounding, and both halves end equal
+        _symmetrize_into(s, s)  # in place: S is symmetric up to rounding, and the solve reads its lower half
         logdet = _cholesky_solve(s, rhs, sol)  # S^-1 [H P, nu]
         if not np.isfinite(logdet):
             return 0 if mode == MEASURE_READING else -1
