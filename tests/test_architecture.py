@@ -13,7 +13,14 @@ ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 FRAMEWORKS = ("torch", "fastapi", "uvicorn", "starlette", "sqlalchemy", "matplotlib")
 # Where each installed package lives in the repository.
-FOLDERS = {"efiln.service": ROOT / "service", "efiln.training": ROOT / "training", "efiln": ROOT / "efiln"}
+FOLDERS = {
+    "efiln.service": ROOT / "service",
+    "efiln.training": ROOT / "training",
+    "efiln.clients": ROOT / "clients",
+    "efiln": ROOT / "efiln",
+}
+# A module is one job, a function fits a screen (the brief's sizes).
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 400, 80
 
 
 def modules() -> dict[str, Path]:
@@ -28,7 +35,7 @@ def modules() -> dict[str, Path]:
 
 
 def layer(name: str) -> str:
-    for top in ("efiln.service", "efiln.training"):
+    for top in ("efiln.service", "efiln.training", "efiln.clients"):
         if name == top or name.startswith(top + "."):
             return top
     return "efiln.cli" if name == "efiln.cli" else "core"
@@ -48,19 +55,26 @@ def imported(path: Path) -> set[str]:
 def test_the_wheel_has_one_top_level_name():
     setuptools = PYPROJECT["tool"]["setuptools"]
     assert all(p == "efiln" or p.startswith("efiln.") for p in setuptools["packages"])
-    assert setuptools["package-dir"] == {"efiln": "efiln", "efiln.service": "service", "efiln.training": "training"}
+    assert setuptools["package-dir"] == {
+        "efiln": "efiln",
+        "efiln.service": "service",
+        "efiln.training": "training",
+        "efiln.clients": "clients",
+    }
     # every folder with code is a listed package, so none is left out of the wheel
     packages = {name for name, path in modules().items() if path.name == "__init__.py"}
     assert packages == set(setuptools["packages"])
 
 
-@pytest.mark.parametrize("rule", ["core", "efiln.service", "efiln.training"])
+@pytest.mark.parametrize("rule", ["core", "efiln.service", "efiln.training", "efiln.clients"])
 def test_imports_run_one_way(rule):
-    """The CLI is the top floor; the core imports neither half; the halves not each other."""
+    """The CLI is the top floor; the core imports neither half; the halves not each other; the client
+    programs talk to the service over the wire and the server imports none of them."""
     forbidden = {
-        "core": ("efiln.service", "efiln.training", "efiln.cli", *FRAMEWORKS),
-        "efiln.service": ("efiln.training", "efiln.cli", "torch", "matplotlib"),
-        "efiln.training": ("efiln.service", "efiln.cli", "fastapi", "uvicorn", "sqlalchemy"),
+        "core": ("efiln.service", "efiln.training", "efiln.clients", "efiln.cli", *FRAMEWORKS),
+        "efiln.service": ("efiln.training", "efiln.clients", "efiln.cli", "torch", "matplotlib"),
+        "efiln.training": ("efiln.service", "efiln.clients", "efiln.cli", "fastapi", "uvicorn", "sqlalchemy"),
+        "efiln.clients": ("efiln.service", "efiln.training", "efiln.cli", "torch", "fastapi", "sqlalchemy"),
     }[rule]
     bad = [
         f"{name} imports {target}"
@@ -104,3 +118,41 @@ def test_serving_loads_no_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_the_store_is_a_repository():
+    """The store reads and writes rows: it knows nothing of tracks, filters, routes or HTTP."""
+    forbidden = (
+        "efiln.service.tracks",
+        "efiln.service.ingest",
+        "efiln.service.routes",
+        "efiln.service.pipeline",
+        "efiln.tracking",
+        "fastapi",
+        "starlette",
+    )
+    store = {name: path for name, path in modules().items() if name.startswith("efiln.service.store")}
+    assert store, "no store modules found"
+    bad = [
+        f"{name} imports {target}"
+        for name, path in store.items()
+        for target in imported(path)
+        if any(target == f or target.startswith(f + ".") for f in forbidden)
+    ]
+    assert not bad, bad
+
+
+def test_a_module_is_one_job():
+    long = {name: n for name, path in modules().items() if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES}
+    assert not long, f"modules over {MAX_MODULE_LINES} lines: {long}"
+
+
+def test_a_function_fits_a_screen():
+    long = [
+        f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)"
+        for path in modules().values()
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)
+        and (n := node.end_lineno - node.lineno + 1) > MAX_FUNCTION_LINES
+    ]
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines: {long}"

@@ -24,8 +24,18 @@ def test_torch_is_pinned_to_the_cpu_wheel():
 
 
 def test_the_configuration_page_lists_every_setting():
+    from pydantic import BaseModel
+
     from efiln.service.settings import Settings
 
+    def variables():  # a nested model's fields are set as EFILN_<FIELD>__<SUBFIELD>
+        for name, info in Settings.model_fields.items():
+            kind = info.annotation
+            if isinstance(kind, type) and issubclass(kind, BaseModel):
+                yield from (f"EFILN_{name.upper()}__{sub.upper()}" for sub in kind.model_fields)
+            else:
+                yield f"EFILN_{name.upper()}"
+
     text = (ROOT / "docs" / "configuration.md").read_text()
-    missing = [name for name in Settings.model_fields if f"| `EFILN_{name.upper()}` |" not in text]
+    missing = [name for name in variables() if f"| `{name}` |" not in text]
     assert not missing, f"settings missing from docs/configuration.md's tables: {missing}"
