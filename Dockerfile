@@ -15,6 +15,7 @@ COPY pyproject.toml README.md ./
 COPY efiln ./efiln
 COPY training ./training
 COPY service ./service
+COPY clients ./clients
 # Serving runs the network in numpy: the serve extra carries no torch.
 # The base image's pip installs into a venv without pip or setuptools of its own.
 RUN python -m venv --without-pip /opt/venv \
