@@ -1,6 +1,6 @@
 """The amortized posterior head against the Bayes bound and the sampler, in one process.
 
-    python bench/amortized.py [models/efiln/3] [--points 2000] [--batch 10000] [--repeats 7]
+    python -m bench amortized [BUNDLE] [--points 2000] [--batch 10000] [--repeats 7]
 
 On fresh uniform random points at 5 % and 10 % noise (the same readings for
 every estimator), per-axis MAE as a ratio to the Bayes bound
@@ -12,7 +12,7 @@ sampling path (Localizer.localize with the noise stated, amortized=False). Cover
 the share of per-axis errors within 1 and 2 sigma, sigma for the head being
 the Cramer-Rao std at its answer (level x the per-unit-noise covariance,
 no other factor). Then readings/s at one batch: the network alone (as
-bench/solver.py times it: localize with refine off), the head's forward
+the solver bench times it: localize with refine off), the head's forward
 pass, the head with its Cramer-Rao std and the gate (the fast path's work),
 the Localizer's amortized path and the sampling path; interleaved so machine
 noise hits them alike.
@@ -28,15 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench.timing import interleaved
+from efiln import physics
+from efiln.bundle import load_bundle
+from efiln.solver import Localizer
+from efiln.training.bayes import bayes_bound
+from efiln.uncertainty import CHI2_GATE, chi_square, fisher_covariance
 
-from efiln import physics  # noqa: E402
-from efiln.bundle import load_bundle  # noqa: E402
-from efiln.kernels import diagonal  # noqa: E402
-from efiln.solver import Localizer  # noqa: E402
-from efiln.training.bayes import bayes_bound  # noqa: E402
-from efiln.uncertainty import CHI2_GATE, RELATIVE_GUARD, chi_square, covariance_from_jacobian  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 LEVELS = (0.05, 0.10)
 
@@ -47,10 +46,9 @@ def amortized_fix(bundle, readings: np.ndarray, level: float):
     head = bundle.amortized
     p = np.clip(head.predict(readings, level), bundle.domain.min, bundle.domain.max)
     stacked = np.ascontiguousarray(p.T)
-    e, jac = physics.field_stacked(bundle.layout, stacked, jacobian=True)
-    cov = covariance_from_jacobian(e, jac, 0.0, RELATIVE_GUARD)  # per unit relative noise
-    std = level * np.sqrt(diagonal(cov))
-    chi2 = chi_square(bundle.layout, stacked, np.ascontiguousarray(readings.T), level, RELATIVE_GUARD)
+    cov = fisher_covariance(bundle.layout, stacked, 0.0)  # per unit relative noise
+    std = level * np.sqrt(np.einsum("iin->in", cov))
+    chi2 = chi_square(bundle.layout, stacked, np.ascontiguousarray(readings.T), level)
     return p, np.ascontiguousarray(std.T), chi2 <= CHI2_GATE
 
 
@@ -114,18 +112,11 @@ def speed(bundle, localizer, batch: int, repeats: int) -> dict:
             noisy, refine=True, noise=0.05, amortized=False
         ),
     }
-    for run in cases.values():
-        run()  # warm up (compiles)
-    seconds: dict[str, list[float]] = {name: [] for name in cases}
-    for _ in range(repeats):
-        for name, run in cases.items():
-            start = time.perf_counter()
-            run()
-            seconds[name].append(time.perf_counter() - start)
+    seconds = interleaved(cases, repeats)
     return {name: batch / statistics.median(times) for name, times in seconds.items()}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("bundle", nargs="?", default=str(ROOT / "models" / "efiln" / "3"))
     parser.add_argument("--points", type=int, default=2000, help="fresh points per noise level")
@@ -133,7 +124,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=10_000)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--no-accuracy", action="store_true", help="rates only")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     bundle = load_bundle(args.bundle)
     if bundle.amortized is None:
         sys.exit(f"{args.bundle} has no amortized head")
@@ -159,7 +150,3 @@ def main() -> None:
     print(f"\nreadings/s, batch {args.batch}, median of {args.repeats}")
     for name, rate in rates.items():
         print(f"{name:40s} {rate:12,.0f} {rate / base:8.2f} x network")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
-"""Depth aiding and the sensor noise floor: the figures of issue 17.
+"""Depth aiding and the sensor noise floor: accuracy against the Bayes bound, coverage, the floor's flag.
 
-    python bench/depth_floor.py [--bundle models/efiln/2] [--seawater models/paper-seawater/1]
+    python -m bench depth_floor [--bundle models/efiln/2] [--seawater models/paper-seawater/1]
                                 [--points 2000] [--tail-points 20000] [--seed 2027]
 
 (a) Depth-aided, noise-free: the refined answers' 3-D error p99.9 and max,
@@ -26,14 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
+from efiln import physics
+from efiln.bundle import load_bundle
+from efiln.solver import Localizer
+from efiln.training.bayes import bayes_bound
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from efiln import physics  # noqa: E402
-from efiln.bundle import load_bundle  # noqa: E402
-from efiln.solver import Localizer  # noqa: E402
-from efiln.training.bayes import bayes_bound  # noqa: E402
-
 Z_STD = 0.05  # m
 
 
@@ -119,15 +117,15 @@ def seawater_floor(path: str, count: int, rng, level: float = 0.01, floor: float
         )
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bundle", default=str(ROOT / "models/efiln/2"))
     parser.add_argument("--seawater", default=str(ROOT / "models/paper-seawater/1"))
     parser.add_argument("--points", type=int, default=2000)
     parser.add_argument("--tail-points", type=int, default=20000)
     parser.add_argument("--seed", type=int, default=2027)
-    args = parser.parse_args()
-    print("command: python " + " ".join(sys.argv))
+    args = parser.parse_args(argv)
+    print("command: " + " ".join(sys.argv))
     rng = np.random.default_rng(args.seed)
     bundle = load_bundle(args.bundle)
     localizer = Localizer.from_bundle(bundle)
@@ -135,7 +133,3 @@ def main() -> None:
     noise_free(localizer, bundle, args.tail_points, rng)
     at_five_percent(localizer, bundle, args.points, rng)
     seawater_floor(args.seawater, args.points, rng)
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
 """The tracking filter and smoother, measured in-process against the truth and the PCRB.
 
-    python bench/filter_accuracy.py [--seeds 5] [--grid]
+    python -m bench filter_accuracy [--seeds 5] [--grid]
 
 Per trajectory (the paper's spiral as `efiln simulate` flies it, the circle, a
 survey with 90-degree turns: legs of 60 m, 12 m apart, at z = 40 m, and a
@@ -9,16 +9,14 @@ per seed: readings from `physics.field` with 5 % relative noise, localized by
 the committed bundle models/efiln/2 (noise = 0.05); each fix's covariance is
 the Cramer-Rao covariance at the fix. Then:
 
-- today's filter (`git show 5c00115:efiln/tracking.py`, per-axis, fed the
-  localizer's per-axis std as the service does; copied below as the baseline),
 - the IMM filter (`efiln.tracking.TrackFilter`) fed the fixes and their 3x3
-  covariance only ("on fixes": the service before the reading update),
+  covariance only ("on fixes": what the reading update adds),
 - the IMM filter fed each fix's reading too, as the service feeds it when a
   noise is stated (it updates on the reading where the reading observes every
   direction, on the fix elsewhere), and the smoother over all of its per-fix
   states (`efiln.tracking.smooth`): "filtered" and "smoothed";
 
-per-axis MAE and RMSE of raw, baseline, on-fixes, filtered and smoothed fixes,
+per-axis MAE and RMSE of raw, on-fixes, filtered and smoothed fixes,
 the average NEES of the filtered fixes with their own `cov`, restarts after the
 first fix, and the PCRB of the trajectory: the information-form recursion
 J_{k+1} = (Q + F J_k^-1 F')^-1 + H' R_k^-1 H with R_k the Cramer-Rao
@@ -39,20 +37,18 @@ from __future__ import annotations
 import argparse
 import functools
 import itertools
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from efiln import physics, tracking, trajectories, uncertainty
+from efiln.bundle import load_bundle
+from efiln.solver import Localizer
+from efiln.tracking import FilterParams, Reading, TrackFilter, smooth
 
-from efiln import physics, tracking, trajectories, uncertainty  # noqa: E402
-from efiln.bundle import load_bundle  # noqa: E402
-from efiln.solver import Localizer  # noqa: E402
-from efiln.tracking import FilterParams, Reading, TrackFilter, smooth  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 NOISE, RATE, SPEED = 0.05, 10.0, 1.5
 INGEST_BATCH = 100  # fixes per TrackFilter.run, as a vehicle posts them
@@ -66,62 +62,6 @@ PATHS = {
 }
 
 
-# --- Today's filter, the baseline (efiln/tracking.py at 5c00115, trimmed to the algebra) ----------
-
-
-class BaselineFilter:
-    """Per-axis constant-velocity Kalman filter with std-only fixes, as the service ran it."""
-
-    def __init__(self, q=0.02, v0=2.0, gate=16.3, reset_after=5, max_gap_s=10.0, min_std=1e-3):
-        self.q, self.v0, self.gate, self.reset_after, self.max_gap_s, self.min_std = (
-            q,
-            v0,
-            gate,
-            reset_after,
-            max_gap_s,
-            min_std,
-        )
-        self.t: float | None = None
-        self.x = [0.0] * 3
-        self.v = [0.0] * 3
-        self.c = [[0.0, 0.0, 0.0] for _ in range(3)]
-        self.rejected = 0
-
-    def restart(self, t, z, std):
-        self.t, self.x, self.v, self.rejected = t, list(z), [0.0] * 3, 0
-        self.c = [[sd * sd, 0.0, self.v0**2] for sd in std]
-        return "reset"
-
-    def update(self, t, z, std):
-        std = [max(sd, self.min_std) for sd in std]
-        if self.t is None or t - self.t > self.max_gap_s:
-            return self.restart(t, z, std)
-        dt = t - self.t
-        q11, q12, q22 = self.q * dt**3 / 3, self.q * dt**2 / 2, self.q * dt
-        pred, d2 = [], 0.0
-        for a in range(3):
-            pxx, pxv, pvv = self.c[a]
-            x = self.x[a] + self.v[a] * dt
-            pxx, pxv, pvv = pxx + 2 * dt * pxv + dt * dt * pvv + q11, pxv + dt * pvv + q12, pvv + q22
-            s = pxx + std[a] ** 2
-            d2 += (z[a] - x) ** 2 / s
-            pred.append((x, pxx, pxv, pvv, z[a] - x, s))
-        self.t = t
-        if d2 > self.gate:
-            self.rejected += 1
-            if self.rejected >= self.reset_after:
-                return self.restart(t, z, std)
-            for a, (x, pxx, pxv, pvv, _, _) in enumerate(pred):
-                self.x[a], self.c[a] = x, [pxx, pxv, pvv]
-            return "gated"
-        self.rejected = 0
-        for a, (x, pxx, pxv, pvv, nu, s) in enumerate(pred):
-            kx, kv = pxx / s, pxv / s
-            self.x[a], self.v[a] = x + kx * nu, self.v[a] + kv * nu
-            self.c[a] = [pxx - kx * pxx, pxv - kx * pxv, pvv - kv * pxv]
-        return ""
-
-
 # --- The runs -------------------------------------------------------------------------------------
 
 
@@ -133,18 +73,8 @@ class Flight:
     std: np.ndarray  # (N, 3) the localizer's
     cov: np.ndarray  # (N, 3, 3) Cramer-Rao at the fix
     cov_truth: np.ndarray  # (N, 3, 3) Cramer-Rao at the truth (the PCRB's R_k)
-    baseline: np.ndarray  # (N, 3) today's filter's positions
     readings: list[Reading]  # (N,) what each fix was localized from, with the noise stated
     away: np.ndarray  # (N,) bool: more than 5 s from a corner of the path
-
-
-def baseline(times: np.ndarray, fixes: np.ndarray, std: np.ndarray) -> np.ndarray:
-    f = BaselineFilter()
-    out = []
-    for t, z, sd in zip(times.tolist(), fixes.tolist(), std.tolist(), strict=True):
-        f.update(t, z, sd)
-        out.append(list(f.x))
-    return np.array(out)
 
 
 def flights(seeds: int) -> dict[str, list[Flight]]:
@@ -159,10 +89,9 @@ def flights(seeds: int) -> dict[str, list[Flight]]:
             readings = physics.add_noise(physics.field(bundle.layout, truth), NOISE, np.random.default_rng(seed))
             fixes = localizer.localize(readings, True, NOISE)
             cov = np.moveaxis(uncertainty.fisher_covariance(bundle.layout, fixes.positions.T.copy(), NOISE), -1, 0)
-            base = baseline(times, fixes.positions, fixes.std)
             stated = [Reading(bundle.layout, m, NOISE) for m in readings.tolist()]
             out[name].append(
-                Flight(times, truth, fixes.positions, fixes.std, cov, cov_truth, base, stated, away(times, truth))
+                Flight(times, truth, fixes.positions, fixes.std, cov, cov_truth, stated, away(times, truth))
             )
     return out
 
@@ -218,7 +147,6 @@ def measure(flight: Flight, params: FilterParams, bound: np.ndarray | None) -> d
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(np.array([f.cov for f in filtered])), e)
     out = {
         "raw": errors(flight.fixes, flight.truth),
-        "baseline": errors(flight.baseline, flight.truth),
         "on fixes": errors(np.array(fixes_only), flight.truth),
         "filtered": errors(pos, flight.truth),
         "smoothed": errors(np.array([s.position for s in smoothed]), flight.truth),
@@ -257,7 +185,7 @@ def worst(runs: list[dict]) -> dict:
     return w
 
 
-KINDS = ("raw", "baseline", "on fixes", "filtered", "smoothed")
+KINDS = ("raw", "on fixes", "filtered", "smoothed")
 
 
 def fmt(v: np.ndarray) -> str:
@@ -287,7 +215,7 @@ def grid(data: dict[str, list[Flight]]) -> None:
     bounds: dict[float, dict[str, np.ndarray]] = {}
     print(
         "q_quiet q_manoeuvre sojourns | filtered RMSE/PCRB, NEES per trajectory | spiral smoothed/filtered | "
-        "survey MAE | spiral filtered (today)"
+        "survey MAE | spiral filtered"
     )
     for q, qm, quiet, man in settings:
         params = FilterParams(process_noise=q, manoeuvre_noise=qm, quiet_sojourn_s=quiet, manoeuvre_sojourn_s=man)
@@ -298,23 +226,19 @@ def grid(data: dict[str, list[Flight]]) -> None:
             f"{q:<7} {qm:<11} {quiet:g}/{man:g} | "
             + " ".join(f"{w['ratio_min'].min():.2f}-{w['ratio'].max():.2f},{w['nees']:.2f}" for w in ws.values())
             + f" | {fmt(ws['spiral']['smooth_share'])} | {fmt(ws['survey']['filtered']['mae'])}"
-            + f" | {fmt(ws['spiral']['filtered']['mae'])} ({fmt(ws['spiral']['baseline']['mae'])})",
+            + f" | {fmt(ws['spiral']['filtered']['mae'])}",
             flush=True,
         )
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--grid", action="store_true", help="run the tuning grid instead of the report")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     data = flights(args.seeds)
     tracking.warm(load_bundle(BUNDLE).layout)  # compiled before the per-step times are taken
     if args.grid:
         grid(data)
     else:
         report(FilterParams(), data)
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
 """Layouts compared on the same fresh points: what the trained bundles answer.
 
-    python bench/layouts.py [--points 20000] [--noise 0.05] [BUNDLE ...]
+    python -m bench layouts [--points 20000] [--noise 0.05] [BUNDLE ...]
 
 For every bundle (default: the newest of each name under models/), the same
 fresh points of the shared domain are read with that bundle's own layout and
@@ -19,13 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from efiln import physics
+from efiln.bundle import find_bundles, load_bundle
+from efiln.solver import Localizer
+from efiln.uncertainty import fisher_covariance
 
-from efiln import physics  # noqa: E402
-from efiln.bundle import find_bundles, load_bundle  # noqa: E402
-from efiln.solver import Localizer  # noqa: E402
-from efiln.uncertainty import fisher_covariance  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def newest_of_each(models: Path) -> list[Path]:
@@ -35,13 +34,13 @@ def newest_of_each(models: Path) -> list[Path]:
     return list(newest.values())
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("bundles", nargs="*")
     parser.add_argument("--points", type=int, default=20000)
     parser.add_argument("--noise", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=2026)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     paths = [Path(b) for b in args.bundles] or newest_of_each(ROOT / "models")
     bundles = [load_bundle(p) for p in paths]
     domains = {b.domain for b in bundles}
@@ -78,7 +77,3 @@ def main() -> None:
             f"{' / '.join(f'{v:.3f}' for v in mae):>22s} "
             f"{unobservable:7.2%} {np.percentile(exact_err, 99.9):17.2e} {exact_err.max():9.2e}"
         )
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
 """The paper's Tables III and IV, rerun, beside the paper's own figures.
 
-    python bench/paper_tables.py --out runs/tables [--preset cpu] [--adam-steps N] [--lbfgs-iters N]
+    python -m bench paper_tables --out runs/tables [--preset cpu] [--adam-steps N] [--lbfgs-iters N]
 
 Table III: train at 0 / 5 / 10 % noise (the paper adds the noise to its
 training set), then test the network on fresh points two ways: noise-free
@@ -13,17 +13,14 @@ bundle under --out (not models/) and writes tables.md there.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from efiln.bundle import load_bundle  # noqa: E402
-from efiln.training.config import load_config  # noqa: E402
-from efiln.training.evaluate import accuracy  # noqa: E402
-from efiln.training.train import train  # noqa: E402
+from efiln.bundle import load_bundle
+from efiln.training.config import load_config
+from efiln.training.evaluate import accuracy
+from efiln.training.train import train
 
 PAPER_TABLE_III = {0.0: (0.814, 0.908, 0.863), 0.05: (1.013, 1.266, 0.730), 0.10: (1.274, 0.970, 0.803)}
 PAPER_TABLE_IV = {0.5: (0.814, 0.908, 0.863), 0.75: (1.102, 1.345, 1.182), 1.0: (1.328, 1.651, 0.948)}
@@ -38,14 +35,14 @@ def run(cfg_overrides: dict, args) -> Path:
     return train(load_config(args.preset, overrides), progress=False)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/tables")
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--adam-steps", type=int)
     parser.add_argument("--lbfgs-iters", type=int)
     parser.add_argument("--points", type=int, default=20000, help="fresh test points per row")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rng = np.random.default_rng(2024)
     lines = [
         f"# The paper's tables, rerun (preset `{args.preset}`, adam steps {args.adam_steps or 'preset'}, "
@@ -75,7 +72,3 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     print(f"written: {out}")
-
-
-if __name__ == "__main__":
-    main()

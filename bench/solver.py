@@ -1,6 +1,6 @@
 """Throughput of the localizer in one process, side by side in one run.
 
-    python bench/solver.py [models/efiln/1] [--batch 10000] [--repeats 7]
+    python -m bench solver [BUNDLE] [--batch 10000] [--repeats 7]
 
 Prints readings/s for the network alone, network + refinement noise-free, and
 network + refinement with 5 % noise stated (root, then posterior median), on
@@ -14,26 +14,25 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.timing import interleaved
+from efiln import physics
+from efiln.bundle import find_bundles, load_bundle
+from efiln.solver import Localizer
 
-from efiln import physics  # noqa: E402
-from efiln.bundle import find_bundles, load_bundle  # noqa: E402
-from efiln.solver import Localizer  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("bundle", nargs="?", help="bundle folder (default: newest under models/)")
     parser.add_argument("--batch", type=int, default=10_000)
     parser.add_argument("--repeats", type=int, default=7)
-    args = parser.parse_args()
-    path = args.bundle or find_bundles(Path(__file__).resolve().parents[1] / "models")[-1]
+    args = parser.parse_args(argv)
+    path = args.bundle or find_bundles(ROOT / "models")[-1]
     bundle = load_bundle(path)
     localizer = Localizer.from_bundle(bundle)
     rng = np.random.default_rng(0)
@@ -49,14 +48,7 @@ def main() -> None:
         cases["sampling path, 5 % noise stated"] = lambda: localizer.localize(
             noisy, refine=True, noise=0.05, amortized=False
         )
-    for run in cases.values():
-        run()  # warm up
-    seconds = {name: [] for name in cases}
-    for _ in range(args.repeats):
-        for name, run in cases.items():
-            start = time.perf_counter()
-            run()
-            seconds[name].append(time.perf_counter() - start)
+    seconds = interleaved(cases, args.repeats)
     base = statistics.median(seconds["network alone"])
     print(f"bundle {path}, batch {args.batch}, median of {args.repeats}")
     print(f"{'case':40s} {'readings/s':>12s} {'ms/batch':>9s} {'x network':>10s}")
@@ -65,7 +57,3 @@ def main() -> None:
         print(f"{name:40s} {args.batch / t:12,.0f} {t * 1e3:9.1f} {t / base:10.1f}")
     paths = np.array(localizer.localize(noisy, refine=True, noise=0.05).posterior)
     print("5 % noise stated, rows by path: " + ", ".join(f"{p} {np.mean(paths == p):.2%}" for p in sorted(set(paths))))
-
-
-if __name__ == "__main__":
-    main()
