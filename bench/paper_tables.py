@@ -19,7 +19,7 @@ import numpy as np
 
 from efiln.bundle import load_bundle
 from efiln.training.config import load_config
-from efiln.training.evaluate import accuracy
+from efiln.training.metrics import accuracy
 from efiln.training.train import train
 
 PAPER_TABLE_III = {0.0: (0.814, 0.908, 0.863), 0.05: (1.013, 1.266, 0.730), 0.10: (1.274, 0.970, 0.803)}
