@@ -39,9 +39,7 @@ class Fix:
     cov: list[list[float]] | None = None  # 3x3 position covariance, m^2 (raw: the one the filter was fed)
     mode_probability: float | None = None  # filtered and smoothed: the manoeuvre model's probability
     reading: list[float] | None = None  # raw: the field it was localized from, V/m (stored, not answered)
-    # filtered: the TrackState after it (stored, not answered): TrackState.to_bytes(), or to_dict() in rows
-    # stored before revision 0004
-    state: bytes | dict[str, Any] | None = None
+    state: bytes | None = None  # filtered: the TrackState after it, packed (stored, not answered)
     # raw: the reading's noise and depth as stated, [noise, noise_floor, z, z_std] (NaN: no depth), for the filter
     stated: list[float] | None = None
 
@@ -60,8 +58,7 @@ class Fix:
             fix["velocity"] = self.velocity
             fix["velocity_std"] = self.velocity_std
             fix["mode_probability"] = self.mode_probability
-        if self.cov is not None:  # fixes stored before covariances were have none
-            fix["cov"] = self.cov
+        fix["cov"] = self.cov
         return fix
 
     @classmethod

@@ -2,7 +2,8 @@
 
 POST /v1/localize, the v2 infer routes and target ingest share it: how the
 body is read, when it leaves the event loop, how a batch is solved, which
-outputs a fix has, and how the solver's faults become answers.
+outputs a fix has, and how the solver's faults become answers (ingest puts
+its plan and commit between solve and encode: ingest.py).
 
 Small bodies are decoded on the event loop, and small batches are solved
 there too, together with whatever else reached the solver in the same turn
@@ -46,7 +47,7 @@ def model_ref(served: Served) -> dict:
 
 async def read_body(request: Request) -> bytes:
     settings = request.app.state.settings
-    return await body.read_body(request, settings.max_body_bytes, settings.raw_body)
+    return await body.read_body(request, settings.max_body_bytes)
 
 
 async def read_json(request: Request) -> dict:
@@ -103,11 +104,12 @@ Decode = Callable[[bytes], Job]
 Encode = Callable[[Job, Fixes], Response]
 
 
-async def solve(request: Request, job: Job) -> Fixes:
-    """Fixes for one job on the event loop: batched with others when small; else
-    in a worker thread, a few at a time (shared by every route that localizes)."""
+async def solve(request: Request, job: Job, inline: bool | None = None) -> Fixes:
+    """Fixes for one job on the event loop when small (`inline`; None: up to the setting inline_rows
+    readings), batched with others when plain; else in a worker thread, a few at a time (shared by every
+    route that localizes)."""
     state = request.app.state
-    if len(job.fields) <= state.settings.inline_rows:
+    if len(job.fields) <= state.settings.inline_rows if inline is None else inline:
         if job.plain:
             return await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
         return job.localize()

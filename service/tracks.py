@@ -1,27 +1,24 @@
-"""Ingest of one target's readings: localize, run the tracking filter, persist; and its smoothed track.
+"""A target's track: a localized batch planned onto it, and its smoothed track.
 
-The readings are localized first (outside any transaction). The filter then
-advances from the state the previous batch left, so it runs as the store's
-plan (`Recording.plan`): two concurrent batches for one vehicle must not both
-start from the same state, and sequence numbers are handed out there too. On
-SQLite the store plans a stored target's batch ahead, in a read transaction,
-and writes it only if nobody wrote the target since; otherwise, and on
-PostgreSQL, the plan runs inside the write transaction, under the target's
-lock (store.py). Nothing here knows HTTP: faults are domain exceptions, which
-the route maps to answers; raised in a plan, they store nothing.
+The plan is a function of its inputs: what the store holds of the target
+(`store.Head`, and `store.Since` when the batch reaches back into the track)
+and the new readings, localized; it gives the rows to write and the filter's
+state after them (`store.Batch`). Nothing here reads or writes the store or
+knows HTTP: faults are domain exceptions, which the route maps to answers.
 
 Out-of-order readings. A reading older than the filter's newest state but
 within `reorder_s` of it is filtered in time order: the filter reruns from
 the state stored with the filtered fix just before it, over it and every
-stored raw fix after it, and those filtered fixes are replaced (the store
-deletes them and inserts the rerun's with new sequence numbers). The filter
-is deterministic and a stored state reloads bit for bit, so the track is the
-one in-order posting would have made. Older than the window, a reading is
-stored raw, flagged "late", and not filtered (nor is it by a later rerun).
+stored raw fix after it, and those filtered fixes are replaced (deleted, and
+the rerun's inserted with new sequence numbers). The filter is deterministic
+and a stored state reloads bit for bit, so the track is the one in-order
+posting would have made. Older than the window, a reading is stored raw,
+flagged "late", and not filtered (nor is it by a later rerun).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Sequence
@@ -29,22 +26,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efiln.service.fixes import Fix, answers, raw_fixes
+from efiln.service.fixes import Fix, raw_fixes
 from efiln.service.registry import Served
-from efiln.service.settings import Settings
-from efiln.service.store import Batch, History, Plan, Store
-from efiln.solver import DEFAULT_Z_STD, Localizer
+from efiln.service.store import Batch, Head, Since, Store
+from efiln.solver import Fixes, Localizer
 from efiln.tracking import Estimate, Filtered, FilterParams, Reading, Readings, TrackFilter, TrackState, smooth
 from efiln.uncertainty import fisher_covariance
 
 # How far past a page's last fix the smoother reads ahead, s of track time. The smoothed
-# estimate at a fix depends on the fixes after it with a weight that decays within seconds:
-# on the spiral (10 Hz, the default FilterParams) cutting the look-ahead at 30 s moves it by
-# 1e-8 m, at 60 s by 1e-14 m, at 120 s not at all. Without a bound, the first page of a long
-# track would read every state to its end.
+# estimate at a fix depends on the fixes after it with a weight that decays within seconds,
+# and without a bound the first page of a long track would read every state to its end.
 SMOOTH_HORIZON_S = 120.0
 
-# The bundle that answers a stored fix's model ("name@version"), for residuals; None: not served.
+# The bundle that answers a stored fix's model ("name@version"); None: not served.
 LocalizerFor = Callable[[str], Localizer | None]
 
 
@@ -54,22 +48,6 @@ class Unanswerable(ValueError):
     def __init__(self, item: int, what: str) -> None:
         super().__init__(f"'readings' item {item} has no finite {what}")
         self.item = item
-
-
-@dataclass
-class Ingested:
-    target_id: str
-    readings: int  # of the batch, repeats within it left out
-    batch: Batch
-    skipped: list[dict]
-
-    def to_json(self, settings: Settings) -> dict:
-        return {
-            "target_id": self.target_id,
-            "fixes": answers(self.batch.raw, settings),
-            "filtered": answers(self.batch.filtered, settings),
-            "skipped": self.skipped,
-        }
 
 
 def fix_covariance(
@@ -112,8 +90,8 @@ def fix_covariance(
 
 
 def residuals(fixes: Sequence[Fix], positions: Sequence[list[float]], localizer_for: LocalizerFor) -> list[float]:
-    """|E(p) - m| / |m| of each position against its fix's stored reading, with the fix's own bundle
-    (the stored residual where the reading or the bundle is gone: fixes from before revision 0002)."""
+    """|E(p) - m| / |m| of each position against its fix's stored reading, with the fix's own bundle (the
+    stored residual where there is none: a fix localized from no reading, a bundle no longer served)."""
     out = [fix.residual for fix in fixes]
     by_model: dict[str, list[int]] = {}
     for i, fix in enumerate(fixes):
@@ -130,8 +108,8 @@ def residuals(fixes: Sequence[Fix], positions: Sequence[list[float]], localizer_
 
 
 def reading_of(fix: Fix, bundle: LocalizerFor) -> Reading | None:
-    """What the filter updates a raw fix's track on: its reading with the noise stated, through the fix's own
-    bundle; None (the filter takes the fix) where any is gone: rows from before revision 0003, a bundle no
+    """What the filter updates a stored raw fix's track on: its reading with the noise stated, through the
+    fix's own bundle; None (the filter takes the fix) for a fix localized from no reading, or a bundle no
     longer served."""
     if fix.reading is None or fix.stated is None:
         return None
@@ -142,24 +120,14 @@ def reading_of(fix: Fix, bundle: LocalizerFor) -> Reading | None:
     return Reading(localizer.layout, fix.reading, level, floor, z, z_std, localizer.floor)
 
 
-def _smoothed(filtered: Fix, e: Estimate) -> Fix:
-    """The smoother's estimate at a filtered fix, as a Fix with its seq and reading."""
-    return Fix(
-        "smoothed",
-        float(e.t),
-        list(e.position),
-        list(e.std),
-        filtered.residual,
-        filtered.in_domain,
-        tuple(e.flags),
-        filtered.model,
-        list(e.velocity),
-        list(e.velocity_std),
-        filtered.seq,
-        e.cov,
-        float(e.mode_probability),
-        filtered.reading,
-    )
+def bundles(served: Served, localizer_for: LocalizerFor) -> LocalizerFor:
+    """The bundle of a fix's model: the batch's own, else the registry's; one lookup a model."""
+
+    @functools.cache  # a rerun asks for each of its fixes
+    def bundle(name: str) -> Localizer | None:
+        return served.localizer if name == served.model else localizer_for(name)
+
+    return bundle
 
 
 def filtered_fixes(inputs: Sequence[Fix], run: Filtered, misses: list[float]) -> list[Fix]:
@@ -178,141 +146,127 @@ def filtered_fixes(inputs: Sequence[Fix], run: Filtered, misses: list[float]) ->
 
 @dataclass
 class Localized:
-    """One batch localized, before its transaction: its raw fixes in time order, repeats left out, and
-    what they hold as arrays, row for row (for the filter to take a batch that is all new in one go)."""
+    """One batch localized: its raw fixes in time order, one a time, and what they hold as arrays, row for
+    row (for the filter to take a batch that is all new in one go)."""
 
+    target_id: str
     served: Served
     raw: list[Fix]
     order: list[int]  # each raw fix's item in the request (the request's own numbering)
-    repeats: list[dict]  # readings whose time the batch repeats, skipped
     t: np.ndarray  # (n,)
     positions: np.ndarray  # (n, 3)
     cov: np.ndarray  # (n, 3, 3)
     readings: Readings
 
 
-def localize(
+def localized(
+    target_id: str,
     served: Served,
-    times: np.ndarray,
+    order: list[int],
+    t: np.ndarray,
     fields: np.ndarray,
+    fixes: Fixes,
     noise: float,
     noise_floor: float = 0.0,
     z: np.ndarray | None = None,
     z_std: np.ndarray | None = None,
 ) -> Localized:
-    """A batch's raw fixes (checked readings, any order): each with its covariance, reading and stated noise."""
-    # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
-    order = np.argsort(times, kind="stable")
-    keep = np.ones(len(order), dtype=bool)
-    keep[1:] = times[order][1:] != times[order][:-1]
-    repeats = [{"t": float(t), "reason": "duplicate"} for t in times[order][~keep]]
-    order = order[keep]
-    t_sorted, m_sorted = times[order], fields[order]
-
-    z_sorted = None if z is None else z[order]
-    std_sorted = None if z_std is None else z_std[order]
-    fixes = served.localizer.localize(m_sorted, True, noise, noise_floor, z_sorted, std_sorted)
-    bad = fixes.first_unanswerable()
-    if bad is not None:
-        raise Unanswerable(int(order[bad]), "answer in float64")
-    depth_std = None
-    if z_sorted is not None:
-        depth_std = np.where(np.isfinite(z_sorted), DEFAULT_Z_STD if std_sorted is None else std_sorted, np.nan)
+    """A batch's raw fixes from the solver's answers to its readings (in time order, one a time; z (n,):
+    a measured depth, NaN where none, and its std): each with its covariance, reading and stated noise."""
+    depth_std = None if z is None else np.where(np.isfinite(z), z_std, np.nan)
     cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std, fixes.crb_shape)
-    stated = np.empty((len(t_sorted), 4))
+    stated = np.empty((len(t), 4))
     stated[:, 0], stated[:, 1] = noise, noise_floor
-    stated[:, 2] = np.nan if z_sorted is None else z_sorted
+    stated[:, 2] = np.nan if z is None else z
     stated[:, 3] = np.nan if depth_std is None else depth_std
-    raw = raw_fixes(t_sorted.tolist(), fixes, served.model, cov, m_sorted, stated)
+    raw = raw_fixes(t.tolist(), fixes, served.model, cov, fields, stated)
     level, floor, z_stated, z_std_stated = stated.T
-    readings = Readings(served.localizer.layout, m_sorted, level, floor, z_stated, z_std_stated, served.localizer.floor)
-    return Localized(served, raw, order.tolist(), repeats, t_sorted, fixes.positions, cov, readings)
+    readings = Readings(served.localizer.layout, fields, level, floor, z_stated, z_std_stated, served.localizer.floor)
+    return Localized(target_id, served, raw, order, t, fixes.positions, cov, readings)
 
 
 @dataclass
-class Recording:
-    """A localized batch on its way into the store: the plan that filters it onto the target's track from
-    what is stored (run by `Store.plan_ahead` in a read transaction, or by `Store.write` inside its own),
-    and what the stored batch answers (`ingested`)."""
+class Triage:
+    """A batch's raw fixes against the target's stored track: `fresh` are to be stored (those behind the
+    filter beyond the window flagged late), and `window` filtered by a rerun from before the first of them."""
 
-    first_t: float
-    last_t: float
-    plan: Plan
-    ingested: Callable[[Batch], Ingested]
+    fresh: list[Fix]
+    duplicates: list[dict]  # readings whose time is already stored (a resent batch), skipped
+    window: list[Fix]
+    state: TrackState  # the filter's newest
+
+    @property
+    def rerun_from(self) -> float | None:
+        """Where the stored track must be read from (`Store.since`) to plan the batch; None: no rerun."""
+        return self.window[0].t if self.window else None
 
 
-def recording(
-    params: FilterParams,
-    target_id: str,
-    localized: Localized,
-    reorder_s: float = 0.0,
-    localizer_for: LocalizerFor | None = None,
-) -> Recording:
-    """How a localized batch is filtered onto the target's track and stored, raw and filtered fixes in one
-    write (see Recording)."""
-    served, raw = localized.served, localized.raw
-    stored: list[dict] = []  # readings whose time is already stored (a resent batch)
+def triage(head: Head, batch: Localized, reorder_s: float) -> Triage:
+    """Which of a batch's readings are stored already, which are new, and which of the new ones are behind
+    the filter's newest state, within the window (refiltered) or beyond it (late)."""
+    state = TrackState() if head.state is None else TrackState.from_bytes(head.state)
+    newest = -math.inf if state.t is None else state.t
+    duplicates = [{"t": fix.t, "reason": "duplicate"} for fix in batch.raw if fix.t in head.taken]
+    fresh, window = [], []
+    for fix in batch.raw:
+        if fix.t in head.taken:
+            continue
+        if fix.t < newest:
+            if newest - fix.t > reorder_s:  # beyond the window: stored raw, flagged, never filtered
+                fix = dataclasses.replace(fix, flags=(*fix.flags, "late"))
+            else:
+                window.append(fix)
+        fresh.append(fix)
+    return Triage(fresh, duplicates, window, state)
 
-    @functools.cache  # one resolution per model a batch: a rerun asks for each of its fixes
-    def bundle(name: str) -> Localizer | None:
-        if name == served.model:
-            return served.localizer
-        return localizer_for(name) if localizer_for else None
 
-    flags = [fix.flags for fix in raw]
+@dataclass
+class Plan:
+    batch: Batch
+    skipped: list[dict]
 
-    def plan(history: History) -> Batch:
-        # The store may plan twice (another process wrote the target between the two): start afresh.
-        for fix, own in zip(raw, flags, strict=True):
-            fix.flags = own
-        stored[:] = [{"t": fix.t, "reason": "duplicate"} for fix in raw if fix.t in history.stored_times]
-        fresh = [fix for fix in raw if fix.t not in history.stored_times]
-        state = TrackState.from_dict(history.filter_state) if history.filter_state else TrackState()
+
+def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since | None, bundle: LocalizerFor) -> Plan:
+    """The rows a batch writes onto the target's stored track, and the filter's state after them (since:
+    the track from `triaged.rerun_from` on, where it has one). Raises Unanswerable for a new reading whose
+    filtered residual is not finite."""
+    fresh, state, replace_after = triaged.fresh, triaged.state, None
+    if triaged.window:
+        assert since is not None and since.after < triaged.window[0].t, "a rerun starts before its readings"
+        state = TrackState() if since.state is None else TrackState.from_bytes(since.state)
+        again = [fix for fix in since.raw if "late" not in fix.flags]
+        inputs = sorted(again + [f for f in fresh if "late" not in f.flags], key=lambda f: f.t)
+        replace_after = since.after
+    else:
         newest = -math.inf if state.t is None else state.t
-        behind = [fix for fix in fresh if fix.t < newest]
-        rerun = None
-        if behind and newest - behind[-1].t <= reorder_s:
-            window = [fix for fix in behind if newest - fix.t <= reorder_s]
-            rerun = history.rerun_from(window[0].t)
-            # A rerun needs what revision 0002 stores: without it, these readings stay late.
-            if rerun is not None and any(f.cov is None for f in rerun.raw if "late" not in f.flags):
-                rerun = None
-        reordered = set() if rerun is None else {id(f) for f in behind if newest - f.t <= reorder_s}
-        for fix in behind:
-            if id(fix) not in reordered:  # beyond the window: stored raw, flagged, never filtered
-                fix.flags = (*fix.flags, "late")
-        if rerun is None:
-            inputs = [fix for fix in fresh if fix.t > newest]
-        else:
-            state = TrackState() if rerun.state is None else TrackState.load(rerun.state)
-            again = [fix for fix in rerun.raw if "late" not in fix.flags]
-            inputs = sorted(again + [f for f in fresh if "late" not in f.flags], key=lambda f: f.t)
-        track = TrackFilter(params, state)
-        if rerun is None and len(inputs) == len(raw):  # the batch, all of it new (as a fleet posts): its arrays
-            run = track.run(localized.t, localized.positions, localized.cov, localized.readings)
-            misses = served.localizer.misfit(run.mean[:, :3], localized.readings.fields).tolist()
-        else:  # fix by fix: a rerun takes stored fixes, maybe of other bundles
-            run = track.run(
-                [f.t for f in inputs],
-                [f.position for f in inputs],
-                [f.cov for f in inputs],
-                [reading_of(f, bundle) for f in inputs],
-            )
-            misses = residuals(inputs, run.mean[:, :3].tolist(), bundle)
-        if not all(map(math.isfinite, misses)):  # found by fuzzing: a reading of ~1e-150 V/m
-            item = {id(fix): i for fix, i in zip(raw, localized.order, strict=True)}
-            for fix, miss in zip(inputs, misses, strict=True):
-                if not math.isfinite(miss):
-                    if id(fix) not in item:
-                        continue  # a stored fix's: it was finite when stored, so the bundle changed; keep it
-                    raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
-        filtered = filtered_fixes(inputs, run, misses)
-        return Batch(fresh, filtered, track.state.to_dict(), None if rerun is None else rerun.after)
+        inputs = [fix for fix in fresh if fix.t > newest]
+    track = TrackFilter(params, state)
+    if replace_after is None and len(inputs) == len(batch.raw):  # all of it new (as a fleet posts): its arrays
+        run = track.run(batch.t, batch.positions, batch.cov, batch.readings)
+        misses = batch.served.localizer.misfit(run.mean[:, :3], batch.readings.fields).tolist()
+    else:  # fix by fix: a rerun takes stored fixes, maybe of other bundles
+        run = track.run(
+            [f.t for f in inputs], [f.position for f in inputs], [f.cov for f in inputs],
+            [reading_of(f, bundle) for f in inputs],
+        )  # fmt: skip
+        misses = residuals(inputs, run.mean[:, :3].tolist(), bundle)
+    if not all(map(math.isfinite, misses)):  # found by fuzzing: a reading of ~1e-150 V/m
+        item = {id(fix): i for fix, i in zip(batch.raw, batch.order, strict=True)}
+        for fix, miss in zip(inputs, misses, strict=True):
+            # (a stored fix's was finite when stored, so its bundle changed since: kept)
+            if not math.isfinite(miss) and id(fix) in item:
+                raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
+    filtered = filtered_fixes(inputs, run, misses)
+    return Plan(Batch(batch.target_id, fresh, filtered, track.state.to_bytes(), replace_after), triaged.duplicates)
 
-    def ingested(batch: Batch) -> Ingested:
-        return Ingested(target_id, len(raw), batch, localized.repeats + stored)
 
-    return Recording(raw[0].t, raw[-1].t, plan, ingested)
+def _smoothed(filtered: Fix, e: Estimate) -> Fix:
+    """The smoother's estimate at a filtered fix, as a Fix with its seq and reading."""
+    return Fix(
+        "smoothed", float(e.t), list(e.position), list(e.std), filtered.residual, filtered.in_domain,
+        tuple(e.flags), filtered.model, list(e.velocity), list(e.velocity_std), filtered.seq, e.cov,
+        float(e.mode_probability), filtered.reading,
+    )  # fmt: skip
 
 
 def smoothed_track(
@@ -327,19 +281,10 @@ def smoothed_track(
 ) -> tuple[list[Fix], int]:
     """The page of the filtered track that `after`, `from`, `to` and `limit` select, each fix replaced by its
     Rauch-Tung-Striebel smoothed estimate over the stored states of the window (from the page's first fix to
-    `to`, at most SMOOTH_HORIZON_S past its last); fixes stored with no state (before revision 0002) as filtered."""
+    `to`, at most SMOOTH_HORIZON_S past its last)."""
     page, states, cursor = store.smoothing_window(target_id, after, start, end, limit, SMOOTH_HORIZON_S)
-    estimates: dict[float, Estimate] = {}
-    run: list[dict] = []
-    for _, state in [*states, (math.nan, None)]:  # a missing state ends a run; so does the end
-        if state is not None:
-            run.append(state)
-            continue
-        estimates.update((e.t, e) for e in smooth(run, params))
-        run = []
-    out = [_smoothed(fix, estimates[fix.t]) if fix.t in estimates else fix for fix in page]
-    moved = [i for i, (fix, source) in enumerate(zip(out, page, strict=True)) if fix is not source]
-    misses = residuals([out[i] for i in moved], [out[i].position for i in moved], localizer_for)
-    for i, miss in zip(moved, misses, strict=True):
-        out[i].residual = miss
+    estimates = {e.t: e for e in smooth([state for _, state in states], params)}
+    out = [_smoothed(fix, estimates[fix.t]) for fix in page]
+    for fix, miss in zip(out, residuals(out, [fix.position for fix in out], localizer_for), strict=True):
+        fix.residual = miss
     return out, cursor

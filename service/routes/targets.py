@@ -1,9 +1,9 @@
 """Targets and tracks: vehicles post timestamped readings, ground stations poll.
 
-Ingest (tracks.py) localizes with the core, then has the store write one
-batch in a single transaction (raw fixes, filtered fixes, filter state); 201
-comes only after the commit. Polling is cheap: the latest fix and the target list are
-kept on the target's row, tracks are read by cursor.
+Ingest (efiln.service.ingest) localizes a batch, plans it onto the target's
+track and commits it in one transaction (raw fixes, filtered fixes, filter
+state); 201 comes only after the commit. Polling is cheap: the latest fix and
+the target list are kept on the target's row, tracks are read by cursor.
 """
 
 from __future__ import annotations
@@ -15,16 +15,15 @@ import weakref
 from contextlib import contextmanager
 from typing import Annotated, Literal
 
-import numpy as np
 from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.service import body, pipeline, tracks
+from efiln.service import body, ingest, tracks
 from efiln.service.auth import READ_KEY, require_write_key
 from efiln.service.body import ApiError, answer
 from efiln.service.deps import ModelResolver, RegistryDep, SettingsDep, StoreDep
 from efiln.service.fixes import answers
-from efiln.service.registry import Registry, Served, UnknownModel
+from efiln.service.registry import Registry, UnknownModel
 from efiln.service.schemas import (
     ERRORS,
     STORE_ERRORS,
@@ -36,8 +35,8 @@ from efiln.service.schemas import (
     Track,
     request_body,
 )
-from efiln.service.store import Planned, StoreUnavailable, UnknownTarget
-from efiln.solver import DEFAULT_Z_STD, Localizer, check_readings
+from efiln.service.store import StoreUnavailable, UnknownTarget
+from efiln.solver import Localizer
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
@@ -58,25 +57,6 @@ TrackKind = Annotated[
     Query(description="raw fixes, the filtered track, or the filtered track smoothed (RTS) over the window"),
 ]
 RETRY_AFTER_S = "5"
-AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may carry besides t and field
-
-
-def reading_depths(readings: list[dict], site) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Each reading's own z or depth (NaN where it has none) and std; (None, None) when none has one."""
-    if AIDING.isdisjoint(set().union(*readings)):  # every key of every reading, in one pass
-        return None, None
-    z, std = np.full(len(readings), np.nan), np.full(len(readings), DEFAULT_Z_STD)
-    for i, item in enumerate(readings):
-        try:
-            one = {k: [v] if k in ("z", "depth") and v is not None else v for k, v in item.items() if k in AIDING}
-            value, spread = body.depth_aiding(one, 1, site)
-        except ApiError as exc:
-            raise ApiError(exc.status, f"'readings' item {i}: {exc.detail}") from None
-        if value is not None:
-            z[i] = value[0]
-            if spread is not None:
-                std[i] = float(np.asarray(spread).reshape(-1)[0])
-    return z, std
 
 
 def localizers(registry: Registry):
@@ -101,6 +81,8 @@ def store_faults():
         yield
     except StoreUnavailable as exc:
         raise ApiError(503, f"the store is unavailable: {exc}", {"Retry-After": RETRY_AFTER_S}) from None
+    except ingest.Contended as exc:
+        raise ApiError(503, str(exc), {"Retry-After": RETRY_AFTER_S}) from None
     except UnknownTarget as exc:
         raise ApiError(404, str(exc)) from None
     except tracks.Unanswerable as exc:
@@ -114,9 +96,9 @@ async def in_store(work, *args):
 
 
 class Turns:
-    """One ingest of a target at a time in this process, from its plan to its commit. A second batch of
-    the target waits for the first, and plans from what the first stored; planned from the same state, it
-    would only be planned again inside its write (Store.write)."""
+    """One ingest of a target at a time in this process, from its plan to its commit: a second batch of the
+    target waits for the first and plans from what the first stored (planned from the same state, its
+    commit would find the target moved, and it would be planned again)."""
 
     def __init__(self) -> None:
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
@@ -128,59 +110,20 @@ class Turns:
         return lock
 
 
-async def ingest(request: Request) -> Response:
+async def ingest_fixes(request: Request) -> Response:
     """Localize and store a batch of one target's readings, and advance its track."""
-    # A PlainRoute (see body.py) resolves no dependencies: what they gave, read here.
-    state = request.app.state
-    settings, store, registry, resolve = state.settings, state.store, state.registry, ModelResolver(request)
+    # A PlainRoute (see body.py) resolves no dependencies: what they give, read here.
     await require_write_key(request)
     target_id = request.path_params["target_id"]
     if not TARGET_ID.fullmatch(target_id):
         raise ApiError(422, f"path.target_id: {TARGET_ID_RULE}")
-    raw = await pipeline.read_body(request)
-
-    def decode(raw: bytes) -> tuple[Served, np.ndarray, np.ndarray, float, dict]:
-        payload = body.parse_json_object(raw)
-        body.unknown_keys(payload, {"readings", "model", "noise", "noise_floor"})
-        times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field", AIDING)
-        noise = body.optional_noise(payload, settings.ingest_noise)
-        with pipeline.refused("readings", 422):
-            check_readings(fields)
-        served = resolve(body.optional_model(payload))
-        aiding = {"noise_floor": body.optional_floor(payload)}
-        aiding["z"], aiding["z_std"] = reading_depths(payload["readings"], settings.site_for(served.name))
-        return served, times, fields, noise, aiding
-
-    params, reorder_s, others = settings.filter_params, settings.track_reorder_s, localizers(registry)
-
-    def plan(raw: bytes) -> tuple[tracks.Recording, Planned | None]:
-        served, times, fields, noise, aiding = decode(raw)
-        localized = tracks.localize(served, times, fields, noise, **aiding)
-        recording = tracks.recording(params, target_id, localized, reorder_s, others)
-        return recording, store.plan_ahead(target_id, recording.first_t, recording.last_t, recording.plan)
-
-    # A batch of up to EFILN_INGEST_INLINE_BYTES is decoded, localized and filtered on the event loop
-    # (SQLite's WAL readers never wait for its writer), and only its write leaves the loop, for the store's
-    # writer thread, which commits every write queued at once. Python spread over many threads spends its
-    # time handing the GIL between them; so does the writer, which takes the GIL back after every statement.
-    # A larger batch is planned in a worker thread, a few at a time (EFILN_INGEST_CONCURRENCY).
-    async with state.ingest_turns(target_id):
-        if len(raw) <= settings.ingest_inline_bytes and store.schema_ready:
-            with store_faults():
-                recording, ahead = plan(raw)
-        else:
-            async with state.ingest_slots:
-                recording, ahead = await in_store(plan, raw)
-        with store_faults():
-            batch = await store.write_async(target_id, recording.first_t, recording.last_t, recording.plan, ahead)
-    result = recording.ingested(batch)
-    request.scope["efiln.rows"] = result.readings
-    return answer(result.to_json(settings), status_code=201)
+    with store_faults():
+        return await ingest.ingest(request, target_id, ModelResolver(request), localizers(request.app.state.registry))
 
 
 router.add_api_route(
     "/v1/targets/{target_id}/fixes",
-    ingest,
+    ingest_fixes,
     methods=["POST"],
     status_code=201,
     response_model=IngestResponse,
@@ -244,7 +187,7 @@ async def track(
 
     smoothed: the page that kind=filtered would answer, each fix smoothed over the window's stored states."""
     if kind == "smoothed":
-        args = (settings.filter_params, target_id, after, start, end, limit, localizers(registry))
+        args = (settings.track, target_id, after, start, end, limit, localizers(registry))
         fixes, cursor = await in_store(tracks.smoothed_track, store, *args)
     else:
         fixes, cursor = await in_store(store.track, target_id, kind, after, start, end, limit)

@@ -130,7 +130,7 @@ def test_fleet_of_8_clients_on_two_replicas_makes_the_in_order_track(models_dir,
     # Reading k goes to client k % 8, which posts its share in time order, batches of 6 (4.8 s each).
     shares = [[readings[k] for k in range(c, n, clients)] for c in range(clients)]
     with postgres_schema() as schema:
-        env = {"EFILN_DATABASE_URL": postgres_url(schema), "EFILN_TRACK_REORDER_S": "300"}
+        env = {"EFILN_DATABASE_URL": postgres_url(schema), "EFILN_TRACK__REORDER_S": "300"}
         with (
             running_service(models_dir, tmp_path, **env) as (one, _),
             running_service(models_dir, tmp_path, **env) as (two, _),

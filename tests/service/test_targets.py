@@ -82,7 +82,7 @@ async def test_track_cursor_gives_only_what_is_new(make_client, store_url):
 
 async def test_duplicates_are_skipped_and_late_readings_stored_unfiltered(make_client, store_url):
     # A window of 0.2 s: the reading 0.35 s older than the filter below is beyond it (within it: test_reorder.py).
-    client = await make_client(database_url=store_url, track_reorder_s=0.2)
+    client = await make_client(database_url=store_url, track={"reorder_s": 0.2})
     t, truth = flight(20)
     body = batch(t[:10], truth[:10])
     first = (await client.post("/v1/targets/auv-1/fixes", json=body)).json()
@@ -201,7 +201,7 @@ async def test_fixes_carry_the_crb_shaped_covariance_scaled_to_their_std(make_cl
     from efiln.tracking import FilterParams
     from efiln.uncertainty import fisher_covariance
 
-    assert Settings().filter_params == FilterParams()  # the settings' defaults are the filter's own
+    assert FilterParams(**Settings().track.model_dump(exclude={"reorder_s"})) == FilterParams()  # its defaults
     client = await make_client(database_url=store_url)
     t, truth = flight(40)
     body = (await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))).json()

@@ -1,0 +1,163 @@
+"""Ingest of one target's readings, top to bottom: decode -> solve -> plan -> commit -> encode.
+
+    decode   the body into a job of readings in time order, one a time (`decode`)
+    solve    pipeline.solve, as every route that localizes (the batcher included)
+    plan     tracks.triage and tracks.plan: from what the store holds of the target (`Store.head`, and
+             `Store.since` where the batch reaches back into the track) to the rows to write and the
+             filter's state after them; a function of its inputs
+    commit   Store.commit(batch, expected): written whole only if the target's last_seq is still the one
+             the plan started from; else read again and plan again (`record`, one loop)
+    encode   the stored fixes as the answer, 201 once the commit is on disk
+
+A body up to the setting ingest_inline_bytes (~160 readings) goes through on
+the event loop, a few ms, and only its commit leaves it, for SQLite's writer
+thread, which commits every write queued at once: Python spread over many
+threads spends its time handing the GIL between them. A larger body, and the
+reads of a store over the network, run in a worker thread, a few at a time
+(ingest_concurrency).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from fastapi import Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from efiln.service import body, pipeline, tracks
+from efiln.service.body import ApiError, answer
+from efiln.service.fixes import answers
+from efiln.service.registry import Served
+from efiln.service.settings import Settings, TrackSettings
+from efiln.service.store import Batch, Store, TargetMoved
+from efiln.solver import DEFAULT_Z_STD, check_readings
+
+AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may carry besides t and field
+# Commits a batch tries before its answer is a 503: each one lost means another writer's batch of the
+# target was committed meanwhile (replicas posting one target at once).
+COMMIT_ATTEMPTS = 8
+
+
+class Contended(RuntimeError):
+    """Other writers kept storing the target between this batch's plan and its commit (503, retry later)."""
+
+
+@dataclass
+class IngestJob(pipeline.Job):
+    """A batch of readings to localize, in time order, one a time."""
+
+    t: np.ndarray = field(default_factory=lambda: np.empty(0))  # (n,) s
+    order: list[int] = field(default_factory=list)  # each reading's item in the request
+    repeats: list[dict] = field(default_factory=list)  # readings whose time the batch repeats, skipped
+
+    def item(self, row: int) -> str:
+        return f"'readings' item {self.order[row]}"
+
+
+def reading_depths(readings: list[dict], site) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each reading's own z or depth (NaN where it has none) and std; (None, None) when none has one."""
+    if AIDING.isdisjoint(set().union(*readings)):  # every key of every reading, in one pass
+        return None, None
+    z, std = np.full(len(readings), np.nan), np.full(len(readings), DEFAULT_Z_STD)
+    for i, item in enumerate(readings):
+        try:
+            one = {k: [v] if k in ("z", "depth") and v is not None else v for k, v in item.items() if k in AIDING}
+            value, spread = body.depth_aiding(one, 1, site)
+        except ApiError as exc:
+            raise ApiError(exc.status, f"'readings' item {i}: {exc.detail}") from None
+        if value is not None:
+            z[i] = value[0]
+            if spread is not None:
+                std[i] = float(np.asarray(spread).reshape(-1)[0])
+    return z, std
+
+
+def decode(raw: bytes, settings: Settings, resolve: Callable[[str | None], Served]) -> IngestJob:
+    payload = body.parse_json_object(raw)
+    body.unknown_keys(payload, {"readings", "model", "noise", "noise_floor"})
+    times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field", AIDING)
+    noise = body.optional_noise(payload, settings.ingest_noise)
+    with pipeline.refused("readings", 422):
+        check_readings(fields)
+    served = resolve(body.optional_model(payload))
+    floor = body.optional_floor(payload)
+    z, z_std = reading_depths(payload["readings"], settings.site_for(served.name))
+    # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
+    order = np.argsort(times, kind="stable")
+    keep = np.ones(len(order), dtype=bool)
+    keep[1:] = times[order][1:] != times[order][:-1]
+    repeats = [{"t": float(t), "reason": "duplicate"} for t in times[order][~keep]]
+    order = order[keep]
+    return IngestJob(
+        served, fields[order], True, noise, noise_floor=floor,
+        z=None if z is None else z[order], z_std=None if z_std is None else z_std[order],
+        t=times[order], order=order.tolist(), repeats=repeats,
+    )  # fmt: skip
+
+
+Step = Callable[..., Any]
+
+
+def steps(inline: bool, slots) -> Step:
+    """How a step of the pipeline runs: on the event loop (`inline`), or in a worker thread, one of `slots`."""
+
+    async def on_loop(work, *args):
+        return work(*args)
+
+    async def in_thread(work, *args):
+        async with slots:
+            return await run_in_threadpool(work, *args)
+
+    return on_loop if inline else in_thread
+
+
+async def record(store: Store, batch: tracks.Localized, track: TrackSettings, bundle, step: Step) -> tracks.Plan:
+    """Plan the batch onto the target's stored track and commit it; if another writer stored the target in
+    between, read it again and plan again. The plan, its fixes numbered, once committed."""
+    for _ in range(COMMIT_ATTEMPTS):
+        head = await step(store.head, batch.target_id, batch.t[0], batch.t[-1])
+        triaged = tracks.triage(head, batch, track.reorder_s)
+        since = None if triaged.rerun_from is None else await step(store.since, batch.target_id, triaged.rerun_from)
+        plan = await step(tracks.plan, track, batch, triaged, since, bundle)
+        try:
+            await store.commit(plan.batch, expected=head.last_seq)
+        except TargetMoved:
+            continue
+        return plan
+    raise Contended(f"target {batch.target_id!r} was stored by others {COMMIT_ATTEMPTS} times in a row; retry")
+
+
+def encode(written: Batch, skipped: list[dict], settings: Settings) -> Response:
+    content = {
+        "target_id": written.target_id,
+        "fixes": answers(written.raw, settings),
+        "filtered": answers(written.filtered, settings),
+        "skipped": skipped,
+    }
+    return answer(content, status_code=201)
+
+
+async def ingest(request: Request, target_id: str, resolve: Callable[[str | None], Served], bundles) -> Response:
+    """A batch of one target's readings localized, filtered onto its track and stored; the stored fixes.
+    bundles: the registry's localizer of a stored fix's model (a rerun's residuals)."""
+    state = request.app.state
+    settings, store = state.settings, state.store
+    raw = await pipeline.read_body(request)
+    inline = len(raw) <= settings.ingest_inline_bytes
+    step = steps(inline, state.ingest_slots)
+    job = await step(decode, raw, settings, resolve)
+    with pipeline.refused("readings", 422):
+        fixes = await pipeline.solve(request, job, inline)
+    pipeline.require_answers(fixes, 422, job.item)
+    batch = await step(
+        tracks.localized, target_id, job.served, job.order, job.t, job.fields, fixes, job.noise, job.noise_floor,
+        job.z, job.z_std,
+    )  # fmt: skip
+    read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
+    async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time
+        plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read)
+    request.scope["efiln.rows"] = len(batch.raw)
+    return encode(plan.batch, job.repeats + plan.skipped, settings)
