@@ -269,11 +269,11 @@ def test_flag_codes_match_their_reference_on_real_covariances(name):
         assert azimuth[:100].all() and not azimuth[100:].any()
 
 
-# --- Depth-aided Levenberg-Marquardt and Gauss-Newton ---------------------------
+# --- With a measured depth: the same loops, a fourth residual ---------------------
 
 
 def depth_inputs(layout, domain, count, seed, noise):
-    """Readings at `noise`, their noise-model weights, a depth of std 0.05 m and starts a share of the span off."""
+    """Readings at `noise`, Weights (the noise model's, a depth of std 0.05 m) and starts a share of the span off."""
     from efiln.uncertainty import sigma
 
     truth, m, start = readings_and_starts(layout, domain, count, seed=seed, spread=0.05)
@@ -281,7 +281,7 @@ def depth_inputs(layout, domain, count, seed, noise):
     m = m * (1 + noise * rng.standard_normal(m.shape))
     weights = 1.0 / sigma(m, max(noise, 1e-9))
     depth = truth[2] + 0.05 * rng.standard_normal(count)
-    return truth, m, weights, depth, np.full(count, 1 / 0.05), start
+    return truth, m, kernels.Weights(weights, depth, np.full(count, 1 / 0.05)), start
 
 
 @pytest.mark.parametrize("name", LAYOUTS)
@@ -289,25 +289,21 @@ def depth_inputs(layout, domain, count, seed, noise):
 @pytest.mark.parametrize("noise", [0.0, 0.05])
 def test_depth_aided_kernels_match_their_references(name, count, noise):
     layout, domain = LAYOUTS[name]
-    truth, m, w, depth, wd, start = depth_inputs(layout, domain, count, 200 + count, noise)
+    truth, m, weights, start = depth_inputs(layout, domain, count, 200 + count, noise)
     step = 0.1 * box(domain)[2]
-    p, converged, e, jac = kernels.levenberg_marquardt_depth(layout, m, w, depth, wd, start, step)
-    ref_p, ref_converged, ref_e, _ = kernels.levenberg_marquardt_depth_reference(layout, m, w, depth, wd, start, step)
+    p, converged, e, jac = kernels.levenberg_marquardt(layout, m, start, step, weights)
+    ref_p, ref_converged, ref_e, _ = kernels.levenberg_marquardt_reference(layout, m, start, step, weights)
     assert np.mean(converged == ref_converged) > 0.99
     both = converged & ref_converged
     assert relative_gap(p[:, both], ref_p[:, both]).max(initial=0) < 1e-8
     e_at_p, jac_at_p = physics.field_stacked(layout, p, jacobian=True)
     np.testing.assert_array_equal(e, e_at_p)
     np.testing.assert_array_equal(jac, jac_at_p)
-    np.testing.assert_allclose(
-        kernels.depth_cost(e, p, m, w, depth, wd)[both],
-        kernels.depth_cost(ref_e, ref_p, m, w, depth, wd)[both],
-        rtol=1e-6,
-    )
-    best = kernels.newton_best_depth(layout, m, w, depth, wd, start, step)
-    ref_best = kernels.newton_best_depth_reference(layout, m, w, depth, wd, start, step)
-    cost = kernels.depth_cost(physics.field_stacked(layout, best)[0], best, m, w, depth, wd)
-    ref_cost = kernels.depth_cost(physics.field_stacked(layout, ref_best)[0], ref_best, m, w, depth, wd)
+    np.testing.assert_allclose(weights.cost(e, p, m)[both], weights.cost(ref_e, ref_p, m)[both], rtol=1e-6)
+    best = kernels.newton_best(layout, m, start, step, weights)
+    ref_best = kernels.newton_best_reference(layout, m, start, step, weights)
+    cost = weights.cost(physics.field_stacked(layout, best)[0], best, m)
+    ref_cost = weights.cost(physics.field_stacked(layout, ref_best)[0], ref_best, m)
     np.testing.assert_allclose(cost, ref_cost, rtol=1e-6, atol=1e-9)
     if noise == 0:
         # Noise-free, the field outweighs the depth: the answer is the true point, not the noisy depth.
@@ -317,10 +313,36 @@ def test_depth_aided_kernels_match_their_references(name, count, noise):
 def test_depth_aided_least_squares_is_the_minimum_of_its_cost():
     # At the answer the gradient J^T r of the four weighted residuals vanishes.
     layout, domain = LAYOUTS["paper_layout()"]
-    truth, m, w, depth, wd, start = depth_inputs(layout, domain, 50, 5, 0.05)
-    p, converged, e, jac = kernels.levenberg_marquardt_depth(layout, m, w, depth, wd, start, 10.0)
+    truth, m, weights, start = depth_inputs(layout, domain, 50, 5, 0.05)
+    w, depth, wd = weights.field, weights.depth, weights.depth_weight
+    p, converged, e, jac = kernels.levenberg_marquardt(layout, m, start, 10.0, weights)
     assert converged.all()
     for n in range(50):
         jw = np.vstack([jac[:, :, n] * w[:, n, None], [0.0, 0.0, wd[n]]])
         r = np.append((e[:, n] - m[:, n]) * w[:, n], (p[2, n] - depth[n]) * wd[n])
         assert np.linalg.norm(jw.T @ r) < 1e-6 * np.linalg.norm(jw, 2) * max(np.linalg.norm(r), 1.0)
+
+
+@pytest.mark.parametrize("spread", [0.02, 0.3])
+def test_a_row_without_a_depth_is_stepped_as_a_plain_one(spread):
+    # One loop serves both: relative weights with no depth row (weight 0, any
+    # measured z, NaN included) give the plain answers bit for bit.
+    layout, domain = LAYOUTS["paper_layout()"]
+    _, m, start = readings_and_starts(layout, domain, 400, seed=11, spread=spread)
+    relative = np.broadcast_to(1.0 / np.linalg.norm(m, axis=0), m.shape)
+    depth = np.where(np.arange(400) % 2 == 0, np.nan, 50.0)
+    weights = kernels.Weights(np.ascontiguousarray(relative), depth, np.zeros(400))
+    plain = kernels.levenberg_marquardt(layout, m, start, 10.0)
+    for got, expected in zip(kernels.levenberg_marquardt(layout, m, start, 10.0, weights), plain, strict=True):
+        np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(
+        kernels.newton_best(layout, m, start, 10.0, weights), kernels.newton_best(layout, m, start, 10.0)
+    )
+    assert not np.array_equal(plain[0], start)  # the rows did move
+    # A row with a depth weight beside them takes the depth's fourth residual.
+    aided = kernels.Weights(weights.field, np.full(400, 50.0), np.where(np.arange(400) < 200, 0.0, 20.0))
+    p, _, e, _ = kernels.levenberg_marquardt(layout, m, start, 10.0, aided)
+    np.testing.assert_array_equal(p[:, :200], plain[0][:, :200])
+    assert not np.array_equal(p[:, 200:], plain[0][:, 200:])
+    cost = aided.cost(e, p, m)
+    np.testing.assert_allclose(cost[:200], (relative_miss(e, m) ** 2)[:200], rtol=1e-12, atol=1e-300)

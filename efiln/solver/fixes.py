@@ -1,0 +1,86 @@
+"""What the solver answers: `Fixes`, the path each answer took, and the validity rule."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from efiln.kernels import FLAG_NAMES
+
+# Every combination of flags, as one shared tuple, indexed by its bits.
+FLAG_SETS = tuple(
+    tuple(name for bit, name in enumerate(FLAG_NAMES) if code >> bit & 1) for code in range(1 << len(FLAG_NAMES))
+)
+
+# A fix is valid, usable by an autopilot, when it lies in the domain, the solver
+# converged, the reading is consistent with the physics, and no axis is
+# uncertain beyond a bound (an unobservable direction shows as a huge std).
+# One rule, for localize answers, stored fixes and the bridge alike.
+# A reading below the noise floor carries noise, not a position: invalid too.
+INVALIDATING_FLAGS = frozenset({"not-converged", "out-of-domain", "inconsistent-reading", "below-noise-floor"})
+DEFAULT_VALID_MAX_STD = 5.0  # m, per axis; the service's EFILN_VALID_MAX_STD
+
+
+def valid(in_domain: np.ndarray, flags, std: np.ndarray, max_std: float = DEFAULT_VALID_MAX_STD) -> np.ndarray:
+    """The validity rule, per row: in_domain (N,), flags (N tuples), std (N, 3) in m."""
+    std = np.asarray(std, dtype=np.float64).reshape(-1, 3)
+    # Flags are a handful of shared tuples: judge each once, then look them up.
+    judged = {f: INVALIDATING_FLAGS.isdisjoint(f) for f in set(flags)}
+    clean = np.fromiter(map(judged.__getitem__, flags), dtype=bool, count=len(std))
+    bounded = (std <= max_std).all(axis=1)  # NaN is not bounded (and comparing it warns of nothing)
+    return np.asarray(in_domain, dtype=bool) & clean & bounded
+
+
+# The path an answer took (Fixes.posterior):
+# - "network": refine off, the network's answer as is;
+# - "root": the root of E(p) = m is the answer (noise-free, or with noise stated
+#   where no posterior median explains the reading: its Cramer-Rao std);
+# - "sampled": the posterior median by importance sampling (uncertainty.posterior_median);
+# - "amortized": the bundle's amortized head's posterior median, with the
+#   Cramer-Rao std at it, kept because it explains the reading (the chi-square gate).
+POSTERIOR_PATHS = ("network", "root", "sampled", "amortized")
+NETWORK, ROOT, SAMPLED, AMORTIZED = POSTERIOR_PATHS
+
+
+@dataclass
+class Fixes:
+    """What `Localizer.localize` returns: one entry per reading, in order."""
+
+    positions: np.ndarray  # (N, 3) m
+    std: np.ndarray  # (N, 3) m, 1-sigma per axis
+    residual: np.ndarray  # (N,) |E(p) - m| / |m|
+    in_domain: np.ndarray  # (N,) bool
+    flags: list[tuple[str, ...]]  # shared, immutable tuples: one per combination
+    answerable: np.ndarray  # (N,) bool: position, std and residual all finite in float64
+    valid: np.ndarray  # (N,) bool: `valid(in_domain, flags, std, max_std)`, the Localizer's max_std
+    posterior: list[str]  # the path each answer took, one of POSTERIOR_PATHS (shared strings)
+    # (N, 3, 3) or None: a covariance with the Cramer-Rao shape at each answer, at any positive scale, where
+    # the path computed one there anyway (the amortized head's, with no floor nor depth); NaN rows where not
+    crb_shape: np.ndarray | None = None
+
+    def rows(self, start: int, end: int) -> Fixes:
+        return Fixes(
+            self.positions[start:end],
+            self.std[start:end],
+            self.residual[start:end],
+            self.in_domain[start:end],
+            self.flags[start:end],
+            self.answerable[start:end],
+            self.valid[start:end],
+            self.posterior[start:end],
+            None if self.crb_shape is None else self.crb_shape[start:end],
+        )
+
+    def put(self, index: np.ndarray, other: Fixes) -> None:
+        """Overwrite the rows `index` (ascending row numbers) with `other`'s, in order."""
+        for name in ("positions", "std", "residual", "in_domain", "answerable", "valid"):
+            getattr(self, name)[index] = getattr(other, name)
+        if self.crb_shape is not None:
+            self.crb_shape[index] = np.nan if other.crb_shape is None else other.crb_shape
+        for row, flags, path in zip(index.tolist(), other.flags, other.posterior, strict=True):
+            self.flags[row], self.posterior[row] = flags, path
+
+    def first_unanswerable(self) -> int | None:
+        """The first row with no finite answer (readings at the edge of float64's range), or None."""
+        return None if self.answerable.all() else int(np.argmin(self.answerable))

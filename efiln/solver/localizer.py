@@ -1,0 +1,258 @@
+"""The Localizer: a bundle's network guess, refined to the root, with its uncertainty and flags.
+
+The steps, over whole batches: the network's first guess; the root of
+E(p) = m (efiln.solver.search); the Cramer-Rao covariance there and, with
+noise stated, the posterior median (efiln.uncertainty), or the bundle's
+amortized head where it covers the request; each answer's flags
+(efiln.kernels.flags) and validity (efiln.solver.fixes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from efiln.kernels import FLAG_NOISE, diagonal, flag_codes
+from efiln.physics import Domain, Layout, field_stacked
+from efiln.solver.fixes import AMORTIZED, DEFAULT_VALID_MAX_STD, FLAG_SETS, NETWORK, ROOT, SAMPLED, Fixes, valid
+from efiln.solver.readings import check_readings, measured_depth, relative_miss, squared
+from efiln.solver.search import RootSearch
+from efiln.uncertainty import (
+    CHI2_GATE,
+    CHI2_GATE_DEPTH,
+    MIN_EFFECTIVE_SAMPLES,
+    MIN_EFFECTIVE_SAMPLES_FALLBACK,
+    RELATIVE_GUARD,
+    Depth,
+    chi_square,
+    covariance_from_jacobian,
+    fisher_covariance,
+    posterior_median,
+    sigma,
+)
+
+IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
+# The posterior is sampled only for rows whose centre lies within this many
+# spreads of the domain and whose spread is below this share of its sides.
+NEAR_SPREADS = 3
+MAX_SPREAD_SHARE = 0.5
+
+
+class Localizer:
+    """Network first guess + physics refinement + uncertainty, for one bundle.
+
+    amortized: the bundle's amortized posterior head (efiln.network.AmortizedPredictor),
+    or None. With noise stated inside what it covers, it answers instead of
+    the sampler; rows its answer does not explain take the sampling path.
+    """
+
+    def __init__(
+        self,
+        predictor,
+        layout: Layout,
+        domain: Domain,
+        floor: float = RELATIVE_GUARD,
+        valid_max_std: float = DEFAULT_VALID_MAX_STD,
+        amortized=None,
+    ):
+        self.predictor = predictor
+        self.amortized = amortized
+        self.layout = layout
+        self.domain = domain
+        self.floor = floor  # the noise model's relative guard (uncertainty.RELATIVE_GUARD), not a sensor's floor
+        self.valid_max_std = valid_max_std
+        self.search = RootSearch(layout, domain, floor)
+        self.span = self.search.span
+
+    @classmethod
+    def from_bundle(cls, bundle, **kwargs) -> Localizer:
+        kwargs.setdefault("amortized", bundle.amortized)
+        return cls(bundle.predictor, bundle.layout, bundle.domain, **kwargs)
+
+    def localize(
+        self,
+        readings: np.ndarray,
+        refine: bool = True,
+        noise: float = 0.0,
+        noise_floor: float = 0.0,
+        z: np.ndarray | None = None,
+        z_std: float | np.ndarray | None = None,
+        amortized: bool = True,
+    ) -> Fixes:
+        """Positions, std, residual, in_domain, flags, validity and path for (N, 3) readings.
+
+        noise: relative noise level; noise_floor: the sensor's absolute noise
+        floor in V/m (sigma_i^2 = (noise |E_i|)^2 + noise_floor^2). z: (N,)
+        measured local z, NaN where a row has none; z_std: its std in m, a
+        number or (N,) (default DEFAULT_Z_STD). amortized: use the bundle's
+        amortized head where it covers the request (False: the sampling
+        path, the reference the head is held to).
+        """
+        readings = np.asarray(readings, dtype=np.float64)
+        check_readings(readings)
+        if not (np.isfinite(noise) and noise >= 0):
+            raise ValueError("noise must be a finite number >= 0")
+        if not (np.isfinite(noise_floor) and noise_floor >= 0):
+            raise ValueError("noise_floor must be a finite number >= 0 (V/m)")
+        depth = None if z is None else measured_depth(z, z_std, len(readings))
+        # Overflow and division warnings are expected on the way (singular
+        # rows, far-field trials); every result is checked, so keep logs quiet.
+        head = self.amortized if amortized and refine else None
+        with np.errstate(all="ignore"):
+            if head is not None and noise > 0 and head.covers(float(noise), float(noise_floor), depth is not None):
+                return self._amortized(readings, float(noise))
+            return self._localize(readings, refine, float(noise), float(noise_floor), depth)
+
+    def _amortized(self, readings, noise) -> Fixes:
+        """The amortized head's answers, their Cramer-Rao std; the rows they do not explain, sampled.
+
+        The head estimates the posterior median under the uniform prior on
+        the domain, which lies in the domain: its answer is clipped there (a
+        network's answer may stray a hair outside). It is kept where it
+        explains the reading, chi-square within CHI2_GATE (the test the
+        sampler's medians pass): elsewhere, a reading from outside the domain
+        or a poor answer, the row takes the sampling path.
+        """
+        m = np.ascontiguousarray(readings.T)
+        lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
+        p = np.clip(np.ascontiguousarray(self.amortized.predict(readings, noise).T), lo, hi)
+        e, jac = field_stacked(self.layout, p, jacobian=True)
+        cov = covariance_from_jacobian(e, jac, 0.0, self.floor)  # per unit relative noise
+        chi2 = np.sum(((e - m) / sigma(e, noise, self.floor)) ** 2, axis=0)  # uncertainty.chi_square, e known
+        std = noise * np.sqrt(diagonal(cov))
+        converged = np.ones(m.shape[1], dtype=bool)
+        fixes = self._fixes(p, std, relative_miss(e, m), cov, converged, m, noise, 0.0, None, [AMORTIZED] * m.shape[1])
+        fixes.crb_shape = np.moveaxis(cov, -1, 0).copy()  # per unit noise, at the answer
+        rejected = np.flatnonzero(~(chi2 <= CHI2_GATE) | ~fixes.answerable)
+        if rejected.size:
+            fixes.put(rejected, self._localize(readings[rejected], True, noise, 0.0, None))
+        return fixes
+
+    def _localize(self, readings, refine, noise, noise_floor, depth) -> Fixes:
+        m = np.ascontiguousarray(readings.T)
+        guess = np.ascontiguousarray(self.predictor.predict(readings).T)
+        if refine:
+            p, converged, e, jac = (
+                self.search.plain(m, guess) if depth is None else self.search.aided(m, guess, noise, noise_floor, depth)
+            )
+        else:
+            p, converged = guess, np.ones(m.shape[1], dtype=bool)
+            e, jac = field_stacked(self.layout, p, jacobian=True)
+        # The covariance is scale^2 x cov. Relative noise alone (no floor, no
+        # depth): cov per unit noise, scale the level, and the flags read cov.
+        # With a floor or a depth, which do not scale with the level: cov as
+        # is (scale 1, or 0 noise-free), the flags' per unit noise at FLAG_NOISE.
+        noisy = noise > 0 or noise_floor > 0
+        if noise_floor == 0 and depth is None:
+            cov, scale = covariance_from_jacobian(e, jac, 0.0, self.floor), noise
+            flag_cov = cov
+        else:
+            information = None if depth is None else depth.information
+            flag_cov = covariance_from_jacobian(e, jac, FLAG_NOISE, self.floor, noise_floor, information)
+            flag_cov /= FLAG_NOISE * FLAG_NOISE
+            cov, scale = flag_cov, 0.0
+            if noisy:
+                cov, scale = covariance_from_jacobian(e, jac, noise, self.floor, noise_floor, information), 1.0
+        std = scale * np.sqrt(diagonal(cov))
+        paths = [NETWORK if not refine else ROOT] * m.shape[1]
+        if refine and noisy:
+            p, std, sampled = self._posterior(m, p, std, cov, scale, noise, noise_floor, depth, guess)
+            residual = self._misses(p, m)  # the answer moved off the root
+            for row in np.flatnonzero(sampled).tolist():
+                paths[row] = SAMPLED
+        else:
+            residual = relative_miss(e, m)
+        return self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths)
+
+    def _fixes(self, p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths) -> Fixes:
+        """Fixes from the stacked answers: in_domain, flags, answerable and validity added."""
+        positions = np.ascontiguousarray(p.T)
+        in_domain = self.domain.contains(positions, tolerance=IN_DOMAIN_TOLERANCE)
+        floor_share = None if noise_floor == 0 else noise_floor / np.sqrt(squared(m))
+        depth_miss = None if depth is None else np.abs(p[2] - depth.z) / depth.std
+        codes = flag_codes(p, flag_cov, converged, residual, in_domain, noise, self.span, floor_share, depth_miss)
+        flags = list(map(FLAG_SETS.__getitem__, codes.tolist()))
+        answerable = np.isfinite(p).all(axis=0) & np.isfinite(std).all(axis=0) & np.isfinite(residual)
+        std_rows = np.ascontiguousarray(std.T)
+        ok = valid(in_domain, flags, std_rows, self.valid_max_std)
+        return Fixes(positions, std_rows, residual, in_domain, flags, answerable, ok, paths)
+
+    def misfit(self, positions: np.ndarray, readings: np.ndarray) -> np.ndarray:
+        """Relative misfit |E(p) - m| / |m| of (N, 3) positions against (N, 3) readings."""
+        p = np.ascontiguousarray(np.asarray(positions, dtype=np.float64).T)
+        m = np.ascontiguousarray(np.asarray(readings, dtype=np.float64).T)
+        with np.errstate(all="ignore"):
+            return self._misses(p, m)
+
+    def _misses(self, p, m):
+        """Relative misfit |E(p) - m| / |m| per column; inf where not finite."""
+        return relative_miss(field_stacked(self.layout, p)[0], m)
+
+    def _posterior(self, m, root, std, cov, scale, noise, noise_floor, depth, guess):
+        """Posterior median and spread where the reading plausibly comes from the domain.
+
+        The proposal is centred on the root. A noisy reading can lack a root
+        near its true point and fit a far twin exactly instead: rows that
+        fail there are tried again centred on the network's guess (moved into
+        the domain; with a depth, at the measured z). A median is kept only
+        if it explains the reading (chi-square within the gate, counting the
+        depth where there is one) from enough effective samples, so a
+        reading from outside the domain is never pulled in: it keeps its
+        root and its Cramer-Rao std. The covariance is scale^2 x cov.
+        Returns positions, std and the mask of rows whose median was kept.
+        """
+        lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
+        p, std = root.copy(), std.copy()
+        pending = np.ones(root.shape[1], dtype=bool)
+        if depth is not None:
+            guess = np.vstack([guess[:2], np.where(np.isfinite(depth.z), depth.z, guess[2])])
+            depth = Depth(
+                np.where(np.isfinite(depth.z), depth.z, 0.0), np.where(np.isfinite(depth.z), depth.std, np.inf)
+            )
+        guess = np.clip(guess, lo, hi)
+        attempts = ((root, cov, MIN_EFFECTIVE_SAMPLES), (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK))
+        for centre, centre_cov, min_ess in attempts:
+            if centre_cov is None:
+                centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth)
+            spread = scale * np.sqrt(diagonal(centre_cov))
+            near = np.all((centre >= lo - NEAR_SPREADS * spread) & (centre <= hi + NEAR_SPREADS * spread), axis=0)
+            rows = np.flatnonzero(pending & near & np.all(spread < MAX_SPREAD_SHARE * (hi - lo), axis=0))
+            if rows.size == 0:
+                continue
+            cov_rows = scale * scale * centre_cov[:, :, rows]
+            if depth is None and noise_floor == 0:
+                median, post_std, ess = posterior_median(
+                    self.layout, self.domain, m[:, rows], centre[:, rows], cov_rows, noise, self.floor
+                )
+                chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor)
+                gate = CHI2_GATE
+            else:
+                rows_depth = None if depth is None else depth.rows(rows)
+                median, post_std, ess = posterior_median(
+                    self.layout,
+                    self.domain,
+                    m[:, rows],
+                    centre[:, rows],
+                    cov_rows,
+                    noise,
+                    self.floor,
+                    noise_floor=noise_floor,
+                    depth=rows_depth,
+                )
+                chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor, noise_floor, rows_depth)
+                gate = (
+                    CHI2_GATE
+                    if rows_depth is None
+                    else np.where(np.isfinite(rows_depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
+                )
+            good = np.all(np.isfinite(median), axis=0) & (ess >= min_ess) & (chi2 <= gate)
+            p[:, rows[good]] = median[:, good]
+            std[:, rows[good]] = post_std[:, good]
+            pending[rows[good]] = False
+        return p, std, ~pending
+
+    def _covariance_at(self, p, scale, noise, noise_floor, depth):
+        """The Cramer-Rao covariance at p, of the kind _localize made: per unit noise (scale = noise) or as is."""
+        if depth is None and noise_floor == 0:
+            return fisher_covariance(self.layout, p, 0.0, self.floor)
+        information = None if depth is None else depth.information
+        return fisher_covariance(self.layout, p, noise, self.floor, noise_floor, information)

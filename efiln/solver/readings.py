@@ -1,0 +1,56 @@
+"""What the solver accepts: readings and measured depths checked, and the misfit it measures."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from efiln.uncertainty import Depth
+
+DEFAULT_Z_STD = 0.05  # m: a depth sensor's std when a reading gives none
+
+
+class ReadingsError(ValueError):
+    """Readings that carry no answer: the caller's input, not a fault of the solver."""
+
+
+def check_readings(readings: np.ndarray) -> None:
+    """Raise ReadingsError, naming the first bad row, for readings that carry no answer."""
+    if readings.ndim != 2 or readings.shape[1] != 3:
+        raise ReadingsError(f"readings must be N x 3, got shape {readings.shape}")
+    finite = np.isfinite(readings).all(axis=1)
+    if not finite.all():
+        raise ReadingsError(f"row {int(np.argmin(finite))} is not finite")
+    squared = np.einsum("ni,ni->n", readings, readings)
+    zero = ~(squared > 0)
+    if zero.any():
+        raise ReadingsError(
+            f"row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position"
+        )
+    huge = ~np.isfinite(squared)
+    if huge.any():
+        raise ReadingsError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
+
+
+def measured_depth(z, z_std, count: int) -> Depth:
+    """The depth of each row (NaN: none) and its std, checked: ReadingsError for what cannot be one."""
+    z = np.asarray(z, dtype=np.float64)
+    if z.shape != (count,):
+        raise ReadingsError(f"z must hold one value per reading ({count},), got shape {z.shape}")
+    if np.isinf(z).any():
+        raise ReadingsError(f"z of row {int(np.argmax(np.isinf(z)))} is not finite (NaN means no depth)")
+    std = np.broadcast_to(np.asarray(DEFAULT_Z_STD if z_std is None else z_std, dtype=np.float64), z.shape)
+    bad = ~(np.isfinite(std) & (std > 0))
+    if bad.any():
+        raise ReadingsError(f"z_std of row {int(np.argmax(bad))} must be a finite number > 0 (m)")
+    return Depth(z, np.ascontiguousarray(std))
+
+
+def squared(v: np.ndarray) -> np.ndarray:
+    """Squared length of each column of v (3, N)."""
+    return np.einsum("in,in->n", v, v)
+
+
+def relative_miss(e: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """|e - m| / |m| per column of (3, N) fields; inf where not finite."""
+    miss = np.sqrt(squared(e - m) / squared(m))
+    return np.where(np.isfinite(miss), miss, np.inf)
