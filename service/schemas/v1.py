@@ -1,4 +1,4 @@
-"""The shapes of the HTTP contract (docs/http-api.md) as pydantic models.
+"""The /v1 contract (docs/http-api.md) as pydantic models.
 
 Metadata routes validate with them; the batch routes parse bodies by hand
 (body.py) for speed and use these models only to document themselves in the
@@ -8,15 +8,14 @@ OpenAPI document, which therefore still describes every body exactly.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from pydantic.config import JsonDict
+
+from efiln.service.schemas.openapi import MAX_ROWS, depth_aiding
 
 Vector = Annotated[list[float], Field(min_length=3, max_length=3)]
-
-# Marks a batch: the app's OpenAPI document states its maxItems as the setting max_rows (see openapi_limits).
-MAX_ROWS: JsonDict = {"x-efiln-max-rows": True}
+Std = Annotated[float, Field(gt=0)]
 
 
 class ModelRef(BaseModel):
@@ -35,7 +34,7 @@ ModelSelector = Annotated[
 
 
 class LocalizeRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=depth_aiding({"type": "array"}))
     fields: list[Vector] = Field(
         min_length=1, description="readings [Ex, Ey, Ez] in V/m, finite numbers", json_schema_extra=MAX_ROWS
     )
@@ -48,11 +47,11 @@ class LocalizeRequest(BaseModel):
     z: list[float | None] | None = Field(
         None, description="measured local z per reading, m (null: none for that row); aligned with fields"
     )
-    z_std: float | list[float] | None = Field(None, description="std of z, m: a number or one per reading (0.05)")
+    z_std: Std | list[Std] | None = Field(None, description="std of z, m: a number or one per reading (0.05)")
     depth: list[float | None] | None = Field(
         None, description="measured depth per reading, m below the surface (instead of z; needs a site)"
     )
-    depth_std: float | list[float] | None = Field(None, description="std of depth, m: a number or one per reading")
+    depth_std: Std | list[Std] | None = Field(None, description="std of depth, m: a number or one per reading")
 
 
 class LocalizeResponse(BaseModel):
@@ -134,7 +133,7 @@ class Readiness(BaseModel):
 
 
 class TimedReading(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=depth_aiding({"type": "number"}))
     t: float = Field(description="time of the reading, s (Unix epoch seconds from the vehicle's clock)")
     field: Vector = Field(description="[Ex, Ey, Ez] in V/m")
     z: float | None = Field(None, description="measured local z, m")
@@ -178,7 +177,7 @@ class Fix(BaseModel):
     cov: list[Vector] | None = Field(
         None,
         description="3x3 position covariance, m^2 (std is the root of its diagonal); on a raw fix the one the "
-        "filter was fed; absent on fixes stored before it was kept",
+        "filter is fed",
     )
     mode_probability: float | None = Field(
         None, description="filtered and smoothed fixes only: the manoeuvre model's probability (the filter's)"
@@ -235,156 +234,6 @@ class PinRequest(BaseModel):
     version: str = Field(pattern=r"^[0-9]{1,18}$", description='the version to make the default, e.g. "2"')
 
 
-class V2ServerMetadata(BaseModel):
-    name: str
-    version: str
-    extensions: list[str]
-
-
-class V2Live(BaseModel):
-    live: bool
-
-
-class V2Ready(BaseModel):
-    ready: bool
-
-
-class V2ModelReady(BaseModel):
-    name: str
-    version: str | None = None
-    ready: bool
-
-
-class V2TensorMetadata(BaseModel):
-    name: str
-    datatype: str
-    shape: list[int]
-
-
-class V2ModelMetadata(BaseModel):
-    name: str
-    versions: list[str]
-    platform: str
-    inputs: list[V2TensorMetadata]
-    outputs: list[V2TensorMetadata]
-
-
-V2Datatype = Literal["FP32", "FP64"]
-V2_DATATYPES = get_args(V2Datatype)
-
-
-class V2InputParameters(BaseModel):
-    binary_data_size: int | None = Field(None, ge=0, description="bytes of this tensor in the binary tail")
-
-
-class V2InputTensor(BaseModel):
-    # The numbers come inline (data) or in the binary tail (parameters.binary_data_size): one of the two.
-    model_config = ConfigDict(
-        json_schema_extra={
-            "anyOf": [
-                {"required": ["data"], "properties": {"data": {"type": "array"}}},
-                {
-                    "required": ["parameters"],
-                    "properties": {"parameters": {"type": "object", "required": ["binary_data_size"]}},
-                },
-            ]
-        }
-    )
-    name: Literal["fields"] = Field(description="the readings")
-    shape: Annotated[
-        list[int],
-        Field(
-            min_length=2,
-            max_length=2,
-            description="[N, 3]",
-            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}, {"const": 3}]},
-        ),
-    ]
-    datatype: V2Datatype = Field(description="FP32 or FP64")
-    parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
-    data: list[float] | list[Vector] | None = Field(
-        None, description="row-major numbers, flat or as [N][3] rows (absent with binary data)"
-    )
-
-
-class V2DepthTensor(BaseModel):
-    """The optional second input: depth aiding, one local z per row of `fields` (null: none for that row)."""
-
-    model_config = V2InputTensor.model_config
-    name: Literal["z"] = Field(description="measured local z, m; its std the parameter z_std")
-    shape: Annotated[
-        list[int],
-        Field(
-            min_length=1,
-            max_length=1,
-            description="[N], N as in fields",
-            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}]},
-        ),
-    ]
-    datatype: V2Datatype = Field(description="FP32 or FP64")
-    parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
-    data: list[float | None] | None = Field(None, description="one z per row, null where none (absent with binary)")
-
-
-V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags", "valid"]
-
-
-class V2OutputParameters(BaseModel):
-    binary_data: bool = Field(False, description="this output as binary tensor data")
-
-
-class V2RequestedOutput(BaseModel):
-    name: V2OutputName
-    parameters: V2OutputParameters | None = None
-
-
-class V2Parameters(BaseModel):
-    refine: bool = Field(True, description="as on /v1/localize")
-    noise: float | None = Field(None, ge=0, le=1, description="as on /v1/localize; EFILN_DEFAULT_NOISE when absent")
-    noise_floor: float | None = Field(None, ge=0, description="as on /v1/localize: absolute sensor noise, V/m")
-    z_std: float | None = Field(None, gt=0, description="with the input z: its std, m (default 0.05)")
-    binary_data_output: bool = Field(False, description="every output as binary tensor data")
-
-
-def _fields_then_depth(schema: dict[str, Any]) -> None:
-    """inputs' order in the schema: item 0 is the fields tensor, item 1 (optional) the z tensor."""
-    inputs = schema["properties"]["inputs"]
-    inputs["prefixItems"] = list(inputs["items"]["anyOf"])
-
-
-class V2InferRequest(BaseModel):
-    model_config = ConfigDict(json_schema_extra=_fields_then_depth)
-    id: str | None = None
-    parameters: V2Parameters | None = None
-    inputs: list[V2InputTensor | V2DepthTensor] = Field(
-        min_length=1, max_length=2, description="fields first, then optionally z"
-    )
-    outputs: list[V2RequestedOutput] | None = None
-
-
-class V2OutputTensor(BaseModel):
-    name: str
-    shape: list[int]
-    datatype: str
-    parameters: dict[str, Any] | None = None
-    data: list[Any] | None = None
-
-
-class V2InferResponse(BaseModel):
-    model_config = ConfigDict(protected_namespaces=())
-    model_name: str
-    model_version: str
-    id: str | None = None
-    outputs: list[V2OutputTensor]
-
-
-class V2ErrorBody(BaseModel):
-    error: str
-
-
-V2_ERRORS = {code: {"model": V2ErrorBody} for code in (400, 404, 413)}
-
-
 class ErrorBody(BaseModel):
     detail: str
 
@@ -392,51 +241,6 @@ class ErrorBody(BaseModel):
 ERRORS = {code: {"model": ErrorBody} for code in (400, 404, 413, 422)}
 STORE_ERRORS = {code: {"model": ErrorBody} for code in (401, 503)}
 ADMIN_ERRORS = {code: {"model": ErrorBody} for code in (401, 403, 409, 422)}
-
-
-def openapi_limits(node: Any, max_rows: int) -> Any:
-    """The OpenAPI document with every batch marked MAX_ROWS bounded by the setting max_rows."""
-    if isinstance(node, list):
-        return [openapi_limits(v, max_rows) for v in node]
-    if not isinstance(node, dict):
-        return node
-    out = {k: openapi_limits(v, max_rows) for k, v in node.items() if k != "x-efiln-max-rows"}
-    if node.get("x-efiln-max-rows"):
-        out["maxItems" if node.get("type") == "array" else "maximum"] = max_rows
-    return out
-
-
-def bound_batches(app, max_rows: int) -> None:
-    """Have `app` serve its OpenAPI document with every batch bounded by max_rows."""
-    build, cache = app.openapi, {}
-
-    def openapi() -> dict:
-        if "document" not in cache:
-            cache["document"] = app.openapi_schema = openapi_limits(build(), max_rows)
-        return cache["document"]
-
-    app.openapi = openapi
-
-
-def request_body(model: type[BaseModel]) -> dict:
-    """openapi_extra for a route that parses `model`-shaped bodies itself.
-
-    The model's nested definitions are inlined: a `#/$defs/...` reference
-    would not resolve inside the OpenAPI document."""
-    schema = model.model_json_schema()
-    definitions = schema.pop("$defs", {})
-
-    def inline(node):
-        if isinstance(node, dict):
-            if "$ref" in node:
-                return inline(definitions[node["$ref"].rsplit("/", 1)[-1]])
-            return {k: inline(v) for k, v in node.items()}
-        if isinstance(node, list):
-            return [inline(v) for v in node]
-        return node
-
-    return {"requestBody": {"required": True, "content": {"application/json": {"schema": inline(schema)}}}}
-
 
 # Our validation errors are {"detail": "<message>"}, not FastAPI's default list.
 VALIDATION_ERROR = {422: {"model": ErrorBody, "description": "the request is malformed: the detail says how"}}

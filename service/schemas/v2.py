@@ -1,0 +1,168 @@
+"""The open inference protocol's /v2 contract as pydantic models (docs/http-api.md).
+
+As on /v1, the infer route parses its body by hand and uses these models to
+write its OpenAPI entry.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, get_args
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from efiln.service.schemas.openapi import MAX_ROWS
+from efiln.service.schemas.v1 import Vector
+
+
+class V2ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class V2Live(BaseModel):
+    live: bool
+
+
+class V2Ready(BaseModel):
+    ready: bool
+
+
+class V2ModelReady(BaseModel):
+    name: str
+    version: str | None = None
+    ready: bool
+
+
+class V2TensorMetadata(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class V2ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[V2TensorMetadata]
+    outputs: list[V2TensorMetadata]
+
+
+V2Datatype = Literal["FP32", "FP64"]
+V2_DATATYPES = get_args(V2Datatype)
+
+
+class V2InputParameters(BaseModel):
+    binary_data_size: int | None = Field(None, ge=0, description="bytes of this tensor in the binary tail")
+
+
+class V2InputTensor(BaseModel):
+    # The numbers come inline (data) or in the binary tail (parameters.binary_data_size): one of the two.
+    model_config = ConfigDict(
+        json_schema_extra={
+            "anyOf": [
+                {"required": ["data"], "properties": {"data": {"type": "array"}}},
+                {
+                    "required": ["parameters"],
+                    "properties": {"parameters": {"type": "object", "required": ["binary_data_size"]}},
+                },
+            ]
+        }
+    )
+    name: Literal["fields"] = Field(description="the readings")
+    shape: Annotated[
+        list[int],
+        Field(
+            min_length=2,
+            max_length=2,
+            description="[N, 3]",
+            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}, {"const": 3}]},
+        ),
+    ]
+    datatype: V2Datatype = Field(description="FP32 or FP64")
+    parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
+    data: list[float] | list[Vector] | None = Field(
+        None, description="row-major numbers, flat or as [N][3] rows (absent with binary data)"
+    )
+
+
+class V2DepthTensor(BaseModel):
+    """The optional second input: depth aiding, one local z per row of `fields` (null: none for that row)."""
+
+    model_config = V2InputTensor.model_config
+    name: Literal["z"] = Field(description="measured local z, m; its std the parameter z_std")
+    shape: Annotated[
+        list[int],
+        Field(
+            min_length=1,
+            max_length=1,
+            description="[N], N as in fields",
+            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}]},
+        ),
+    ]
+    datatype: V2Datatype = Field(description="FP32 or FP64")
+    parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
+    data: list[float | None] | None = Field(None, description="one z per row, null where none (absent with binary)")
+
+
+V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags", "valid"]
+
+
+class V2OutputParameters(BaseModel):
+    binary_data: bool = Field(False, description="this output as binary tensor data")
+
+
+class V2RequestedOutput(BaseModel):
+    name: V2OutputName
+    parameters: V2OutputParameters | None = None
+
+
+class V2Parameters(BaseModel):
+    refine: bool = Field(True, description="as on /v1/localize")
+    noise: float | None = Field(None, ge=0, le=1, description="as on /v1/localize; EFILN_DEFAULT_NOISE when absent")
+    noise_floor: float | None = Field(None, ge=0, description="as on /v1/localize: absolute sensor noise, V/m")
+    z_std: float | None = Field(None, gt=0, description="with the input z: its std, m (default 0.05)")
+    binary_data_output: bool = Field(False, description="every output as binary tensor data")
+
+
+def _fields_then_depth(schema: dict[str, Any]) -> None:
+    """inputs' order in the schema: item 0 is the fields tensor, item 1 (optional) the z tensor; and the
+    parameter z_std only with the z tensor (no parameters, none stating z_std, or inputs holding z)."""
+    inputs = schema["properties"]["inputs"]
+    inputs["prefixItems"] = list(inputs["items"]["anyOf"])
+    no_z_std = {"anyOf": [{"type": "null"}, {"properties": {"z_std": {"type": "null"}}}]}
+    with_z = {"contains": {"properties": {"name": {"const": "z"}}, "required": ["name"]}}
+    schema["anyOf"] = [{"properties": {"parameters": no_z_std}}, {"properties": {"inputs": with_z}}]
+
+
+class V2InferRequest(BaseModel):
+    model_config = ConfigDict(json_schema_extra=_fields_then_depth)
+    id: str | None = None
+    parameters: V2Parameters | None = None
+    inputs: list[V2InputTensor | V2DepthTensor] = Field(
+        min_length=1, max_length=2, description="fields first, then optionally z"
+    )
+    outputs: list[V2RequestedOutput] | None = None
+
+
+class V2OutputTensor(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: str
+    parameters: dict[str, Any] | None = None
+    data: list[Any] | None = None
+
+
+class V2InferResponse(BaseModel):
+    model_config = ConfigDict(protected_namespaces=())
+    model_name: str
+    model_version: str
+    id: str | None = None
+    outputs: list[V2OutputTensor]
+
+
+class V2ErrorBody(BaseModel):
+    error: str
+
+
+V2_ERRORS = {code: {"model": V2ErrorBody} for code in (400, 404, 413)}
