@@ -4,6 +4,7 @@ open inference protocol's /v2 routes), never a stack trace."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -18,16 +19,24 @@ def _location(loc) -> str:
     return ".".join(str(part) for part in loc if part != "body") or "body"
 
 
+def _served(routes) -> Iterator:
+    """Every route as the app serves it: an included router's own, however deeply included."""
+    for route in routes:
+        if hasattr(route, "effective_candidates"):
+            yield from _served(route.effective_candidates())
+        else:
+            yield route
+
+
 def allowed_methods(app: FastAPI, request: Request) -> list[str]:
-    """Every method some route answers on this path (an included router's routes are looked into)."""
-    path = request.scope["path"]
-    methods: set[str] = set()
-    for route in app.router.routes:
-        for candidate in getattr(route, "_effective_candidates", None) or [route]:
-            regex = getattr(candidate, "path_regex", None)
-            if regex is not None and regex.match(path):
-                methods |= getattr(candidate, "methods", None) or set()
-    return sorted(methods)
+    """The methods of the path the request names: of the routes whose path template matches it, those with
+    the fewest parameters (so /v1/models/reload is its own path, not a name under /v1/models/{name})."""
+    path, served = request.scope["path"], dict[int, set[str]]()
+    for route in _served(app.router.routes):
+        regex, methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
+        if regex is not None and methods and regex.match(path):  # a mount (no methods) answers its own 405
+            served.setdefault(len(route.param_convertors), set()).update(methods)
+    return sorted(served[min(served)]) if served else []
 
 
 def install(app: FastAPI) -> None:
@@ -38,8 +47,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
         headers = exc.headers
-        if exc.status_code == 405:  # Starlette names only the first route whose path matched
-            headers = {**(headers or {}), "Allow": ", ".join(allowed_methods(app, request))}
+        allowed = allowed_methods(app, request) if exc.status_code == 405 else []
+        if allowed:  # Starlette names the methods of the first route whose path matched
+            headers = {**(headers or {}), "Allow": ", ".join(allowed)}
         return answer({"detail": str(exc.detail)}, status_code=exc.status_code, headers=headers)
 
     @app.exception_handler(RequestValidationError)
