@@ -59,6 +59,5 @@ async def require_admin_key(request: Request) -> None:
     _check(request, settings.admin_keys)
 
 
-WRITE_KEY = Depends(require_write_key)
 READ_KEY = Depends(require_read_key)
 ADMIN_KEY = Depends(require_admin_key)

@@ -1,8 +1,7 @@
 """Fast, strict request bodies: one orjson parse, vectorized checks, numpy out.
 
-Large batches must not pay per-element pydantic validation (see
-docs/benchmarks.md). The OpenAPI document still describes every body
-exactly: see schemas.py.
+Large batches must not pay per-element pydantic validation. The OpenAPI
+document still describes every body: see the package schemas.
 """
 
 from __future__ import annotations
@@ -53,9 +52,7 @@ class PlainRoute(APIRoute):
     measurable share of a small request to an endpoint that takes only the
     Request. The route's arguments (response_model, responses, openapi_extra)
     still write the OpenAPI document; the endpoint parses and answers itself,
-    and dependencies would be ignored, so the route refuses any. With the
-    setting `plain_route` off, requests go through FastAPI's handler instead,
-    to the same endpoint and the same answers.
+    and dependencies would be ignored, so the route refuses any.
     """
 
     def __init__(self, path: str, endpoint, **kwargs):
@@ -64,29 +61,20 @@ class PlainRoute(APIRoute):
             raise TypeError(f"{path}: a PlainRoute endpoint takes the Request alone, with no dependencies")
 
     def get_route_handler(self):
-        plain, full = self.endpoint, super().get_route_handler()
-
-        async def handler(request: Request) -> Response:
-            settings = getattr(request.app.state, "settings", None)
-            return await (plain if settings is None or settings.plain_route else full)(request)
-
-        return handler
+        return self.endpoint
 
 
-async def read_body(request: Request, max_bytes: int, raw: bool = True) -> bytes:
+async def read_body(request: Request, max_bytes: int) -> bytes:
     """The body; 413 past `max_bytes` without reading the rest.
 
-    `raw` (the setting `raw_body`) reads the ASGI scope and messages directly,
-    which costs less a request than request.headers and request.stream()."""
-    if raw:
-        declared = next((v.decode("latin-1") for k, v in request.scope["headers"] if k == b"content-length"), None)
-    else:
-        declared = request.headers.get("content-length")
+    Read from the ASGI scope and messages directly, which costs less a request
+    than request.headers and request.stream()."""
+    declared = next((v.decode("latin-1") for k, v in request.scope["headers"] if k == b"content-length"), None)
     if declared is not None and declared.isascii() and declared.isdigit() and int(declared) > max_bytes:
         raise ApiError(413, f"body of {declared} bytes is over the limit of {max_bytes}")
     chunks, size = [], 0
     try:
-        async for chunk in _messages(request) if raw else request.stream():
+        async for chunk in _messages(request):
             size += len(chunk)
             if size > max_bytes:
                 raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
@@ -116,11 +104,6 @@ def parse_json_object(raw: bytes) -> dict:
     if not isinstance(body, dict):
         raise ApiError(422, "body must be a JSON object")
     return body
-
-
-async def read_json(request: Request, max_bytes: int, raw: bool = True) -> dict:
-    """The body as a JSON object; 413 past `max_bytes` without reading the rest."""
-    return parse_json_object(await read_body(request, max_bytes, raw))
 
 
 def _rows(body: dict, key: str, max_rows: int, what: str) -> list:

@@ -38,5 +38,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (localize, health, models, forward, targets, v2, dashboard):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC), name="static")
-    schemas.bound_batches(app, settings.max_rows)
+    schemas.bound_batches(app, settings.max_rows, settings.has_sites)
     return app

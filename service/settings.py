@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated
@@ -15,13 +16,22 @@ from efiln.solver import DEFAULT_VALID_MAX_STD
 from efiln.tracking import FilterParams
 
 
-def _filter(name: str):
-    """FilterParams' own default of one field: one number, in efiln/tracking.py."""
-    return FilterParams.model_fields[name].default
+class TrackSettings(FilterParams):
+    """The tracking filter's parameters (their defaults are FilterParams' own), and how far back in time a
+    reading may arrive and still be filtered in order."""
+
+    reorder_s: float = Field(
+        30.0,
+        ge=0,
+        description="a reading at most this many seconds older than the filter's newest is filtered in time "
+        "order (the filter reruns from before it and the filtered fixes after it are replaced); an older one is "
+        "stored raw and flagged late; 0: every older reading is late",
+    )
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="EFILN_", env_file=None)
+    # EFILN_TRACK__GATE sets track.gate: the one nested group, so "__" splits no other name.
+    model_config = SettingsConfigDict(env_prefix="EFILN_", env_file=None, env_nested_delimiter="__")
 
     models_dir: Path = Field(Path("models"), description="root of the bundles: <dir>/<name>/<version>/")
     default_model: str = Field("efiln", description="bundle name served when a request names none")
@@ -60,17 +70,6 @@ class Settings(BaseSettings):
         description="bodies up to this size are parsed on the event loop; larger ones are parsed, solved and "
         "encoded whole in a worker thread (see localize_concurrency), so the loop stays free for small requests",
     )
-    raw_body: bool = Field(
-        True,
-        description="read request bodies straight from the ASGI messages, skipping Starlette's request stream "
-        "(cheaper per request); false: through request.stream(), same answers",
-    )
-    plain_route: bool = Field(
-        True,
-        description="POST /v1/localize and target ingest skip FastAPI's request handling (dependencies, body and "
-        "response validation) and parse and answer themselves, a measurable share of a small request; false: "
-        "through FastAPI's handler, same answers",
-    )
     database_url: str = Field(
         "sqlite:///efiln.sqlite3", description="the store: a SQLite file (default) or postgresql+psycopg://user@host/db"
     )
@@ -88,44 +87,9 @@ class Settings(BaseSettings):
         le=1,
         description="relative noise ingest assumes when a batch states none (the filter needs an error bar)",
     )
-    track_process_noise: float = Field(
-        _filter("process_noise"), gt=0, description="tracking filter, quiet model: white-acceleration density, m^2/s^3"
-    )
-    track_manoeuvre_noise: float = Field(
-        _filter("manoeuvre_noise"),
-        gt=0,
-        description="tracking filter, manoeuvre model: white-acceleration density, m^2/s^3",
-    )
-    track_quiet_sojourn_s: float = Field(
-        _filter("quiet_sojourn_s"), gt=0, description="tracking filter: mean time in the quiet model, s"
-    )
-    track_manoeuvre_sojourn_s: float = Field(
-        _filter("manoeuvre_sojourn_s"), gt=0, description="tracking filter: mean duration of a manoeuvre, s"
-    )
-    track_max_std: float = Field(
-        _filter("max_std"), gt=0, description="tracking filter: ceiling on a fix's std along any direction, m"
-    )
-    track_reading_max_std: float = Field(
-        _filter("reading_max_std"),
-        gt=0,
-        description="tracking filter: it updates on the reading itself where the Cramer-Rao std at the "
-        "predicted position is under this, m, and on the fix elsewhere",
-    )
-    track_gate: float = Field(
-        _filter("gate"), gt=0, description="tracking filter: Mahalanobis d^2 beyond which a fix is an outlier"
-    )
-    track_reset_after: int = Field(
-        _filter("reset_after"), ge=1, description="tracking filter: outliers in a row that restart it"
-    )
-    track_max_gap_s: float = Field(
-        _filter("max_gap_s"), gt=0, description="tracking filter: a longer gap between fixes restarts it"
-    )
-    track_reorder_s: float = Field(
-        30.0,
-        ge=0,
-        description="a reading at most this many seconds older than the filter's newest is filtered in time "
-        "order (the filter reruns from before it and the filtered fixes after it are replaced); an older one is "
-        "stored raw and flagged late; 0: every older reading is late",
+    track: TrackSettings = Field(
+        default_factory=TrackSettings,
+        description="the tracking filter and its reorder window, one variable a field: EFILN_TRACK__GATE, ...",
     )
     localize_concurrency: int = Field(
         2,
@@ -194,23 +158,23 @@ class Settings(BaseSettings):
             self._sites = {str(name): Site.from_dict(entry) for name, entry in entries.items()}
         return self
 
+    @model_validator(mode="after")
+    def track_names_nested(self) -> Settings:
+        """A variable such as EFILN_TRACK_GATE names no setting and would go unread: refused, naming the
+        nested one that does (two underscores)."""
+        unread = sorted(k for k in os.environ if k.upper().startswith("EFILN_TRACK_") and k[12:13] != "_")
+        if unread:
+            raise ValueError(f"{', '.join(unread)}: the track settings are nested, e.g. EFILN_TRACK__GATE")
+        return self
+
+    @property
+    def has_sites(self) -> bool:
+        """Some model has a site (the default origin, or one of the site file's)."""
+        return self._site is not None or bool(self._sites)
+
     def site_for(self, model: str) -> Site | None:
         """The site of a model name (its own from the site file, else the default), or None."""
         return self._sites.get(model, self._site)
-
-    @property
-    def filter_params(self) -> FilterParams:
-        return FilterParams(
-            process_noise=self.track_process_noise,
-            manoeuvre_noise=self.track_manoeuvre_noise,
-            quiet_sojourn_s=self.track_quiet_sojourn_s,
-            manoeuvre_sojourn_s=self.track_manoeuvre_sojourn_s,
-            max_std=self.track_max_std,
-            reading_max_std=self.track_reading_max_std,
-            gate=self.track_gate,
-            reset_after=self.track_reset_after,
-            max_gap_s=self.track_max_gap_s,
-        )
 
 
 @lru_cache

@@ -18,7 +18,7 @@ def tune_malloc(arenas: int = 2, mmap_threshold: int = 4 << 20, trim_threshold: 
 
     glibc gives each allocating thread its own arena and raises its mmap
     threshold whenever a large block is freed, so the worker threads' large
-    numpy temporaries stayed resident. Two arenas and a fixed mmap threshold
+    numpy temporaries stay resident. Two arenas and a fixed mmap threshold
     (larger blocks are mapped, and returned on free) keep memory flat; fixing
     that threshold also freezes the trim threshold at its small default, so a
     larger trim threshold keeps each arena's top from being handed back to the
