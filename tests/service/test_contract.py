@@ -1,5 +1,5 @@
-"""The contract details of issue 15: the model object form, 405 Allow, schema-level refusals,
-the fast-path settings, the one Fix record, and no HTTP error inside a store transaction."""
+"""The contract's details: the model object form, 405 Allow, schema-level refusals, the fast-path
+settings, the one Fix record, and no HTTP error inside a store transaction."""
 
 import dataclasses
 
@@ -40,12 +40,20 @@ async def test_a_bad_model_object_is_refused_clearly(client, model, status):
     assert r.status_code == status and "detail" in r.json()
 
 
-async def test_a_405_lists_every_method_of_the_path(client):
-    r = await client.options("/v1/models/reload")
-    assert r.status_code == 405
-    assert set(r.headers["allow"].replace(" ", "").split(",")) == {"GET", "POST"}
+async def test_a_405_names_exactly_the_methods_of_the_path(client):
+    r = await client.options("/v1/models/reload")  # its own path, POST only: not a name under /v1/models/{name}
+    assert r.status_code == 405 and r.headers["allow"] == "POST"
+    r = await client.delete("/v1/models/efiln")
+    assert r.status_code == 405 and r.headers["allow"] == "GET"
     r = await client.delete("/v1/localize")
     assert r.status_code == 405 and r.headers["allow"] == "POST"
+    r = await client.post("/v1/models/efiln/default")
+    assert r.status_code == 405 and r.headers["allow"] == "PUT"
+    document = (await client.get("/openapi.json")).json()
+    for path, operations in document["paths"].items():  # every path's Allow is the document's own methods
+        concrete = path.replace("{name}", "efiln").replace("{version}", "1").replace("{target_id}", "t")
+        r = await client.request("PATCH", concrete)
+        assert r.status_code == 405 and r.headers["allow"] == ", ".join(sorted(m.upper() for m in operations)), path
 
 
 async def test_v2_input_name_and_datatype_are_enums_in_the_schema(client):
@@ -82,24 +90,12 @@ async def test_batches_are_bounded_by_max_rows_in_the_schema(make_client):
 
 def test_the_fast_path_seams_are_settings_with_todays_defaults(monkeypatch):
     settings = Settings()
-    assert (settings.inline_rows, settings.inline_bytes, settings.raw_body, settings.plain_route) == (
-        64,
-        4096,
-        True,
-        True,
-    )
-    assert settings.batch_window_ms == 0 and settings.track_gate == DEFAULT_GATE
+    assert (settings.inline_rows, settings.inline_bytes) == (64, 4096)
+    assert settings.batch_window_ms == 0 and settings.track.gate == DEFAULT_GATE
     monkeypatch.setenv("EFILN_INLINE_ROWS", "0")
     monkeypatch.setenv("EFILN_INLINE_BYTES", "10")
-    monkeypatch.setenv("EFILN_PLAIN_ROUTE", "false")
-    monkeypatch.setenv("EFILN_RAW_BODY", "false")
     settings = Settings()
-    assert (settings.inline_rows, settings.inline_bytes, settings.raw_body, settings.plain_route) == (
-        0,
-        10,
-        False,
-        False,
-    )
+    assert (settings.inline_rows, settings.inline_bytes) == (0, 10)
 
 
 @pytest.mark.parametrize(
@@ -108,7 +104,6 @@ def test_the_fast_path_seams_are_settings_with_todays_defaults(monkeypatch):
         {"inline_rows": 0},
         {"inline_bytes": 0},
         {"inline_rows": 100_000, "inline_bytes": 10_000_000},
-        {"plain_route": False, "raw_body": False},
         {"batch_window_ms": 1.0},
     ],
 )
@@ -219,3 +214,75 @@ def test_ingest_documents_its_target_id_as_the_other_target_routes_do():
         return next(p for p in paths[path][method]["parameters"] if p["name"] == "target_id")
 
     assert target_id("/v1/targets/{target_id}/fixes", "post") == target_id("/v1/targets/{target_id}/latest", "get")
+
+
+# Depth aiding in one body (a /v1/localize request, or one ingest reading): what JSON Schema states of
+# z, z_std, depth and depth_std together; None: a depth below the surface, accepted only with a site.
+DEPTH_AIDING = [
+    ({}, True),
+    ({"z": "Z"}, True),
+    ({"z": "Z", "z_std": 0.1}, True),
+    ({"z": None}, True),
+    ({"z_std": None}, True),
+    ({"z": None, "z_std": None}, True),
+    ({"depth": None}, True),
+    ({"depth": None, "depth_std": None}, True),
+    ({"depth": "Z"}, None),
+    ({"depth": "Z", "depth_std": 0.1}, None),
+    ({"depth": "Z", "depth_std": None}, None),
+    ({"z": "Z", "depth": "Z"}, False),
+    ({"z": None, "depth": None}, False),
+    ({"z": "Z", "depth": None}, False),
+    ({"z_std": 0.1}, False),
+    ({"z": None, "z_std": 0.1}, False),
+    ({"z": "Z", "z_std": 0}, False),
+    ({"depth": "Z", "z_std": 0.1}, False),
+    ({"depth": None, "z_std": None}, False),
+    ({"depth_std": 0.1}, False),
+    ({"depth_std": None}, False),
+    ({"z": "Z", "depth_std": None}, False),
+    ({"depth": None, "depth_std": 0.1}, False),
+]
+
+
+def request_schema(document: dict, path: str) -> dict:
+    return document["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"]
+
+
+@pytest.mark.parametrize("site", [None, "10,20,30"])
+async def test_the_schema_states_which_depth_aiding_the_service_accepts(make_client, site):
+    """z or depth, not both; each std beside its own value only; a depth only where a model has a site:
+    every body the document calls valid is answered 2xx, and every body it refuses is refused (422)."""
+    from jsonschema import Draft202012Validator
+
+    client = await make_client(site_origin=site)
+    document = (await client.get("/openapi.json")).json()
+    localize = Draft202012Validator(request_schema(document, "/v1/localize"))
+    ingest = Draft202012Validator(request_schema(document, "/v1/targets/{target_id}/fixes"))
+    for i, (aiding, accepted) in enumerate(DEPTH_AIDING):
+        expected = (site is not None) if accepted is None else accepted
+        body = {"fields": fields(1)} | {k: [62.0] if v == "Z" else v for k, v in aiding.items()}
+        r = await client.post("/v1/localize", json=body)
+        assert localize.is_valid(body) is expected and r.status_code == (200 if expected else 422), (aiding, r.text)
+        reading = {"t": 1.0, "field": fields(1)[0]} | {k: 62.0 if v == "Z" else v for k, v in aiding.items()}
+        r = await client.post(f"/v1/targets/aided-{i}/fixes", json={"readings": [reading]})
+        assert ingest.is_valid({"readings": [reading]}) is expected, aiding
+        assert r.status_code == (201 if expected else 422), (aiding, r.text)
+
+
+async def test_the_schema_states_that_the_v2_z_std_needs_the_z_input(client):
+    from jsonschema import Draft202012Validator
+
+    document = (await client.get("/openapi.json")).json()
+    schema = Draft202012Validator(request_schema(document, "/v2/models/{name}/infer"))
+    tensor = {"name": "fields", "datatype": "FP64", "shape": [1, 3], "data": fields(1)[0]}
+    depth = {"name": "z", "datatype": "FP64", "shape": [1], "data": [62.0]}
+    for body, accepted in (
+        ({"inputs": [tensor], "parameters": {"z_std": 0.1}}, False),
+        ({"inputs": [tensor, depth], "parameters": {"z_std": 0.1}}, True),
+        ({"inputs": [tensor], "parameters": {"z_std": None}}, True),
+        ({"inputs": [tensor], "parameters": {}}, True),
+        ({"inputs": [tensor, depth]}, True),
+    ):
+        r = await client.post("/v2/models/efiln/infer", json=body)
+        assert schema.is_valid(body) is accepted and r.status_code == (200 if accepted else 400), (body, r.text)

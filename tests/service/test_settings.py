@@ -1,0 +1,77 @@
+"""The settings: the tracking filter's as one nested group (EFILN_TRACK__<FIELD>), whose defaults are
+the filter's own, and the nested delimiter changing the meaning of no other variable."""
+
+import pytest
+from pydantic import ValidationError
+from pydantic_settings import SettingsConfigDict
+
+from efiln.service.settings import Settings, TrackSettings
+from efiln.tracking import FilterParams
+
+# A value for every other setting, with "__" inside the values where a string may hold one.
+OTHERS = {
+    "EFILN_MODELS_DIR": "/srv/models",
+    "EFILN_DEFAULT_MODEL": "seabed-hub",
+    "EFILN_MAX_ROWS": "7",
+    "EFILN_MAX_BODY_BYTES": "9000",
+    "EFILN_DEFAULT_NOISE": "0.1",
+    "EFILN_CORS_ORIGINS": "http://a, http://b__c",
+    "EFILN_LOG_LEVEL": "debug",
+    "EFILN_WORKERS": "2",
+    "EFILN_SHUTDOWN_TIMEOUT_S": "3",
+    "EFILN_MIGRATE_ON_START": "false",
+    "EFILN_BATCH_WINDOW_MS": "1",
+    "EFILN_INLINE_ROWS": "3",
+    "EFILN_INLINE_BYTES": "5",
+    "EFILN_DATABASE_URL": "postgresql+psycopg://u__x@h/db",
+    "EFILN_API_KEYS": "k1__a,k2",
+    "EFILN_ADMIN_KEYS": "a__1",
+    "EFILN_PROTECT_READS": "true",
+    "EFILN_INGEST_NOISE": "0.2",
+    "EFILN_LOCALIZE_CONCURRENCY": "3",
+    "EFILN_INGEST_CONCURRENCY": "4",
+    "EFILN_INGEST_INLINE_BYTES": "6",
+    "EFILN_STALE_AFTER_S": "5",
+    "EFILN_VALID_MAX_STD": "2",
+    "EFILN_SITE_ORIGIN": "10,20,30",
+    "EFILN_SITE_HEADING_DEG": "45",
+}
+
+
+def test_the_track_settings_are_the_filters_parameters_with_its_defaults():
+    track = Settings().track
+    assert isinstance(track, TrackSettings) and isinstance(track, FilterParams)
+    assert set(TrackSettings.model_fields) == set(FilterParams.model_fields) | {"reorder_s"}
+    assert FilterParams(**track.model_dump(exclude={"reorder_s"})) == FilterParams()  # every default the filter's
+    assert track.reorder_s == 30.0
+
+
+def test_a_track_setting_is_one_nested_variable(monkeypatch):
+    monkeypatch.setenv("EFILN_TRACK__GATE", "20")
+    monkeypatch.setenv("EFILN_TRACK__REORDER_S", "5")
+    track = Settings().track
+    assert (track.gate, track.reorder_s) == (20.0, 5.0)
+    assert track.model_dump(exclude={"gate", "reorder_s"}) == TrackSettings().model_dump(exclude={"gate", "reorder_s"})
+    monkeypatch.setenv("EFILN_TRACK__RESET_AFTER", "0")  # the filter's own bounds hold
+    with pytest.raises(ValidationError, match="reset_after"):
+        Settings()
+
+
+@pytest.mark.parametrize("name", ["EFILN_TRACK_GATE", "EFILN_TRACK_REORDER_S", "efiln_track_max_std"])
+def test_a_track_variable_with_one_underscore_stops_the_start(monkeypatch, name):
+    monkeypatch.setenv(name, "20")
+    with pytest.raises(ValidationError, match="EFILN_TRACK__GATE"):
+        Settings()
+
+
+def test_the_nested_delimiter_changes_no_other_variable(monkeypatch):
+    class Flat(Settings):
+        model_config = SettingsConfigDict(env_nested_delimiter=None)
+
+    for name, value in OTHERS.items():
+        monkeypatch.setenv(name, value)
+    assert not any("__" in name for name in Settings.model_fields)
+    assert Flat.model_config["env_nested_delimiter"] is None and Settings.model_config["env_nested_delimiter"] == "__"
+    nested, flat = Settings().model_dump(exclude={"track"}), Flat().model_dump(exclude={"track"})
+    assert nested == flat
+    assert nested["api_keys"] == ["k1__a", "k2"] and nested["database_url"] == OTHERS["EFILN_DATABASE_URL"]
