@@ -187,7 +187,7 @@ def add_simulate(sub) -> None:
 
 def run_simulate(args) -> None:
     need("serve", "httpx")
-    from efiln.service.simulator import simulate
+    from efiln.clients.simulator import simulate
 
     simulate(
         args.url,
@@ -245,7 +245,7 @@ def run_bridge(args) -> None:
     need("bridge", "pymavlink")
     import logging
 
-    from efiln.service.bridge import run_until_signalled
+    from efiln.clients.bridge import run_until_signalled
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     run_until_signalled(

@@ -16,7 +16,7 @@ import pynmea2
 import pytest
 
 from efiln import physics
-from efiln.service import bridge
+from efiln.clients import bridge
 from tests.service.conftest import free_port, running_service
 
 os.environ["MAVLINK20"] = "1"  # the bridge speaks MAVLink 2; the receiver must parse it
