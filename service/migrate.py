@@ -54,7 +54,7 @@ def upgrade(engine: Engine, revision: str = "head") -> str:
             connection.exec_driver_sql(f"SELECT pg_advisory_lock({LOCK_KEY})")
             connection.commit()
         try:
-            # On the store's SQLite engine a write transaction begins with BEGIN IMMEDIATE (store.py).
+            # On the store's SQLite engine a write transaction begins with BEGIN IMMEDIATE (efiln.service.store).
             with connection.execution_options(write=True).begin():
                 config = _config(connection)
                 if current(connection) is None and inspect(connection).has_table("efiln_targets"):

@@ -111,11 +111,12 @@ def reading_of(fix: Fix, bundle: LocalizerFor) -> Reading | None:
     """What the filter updates a stored raw fix's track on: its reading with the noise stated, through the
     fix's own bundle; None (the filter takes the fix) for a fix localized from no reading, or a bundle no
     longer served."""
-    if fix.reading is None or fix.stated is None:
+    if fix.reading is None:
         return None
     localizer = bundle(fix.model)
     if localizer is None:
         return None
+    assert fix.stated is not None, "a stored reading has its noise stated"
     level, floor, z, z_std = fix.stated
     return Reading(localizer.layout, fix.reading, level, floor, z, z_std, localizer.floor)
 
@@ -169,11 +170,11 @@ def localized(
     noise: float,
     noise_floor: float = 0.0,
     z: np.ndarray | None = None,
-    z_std: np.ndarray | None = None,
+    z_std: np.ndarray | float | None = None,
 ) -> Localized:
     """A batch's raw fixes from the solver's answers to its readings (in time order, one a time; z (n,):
     a measured depth, NaN where none, and its std): each with its covariance, reading and stated noise."""
-    depth_std = None if z is None else np.where(np.isfinite(z), z_std, np.nan)
+    depth_std = None if z is None else np.where(np.isfinite(z), np.asarray(z_std, dtype=np.float64), np.nan)
     cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std, fixes.crb_shape)
     stated = np.empty((len(t), 4))
     stated[:, 0], stated[:, 1] = noise, noise_floor

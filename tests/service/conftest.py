@@ -73,7 +73,7 @@ def running_service(models_dir, tmp_path, port=None, **env):
     proc = subprocess.Popen([sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180  # numba compiles the loops at start: slow on a busy machine
         while True:
             try:
                 if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
@@ -81,7 +81,7 @@ def running_service(models_dir, tmp_path, port=None, **env):
             except httpx.HTTPError:
                 pass
             assert proc.poll() is None, "the server exited"
-            assert time.monotonic() < deadline, "not ready within 60 s"
+            assert time.monotonic() < deadline, "not ready within 180 s"
             time.sleep(0.1)
         yield url, proc
     finally:

@@ -305,3 +305,32 @@ async def test_a_reading_without_a_finite_residual_names_its_item_on_a_stored_ta
     r = await client.post("/v1/targets/a/fixes", json={"readings": [*good, bad], "noise": 0.05})
     assert r.status_code == 422 and "'readings' item 2 has no finite" in r.json()["detail"], r.json()
     assert (await client.get("/v1/targets")).json()["targets"][0]["count"] == 20
+
+
+async def test_a_batch_whose_target_another_replica_stores_meanwhile_is_planned_again(make_client, store_url):
+    """Another replica (a second app on the same store) stores the same readings between this batch's plan
+    and its commit: the commit finds the target moved, and the batch is read and planned again, so each
+    reading is stored once (here all of them skipped: the other replica had them)."""
+    t, truth = flight(20)
+    client = await make_client(database_url=store_url)
+    other = await make_client(database_url=store_url)
+    first = batch(t[:10], truth[:10])
+    assert (await client.post("/v1/targets/a/fixes", json=first)).status_code == 201
+    store = client._transport.app.state.store
+    commit, tries = store.commit, []
+    resent = batch(t[10:], truth[10:])
+
+    async def meanwhile(written, expected):
+        tries.append(expected)
+        if len(tries) == 1:
+            assert (await other.post("/v1/targets/a/fixes", json=resent)).status_code == 201
+        return await commit(written, expected)
+
+    store.commit = meanwhile
+    answer = (await client.post("/v1/targets/a/fixes", json=resent)).json()
+    assert tries == [20, 40]  # planned again from what the other replica stored, which holds every reading
+    assert answer["fixes"] == [] and [s["t"] for s in answer["skipped"]] == t[10:].tolist()
+    raw = (await client.get("/v1/targets/a/track", params={"kind": "raw"})).json()["fixes"]
+    assert [f["t"] for f in raw] == t.tolist()
+    filtered = (await client.get("/v1/targets/a/track")).json()["fixes"]
+    assert [f["t"] for f in filtered] == t.tolist() and filtered[-1]["seq"] == 40
