@@ -16,7 +16,7 @@ import pynmea2
 import pytest
 
 from efiln import physics
-from efiln.clients import bridge
+from efiln.clients import bridge, mavlink, nmea, outputs
 from tests.service.conftest import free_port, running_service
 
 os.environ["MAVLINK20"] = "1"  # the bridge speaks MAVLink 2; the receiver must parse it
@@ -129,7 +129,7 @@ def test_gps_input_at_the_rate_with_the_fix_geo_going_stale_and_back(models_dir,
             horizontal = math.hypot(*fix["std"][:2])
             assert gps.horiz_accuracy == pytest.approx(horizontal, rel=1e-6) and gps.hdop == pytest.approx(horizontal)
             assert gps.vert_accuracy == pytest.approx(fix["std"][2], rel=1e-6)
-            vn, ve, vd = bridge.ned(fix["velocity"], HEADING)
+            vn, ve, vd = outputs.ned(fix["velocity"], HEADING)
             assert (gps.vn, gps.ve, gps.vd) == pytest.approx((vn, ve, vd), abs=1e-5)
             # the vehicle goes silent: no fix within --stale-s of its last reading (plus one tick)
             t_stale, gps = receiver.wait_for(lambda m: m.fix_type == 0, timeout=STALE_S + 2)
@@ -162,8 +162,8 @@ def test_gps_input_at_the_rate_with_the_fix_geo_going_stale_and_back(models_dir,
     # VISION_POSITION_ESTIMATE: local NED from the site's origin, with the covariance
     vision = [m for _, m in receiver.messages if m.get_type() == "VISION_POSITION_ESTIMATE"]
     seen = next(m for m in vision if m.usec == int(fix["t"] * 1e6))
-    assert (seen.x, seen.y, seen.z) == pytest.approx(bridge.ned(fix["position"], HEADING), abs=1e-4)
-    cov = bridge.ned_covariance(fix, HEADING)
+    assert (seen.x, seen.y, seen.z) == pytest.approx(outputs.ned(fix["position"], HEADING), abs=1e-4)
+    cov = outputs.ned_covariance(fix, HEADING)
     assert seen.covariance[0] == pytest.approx(cov[0, 0], rel=1e-5)
     assert seen.covariance[1] == pytest.approx(cov[0, 1], rel=1e-4, abs=1e-9)
     assert seen.covariance[6] == pytest.approx(cov[1, 1], rel=1e-5)
@@ -202,20 +202,20 @@ def test_gps_input_fields_and_nmea_without_a_service():
         "valid": True,
         "heading_deg": 90.0,
     }
-    good = bridge.gps_input(fix, True, 90.0, fix["t"] + 0.1)
+    good = mavlink.gps_input(fix, True, 90.0, fix["t"] + 0.1)
     assert good["fix_type"] == 3 and good["lat"] == -123456789 and good["lon"] == -456789012
     assert good["alt"] == -35.5 and good["horiz_accuracy"] == pytest.approx(0.5) and good["vert_accuracy"] == 0.2
     assert (good["vn"], good["ve"], good["vd"]) == pytest.approx((0.0, 1.0, -0.5))  # x east at heading 90
     assert good["ignore_flags"] == 0 and good["time_usec"] == 1765600000250000
     week, ms = good["time_week"], good["time_week_ms"]
     assert week * 604800 + ms / 1000 == pytest.approx(1765600000.25 - 315964800 + 18)
-    bad = bridge.gps_input(fix, False, 90.0, fix["t"] + 10)
+    bad = mavlink.gps_input(fix, False, 90.0, fix["t"] + 10)
     assert bad["fix_type"] == 0 and bad["hdop"] == bad["vdop"] == 65535 and bad["horiz_accuracy"] == 300
     assert bad["ignore_flags"] & 8 and bad["satellites_visible"] == 0
-    none = bridge.gps_input(None, False, None, 1765600000.0)
+    none = mavlink.gps_input(None, False, None, 1765600000.0)
     assert none["lat"] == 0 and none["ignore_flags"] & 1  # altitude ignored: nothing known
     for usable in (True, False):
-        for line in bridge.nmea_sentences(fix, usable, fix["t"]):
+        for line in nmea.nmea_sentences(fix, usable, fix["t"]):
             parsed = pynmea2.parse(line, check=True)
             if usable and hasattr(parsed, "latitude"):
                 assert parsed.latitude == pytest.approx(-12.3456789, abs=1e-7)
@@ -225,3 +225,27 @@ def test_gps_input_fields_and_nmea_without_a_service():
     assert bridge.usable_state(bridge.Latest(fix={**fix, "valid": False}), fix["t"], 1.0) == "invalid fix"
     no_geo = {k: v for k, v in fix.items() if k != "geo"}
     assert bridge.usable_state(bridge.Latest(fix=no_geo), fix["t"], 1.0).startswith("no site")
+
+
+def test_an_output_whose_receiver_is_gone_logs_once_and_sends_again_when_it_is_back(caplog):
+    port = free_port()
+    out = nmea.NmeaOut(f"tcp:127.0.0.1:{port}")
+    sentences = nmea.nmea_sentences(None, False, 1765600000.0)
+    with caplog.at_level("INFO", logger="efiln.bridge"):
+        out.send(sentences)  # nothing listens
+        retry_at = out.retry_at
+        out.send(sentences)  # within the retry interval: dropped, not tried
+        assert out.failing and out.conn is None and out.retry_at == retry_at
+        out.retry_at = 0.0
+        out.send(sentences)  # tried again, failing again: logged once only
+        assert out.failing and out.retry_at > retry_at
+        with socket.create_server(("127.0.0.1", port)) as server:
+            out.retry_at = 0.0  # the interval has passed
+            out.send(sentences)
+            peer, _ = server.accept()
+            with peer:
+                peer.settimeout(2)
+                assert peer.recv(65536).decode("ascii").splitlines() == sentences
+        out.close()
+    lines = [r.getMessage() for r in caplog.records]
+    assert len([line for line in lines if "failed" in line]) == 1 and lines[-1].endswith("sending again"), lines
