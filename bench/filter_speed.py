@@ -1,34 +1,31 @@
 """The tracking filter's speed alone: `TrackFilter.run` over runs of 100 readings.
 
-    python bench/filter_speed.py [--rounds 3] [--checkout DIR ...]
+    python -m bench filter_speed [--rounds 3] [--checkout DIR ...]
 
 The paper's spiral flown at 1.5 m/s, read at 10 Hz with 5 % noise, fed to
 one filter in runs of 100 fixes as ingest feeds it (`efiln.tracking.Readings`:
 an update on each reading), after a first run to compile. Per round, the
 median over the spiral's runs of the microseconds a run takes, best of 5
-passes. With several --checkout, each round times every checkout once, in
-turn, in a process of its own (that checkout's code): an A/B on one machine.
+passes. With --checkout (repeat it: an A/B on one machine), each round times
+every checkout once, in turn, in a process of its own running that
+checkout's code; without, this process times the installed code.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
-from loadgen import in_checkout
+import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench import checkout
+from efiln import layouts, physics, tracking, trajectories
+
 RUN = 100
 
 
 def measure() -> float:
-    """This process's code (PYTHONPATH): microseconds a run of RUN fixes, median over the spiral, best of 5."""
-    import numpy as np
-
-    from efiln import layouts, physics, tracking, trajectories
-
+    """This process's code: microseconds a run of RUN fixes, median over the spiral, best of 5."""
     layout, domain = layouts.paper()
     times, truth = trajectories.fly(trajectories.spiral, domain, 1.5, 10.0)
     rng = np.random.default_rng(0)
@@ -53,23 +50,15 @@ def measure() -> float:
     return min(passes) * 1e6
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--checkout", type=Path, action="append", help="a checkout's code (repeat: A/B)")
-    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.child:
-        print(json.dumps(measure()))
-        return
-    checkouts = args.checkout or [ROOT]
+    checkout.add_option(parser, "the filter")
+    args = parser.parse_args(argv)
     print(f"µs a run of {RUN} fixes (median over the spiral, best of 5)")
     for round_ in range(1, args.rounds + 1):
-        cells = []
-        for checkout in checkouts:
-            cells.append(f"{checkout.resolve().name}: {in_checkout(__file__, checkout):.0f}")
+        if args.checkout:
+            cells = [f"{c.name}: {checkout.call(c, 'bench.filter_speed:measure'):.0f}" for c in args.checkout]
+        else:
+            cells = [f"installed: {measure():.0f}"]
         print(f"round {round_}: " + ", ".join(cells), flush=True)
-
-
-if __name__ == "__main__":
-    main()

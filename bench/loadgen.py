@@ -1,7 +1,8 @@
-"""What the bench scripts share: a service on a free port, and wrk to drive it.
+"""What the HTTP benches share: `efiln serve` on a free port, and wrk to drive it.
 
-wrk (Debian's `wrk` package) is the load generator: a compiled client, so
-the figures measure the service, not a Python client.
+wrk (Debian's `wrk` package) is the load generator: a compiled client, so the
+figures measure the service, not a Python client. The server runs this working
+tree's code, or a checkout's (bench/checkout.py).
 """
 
 from __future__ import annotations
@@ -13,12 +14,15 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import orjson
 
+from bench.checkout import Checkout
 from efiln import physics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,6 +36,81 @@ f:close()
 """
 
 
+@dataclass(frozen=True)
+class Server:
+    url: str
+    ready_s: float  # seconds from the start to /readyz answering 200
+    pid: int
+
+    def cpu_seconds(self) -> tuple[float, float]:
+        """CPU seconds used so far: the whole process, and its main thread (the event loop), from /proc
+        (Linux). Unlike throughput, these barely move when a neighbour takes the machine."""
+        tick = os.sysconf("SC_CLK_TCK")
+
+        def used(stat: str) -> float:
+            fields = Path(stat).read_text().rpartition(")")[2].split()
+            return (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+
+        return used(f"/proc/{self.pid}/stat"), used(f"/proc/{self.pid}/task/{self.pid}/stat")
+
+    def rss_mb(self) -> float:
+        """Resident memory, from /proc (Linux)."""
+        for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        raise RuntimeError("no VmRSS")
+
+
+@contextmanager
+def serve(env: dict[str, str], checkout: Checkout | None = None) -> Iterator[Server]:
+    """`efiln serve` (one uvicorn worker) with EFILN_* `env`, on a free port, running `checkout`'s code
+    (default: this working tree, as installed); yields the server once /readyz answers."""
+    if not shutil.which("wrk"):
+        sys.exit("wrk not found: apt-get install wrk")
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    command = [sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)]
+    settings = {"EFILN_LOG_LEVEL": "warning", **env}
+    if checkout is None:
+        server = subprocess.Popen(command, env={**os.environ, **settings}, cwd=ROOT)
+    else:
+        server = checkout.run(command, env=settings)
+    try:
+        yield Server(url, wait_ready(url, server), server.pid)
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_ready(url: str, server: subprocess.Popen, timeout: float = 300) -> float:
+    """Seconds until /readyz answers 200 (loading and compiling take a minute on a busy machine)."""
+    start = time.perf_counter()
+    while time.perf_counter() - start < timeout and server.poll() is None:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return time.perf_counter() - start
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"the service at {url} did not become ready (exit status {server.poll()})")
+
+
+def default_model(url: str) -> tuple[physics.Layout, physics.Domain]:
+    """The layout and domain of the service's default bundle, as /v1/models tells them."""
+    info = next(m for m in httpx.get(f"{url}/v1/models").json()["models"] if m["default"])
+    return physics.Layout.from_dict(info["layout"]), physics.Domain.from_dict(info["domain"])
+
+
 def post_script(folder: Path, name: str, body: dict) -> Path:
     """A wrk script that POSTs `body` as JSON (numpy arrays included); it and its body are written under `folder`."""
     data = folder / f"{name}.json"
@@ -41,65 +120,12 @@ def post_script(folder: Path, name: str, body: dict) -> Path:
     return script
 
 
-def default_model(url: str) -> tuple[physics.Layout, physics.Domain]:
-    """The layout and domain of the service's default bundle, as /v1/models tells them."""
-    info = next(m for m in httpx.get(f"{url}/v1/models").json()["models"] if m["default"])
-    return physics.Layout.from_dict(info["layout"]), physics.Domain.from_dict(info["domain"])
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_ready(url: str, timeout: float = 60) -> float:
-    start = time.perf_counter()
-    while time.perf_counter() - start < timeout:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return time.perf_counter() - start
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError("service did not become ready")
-
-
-@contextmanager
-def serve(env: dict[str, str], port: int | None = None, checkout: Path = ROOT):
-    """`efiln serve` (one uvicorn worker) with EFILN_* `env`, running the code
-    of `checkout` (this one by default); yields (url, seconds to ready)."""
-    if not shutil.which("wrk"):
-        sys.exit("wrk not found: apt-get install wrk")
-    port = port or free_port()
-    url = f"http://127.0.0.1:{port}"
-    # PYTHONPATH: that checkout's packages, not the installed ones.
-    full_env = {**os.environ, "EFILN_LOG_LEVEL": "warning", **env, "PYTHONPATH": str(checkout)}
-    server = subprocess.Popen(
-        [sys.executable, "-m", "efiln.cli", "serve", "--port", str(port)], env=full_env, cwd=checkout
-    )
-    SERVERS[url] = server.pid
-    try:
-        yield url, wait_ready(url)
-    finally:
-        SERVERS.pop(url, None)
-        server.terminate()
-        server.wait(timeout=30)
-
-
-SERVERS: dict[str, int] = {}  # url -> pid of the service `serve` runs there
-
-
-def cpu_seconds(url: str) -> tuple[float, float]:
-    """CPU seconds the service at `url` has used so far: the whole process, and its main thread (the event
-    loop), from /proc (Linux). Unlike throughput, these barely move when a neighbour takes the machine."""
-    pid, tick = SERVERS[url], os.sysconf("SC_CLK_TCK")
-
-    def used(stat: str) -> float:
-        fields = Path(stat).read_text().rpartition(")")[2].split()
-        return (int(fields[11]) + int(fields[12])) / tick  # utime, stime
-
-    return used(f"/proc/{pid}/stat"), used(f"/proc/{pid}/task/{pid}/stat")
+def wrk(url: str, duration: int, connections: int, script: Path | None = None, threads: int = 2) -> dict:
+    cmd = ["wrk", f"-t{threads}", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
+    if script:
+        cmd += ["-s", str(script)]
+    out = subprocess.run(cmd + [url], capture_output=True, text=True, check=True).stdout
+    return parse_wrk(out)
 
 
 def parse_wrk(output: str) -> dict:
@@ -121,25 +147,3 @@ def parse_wrk(output: str) -> dict:
         "non_2xx": int(errors.group(1)) if errors else 0,
         "socket_errors": socket_errors.group(1) if socket_errors else "",
     }
-
-
-def in_checkout(script: str, checkout: Path, *args: str, env: dict[str, str] | None = None):
-    """Run the bench `script` as `script --child *args` with `checkout`'s code (PYTHONPATH) in a process of
-    its own, and return what it printed last, as JSON: an in-process A/B between checkouts on one machine.
-    A folder that is not a checkout is refused (PYTHONPATH would quietly fall back to the installed code)."""
-    checkout = checkout.resolve()
-    if not (checkout / "efiln" / "__init__.py").is_file():
-        raise SystemExit(f"{checkout} is not a checkout of this project")
-    full_env = {**os.environ, **(env or {}), "PYTHONPATH": str(checkout)}
-    child = subprocess.run(
-        [sys.executable, script, "--child", *args], env=full_env, capture_output=True, text=True, check=True
-    )
-    return orjson.loads(child.stdout.strip().splitlines()[-1])
-
-
-def wrk(url: str, duration: int, connections: int, script: Path | None = None, threads: int = 2) -> dict:
-    cmd = ["wrk", f"-t{threads}", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "10s"]
-    if script:
-        cmd += ["-s", str(script)]
-    out = subprocess.run(cmd + [url], capture_output=True, text=True, check=True).stdout
-    return parse_wrk(out)
