@@ -1,6 +1,6 @@
 """Reloads under load: wrk drives /v1/localize while models change underneath.
 
-    python bench/reload.py [--duration 10] [--connections 8]
+    python -m bench reload [--duration 10] [--connections 8]
 
 Serves a copy of models/ with an admin key; while wrk posts batch-1 (and
 batch-100) localize requests for --duration seconds, a new version is added
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 import threading
 from pathlib import Path
@@ -21,12 +20,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench.loadgen import default_model, post_script, serve, wrk
+from efiln import physics
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from loadgen import default_model, post_script, serve, wrk  # noqa: E402
-
-from efiln import physics  # noqa: E402
 
 
 def add_version(root: Path, source: Path, version: int, tamper: bool = False) -> Path:
@@ -43,11 +40,11 @@ def add_version(root: Path, source: Path, version: int, tamper: bool = False) ->
     return target
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=int, default=10)
     parser.add_argument("--connections", type=int, default=8)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-reload-"))
     models = tmp / "models"
@@ -58,7 +55,8 @@ def main() -> None:
         "EFILN_ADMIN_KEYS": "bench-admin",
         "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3",
     }
-    with serve(env) as (url, _):
+    with serve(env) as server:
+        url = server.url
         layout, domain = default_model(url)
         script = post_script(tmp, "one", {"fields": physics.field(layout, domain.sample(1, np.random.default_rng(0)))})
 
@@ -90,7 +88,3 @@ def main() -> None:
     )
     print(f"  default after: {final['default']} (versions served: {[v['version'] for v in final['versions']]})")
     shutil.rmtree(tmp, ignore_errors=True)
-
-
-if __name__ == "__main__":
-    main()

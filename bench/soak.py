@@ -1,6 +1,6 @@
 """Soak: mixed traffic at fixed rates for minutes; errors, latency per route, memory.
 
-    python bench/soak.py [--minutes 5]
+    python -m bench soak [--minutes 5] [--warmup 60]
 
 Starts `efiln serve` (one worker, SQLite store) and drives it open-loop (each
 request is sent on its schedule whether or not the previous one has
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import shutil
-import sys
 import tempfile
 import threading
 import time
@@ -29,31 +28,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench.loadgen import default_model, serve
+from efiln import physics
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from loadgen import default_model, serve  # noqa: E402
-
-from efiln import physics  # noqa: E402
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS")
-
-
-def server_pid(port: int) -> int:
-    for proc in Path("/proc").iterdir():
-        if proc.name.isdigit():
-            try:
-                cmd = (proc / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"serve" in cmd and str(port).encode() in cmd:
-                return int(proc.name)
-    raise RuntimeError("server process not found")
 
 
 async def run(url: str, minutes: float) -> dict:
@@ -134,31 +112,30 @@ async def run(url: str, minutes: float) -> dict:
     return results
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=5.0)
     parser.add_argument(
         "--warmup", type=float, default=60.0, help="seconds of the same traffic before the start is measured"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="efiln-soak-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
-    with serve(env) as (url, _):
-        pid = server_pid(int(url.rsplit(":", 1)[1]))
-        warm = asyncio.run(run(url, args.warmup / 60))  # warm-up: caches, pools, the allocator's working set
-        start_mb = rss_mb(pid)
+    with serve(env) as server:
+        warm = asyncio.run(run(server.url, args.warmup / 60))  # warm-up: caches, pools, the allocator's working set
+        start_mb = server.rss_mb()
         timeline, done = [], threading.Event()
 
         def sample():
             while not done.wait(30):
-                timeline.append(rss_mb(pid))
+                timeline.append(server.rss_mb())
 
         sampler = threading.Thread(target=sample)
         sampler.start()
-        results = asyncio.run(run(url, args.minutes))
+        results = asyncio.run(run(server.url, args.minutes))
         done.set()
         sampler.join()
-        end_mb = rss_mb(pid)
+        end_mb = server.rss_mb()
     errors_warm = sum(1 for r in warm.values() for s, _ in r if not (200 <= s < 400))
     print(
         f"soak: {args.minutes:g} min of mixed traffic after {args.warmup:g} s of warm-up, one uvicorn worker, "
@@ -182,7 +159,3 @@ def main() -> None:
     )
     print("resident memory every 30 s (MB): " + ", ".join(f"{mb:.0f}" for mb in timeline))
     shutil.rmtree(tmp, ignore_errors=True)
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,7 @@
 """Targets and tracks, measured: filter accuracy, ingest throughput, durability.
 
-    python bench/tracking.py [--seeds 5] [--duration 15] [--connections 8]
+    python -m bench tracking [--seeds 5] [--duration 15] [--connections 8]
+    python -m bench tracking --only ingest [--checkout DIR ...] [--rounds 3] [--healthz]
 
 1. Accuracy: `efiln simulate`'s vehicle flies the paper's spiral at 1.5 m/s,
    read at 10 Hz with 5 % noise, once per seed, into a running service; the
@@ -16,7 +17,7 @@
    with `--healthz`, a client polling /healthz meanwhile and how long it waited.
 3. Out of order: the spiral's readings posted in batches of 10, once in
    time order and once with each batch up to 3 batches (3 s) late, within
-   EFILN_TRACK_REORDER_S; the wall time of each and the largest difference
+   EFILN_TRACK__REORDER_S; the wall time of each and the largest difference
    between the two filtered tracks (0 expected: a rerun is exact).
 4. Durability: the service is stopped and started again on the same file;
    every acknowledged fix (201 answers x 100) must still be there.
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 import threading
 import time
@@ -36,13 +36,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench import checkout
+from bench.checkout import Checkout
+from bench.loadgen import Server, default_model, serve, wrk
+from efiln import physics, trajectories
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from loadgen import cpu_seconds, default_model, serve, wrk  # noqa: E402
-
-from efiln import physics  # noqa: E402
-from efiln.service.simulator import simulate  # noqa: E402
 
 BATCH = 100
 
@@ -79,8 +78,6 @@ def stored_raw(url: str) -> int:
 
 def out_of_order(url: str, layout, domain, seed: int = 0) -> None:
     """Section 3: in order against shuffled within the reorder window."""
-    from efiln import trajectories
-
     times, truth = trajectories.fly(trajectories.spiral, domain, 1.5, 10.0)
     fields = physics.add_noise(physics.field(layout, truth), 0.05, np.random.default_rng(seed)).tolist()
     t0 = 1765000000.0
@@ -112,7 +109,7 @@ def out_of_order(url: str, layout, domain, seed: int = 0) -> None:
 
 
 def ingest(
-    url: str,
+    server: Server,
     tmp: Path,
     duration: int,
     connections: int,
@@ -123,6 +120,7 @@ def ingest(
     """Section 2; returns the readings acknowledged. `base`: the first batch's time (a later run on the same
     store needs a later one, or its readings are all repeats). `healthz`: also GET /healthz on one more
     connection meanwhile (from 1 s in to 1 s before the end), and say how long it waited."""
+    url = server.url
     layout, domain = default_model(url)
     rng = np.random.default_rng(0)
     fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
@@ -138,9 +136,9 @@ def ingest(
     poller = threading.Thread(target=poll)
     if healthz:
         poller.start()
-    before = cpu_seconds(url)
+    before = server.cpu_seconds()
     result = wrk(f"{url}/v1/targets", duration, connections, script)
-    process, loop = (b - a for a, b in zip(before, cpu_seconds(url), strict=True))
+    process, loop = (b - a for a, b in zip(before, server.cpu_seconds(), strict=True))
     if healthz:
         poller.join()
     print(
@@ -162,85 +160,80 @@ def ingest(
     return (result["requests"] - result["non_2xx"]) * BATCH
 
 
-def ingest_at_once(checkouts: list[Path], tmp: Path, duration: int, connections: int, rounds: int) -> None:
+def ingest_at_once(checkouts: list[Checkout], tmp: Path, duration: int, connections: int, rounds: int) -> None:
     """Section 2 for several checkouts at the same time, each its own server and wrk, for `rounds` rounds:
     a slow spell of the machine falls on all alike, so their ratio holds where one after the other does not
     (two servers share the 2 cores, so this compares their CPU a batch, not what one gets alone)."""
     with ExitStack() as stack:
-        urls = []
-        for i, checkout in enumerate(checkouts):
+        servers = []
+        for i, where in enumerate(checkouts):
             env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store{i}.sqlite3"}
-            urls.append(stack.enter_context(serve(env, checkout=checkout))[0])
+            servers.append(stack.enter_context(serve(env, where)))
         for r in range(1, rounds + 1):
             got: dict[int, int] = {}
 
-            def drive(i: int, url: str, r: int = r, got: dict[int, int] = got) -> None:
-                label, base = f" (round {r}, {checkouts[i].resolve().name})", 1765600000 + 1e7 * r
-                got[i] = ingest(url, tmp, duration, connections, label, base)
+            def drive(i: int, server: Server, r: int = r, got: dict[int, int] = got) -> None:
+                label, base = f" (round {r}, {checkouts[i].name})", 1765600000 + 1e7 * r
+                got[i] = ingest(server, tmp, duration, connections, label, base)
 
-            threads = [threading.Thread(target=drive, args=(i, url)) for i, url in enumerate(urls)]
+            threads = [threading.Thread(target=drive, args=(i, server)) for i, server in enumerate(servers)]
             for thread in threads:
                 thread.start()
             for thread in threads:
                 thread.join()
-            ratios = ", ".join(f"{got[i] / got[0]:.3f}" for i in range(1, len(urls)))
+            ratios = ", ".join(f"{got[i] / got[0]:.3f}" for i in range(1, len(servers)))
             print(f"   round {r}: readings acknowledged, each against the first: {ratios}", flush=True)
 
 
-def main() -> None:
+def accuracy(url: str, seeds: int) -> None:
+    """Section 1: the simulator's spiral, once per seed."""
+    from efiln.clients.simulator import simulate  # the client program; only this section needs it
+
+    print("1. spiral, 1.5 m/s, 10 Hz, 5 % noise (per-axis MAE, m)")
+    maes = []
+    for seed in range(seeds):
+        r = simulate(
+            url, f"spiral-{seed}", "spiral", 1.5, 10.0, 0.05, batch=BATCH, fast=True, seed=seed, log=lambda _: None
+        )
+        maes.append(r["filtered_mae"])
+        print(f"   seed {seed}: raw {r['raw_mae']}  filtered {r['filtered_mae']}")
+    print(f"   worst filtered over {seeds} seeds: {np.max(maes, axis=0).round(3).tolist()}")
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--duration", type=int, default=15)
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--only", choices=["ingest"], help="run one section alone")
-    parser.add_argument(
-        "--checkout",
-        type=Path,
-        action="append",
-        help="serve another checkout's code (ingest only: an A/B on one machine); given more than once, the "
-        "checkouts' ingests run at the same time (see ingest_at_once)",
-    )
+    checkout.add_option(parser, "the server (--only ingest; several: their ingests at the same time)")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of ingests at the same time")
     parser.add_argument(
         "--healthz", action="store_true", help="ingest alone: also poll /healthz meanwhile, and give its latency"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.checkout and args.only != "ingest":
+        parser.error("--checkout runs the ingest section: add --only ingest")
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
-    if args.only == "ingest" and args.checkout and len(args.checkout) > 1:
+    if args.checkout and len(args.checkout) > 1:
         ingest_at_once(args.checkout, tmp, args.duration, args.connections, args.rounds)
-        shutil.rmtree(tmp, ignore_errors=True)
-        return
-    if args.only == "ingest":
-        with serve(env, checkout=(args.checkout or [ROOT])[0]) as (url, _):
-            ingest(url, tmp, args.duration, args.connections, healthz=args.healthz)
-        shutil.rmtree(tmp, ignore_errors=True)
-        return
-    with serve(env) as (url, _):
-        print("1. spiral, 1.5 m/s, 10 Hz, 5 % noise (per-axis MAE, m)")
-        maes = []
-        for seed in range(args.seeds):
-            r = simulate(
-                url, f"spiral-{seed}", "spiral", 1.5, 10.0, 0.05, batch=BATCH, fast=True, seed=seed, log=lambda _: None
-            )
-            maes.append(r["filtered_mae"])
-            print(f"   seed {seed}: raw {r['raw_mae']}  filtered {r['filtered_mae']}")
-        print(f"   worst filtered over {args.seeds} seeds: {np.max(maes, axis=0).round(3).tolist()}")
-
-        acknowledged = ingest(url, tmp, args.duration, args.connections)
-        layout, domain = default_model(url)
-        print("3. out of order: batches of 10, the spiral, each batch up to 3 s late")
-        out_of_order(url, layout, domain)
-        before = stored_raw(url)
-    with serve(env) as (url, _):
-        after = stored_raw(url)
-    print(
-        f"4. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, "
-        f"{after:,} after"
-    )
+    elif args.only == "ingest":
+        with serve(env, (args.checkout or [None])[0]) as server:
+            ingest(server, tmp, args.duration, args.connections, healthz=args.healthz)
+    else:
+        with serve(env) as server:
+            accuracy(server.url, args.seeds)
+            acknowledged = ingest(server, tmp, args.duration, args.connections)
+            layout, domain = default_model(server.url)
+            print("3. out of order: batches of 10, the spiral, each batch up to 3 s late")
+            out_of_order(server.url, layout, domain)
+            before = stored_raw(server.url)
+        with serve(env) as server:
+            after = stored_raw(server.url)
+        print(
+            f"4. restart: {acknowledged:,} readings acknowledged by wrk, {before:,} stored before the restart, "
+            f"{after:,} after"
+        )
     shutil.rmtree(tmp, ignore_errors=True)
-
-
-if __name__ == "__main__":
-    main()
