@@ -16,10 +16,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from efiln.kernels.algebra import solve_symmetric_entries
 from efiln.physics import Layout, compiled, loop_input, point_field, store_field
+
+# The loops' helpers, inlined into them by numba itself: left to LLVM they
+# stay calls, which the loops' innermost steps pay for.
+_inlined = numba.njit(nogil=True, error_model="numpy", inline="always")
 
 # Levenberg-Marquardt: steps start undamped; a rejected step brings damping in
 # (from LM_DAMPING_START, times LM_DAMPING_UP per rejection), an accepted one
@@ -32,9 +37,6 @@ LM_DAMPING_DOWN = 3.0
 LM_DAMPING_LIMIT = 1e10
 EXACT_COST = 1e-30  # a squared relative misfit this small is an exact fit
 NEWTON_ITERATIONS = 60  # plain Newton steps per start in the fallback
-
-_NONE = np.empty((3, 0))  # no field weights given: relative ones
-_NO_DEPTH = np.empty(0)
 
 
 @dataclass(frozen=True)
@@ -60,27 +62,29 @@ class Weights:
         return np.where(np.isfinite(cost), cost, np.inf)
 
 
-def _loop_weights(weights: Weights | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _stacked(weights: Weights | None) -> np.ndarray | None:
+    """Weights as the loops take them: stacked (5, N), the field's three, the
+    measured z and the depth weight; or None, relative weights and no depth.
+    numba compiles each loop once for either, None pruning the weights'
+    branches away."""
     if weights is None:
-        return _NONE, _NO_DEPTH, _NO_DEPTH
-    return loop_input(weights.field), loop_input(weights.depth), loop_input(weights.depth_weight)
+        return None
+    return np.vstack([weights.field, weights.depth, weights.depth_weight]).astype(np.float64)
 
 
-@compiled
-def _row(readings, weights, depth, depth_weight, n):
+@_inlined
+def _row(readings, weights, n):
     """Row n's reading and weights, (mx, my, mz, wx, wy, wz, z_measured, w_d); w_d 0: no depth."""
     mx, my, mz = readings[0, n], readings[1, n], readings[2, n]
-    if weights.shape[1] == 0:
+    if weights is None:
         w = 1.0 / np.sqrt(mx * mx + my * my + mz * mz)  # relative misfits: scale-free steps and costs
-        wx, wy, wz = w, w, w
-    else:
-        wx, wy, wz = weights[0, n], weights[1, n], weights[2, n]
-    if depth_weight.shape[0] == 0 or depth_weight[n] == 0:
-        return (mx, my, mz, wx, wy, wz, 0.0, 0.0)
-    return (mx, my, mz, wx, wy, wz, depth[n], depth_weight[n])
+        return (mx, my, mz, w, w, w, 0.0, 0.0)
+    if weights[4, n] == 0:
+        return (mx, my, mz, weights[0, n], weights[1, n], weights[2, n], 0.0, 0.0)
+    return (mx, my, mz, weights[0, n], weights[1, n], weights[2, n], weights[3, n], weights[4, n])
 
 
-@compiled
+@_inlined
 def _cost(ex, ey, ez, z, row):
     """The weighted sum of squares of the row's residuals at a point with field (ex, ey, ez)."""
     mx, my, mz, wx, wy, wz, zm, wd = row
@@ -90,7 +94,7 @@ def _cost(ex, ey, ez, z, row):
     return cost
 
 
-@compiled
+@_inlined
 def _step(ex, ey, ez, xx, yy, zz, xy, xz, yz, z, row, lam):
     """The step to subtract from the point: Gauss-Newton, Marquardt-damped by lam.
 
@@ -129,10 +133,10 @@ def _step(ex, ey, ez, xx, yy, zz, xy, xz, yz, z, row, lam):
 
 @compiled
 def _levenberg_marquardt_columns(
-    readings, weights, depth, depth_weight, start, positions, coefficients, max_step, max_iter, tol, p, e, jac, done
+    readings, weights, start, positions, coefficients, max_step, max_iter, tol, p, e, jac, done
 ):
     for n in range(readings.shape[1]):
-        row = _row(readings, weights, depth, depth_weight, n)
+        row = _row(readings, weights, n)
         x, y, z = start[0, n], start[1, n], start[2, n]
         ex, ey, ez, xx, yy, zz, xy, xz, yz = point_field(x, y, z, positions, coefficients)
         cost = _cost(ex, ey, ez, z, row)
@@ -187,7 +191,7 @@ def levenberg_marquardt(
     p, e, jac, converged = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n)), np.empty(n, dtype=bool)
     _levenberg_marquardt_columns(
         loop_input(readings),
-        *_loop_weights(weights),
+        _stacked(weights),
         loop_input(start),
         layout.positions,
         layout.coefficients,
@@ -203,9 +207,9 @@ def levenberg_marquardt(
 
 
 @compiled
-def _newton_columns(readings, weights, depth, depth_weight, start, positions, coefficients, max_step, steps, best):
+def _newton_columns(readings, weights, start, positions, coefficients, max_step, steps, best):
     for n in range(readings.shape[1]):
-        row = _row(readings, weights, depth, depth_weight, n)
+        row = _row(readings, weights, n)
         x, y, z = start[0, n], start[1, n], start[2, n]
         bx, by, bz, best_cost = x, y, z, np.inf
         for _ in range(steps):
@@ -241,7 +245,7 @@ def newton_best(
     best = np.empty((3, readings.shape[1]))
     _newton_columns(
         loop_input(readings),
-        *_loop_weights(weights),
+        _stacked(weights),
         loop_input(start),
         layout.positions,
         layout.coefficients,
