@@ -55,15 +55,19 @@ def need(extra: str, module: str) -> None:
         )
 
 
+def options(args: argparse.Namespace, *skip: str) -> dict:
+    """The parsed options as keyword arguments (their names are the program's parameters), less the
+    subcommand's name and `skip`."""
+    return {k: v for k, v in vars(args).items() if k != "command" and k not in skip}
+
+
 def run_train(args) -> None:
     need("train", "torch")
     from efiln.training.config import load_config
     from efiln.training.evaluate import evaluate
     from efiln.training.train import train
 
-    skip = {"command", "preset", "quiet", "no_evaluate"}
-    overrides = {k: v for k, v in vars(args).items() if k not in skip}
-    cfg = load_config(args.preset, overrides)
+    cfg = load_config(args.preset, options(args, "preset", "quiet", "no_evaluate"))
     path = train(cfg, progress=not args.quiet)
     print(f"bundle written: {path}")
     if not args.no_evaluate:
@@ -189,19 +193,7 @@ def run_simulate(args) -> None:
     need("serve", "httpx")
     from efiln.clients.simulator import simulate
 
-    simulate(
-        args.url,
-        args.target,
-        args.trajectory,
-        args.speed,
-        args.rate,
-        args.noise,
-        args.batch,
-        args.key,
-        args.fast,
-        args.seed,
-        args.model,
-    )
+    simulate(**options(args))
 
 
 def add_db(sub) -> None:
@@ -248,16 +240,7 @@ def run_bridge(args) -> None:
     from efiln.clients.bridge import run_until_signalled
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    run_until_signalled(
-        url=args.url,
-        target=args.target,
-        key=args.key,
-        rate=args.rate,
-        stale_s=args.stale_s,
-        mavlink=args.mavlink,
-        vision=args.vision,
-        nmea=args.nmea,
-    )
+    run_until_signalled(**options(args))
 
 
 COMMANDS = {
