@@ -31,11 +31,11 @@ from efiln.physics import Domain, Layout, field_stacked
 
 # --- Tuning constants ------------------------------------------------------------
 RELATIVE_GUARD = 1e-3  # sigma_i >= level * RELATIVE_GUARD * |E| (not a sensor's floor: that is noise_floor)
-NOISE_FLOOR = RELATIVE_GUARD  # the guard's former name, for callers that import it
-# Chi-square, 3 degrees of freedom, p = 0.001 (exactly 16.266; the solver's
-# reference answers were recorded with 16.3).
-CHI2_GATE = 16.3
-CHI2_GATE_DEPTH = 18.467  # chi-square, 4 degrees of freedom (3 field components and a depth), p = 0.001
+# The chi-square quantiles at p = 0.001, scipy.stats.chi2.ppf(0.999, dof):
+# 3 degrees of freedom (the field's components), and 4 (with a depth). The
+# core does not import scipy; tests/core/test_uncertainty.py checks them.
+CHI2_GATE = 16.266236196238129
+CHI2_GATE_DEPTH = 18.46682695290317
 POSTERIOR_SAMPLES = 192  # importance samples per row for the posterior median
 PROPOSAL_SCALE = 1.6  # proposal = the Laplace Gaussian widened by this factor
 MIN_EFFECTIVE_SAMPLES = 8  # fewer and a posterior median is not trusted

@@ -15,20 +15,35 @@ def chi2_3_survival(x):
     return math.erfc(math.sqrt(x / 2)) + math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
 
 
+def chi2_4_survival(x):
+    """P(X > x) for chi-square with 4 degrees of freedom, in closed form."""
+    return math.exp(-x / 2) * (1 + x / 2)
+
+
 def test_one_gate_for_the_solver_and_the_tracking_filter():
     assert tracking.DEFAULT_GATE is uncertainty.CHI2_GATE
     assert tracking.FilterParams().gate == uncertainty.CHI2_GATE
-    assert abs(chi2_3_survival(uncertainty.CHI2_GATE) - 0.001) < 2e-5
-    assert abs(chi2_3_survival(16.266) - 0.001) < 1e-6  # the exact quantile, for the record
+
+
+def test_the_gates_are_the_chi_square_quantiles_at_one_in_a_thousand():
+    # Within 1e-12 of the survival, the gates lie within ~3e-12 of the quantiles (16.3 misses by 1.6 %).
+    assert chi2_3_survival(uncertainty.CHI2_GATE) == pytest.approx(0.001, rel=1e-12)
+    assert chi2_4_survival(uncertainty.CHI2_GATE_DEPTH) == pytest.approx(0.001, rel=1e-12)
+
+
+def test_the_gates_are_scipys_quantiles():
+    chi2 = pytest.importorskip("scipy.stats").chi2
+    assert uncertainty.CHI2_GATE == chi2.ppf(0.999, 3)
+    assert uncertainty.CHI2_GATE_DEPTH == chi2.ppf(0.999, 4)
 
 
 def test_sigma_is_relative_and_floored():
     e = np.array([[3.0, 1e-9], [-4.0, 2.0], [0.0, -1.0]])
     magnitude = np.linalg.norm(e, axis=0)
     s = uncertainty.sigma(e, 0.05)
-    expected = 0.05 * np.maximum(np.abs(e), uncertainty.NOISE_FLOOR * magnitude)
+    expected = 0.05 * np.maximum(np.abs(e), uncertainty.RELATIVE_GUARD * magnitude)
     np.testing.assert_array_equal(s, expected)
-    assert s[2, 0] == 0.05 * uncertainty.NOISE_FLOOR * 5.0  # a zero component is not a perfect one
+    assert s[2, 0] == 0.05 * uncertainty.RELATIVE_GUARD * 5.0  # a zero component is not a perfect one
     np.testing.assert_allclose(uncertainty.sigma(e, 0.0), s / 0.05, rtol=1e-15)  # level 0: per unit noise
 
 
@@ -45,7 +60,7 @@ def test_fisher_covariance_is_the_inverse_information(name):
     cov = uncertainty.fisher_covariance(layout, p, 0.05)
     e, jac = physics.field_stacked(layout, p, jacobian=True)
     for n in range(p.shape[1]):
-        s = 0.05 * np.maximum(np.abs(e[:, n]), uncertainty.NOISE_FLOOR * np.linalg.norm(e[:, n]))
+        s = 0.05 * np.maximum(np.abs(e[:, n]), uncertainty.RELATIVE_GUARD * np.linalg.norm(e[:, n]))
         information = jac[:, :, n].T @ np.diag(1 / s**2) @ jac[:, :, n]
         np.testing.assert_allclose(cov[:, :, n], np.linalg.inv(information), rtol=1e-6, atol=1e-9)
     unit = uncertainty.fisher_covariance(layout, p, 0.0)
@@ -90,7 +105,7 @@ def test_chi_square_matches_a_plain_sum():
     chi2 = uncertainty.chi_square(layout, p, readings, 0.05)
     e = physics.field_stacked(layout, p)[0]
     for n in range(20):
-        s = 0.05 * np.maximum(np.abs(e[:, n]), uncertainty.NOISE_FLOOR * np.linalg.norm(e[:, n]))
+        s = 0.05 * np.maximum(np.abs(e[:, n]), uncertainty.RELATIVE_GUARD * np.linalg.norm(e[:, n]))
         np.testing.assert_allclose(chi2[n], np.sum(((e[:, n] - readings[:, n]) / s) ** 2), rtol=1e-12)
 
 
@@ -128,7 +143,6 @@ def test_sigma_with_a_floor_adds_in_quadrature_and_without_one_is_unchanged():
     np.testing.assert_allclose(uncertainty.sigma(e, 0.05, noise_floor=0.3), np.sqrt(guarded**2 + 0.09), rtol=1e-15)
     np.testing.assert_array_equal(uncertainty.sigma(e, 0.0, noise_floor=0.3), np.full_like(e, 0.3))  # a floor alone
     np.testing.assert_array_equal(uncertainty.sigma(e, 0.05, noise_floor=0.0), uncertainty.sigma(e, 0.05))
-    assert uncertainty.NOISE_FLOOR == uncertainty.RELATIVE_GUARD  # the guard's former name
 
 
 @pytest.mark.parametrize("name", LAYOUTS)
