@@ -6,9 +6,10 @@ write its OpenAPI entry.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, get_args
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic.config import JsonDict
 
 from efiln.service.schemas.openapi import MAX_ROWS
 from efiln.service.schemas.v1 import Vector
@@ -56,8 +57,21 @@ class V2InputParameters(BaseModel):
     binary_data_size: int | None = Field(None, ge=0, description="bytes of this tensor in the binary tail")
 
 
-class V2InputTensor(BaseModel):
-    # The numbers come inline (data) or in the binary tail (parameters.binary_data_size): one of the two.
+ROWS: JsonDict = {"type": "integer", "minimum": 1, **MAX_ROWS}
+
+
+def _shape(*dimensions: JsonDict, description: str) -> Any:
+    """A tensor's shape field: exactly these dimensions, in order."""
+    n = len(dimensions)
+    return Field(
+        min_length=n, max_length=n, description=description, json_schema_extra={"prefixItems": list(dimensions)}
+    )
+
+
+class V2Tensor(BaseModel):
+    """An input tensor: its numbers come inline (data) or in the binary tail (parameters.binary_data_size),
+    one of the two."""
+
     model_config = ConfigDict(
         json_schema_extra={
             "anyOf": [
@@ -69,39 +83,23 @@ class V2InputTensor(BaseModel):
             ]
         }
     )
-    name: Literal["fields"] = Field(description="the readings")
-    shape: Annotated[
-        list[int],
-        Field(
-            min_length=2,
-            max_length=2,
-            description="[N, 3]",
-            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}, {"const": 3}]},
-        ),
-    ]
     datatype: V2Datatype = Field(description="FP32 or FP64")
     parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
+
+
+class V2InputTensor(V2Tensor):
+    name: Literal["fields"] = Field(description="the readings")
+    shape: list[int] = _shape(ROWS, {"const": 3}, description="[N, 3]")
     data: list[float] | list[Vector] | None = Field(
         None, description="row-major numbers, flat or as [N][3] rows (absent with binary data)"
     )
 
 
-class V2DepthTensor(BaseModel):
+class V2DepthTensor(V2Tensor):
     """The optional second input: depth aiding, one local z per row of `fields` (null: none for that row)."""
 
-    model_config = V2InputTensor.model_config
     name: Literal["z"] = Field(description="measured local z, m; its std the parameter z_std")
-    shape: Annotated[
-        list[int],
-        Field(
-            min_length=1,
-            max_length=1,
-            description="[N], N as in fields",
-            json_schema_extra={"prefixItems": [{"type": "integer", "minimum": 1, **MAX_ROWS}]},
-        ),
-    ]
-    datatype: V2Datatype = Field(description="FP32 or FP64")
-    parameters: V2InputParameters | None = Field(None, description="binary_data_size with the binary extension")
+    shape: list[int] = _shape(ROWS, description="[N], N as in fields")
     data: list[float | None] | None = Field(None, description="one z per row, null where none (absent with binary)")
 
 
