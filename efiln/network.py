@@ -27,10 +27,9 @@ INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 
 
 def tanh(x: np.ndarray) -> np.ndarray:
-    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's float64 exp is several times faster
-    than its tanh on these CPUs, and the activations are the serving network's largest cost
-    (bench/ingest_micro.py). Within rounding of np.tanh (a test); |x| past 20 is +-1 in float64 either
-    way, so clipping there keeps exp finite."""
+    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's float64 exp is faster than its
+    tanh, and the activations are the serving network's largest cost. Within rounding of np.tanh (a
+    test); |x| past 20 is +-1 in float64 either way, so clipping there keeps exp finite."""
     out = np.clip(x, -20.0, 20.0)
     out *= 2.0
     np.exp(out, out=out)
@@ -161,8 +160,7 @@ def check_architecture(arch: Architecture) -> None:
         )
 
 
-# Rows per pass of the network: a chunk's activations stay in cache
-# (twice as fast at 10,000 rows as one pass; docs/benchmarks.md).
+# Rows per pass of the network: a chunk's activations stay in cache.
 CHUNK_ROWS = 2048
 
 

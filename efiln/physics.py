@@ -145,7 +145,7 @@ def add_noise(fields: np.ndarray, level: float, rng: np.random.Generator, floor:
 # on an electrode), as numpy does, rather than raising. Compiled on first
 # use in each process (the service does it before /readyz turns 200), not
 # cached on disk: numba's cache keys a function by its own file only, so a
-# kernel in kernels.py would keep a stale copy of an edited point_field, and
+# kernel in efiln/kernels/ would keep a stale copy of an edited point_field, and
 # a read-only install would need a cache folder.
 compiled = numba.njit(nogil=True, error_model="numpy")
 
