@@ -165,17 +165,24 @@ async def test_odd_version_digits_and_an_unwritable_models_folder(make_client, o
 
 def test_warm_compiles_every_loop_a_request_can_reach():
     """The solver's loops compile on first use; after warm() no request may pay for one."""
+    import importlib
+    import pkgutil
+
     import numba
 
     from efiln import kernels, network
     from efiln.service.registry import Registry
 
+    # the kernels' package and each of its modules
+    rooms = [importlib.import_module(f"efiln.kernels.{m.name}") for m in pkgutil.iter_modules(kernels.__path__)]
+
     def compiled_versions():
         return {
             (module.__name__, name): len(f.signatures)
-            for module in (physics, kernels, network)
+            for module in (physics, kernels, *rooms, network)
             for name, f in vars(module).items()
-            if isinstance(f, numba.core.registry.CPUDispatcher)
+            # (a helper inlined into the loops that call it is never compiled on its own)
+            if isinstance(f, numba.core.registry.CPUDispatcher) and f.targetoptions.get("inline") != "always"
         }
 
     registry = Registry.scan("models", "efiln")
