@@ -219,31 +219,23 @@ class Localizer:
             if rows.size == 0:
                 continue
             cov_rows = scale * scale * centre_cov[:, :, rows]
-            if depth is None and noise_floor == 0:
-                median, post_std, ess = posterior_median(
-                    self.layout, self.domain, m[:, rows], centre[:, rows], cov_rows, noise, self.floor
-                )
-                chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor)
-                gate = CHI2_GATE
-            else:
-                rows_depth = None if depth is None else depth.rows(rows)
-                median, post_std, ess = posterior_median(
-                    self.layout,
-                    self.domain,
-                    m[:, rows],
-                    centre[:, rows],
-                    cov_rows,
-                    noise,
-                    self.floor,
-                    noise_floor=noise_floor,
-                    depth=rows_depth,
-                )
-                chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor, noise_floor, rows_depth)
-                gate = (
-                    CHI2_GATE
-                    if rows_depth is None
-                    else np.where(np.isfinite(rows_depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
-                )
+            rows_depth = None if depth is None else depth.rows(rows)
+            median, post_std, ess = posterior_median(
+                self.layout,
+                self.domain,
+                m[:, rows],
+                centre[:, rows],
+                cov_rows,
+                noise,
+                self.floor,
+                noise_floor=noise_floor,
+                depth=rows_depth,
+            )
+            chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor, noise_floor, rows_depth)
+            # A row without a depth has an infinite std here: its gate is the field's alone.
+            gate = (
+                CHI2_GATE if rows_depth is None else np.where(np.isfinite(rows_depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
+            )
             good = np.all(np.isfinite(median), axis=0) & (ess >= min_ess) & (chi2 <= gate)
             p[:, rows[good]] = median[:, good]
             std[:, rows[good]] = post_std[:, good]
