@@ -101,19 +101,10 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
 
 
 def raw_fixes(
-    times: list[float],
-    fixes: Fixes,
-    model: str,
-    cov: np.ndarray | None = None,
-    readings: np.ndarray | None = None,
-    stated: np.ndarray | None = None,
+    times: list[float], fixes: Fixes, model: str, cov: np.ndarray, readings: np.ndarray, stated: np.ndarray
 ) -> list[Fix]:
-    """The solver's batch as one raw Fix per reading; with each one's 3x3 covariance (N, 3, 3), reading (N, 3)
+    """The solver's batch as one raw Fix per reading, with each one's 3x3 covariance (N, 3, 3), reading (N, 3)
     and stated noise and depth (N, 4)."""
-    n = len(times)
-    covs = [None] * n if cov is None else cov.tolist()
-    fields = [None] * n if readings is None else readings.tolist()
-    noises = [None] * n if stated is None else stated.tolist()
     return [
         Fix("raw", t, p, s, r, d, f, model, None, None, 0, c, None, m, None, q)  # positional: cheaper than keywords
         for t, p, s, r, d, f, c, m, q in zip(
@@ -123,9 +114,9 @@ def raw_fixes(
             fixes.residual.tolist(),
             fixes.in_domain.tolist(),
             fixes.flags,
-            covs,
-            fields,
-            noises,
+            cov.tolist(),
+            readings.tolist(),
+            stated.tolist(),
             strict=True,
         )
     ]

@@ -30,6 +30,7 @@ from starlette.concurrency import run_in_threadpool
 from efiln.service import body, pipeline, tracks
 from efiln.service.body import ApiError, answer
 from efiln.service.fixes import answers
+from efiln.service.metrics import REPLANS
 from efiln.service.registry import Served
 from efiln.service.settings import Settings, TrackSettings
 from efiln.service.store import Batch, Store, TargetMoved
@@ -37,8 +38,9 @@ from efiln.solver import DEFAULT_Z_STD, check_readings
 
 AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may carry besides t and field
 # Commits a batch tries before its answer is a 503: each one lost means another writer's batch of the
-# target was committed meanwhile (replicas posting one target at once).
-COMMIT_ATTEMPTS = 8
+# target was committed meanwhile (replicas posting one target at once, where two replicas that are both
+# busy with it each win about half the time).
+COMMIT_ATTEMPTS = 32
 
 
 class Contended(RuntimeError):
@@ -125,6 +127,7 @@ async def record(store: Store, batch: tracks.Localized, track: TrackSettings, bu
         try:
             await store.commit(plan.batch, expected=head.last_seq)
         except TargetMoved:
+            REPLANS.inc()
             continue
         return plan
     raise Contended(f"target {batch.target_id!r} was stored by others {COMMIT_ATTEMPTS} times in a row; retry")

@@ -22,6 +22,9 @@ ROWS = Counter("efiln_rows_total", "Readings localized or positions forwarded", 
 GROUP_COMMIT = Histogram(
     "efiln_store_group_writes", "Writes committed together by one SQLite commit", buckets=(1, 2, 4, 8, 16, 32, 64)
 )
+# Ingest batches read and planned again because their commit found the target stored by another writer
+# since (replicas posting one target at once).
+REPLANS = Counter("efiln_ingest_replans", "Ingest batches planned again after another writer stored their target")
 
 
 class MetricsMiddleware:

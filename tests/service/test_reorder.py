@@ -176,6 +176,7 @@ def test_fleet_of_8_clients_on_two_replicas_makes_the_in_order_track(models_dir,
 
                 stored, reference = track(two, "fleet"), newest_per_t(track(one, "ordered"))
                 raw = http.get(f"{one}/v1/targets/fleet/track", params={"kind": "raw", "limit": 10000}).json()
+                replans = sum(replans_of(http.get(f"{url}/metrics").text) for url in replicas)
     late = [f for a in answers for f in a["fixes"] if "late" in f["flags"]]
     behind, lag = out_of_order([f for a in answers for f in a["fixes"]])
     received = newest_per_t([f for a in answers for f in a["filtered"]])  # what the answers carried
@@ -183,13 +184,20 @@ def test_fleet_of_8_clients_on_two_replicas_makes_the_in_order_track(models_dir,
     print(
         f"\nfleet: {n} readings, {len(answers)} batches, {behind} readings behind the newest stored before them "
         f"(by up to {lag:.1f} s), "
-        f"{len(late)} late, {fleet_s:.1f} s; max |fleet - in order| = {difference:.3g} m"
+        f"{len(late)} late, {replans} planned again, {fleet_s:.1f} s; max |fleet - in order| = {difference:.3g} m"
     )
     assert late == [] and len(raw["fixes"]) == n
     assert len(stored) == n  # every reading filtered, once
     assert difference <= T_TOLERANCE
     assert max_difference(received, reference) <= T_TOLERANCE  # the newest answer for each t is the track
     assert behind > n // 4  # the test did send readings out of order
+
+
+def replans_of(metrics: str) -> int:
+    """How many batches a replica planned again (its commit found the target moved), from /metrics."""
+    return sum(
+        int(float(line.split()[-1])) for line in metrics.splitlines() if line.startswith("efiln_ingest_replans_total")
+    )
 
 
 def out_of_order(raw: list[dict]) -> tuple[int, float]:
