@@ -214,6 +214,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.checkout and args.only != "ingest":
         parser.error("--checkout runs the ingest section: add --only ingest")
+    if args.healthz and args.duration < 3:
+        parser.error("--healthz polls from 1 s in to 1 s before the end: --duration 3 or more")
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
