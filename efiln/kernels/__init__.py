@@ -27,33 +27,13 @@ from efiln.kernels.flags import (
     residual_allowance,
 )
 from efiln.kernels.references import levenberg_marquardt_reference, newton_best_reference
-from efiln.kernels.roots import (
-    EXACT_COST,
-    LM_DAMPING_DOWN,
-    LM_DAMPING_LIMIT,
-    LM_DAMPING_START,
-    LM_DAMPING_UP,
-    LM_MAX_ITER,
-    LM_TOL,
-    NEWTON_ITERATIONS,
-    Weights,
-    levenberg_marquardt,
-    newton_best,
-)
+from efiln.kernels.roots import Weights, levenberg_marquardt, newton_best
 
 __all__ = [
     "AZIMUTH_SHARE",
     "BELOW_FLOOR_MULTIPLE",
-    "EXACT_COST",
     "FLAG_NAMES",
     "FLAG_NOISE",
-    "LM_DAMPING_DOWN",
-    "LM_DAMPING_LIMIT",
-    "LM_DAMPING_START",
-    "LM_DAMPING_UP",
-    "LM_MAX_ITER",
-    "LM_TOL",
-    "NEWTON_ITERATIONS",
     "RESIDUAL_LIMIT",
     "RESIDUAL_NOISE_MULTIPLE",
     "UNOBSERVABLE_STD_PER_NOISE",

@@ -7,18 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from efiln.kernels import roots
 from efiln.kernels.algebra import solve_symmetric_reference
-from efiln.kernels.roots import (
-    EXACT_COST,
-    LM_DAMPING_DOWN,
-    LM_DAMPING_LIMIT,
-    LM_DAMPING_START,
-    LM_DAMPING_UP,
-    LM_MAX_ITER,
-    LM_TOL,
-    NEWTON_ITERATIONS,
-    Weights,
-)
+from efiln.kernels.roots import LM_MAX_ITER, LM_TOL, NEWTON_ITERATIONS, Weights
 from efiln.physics import Layout, field_stacked
 
 
@@ -56,7 +47,7 @@ def _step(residual, jacobian, damping):
 
 @np.errstate(all="ignore")  # singular and far-field steps give inf/NaN, as in the compiled loop
 def levenberg_marquardt_reference(
-    layout: Layout, readings, start, max_step, weights: Weights | None = None, max_iter=LM_MAX_ITER, tol=LM_TOL
+    layout: Layout, readings, start, max_step, weights=None, max_iter=LM_MAX_ITER, tol=LM_TOL
 ):
     """levenberg_marquardt, one column at a time."""
     count = readings.shape[1]
@@ -76,12 +67,12 @@ def levenberg_marquardt_reference(
             accepted = bool(trial_cost <= cost)
             if accepted:
                 point, residual, jacobian, cost = trial, trial_residual, trial_jacobian, trial_cost
-                damping = damping / LM_DAMPING_DOWN
+                damping = damping / roots.LM_DAMPING_DOWN
             else:
-                damping = max(damping * LM_DAMPING_UP, LM_DAMPING_START)
+                damping = max(damping * roots.LM_DAMPING_UP, roots.LM_DAMPING_START)
             small_step = accepted and size <= tol * (1.0 + np.linalg.norm(trial))
-            converged[column] = small_step or cost <= EXACT_COST
-            if converged[column] or damping > LM_DAMPING_LIMIT:
+            converged[column] = small_step or cost <= roots.EXACT_COST
+            if converged[column] or damping > roots.LM_DAMPING_LIMIT:
                 break
         positions[:, column] = point
     field, jacobian = field_stacked(layout, positions, jacobian=True)
@@ -89,14 +80,7 @@ def levenberg_marquardt_reference(
 
 
 @np.errstate(all="ignore")  # singular and far-field steps give inf/NaN, as in the compiled loop
-def newton_best_reference(
-    layout: Layout,
-    readings: np.ndarray,
-    start: np.ndarray,
-    max_step: float,
-    weights: Weights | None = None,
-    iterations: int = NEWTON_ITERATIONS,
-) -> np.ndarray:
+def newton_best_reference(layout: Layout, readings, start, max_step, weights=None, iterations=NEWTON_ITERATIONS):
     """newton_best, one column at a time."""
     best = np.empty((3, readings.shape[1]))
     for column, row in enumerate(_rows(readings, weights)):

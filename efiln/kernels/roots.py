@@ -62,14 +62,22 @@ class Weights:
         return np.where(np.isfinite(cost), cost, np.inf)
 
 
-def _stacked(weights: Weights | None) -> np.ndarray | None:
-    """Weights as the loops take them: stacked (5, N), the field's three, the
-    measured z and the depth weight; or None, relative weights and no depth.
-    numba compiles each loop once for either, None pruning the weights'
-    branches away."""
-    if weights is None:
-        return None
-    return np.vstack([weights.field, weights.depth, weights.depth_weight]).astype(np.float64)
+def _loop_inputs(layout: Layout, readings, start, max_step, weights: Weights | None) -> tuple:
+    """The loops' first arguments: readings, weights, starts, the layout's arrays and the step cap.
+
+    The weights go stacked (5, N): the field's three, the measured z and the
+    depth weight; or None, relative weights and no depth. numba compiles each
+    loop once for either, None pruning the weights' branches away.
+    """
+    stacked = None if weights is None else np.vstack([weights.field, weights.depth, weights.depth_weight])
+    return (
+        loop_input(readings),
+        None if stacked is None else loop_input(stacked),
+        loop_input(start),
+        layout.positions,
+        layout.coefficients,
+        float(max_step),
+    )
 
 
 @_inlined
@@ -190,12 +198,7 @@ def levenberg_marquardt(
     n = readings.shape[1]
     p, e, jac, converged = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n)), np.empty(n, dtype=bool)
     _levenberg_marquardt_columns(
-        loop_input(readings),
-        _stacked(weights),
-        loop_input(start),
-        layout.positions,
-        layout.coefficients,
-        float(max_step),
+        *_loop_inputs(layout, readings, start, max_step, weights),
         int(max_iter),
         float(tol),
         p,
@@ -244,12 +247,7 @@ def newton_best(
     """
     best = np.empty((3, readings.shape[1]))
     _newton_columns(
-        loop_input(readings),
-        _stacked(weights),
-        loop_input(start),
-        layout.positions,
-        layout.coefficients,
-        float(max_step),
+        *_loop_inputs(layout, readings, start, max_step, weights),
         int(iterations),
         best,
     )
