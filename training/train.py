@@ -1,7 +1,7 @@
 """Algorithm 1 of the paper: generate a Coulomb dataset, train with Adam, then
 L-BFGS, and write a versioned bundle.
 
-    efiln train --preset cpu            # the default bundle, ~10 min on 2 cores
+    efiln train --preset cpu            # the default bundle, CPU-sized
     efiln train --preset paper          # Table II exactly (GPU-scale)
 """
 
@@ -23,7 +23,7 @@ from efiln import layouts, physics
 from efiln.bundle import save_bundle
 from efiln.network import Architecture, MinMax, field_features
 from efiln.training.config import TrainConfig
-from efiln.training.evaluate import accuracy
+from efiln.training.metrics import accuracy
 from efiln.training.model import EFILN
 from efiln.training.model import predictor as make_predictor
 
@@ -82,28 +82,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         for axis, value in zip(AXES, axis_loss.tolist(), strict=False):
             history[axis].append(value)
 
-    # Phase 1: Adam, full batch (the paper) or minibatches drawn at random.
-    adam = torch.optim.Adam(net.parameters(), lr=cfg.adam_lr)
     n = x_all.shape[0]
-    bar = tqdm(range(cfg.adam_steps), desc="adam", disable=not progress, mininterval=1.0)
-    for step in bar:
-        if cfg.lr_schedule == "cosine":
-            cosine = 0.5 * (1 + math.cos(math.pi * step / max(cfg.adam_steps, 1)))
-            for group in adam.param_groups:
-                group["lr"] = cfg.adam_lr_min + (cfg.adam_lr - cfg.adam_lr_min) * cosine
-        if cfg.batch_size and cfg.batch_size < n:
-            idx = torch.randint(0, n, (cfg.batch_size,), device=device)
-            xb, yb = x_all[idx], y_all[idx]
-        else:
-            xb, yb = x_all, y_all
-        axis_loss = per_axis_loss(net(xb), yb)
-        loss = (weights * axis_loss).sum()
-        adam.zero_grad(set_to_none=True)
-        loss.backward()
-        adam.step()
-        if step % cfg.history_every == 0:
-            record("adam", step, axis_loss.detach())
-            bar.set_postfix(loss=f"{loss.item():.3e}", refresh=False)
+    run_adam(cfg, net, x_all, y_all, weights, record, progress)
     adam_seconds = time.perf_counter() - started
 
     # Phase 2: L-BFGS on the whole set (or a fixed random subset of it).
@@ -147,6 +127,31 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         metrics=metrics,
         extra_files=extra,
     )
+
+
+def run_adam(cfg: TrainConfig, net: EFILN, x: torch.Tensor, y: torch.Tensor, weights, record, progress) -> None:
+    """Phase 1: Adam, full batch (the paper) or minibatches drawn at random, on the cosine schedule if asked."""
+    adam = torch.optim.Adam(net.parameters(), lr=cfg.adam_lr)
+    n = x.shape[0]
+    bar = tqdm(range(cfg.adam_steps), desc="adam", disable=not progress, mininterval=1.0)
+    for step in bar:
+        if cfg.lr_schedule == "cosine":
+            cosine = 0.5 * (1 + math.cos(math.pi * step / max(cfg.adam_steps, 1)))
+            for group in adam.param_groups:
+                group["lr"] = cfg.adam_lr_min + (cfg.adam_lr - cfg.adam_lr_min) * cosine
+        if cfg.batch_size and cfg.batch_size < n:
+            idx = torch.randint(0, n, (cfg.batch_size,), device=x.device)
+            xb, yb = x[idx], y[idx]
+        else:
+            xb, yb = x, y
+        axis_loss = per_axis_loss(net(xb), yb)
+        loss = (weights * axis_loss).sum()
+        adam.zero_grad(set_to_none=True)
+        loss.backward()
+        adam.step()
+        if step % cfg.history_every == 0:
+            record("adam", step, axis_loss.detach())
+            bar.set_postfix(loss=f"{loss.item():.3e}", refresh=False)
 
 
 def run_lbfgs(cfg, net, x, y, weights, record, progress) -> int:
