@@ -72,7 +72,7 @@ class AmortizedConfig:
     noise_levels: tuple[float, float] = (0.04, 0.11)  # relative; 5 % and 10 % well inside
     points: int = 2_000_000  # fixed random points of the domain, each read afresh at every draw
     batch_size: int = 8192
-    steps: int = 14_000  # models/efiln/3: 785 s on 2 shared cores
+    steps: int = 14_000  # the recipe of models/efiln/3
     lr: float = 1e-3
     lr_min: float = 1e-5  # the cosine schedule's floor
     eval_points: int = 20_000
