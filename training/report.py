@@ -13,6 +13,7 @@ from efiln.bundle import Bundle
 
 HEADER = "| estimator | MAE x / y / z (m) | RMSE x / y / z (m) | 3-D p50 | p95 | p99 | max |"
 RULE = "|---|---|---|---|---|---|---|"
+DEPTH_ROWS = ("refined with depth", "refined without depth")
 
 
 def fmt_row(label: str, m: dict) -> str:
@@ -101,6 +102,24 @@ def tail_report(t: dict) -> list[str]:
     ]
 
 
+def vs_bound_rows(noise: str, rows: dict, bound_label: str, labels, extra=None) -> list[str]:
+    """A noise level's rows in a table against the bound: the bound's own, then each estimator's MAE and its
+    ratio to the bound's, with `extra(metrics)` as one more cell where given."""
+    bound = np.array(rows["bayes"]["mae"])
+    lines = [f"| {float(noise):.0%} | {bound_label} | {_triple(bound)} | 1.00 |" + (" |" if extra else "")]
+    for label in labels:
+        mae = np.array(rows[label]["mae"])
+        cell = f" {extra(rows[label])} |" if extra else ""
+        lines.append(f"| {float(noise):.0%} | {label} | {_triple(mae)} | {_triple(mae / bound)} |{cell}")
+    return lines
+
+
+def coverage(metrics: dict) -> str:
+    """The 2-sigma coverage per axis, where the calibration was measured."""
+    cal = metrics.get("calibration")
+    return _triple(cal["within_2sigma_per_axis"], ".1%") if cal else ""
+
+
 def bayes_report(sections: dict) -> list[str]:
     """Each estimator's MAE against the Bayes bound's on the same readings."""
     lines = [
@@ -113,13 +132,8 @@ def bayes_report(sections: dict) -> list[str]:
         "|---|---|---|---|",
     ]
     for noise, rows in sections.items():
-        bound = np.array(rows["bayes"]["mae"])
-        lines.append(f"| {float(noise):.0%} | Bayes bound | {_triple(bound)} | 1.00 |")
-        for label, metrics in rows.items():
-            if label in ("bayes", "points"):
-                continue
-            mae = np.array(metrics["mae"])
-            lines.append(f"| {float(noise):.0%} | {label} | {_triple(mae)} | {_triple(mae / bound)} |")
+        estimators = [label for label in rows if label not in ("bayes", "points")]
+        lines += vs_bound_rows(noise, rows, "Bayes bound", estimators)
     return lines
 
 
@@ -171,13 +185,7 @@ def depth_report(sections: dict) -> list[str]:
         "|---|---|---|---|---|",
     ]
     for noise, rows in sections.items():
-        bound = np.array(rows["bayes"]["mae"])
-        lines.append(f"| {float(noise):.0%} | depth-aided Bayes bound | {_triple(bound)} | 1.00 | |")
-        for label in ("refined with depth", "refined without depth"):
-            mae = np.array(rows[label]["mae"])
-            cal = rows[label].get("calibration")
-            cover = _triple(cal["within_2sigma_per_axis"], ".1%") if cal else ""
-            lines.append(f"| {float(noise):.0%} | {label} | {_triple(mae)} | {_triple(mae / bound)} | {cover} |")
+        lines += vs_bound_rows(noise, rows, "depth-aided Bayes bound", DEPTH_ROWS, coverage)
     return lines
 
 
