@@ -111,8 +111,12 @@ def test_the_entry_points_stay_importable_from_the_solver():
     # The service, training and benches import these from efiln.solver.
     from efiln import kernels, uncertainty
 
-    for name in ("Localizer", "Fixes", "ReadingsError", "check_readings", "relative_miss", "FLAG_NAMES"):
+    names = ("Localizer", "Fixes", "ReadingsError", "check_readings", "relative_miss", "FLAG_NAMES", "FLAG_SETS")
+    names += ("valid", "INVALIDATING_FLAGS", "POSTERIOR_PATHS", "DEFAULT_Z_STD", "DEFAULT_VALID_MAX_STD")
+    for name in names:
         assert hasattr(solver, name), name
+    for name in ("diagonal", "cholesky", "inverse3", "BELOW_FLOOR_MULTIPLE", "Weights", "levenberg_marquardt"):
+        assert hasattr(kernels, name), name
     assert solver.fisher_covariance is uncertainty.fisher_covariance
     assert solver.FLAG_NAMES is kernels.FLAG_NAMES
     assert solver.CHI2_GATE is uncertainty.CHI2_GATE
