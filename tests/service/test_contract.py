@@ -162,10 +162,7 @@ def test_the_openapi_fix_describes_the_one_fix_record():
     assert record | set(ANSWERED) == set(schemas.Fix.model_fields)
 
 
-async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_transaction(
-    make_client, store_url, monkeypatch
-):
-    from efiln.service.body import ApiError
+async def test_ingest_refused_changes_nothing_and_never_reaches_the_store(make_client, store_url, monkeypatch):
     from efiln.service.store import Store
 
     client = await make_client(database_url=store_url)
@@ -173,22 +170,22 @@ async def test_ingest_refused_changes_nothing_and_raises_no_http_error_in_the_tr
     assert (await client.post("/v1/targets/v1/fixes", json=good)).status_code == 201
     before = (await client.get("/v1/targets/v1/track", params={"kind": "raw"})).json()
 
-    raised_inside = []  # by the plan: in a read transaction ahead of the write (SQLite), or inside it
-    original = Store._plan
+    commits = []  # a plan refused is refused before any write: the store sees nothing of it
+    original = Store.commit
 
-    def watching(*args):
-        try:
-            return original(*args)
-        except Exception as exc:
-            raised_inside.append(exc)
-            raise
+    async def watching(self, batch, expected):
+        commits.append(batch)
+        return await original(self, batch, expected)
 
-    monkeypatch.setattr(Store, "_plan", staticmethod(watching))
-    monkeypatch.setattr(tracks.TrackFilter, "run", lambda *a: (_ for _ in ()).throw(tracks.Unanswerable(0, "answer")))
+    def unanswerable(*args):
+        raise tracks.Unanswerable(0, "answer")
+
+    monkeypatch.setattr(Store, "commit", watching)
+    monkeypatch.setattr(tracks, "plan", unanswerable)
     later = {"readings": [{"t": 2.0, "field": fields(1, seed=3)[0]}]}
     r = await client.post("/v1/targets/v1/fixes", json=later)
     assert r.status_code == 422 and "'readings' item 0" in r.json()["detail"]
-    assert raised_inside and not any(isinstance(e, ApiError) for e in raised_inside)
+    assert not commits
     monkeypatch.undo()
 
     for bad in (
