@@ -45,14 +45,6 @@ class TrackState:
         """The moment-matched mean (6,) and covariance (6, 6) of the models' mixture."""
         return merge(self.probabilities, self.means, self.covs)
 
-    @property
-    def position(self) -> list[float]:
-        return self.merged()[0][:3].tolist()
-
-    @property
-    def velocity(self) -> list[float]:
-        return self.merged()[0][3:].tolist()
-
     def to_bytes(self) -> bytes:
         """Packed little-endian float64 (`PACKED`): [t (NaN: none), rejected, flag, probabilities (M),
         means (M*6), covs (M*36)]; exact."""

@@ -32,7 +32,7 @@ def test_outlier_is_gated_and_does_not_move_the_track():
     t, truth, fixes, std = straight_run(n=200, sigma=0.5)
     f = TrackFilter()
     feed(f, t[:150], fixes[:150], std[:150])
-    before = f.state.position.copy()
+    before = f.state.merged()[0][:3]
     outlier = f.update(t[150], (truth[150] + [40.0, 0, 0]).tolist(), np.diag(np.square(std[150])))
     assert outlier.flags == ("gated",)
     assert abs(outlier.position[0] - before[0]) < 1.0  # coasted on the prediction
@@ -46,7 +46,7 @@ def test_consecutive_outliers_restart_the_filter_where_the_vehicle_is():
     moved = fixes[50:53] + [60.0, 0, 0]
     flags = [e.flags for e in feed(f, t[50:53], moved, std[50:53])]
     assert flags == [("gated",), ("gated",), ("reset",)]
-    np.testing.assert_allclose(f.state.position, moved[-1])
+    np.testing.assert_allclose(f.state.merged()[0][:3], moved[-1])
 
 
 def test_a_long_gap_restarts_and_an_older_or_unfinite_fix_is_refused():
