@@ -62,7 +62,9 @@ class Weights:
         return np.where(np.isfinite(cost), cost, np.inf)
 
 
-def _loop_inputs(layout: Layout, readings, start, max_step, weights: Weights | None) -> tuple:
+def _loop_inputs(
+    layout: Layout, readings, start, max_step, weights: Weights | None
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray, np.ndarray, float]:
     """The loops' first arguments: readings, weights, starts, the layout's arrays and the step cap.
 
     The weights go stacked (5, N): the field's three, the measured z and the
