@@ -120,7 +120,7 @@ async def record(store: Store, batch: tracks.Localized, track: TrackSettings, bu
     """Plan the batch onto the target's stored track and commit it; if another writer stored the target in
     between, read it again and plan again. The plan, its fixes numbered, once committed."""
     for _ in range(COMMIT_ATTEMPTS):
-        head = await step(store.head, batch.target_id, batch.t[0], batch.t[-1])
+        head = await step(store.head, batch.target_id, batch.raw[0].t, batch.raw[-1].t)
         triaged = tracks.triage(head, batch, track.reorder_s)
         since = None if triaged.rerun_from is None else await step(store.since, batch.target_id, triaged.rerun_from)
         plan = await step(tracks.plan, track, batch, triaged, since, bundle)
