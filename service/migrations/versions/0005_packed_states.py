@@ -17,8 +17,9 @@ one, with no "format" ({"t", "position", "velocity", "covariance": per axis [P_x
 "rejected"}), which starts both models from the same moments.
 
 Rows are converted a chunk at a time in key order, so memory stays bounded on any store. The revision
-runs in one transaction (efiln.service.migrate), so an interrupted upgrade leaves the store at 0004, and
-each step touches only the rows still to convert.
+runs in efiln.service.migrate's one transaction, so an interrupted upgrade leaves the store at 0004; and
+each step does only what is left (sqlite3 in its default mode commits a column's ADD at once), so the
+upgrade runs again.
 
 Downgrade (to 0004): fixes' state is renamed packed_state again beside an empty JSON `state`, and the
 targets' state is written back as format-2 JSON in filter_state; 0004's code reads both. The filled-in
@@ -33,7 +34,7 @@ from __future__ import annotations
 import json
 import sqlite3
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import sqlalchemy as sa
@@ -54,24 +55,22 @@ INITIAL_SPEED_STD = 2.0  # m/s: FilterParams' prior velocity std, for a fix with
 NOISE, NOISE_FLOOR = 0.05, 0.0  # the ingest's default stated noise
 
 FLOAT = sa.Float(53)
-targets = sa.table(
-    "efiln_targets",
-    sa.column("id", sa.String),
-    sa.column("filter_state", sa.Text),
-    sa.column("state", sa.LargeBinary),
-    sa.column("last_filtered", sa.Text),
-    sa.column("last_raw", sa.Text),
-)
 FIX_FLOATS = "t x y z sx sy sz vx vy vz svx svy svz mode_probability ex noise noise_floor".split()
-fixes = sa.table(
+
+
+def _table(name: str, columns: dict[str, Any]) -> sa.TableClause:
+    """The columns this revision reads or writes, as they are at 0004 and during the upgrade."""
+    return sa.table(name, *(sa.column(column, kind) for column, kind in columns.items()))
+
+
+TEXT, BINARY = sa.Text, sa.LargeBinary
+targets = _table(
+    "efiln_targets", {"id": sa.String, "filter_state": TEXT, "state": BINARY, "last_filtered": TEXT, "last_raw": TEXT}
+)
+fixes = _table(
     "efiln_fixes",
-    sa.column("target_id", sa.String),
-    sa.column("kind", sa.String),
-    sa.column("seq", sa.BigInteger),
-    *(sa.column(name, FLOAT) for name in FIX_FLOATS),
-    sa.column("cov", sa.Text),
-    sa.column("state", sa.Text),
-    sa.column("packed_state", sa.LargeBinary),
+    {"target_id": sa.String, "kind": sa.String, "seq": sa.BigInteger, **dict.fromkeys(FIX_FLOATS, FLOAT)}
+    | {"cov": TEXT, "state": TEXT, "packed_state": BINARY},
 )
 
 
@@ -184,6 +183,10 @@ def _update(conn: Connection, table: sa.TableClause, key: Sequence[str], values:
 
 def upgrade() -> None:
     conn = op.get_bind()
+    if conn.dialect.name == "postgresql":
+        # With statistics the planner finds each row's update by its primary key; without (a store restored
+        # or filled since the last autovacuum), by uq_efiln_fix_time, scanning every fix of the target.
+        conn.exec_driver_sql("ANALYZE efiln_targets, efiln_fixes")
     if "state" not in _columns(conn, "efiln_targets"):
         with op.batch_alter_table("efiln_targets", recreate=_recreate(conn)) as table:
             table.add_column(sa.Column("state", sa.LargeBinary, nullable=True))
@@ -202,7 +205,7 @@ def _columns(conn: Connection, table: str) -> set[str]:
     return {c["name"] for c in sa.inspect(conn).get_columns(table)}
 
 
-def _recreate(conn: Connection) -> str:
+def _recreate(conn: Connection) -> Literal["auto", "never"]:
     """SQLite: ALTER TABLE in place (3.35 drops a column, 3.25 renames one). Copying efiln_targets to a new
     table would drop the table the fixes' foreign key names, which SQLite refuses with foreign keys on."""
     if conn.dialect.name != "sqlite":
