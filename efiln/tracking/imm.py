@@ -6,7 +6,7 @@ probabilities from their innovations' likelihoods. The measurement is either the
 R = its covariance) or the reading itself (H = [dE/dp 0] at each model's predicted position, R = the
 noise model there: an extended Kalman update). Fed the reading, the filter sees the physics' own
 likelihood: the fix's error is not white along the track (the posterior median's bias moves slowly
-with the position), and no filter of fixes averages it away (docs/tracking.md measures both).
+with the position), and no filter of fixes averages it away (docs/benchmarks.md, "The tracking filter", measures both).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The smoother: a Rauch-Tung-Striebel pass over the filter's stored states (docs/tracking.md says why
-it is the right smoother for this IMM, and what it gains)."""
+it is the right smoother for this IMM; docs/benchmarks.md measures what it gains)."""
 
 from __future__ import annotations
 
