@@ -9,12 +9,13 @@
              the plan started from; else read again and plan again (`record`, one loop)
     encode   the stored fixes as the answer, 201 once the commit is on disk
 
-A body up to the setting ingest_inline_bytes (~160 readings) goes through on
-the event loop, a few ms, and only its commit leaves it, for SQLite's writer
-thread, which commits every write queued at once: Python spread over many
-threads spends its time handing the GIL between them. A larger body, and the
-reads of a store over the network, run in a worker thread, a few at a time
-(ingest_concurrency).
+A body up to the setting ingest_inline_bytes goes through on the event loop,
+and only its commit leaves it, for SQLite's writer thread, which commits
+every write queued at once: Python spread over many threads spends its time
+handing the GIL between them. A larger body runs each step in a worker
+thread: its decode, plan and store reads a few at a time (ingest_concurrency),
+its solve under the solver's own bound (localize_concurrency, as every route
+that localizes), and the building of its commit's rows.
 """
 
 from __future__ import annotations
@@ -116,16 +117,19 @@ def steps(inline: bool, slots) -> Step:
     return on_loop if inline else in_thread
 
 
-async def record(store: Store, batch: tracks.Localized, track: TrackSettings, bundle, step: Step) -> tracks.Plan:
+async def record(
+    store: Store, batch: tracks.Localized, track: TrackSettings, bundle, step: Step, large: bool = False
+) -> tracks.Plan:
     """Plan the batch onto the target's stored track and commit it; if another writer stored the target in
-    between, read it again and plan again. The plan, its fixes numbered, once committed."""
+    between, read it again and plan again. The plan, its fixes numbered, once committed. `large`: the
+    commit's rows are built off the event loop."""
     for _ in range(COMMIT_ATTEMPTS):
         head = await step(store.head, batch.target_id, batch.raw[0].t, batch.raw[-1].t)
         triaged = tracks.triage(head, batch, track.reorder_s)
         since = None if triaged.rerun_from is None else await step(store.since, batch.target_id, triaged.rerun_from)
         plan = await step(tracks.plan, track, batch, triaged, since, bundle)
         try:
-            await store.commit(plan.batch, expected=head.last_seq)
+            await store.commit(plan.batch, expected=head.last_seq, off_loop=large)
         except TargetMoved:
             REPLANS.inc()
             continue
@@ -161,6 +165,6 @@ async def ingest(request: Request, target_id: str, resolve: Callable[[str | None
     )  # fmt: skip
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
     async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time
-        plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read)
+        plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline)
     request.scope["efiln.rows"] = len(batch.raw)
     return encode(plan.batch, job.repeats + plan.skipped, settings)

@@ -8,7 +8,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, PrivateAttr, field_validator, model_validator
+from pydantic import ConfigDict, Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from efiln.geo import Site
@@ -19,6 +19,8 @@ from efiln.tracking import FilterParams
 class TrackSettings(FilterParams):
     """The tracking filter's parameters (their defaults are FilterParams' own), and how far back in time a
     reading may arrive and still be filtered in order."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt EFILN_TRACK__* stops the start, not ignored
 
     reorder_s: float = Field(
         30.0,
@@ -100,16 +102,16 @@ class Settings(BaseSettings):
     ingest_concurrency: int = Field(
         2,
         ge=1,
-        description="ingest batches over ingest_inline_bytes localized and filtered at once in worker threads; more "
-        "wait their turn (concurrent batches on few cores fight over the GIL); their writes then queue for the "
+        description="ingest batches over ingest_inline_bytes decoded, planned and read from the store at once in "
+        "worker threads; more wait their turn (concurrent batches on few cores fight over the GIL); they are "
+        "solved under localize_concurrency, as every route that localizes, and their writes queue for the "
         "store, which on SQLite commits all queued at once",
     )
     ingest_inline_bytes: int = Field(
         16384,
         ge=0,
-        description="ingest bodies up to this size (~160 readings) are localized and filtered on the event loop, "
-        "a few ms each, and only their writes leave it (cheaper than handing the GIL between threads); larger "
-        "ones in a worker thread",
+        description="ingest bodies up to this size are localized and filtered on the event loop, and only "
+        "their writes leave it (cheaper than handing the GIL between threads); larger ones in worker threads",
     )
     stale_after_s: float = Field(10.0, gt=0, description="dashboard: a target with no fix for this long is drawn stale")
     valid_max_std: float = Field(

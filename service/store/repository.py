@@ -204,17 +204,21 @@ class Store:
 
         return self._run(work)
 
-    async def commit(self, batch: Batch, expected: int) -> Batch:
+    async def commit(self, batch: Batch, expected: int, off_loop: bool = False) -> Batch:
         """Write the batch if the target's last_seq is still `expected` (else TargetMoved, and nothing is
         written); the batch, its fixes numbered, once committed. On SQLite the write is queued for the
-        writer thread straight from the event loop; elsewhere it runs in a worker thread."""
+        writer thread from the event loop; elsewhere it runs in a worker thread. `off_loop`: the rows are
+        built in a worker thread too (a large batch, which would hold the loop while they are)."""
         if not batch.raw and not batch.filtered:
             return batch  # nothing new: what the batch repeats is stored already
-        work = self._prepare(batch, expected)
         if self._writer is None:
-            await anyio.to_thread.run_sync(self._run, work, True)
+            await anyio.to_thread.run_sync(lambda: self._run(self._prepare(batch, expected), True))
+            return batch
+        if off_loop:
+            work = await anyio.to_thread.run_sync(self._prepare, batch, expected)
         else:
-            await self._writer.write(work)
+            work = self._prepare(batch, expected)
+        await self._writer.write(work)
         return batch
 
     def _prepare(self, batch: Batch, expected: int):

@@ -74,8 +74,10 @@ class GroupCommit:
         if thread is not None:
             thread.join()
         with self._queue_ready:
-            self._thread, self._closing = None, False
-            if self._queued:  # queued as the writer was leaving: a writer of its own
+            if self._thread is thread:  # a write between the join and here may have started another
+                self._thread = None
+            self._closing = False
+            if self._queued and self._thread is None:  # queued as the writer was leaving: a writer of its own
                 self._start()
 
     def _start(self) -> None:  # holding _queue_ready

@@ -57,6 +57,12 @@ def test_a_track_setting_is_one_nested_variable(monkeypatch):
         Settings()
 
 
+def test_a_misspelt_track_variable_stops_the_start(monkeypatch):
+    monkeypatch.setenv("EFILN_TRACK__GATEE", "3")
+    with pytest.raises(ValidationError, match="gatee"):
+        Settings()
+
+
 @pytest.mark.parametrize("name", ["EFILN_TRACK_GATE", "EFILN_TRACK_REORDER_S", "efiln_track_max_std"])
 def test_a_track_variable_with_one_underscore_stops_the_start(monkeypatch, name):
     monkeypatch.setenv(name, "20")

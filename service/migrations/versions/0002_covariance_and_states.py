@@ -1,11 +1,10 @@
-"""Per-fix covariance, mode probability, filter state and reading (issue 18).
+"""Per-fix covariance, mode probability, filter state and reading.
 
 Filtered fixes carry their 3x3 covariance and the manoeuvre model's
 probability, and each keeps the filter's state after it, which the smoother
 and a rerun for an out-of-order reading start from; raw fixes keep the
-covariance the filter was fed and the reading (a rerun's residuals). All
-nullable: rows stored before this revision have none, and are answered and
-smoothed without them (docs/tracking.md).
+covariance the filter was fed and the reading (a rerun's residuals). Added
+nullable; revision 0005 fills them in where this revision leaves them empty.
 
 Revision ID: 0002
 Revises: 0001

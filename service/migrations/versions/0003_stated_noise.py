@@ -3,8 +3,8 @@
 The tracking filter updates on each reading itself, with the noise model the
 request stated (relative level, absolute floor) and the depth it measured; a
 rerun for an out-of-order reading must feed it the same. Raw fixes keep them
-here. All nullable: a raw fix stored before this revision has none, and a
-rerun updates on the fix instead (docs/tracking.md).
+here. Added nullable; revision 0005 fills in the stated noise of a raw fix
+that has a reading and none stated.
 
 Revision ID: 0003
 Revises: 0002

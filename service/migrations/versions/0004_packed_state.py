@@ -1,10 +1,9 @@
 """A filtered fix's filter state, packed: float64 bytes instead of JSON.
 
 Every filtered fix keeps the filter's state after it (the smoother's and a
-rerun's input): 89 floats for the two-model IMM. As JSON that was ~2 kB a
-row and the largest part of an ingest's write; packed (TrackState.to_bytes)
-it is 712 bytes and reloads exactly. Rows stored before this revision keep
-their JSON `state`, which is still read.
+rerun's input): 89 floats for the two-model IMM, packed by TrackState.to_bytes
+(it reloads exactly, and is a fraction of its JSON's size). Revision 0005
+packs the JSON states this revision leaves beside it.
 
 Revision ID: 0004
 Revises: 0003
