@@ -173,9 +173,9 @@ async def test_ingest_refused_changes_nothing_and_never_reaches_the_store(make_c
     commits = []  # a plan refused is refused before any write: the store sees nothing of it
     original = Store.commit
 
-    async def watching(self, batch, expected):
+    async def watching(self, batch, expected, **options):
         commits.append(batch)
-        return await original(self, batch, expected)
+        return await original(self, batch, expected, **options)
 
     def unanswerable(*args):
         raise tracks.Unanswerable(0, "answer")

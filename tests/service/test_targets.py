@@ -320,11 +320,11 @@ async def test_a_batch_whose_target_another_replica_stores_meanwhile_is_planned_
     commit, tries = store.commit, []
     resent = batch(t[10:], truth[10:])
 
-    async def meanwhile(written, expected):
+    async def meanwhile(written, expected, **options):
         tries.append(expected)
         if len(tries) == 1:
             assert (await other.post("/v1/targets/a/fixes", json=resent)).status_code == 201
-        return await commit(written, expected)
+        return await commit(written, expected, **options)
 
     store.commit = meanwhile
     answer = (await client.post("/v1/targets/a/fixes", json=resent)).json()
