@@ -63,8 +63,12 @@ class Depth:
 
     @property
     def information(self) -> np.ndarray:
-        """1 / std^2: what the depth adds to the information on the z axis."""
-        return 1.0 / (self.std * self.std)
+        """1 / std^2: what the depth adds to the information on the z axis (0 where a row's z is NaN)."""
+        return np.where(np.isfinite(self.z), 1.0 / (self.std * self.std), 0.0)
+
+    def miss(self, z: np.ndarray) -> np.ndarray:
+        """|z - z_measured| / std (N,) of positions' z; 0 where a row's z is NaN (no depth to miss)."""
+        return np.where(np.isfinite(self.z), np.abs(z - self.z) / self.std, 0.0)
 
 
 def sigma(e: np.ndarray, level: float, guard: float = RELATIVE_GUARD, noise_floor: float = 0.0) -> np.ndarray:
@@ -98,6 +102,18 @@ def fisher_covariance(
     """
     e, jac = field_stacked(layout, p, jacobian=True)
     return covariance_from_jacobian(e, jac, level, guard, noise_floor, depth_information)
+
+
+def covariance_from_precision(
+    jac: np.ndarray, precision: np.ndarray, depth_information: np.ndarray | None = None
+) -> np.ndarray:
+    """The Cramer-Rao covariance (3, 3, N) of readings whose noise has a full covariance, its inverse
+    `precision` (3, 3, N) known (a body-frame reading's, efiln.attitude): (J^T P J + depth)^-1."""
+    info = np.einsum("kan,kln,lbn->abn", jac, precision, jac)
+    if depth_information is not None:
+        info[2, 2] += depth_information
+    info += _EYE * (np.einsum("iin->n", info) * INFORMATION_GUARD + 1e-300)
+    return inverse3(info)
 
 
 def covariance_from_jacobian(
@@ -136,13 +152,31 @@ def chi_square(
     guard: float = RELATIVE_GUARD,
     noise_floor: float = 0.0,
     depth: Depth | None = None,
+    precision: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Sum of squared normalized misfits of readings (3, N) at positions p (3, N), and of the depth if given."""
+    """Sum of squared normalized misfits of readings (3, N) at positions p (3, N), and of the depth if given.
+
+    precision (3, 3, N): the inverse of each reading's full noise covariance, instead of the noise model."""
     e, _ = field_stacked(layout, p)
-    total = np.sum(((e - readings) / sigma(e, level, guard, noise_floor)) ** 2, axis=0)
+    if precision is None:
+        total = np.sum(((e - readings) / sigma(e, level, guard, noise_floor)) ** 2, axis=0)
+    else:
+        total = quadratic(precision, e - readings)
     if depth is not None:
         total = total + ((p[2] - depth.z) / depth.std) ** 2
     return total
+
+
+def quadratic(precision: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """r^T P r of vectors r (3, ...) with symmetric P (3, 3, ...), its six entries summed out (an einsum
+    over three operands costs several times as much)."""
+    r0, r1, r2 = r
+    return (
+        precision[0, 0] * r0 * r0
+        + precision[1, 1] * r1 * r1
+        + precision[2, 2] * r2 * r2
+        + 2.0 * (precision[0, 1] * r0 * r1 + precision[0, 2] * r0 * r2 + precision[1, 2] * r1 * r2)
+    )
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -164,13 +198,16 @@ def posterior_median(
     samples: int = POSTERIOR_SAMPLES,
     noise_floor: float = 0.0,
     depth: Depth | None = None,
+    precision: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-axis posterior median and std under a uniform prior on `domain`.
 
     readings, centre: (3, N); cov: (3, 3, N). Importance sampling from
     N(centre, PROPOSAL_SCALE^2 cov); a measured depth multiplies the
-    likelihood by N(z; depth.z, depth.std^2). Returns median (3, N), std
-    (3, N) and the effective sample size (N,).
+    likelihood by N(z; depth.z, depth.std^2). precision (3, 3, N): the
+    inverse of each reading's full noise covariance (constant per reading),
+    instead of the noise model. Returns median (3, N), std (3, N) and the
+    effective sample size (N,).
     """
     z = standard_samples(samples)
     chol = cholesky(cov)
@@ -181,9 +218,12 @@ def posterior_median(
         ]
     )  # (3, N, K)
     e, _ = field_stacked(layout, cand)
-    s = sigma(e, level, guard, noise_floor)
-    resid = (readings[:, :, None] - e) / s
-    logw = -0.5 * np.sum(resid * resid, axis=0) - np.sum(np.log(s), axis=0) + 0.5 * np.sum(z * z, axis=0)
+    if precision is None:
+        s = sigma(e, level, guard, noise_floor)
+        resid = (readings[:, :, None] - e) / s
+        logw = -0.5 * np.sum(resid * resid, axis=0) - np.sum(np.log(s), axis=0) + 0.5 * np.sum(z * z, axis=0)
+    else:
+        logw = -0.5 * quadratic(precision[:, :, :, None], readings[:, :, None] - e) + 0.5 * np.sum(z * z, axis=0)
     if depth is not None:
         logw -= 0.5 * ((cand[2] - depth.z[:, None]) / depth.std[:, None]) ** 2
     lo, hi = np.asarray(domain.min)[:, None, None], np.asarray(domain.max)[:, None, None]

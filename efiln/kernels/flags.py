@@ -61,16 +61,22 @@ def _flag_codes(p, unit_cov, converged, residual, in_domain, allowance, depth_mi
         )
 
 
-def residual_allowance(noise: float, floor_share: np.ndarray | None, count: int) -> np.ndarray:
+def residual_allowance(
+    noise: float, floor_share: np.ndarray | None, count: int, attitude_share: np.ndarray | None = None
+) -> np.ndarray:
     """The relative residual (N,) beyond which a reading is inconsistent.
 
     RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE x the reading's relative noise:
     `noise`, plus with a floor sqrt(3) floor / |m| (floor_share = floor / |m|),
-    the floor's share of the vector's noise.
+    the floor's share of the vector's noise, plus a body-frame reading's
+    attitude error as a share of |m| (attitude_share: sqrt(trace(J S J^T)) / |m|).
     """
-    if floor_share is None:
-        return np.full(count, RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * noise)
-    return RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * (noise + np.sqrt(3.0) * floor_share)
+    relative = np.full(count, float(noise))
+    if floor_share is not None:
+        relative = relative + np.sqrt(3.0) * floor_share
+    if attitude_share is not None:
+        relative = relative + attitude_share
+    return RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * relative
 
 
 def flag_codes(
@@ -83,6 +89,7 @@ def flag_codes(
     span: float,
     floor_share: np.ndarray | None = None,
     depth_miss: np.ndarray | None = None,
+    attitude_share: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each row's flags as an int64 code, bit b for FLAG_NAMES[b].
 
@@ -90,10 +97,11 @@ def flag_codes(
     noise (at FLAG_NOISE where a floor or a depth enters it), converged,
     residual, in_domain (N,); span: the domain's largest side. floor_share
     (N,): noise_floor / |m| (None: no floor); depth_miss (N,):
-    |z - z_measured| / z_std (None, or 0 where a row has no depth).
+    |z - z_measured| / z_std (None, or 0 where a row has no depth);
+    attitude_share (N,): a body-frame reading's attitude error over |m| (None: none).
     """
     count = p.shape[1]
-    allowance = residual_allowance(noise, floor_share, count)
+    allowance = residual_allowance(noise, floor_share, count, attitude_share)
     below = np.zeros(count, dtype=bool) if floor_share is None else floor_share * BELOW_FLOOR_MULTIPLE > 1.0
     miss = np.zeros(count) if depth_miss is None else loop_input(depth_miss)
     codes = np.empty(count, dtype=np.int64)
@@ -103,12 +111,22 @@ def flag_codes(
 
 @np.errstate(invalid="ignore")  # NaN and inf covariances are flagged, not warned about
 def flag_codes_reference(
-    p, unit_cov, converged, residual, in_domain, noise: float, span: float, floor_share=None, depth_miss=None
+    p,
+    unit_cov,
+    converged,
+    residual,
+    in_domain,
+    noise: float,
+    span: float,
+    floor_share=None,
+    depth_miss=None,
+    attitude_share=None,
 ) -> np.ndarray:
     """flag_codes, one row at a time, naming each flag before packing the bits."""
     codes = np.zeros(p.shape[1], dtype=np.int64)
     for row in range(p.shape[1]):
         relative_noise = noise + (0.0 if floor_share is None else np.sqrt(3.0) * floor_share[row])
+        relative_noise += 0.0 if attitude_share is None else attitude_share[row]
         magnitude_in_floors = np.inf if floor_share is None else 1.0 / floor_share[row]
         depth_off = 0.0 if depth_miss is None else depth_miss[row]
         cov = unit_cov[:, :, row]

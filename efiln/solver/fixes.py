@@ -84,3 +84,14 @@ class Fixes:
     def first_unanswerable(self) -> int | None:
         """The first row with no finite answer (readings at the edge of float64's range), or None."""
         return None if self.answerable.all() else int(np.argmin(self.answerable))
+
+
+def merged(count: int, parts: list[tuple[np.ndarray, Fixes]]) -> Fixes:
+    """One Fixes of `count` rows from parts, each (its ascending row numbers, its Fixes)."""
+    out = Fixes(
+        np.empty((count, 3)), np.empty((count, 3)), np.empty(count), np.zeros(count, dtype=bool), [()] * count,
+        np.zeros(count, dtype=bool), np.zeros(count, dtype=bool), [ROOT] * count, np.full((count, 3, 3), np.nan),
+    )  # fmt: skip
+    for index, part in parts:
+        out.put(index, part)
+    return out

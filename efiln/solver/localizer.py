@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from efiln.kernels import FLAG_NOISE, diagonal, flag_codes
+from efiln.attitude import Attitude
+from efiln.kernels import FLAG_NOISE, diagonal, flag_codes, inverse3
 from efiln.physics import Domain, Layout, field_stacked
-from efiln.solver.fixes import AMORTIZED, DEFAULT_VALID_MAX_STD, FLAG_SETS, NETWORK, ROOT, SAMPLED, Fixes, valid
-from efiln.solver.readings import check_readings, measured_depth, relative_miss, squared
+from efiln.solver.fixes import AMORTIZED, DEFAULT_VALID_MAX_STD, FLAG_SETS, NETWORK, ROOT, SAMPLED, Fixes, merged, valid
+from efiln.solver.readings import ReadingsError, check_readings, measured_depth, relative_miss, squared
 from efiln.solver.search import RootSearch
 from efiln.uncertainty import (
     CHI2_GATE,
@@ -25,6 +26,7 @@ from efiln.uncertainty import (
     Depth,
     chi_square,
     covariance_from_jacobian,
+    covariance_from_precision,
     fisher_covariance,
     posterior_median,
     sigma,
@@ -35,6 +37,10 @@ IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
 # spreads of the domain and whose spread is below this share of its sides.
 NEAR_SPREADS = 3
 MAX_SPREAD_SHARE = 0.5
+# A body-frame reading's noise covariance is kept this far (relative to |m|) from singular: an attitude
+# error alone (a noise-free reading) has a rank-deficient one.
+BODY_GUARD = 1e-9
+_EYE = np.eye(3)[:, :, None]
 
 
 class Localizer:
@@ -77,6 +83,7 @@ class Localizer:
         z: np.ndarray | None = None,
         z_std: float | np.ndarray | None = None,
         amortized: bool = True,
+        attitude: Attitude | None = None,
     ) -> Fixes:
         """Positions, std, residual, in_domain, flags, validity and path for (N, 3) readings.
 
@@ -85,7 +92,9 @@ class Localizer:
         measured local z, NaN where a row has none; z_std: its std in m, a
         number or (N,) (default DEFAULT_Z_STD). amortized: use the bundle's
         amortized head where it covers the request (False: the sampling
-        path, the reference the head is held to).
+        path, the reference the head is held to). attitude: the rows it states
+        (Attitude.stated) are body-frame readings, in the sensor's frame
+        (efiln.attitude); their positions are the layout frame's, as every row's.
         """
         readings = np.asarray(readings, dtype=np.float64)
         check_readings(readings)
@@ -97,10 +106,76 @@ class Localizer:
         # Overflow and division warnings are expected on the way (singular
         # rows, far-field trials); every result is checked, so keep logs quiet.
         head = self.amortized if amortized and refine else None
+        if attitude is not None and len(attitude.radians) != len(readings):
+            raise ReadingsError(
+                f"attitude must hold one row per reading ({len(readings)}), got {len(attitude.radians)}"
+            )
+        if attitude is not None and attitude.stated.any():
+            with np.errstate(all="ignore"):
+                return self._with_attitude(readings, refine, float(noise), float(noise_floor), depth, attitude, head)
         with np.errstate(all="ignore"):
             if head is not None and noise > 0 and head.covers(float(noise), float(noise_floor), depth is not None):
                 return self._amortized(readings, float(noise))
             return self._localize(readings, refine, float(noise), float(noise_floor), depth)
+
+    def _with_attitude(self, readings, refine, noise, noise_floor, depth, attitude: Attitude, head) -> Fixes:
+        """The body-frame rows by _body, the others as without an attitude (the head included)."""
+        body = attitude.stated
+        rows, others = np.flatnonzero(body), np.flatnonzero(~body)
+        part = self._body(readings[rows], refine, noise, noise_floor, _rows(depth, rows), attitude.rows(rows))
+        if others.size == 0:
+            return part
+        rest_depth = _rows(depth, others)
+        if head is not None and noise > 0 and head.covers(noise, noise_floor, rest_depth is not None):
+            rest = self._amortized(readings[others], noise)
+        else:
+            rest = self._localize(readings[others], refine, noise, noise_floor, rest_depth)
+        return merged(len(readings), [(rows, part), (others, rest)])
+
+    def _body(self, readings, refine, noise, noise_floor, depth, attitude: Attitude) -> Fixes:
+        """Body-frame readings (every row with an attitude), in the layout frame with their full noise.
+
+        Turned into the layout frame, a reading's noise is no longer per layout
+        axis: its covariance C (efiln.attitude: the sensor's channels and the
+        attitude error) is full, and the Cramer-Rao covariance, the posterior
+        and the chi-square gate read its inverse. The root is the reading's as
+        without attitude (three residuals, three unknowns); with a depth the
+        weighted root weighs each component by 1 / sqrt(C_ii), a start for the
+        posterior. Noise-free with an exact attitude, the layout-frame path as is.
+        """
+        m = np.ascontiguousarray(attitude.to_layout(readings).T)
+        if not (noise > 0 or noise_floor > 0 or (attitude.std > 0).any()):
+            return self._localize(m.T, refine, 0.0, 0.0, depth)
+        guard = _EYE * (BODY_GUARD * BODY_GUARD * squared(m))
+        noise_cov = np.moveaxis(attitude.noise_covariance(readings, noise, noise_floor), 0, -1) + guard
+        precision = inverse3(noise_cov)
+        guess = np.ascontiguousarray(self.predictor.predict(m.T).T)
+        if not refine:
+            p, converged = guess, np.ones(m.shape[1], dtype=bool)
+            e, jac = field_stacked(self.layout, p, jacobian=True)
+        elif depth is None:
+            p, converged, e, jac = self.search.plain(m, guess)
+        else:
+            weights = 1.0 / np.sqrt(diagonal(noise_cov))
+            p, converged, e, jac = self.search.aided(m, guess, noise, noise_floor, depth, weights)
+        information = None if depth is None else depth.information
+        cov = covariance_from_precision(jac, precision, information)
+        flag_noise = np.moveaxis(attitude.noise_covariance(readings, FLAG_NOISE, noise_floor), 0, -1) + guard
+        flag_cov = covariance_from_precision(jac, inverse3(flag_noise), information) / (FLAG_NOISE * FLAG_NOISE)
+        std = np.sqrt(diagonal(cov))
+        paths = [NETWORK if not refine else ROOT] * m.shape[1]
+        if refine:
+            p, std, sampled = self._posterior(m, p, std, cov, 1.0, noise, noise_floor, depth, guess, precision)
+            residual = self._misses(p, m)
+            for row in np.flatnonzero(sampled).tolist():
+                paths[row] = SAMPLED
+        else:
+            residual = relative_miss(e, m)
+        turned = np.moveaxis(attitude.noise_covariance(readings, 0.0), 0, -1)  # the attitude error's part alone
+        share = np.sqrt(np.einsum("iin->n", turned) / squared(m))
+        fixes = self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths, share)
+        fixes.crb_shape = np.moveaxis(cov, -1, 0).copy()
+        return fixes
 
     def _amortized(self, readings, noise) -> Fixes:
         """The amortized head's answers, their Cramer-Rao std; the rows they do not explain, sampled.
@@ -163,13 +238,17 @@ class Localizer:
             residual = relative_miss(e, m)
         return self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths)
 
-    def _fixes(self, p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths) -> Fixes:
+    def _fixes(
+        self, p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths, attitude_share=None
+    ) -> Fixes:
         """Fixes from the stacked answers: in_domain, flags, answerable and validity added."""
         positions = np.ascontiguousarray(p.T)
         in_domain = self.domain.contains(positions, tolerance=IN_DOMAIN_TOLERANCE)
         floor_share = None if noise_floor == 0 else noise_floor / np.sqrt(squared(m))
-        depth_miss = None if depth is None else np.abs(p[2] - depth.z) / depth.std
-        codes = flag_codes(p, flag_cov, converged, residual, in_domain, noise, self.span, floor_share, depth_miss)
+        depth_miss = None if depth is None else depth.miss(p[2])
+        codes = flag_codes(
+            p, flag_cov, converged, residual, in_domain, noise, self.span, floor_share, depth_miss, attitude_share
+        )
         flags = list(map(FLAG_SETS.__getitem__, codes.tolist()))
         answerable = np.isfinite(p).all(axis=0) & np.isfinite(std).all(axis=0) & np.isfinite(residual)
         std_rows = np.ascontiguousarray(std.T)
@@ -187,7 +266,7 @@ class Localizer:
         """Relative misfit |E(p) - m| / |m| per column; inf where not finite."""
         return relative_miss(field_stacked(self.layout, p)[0], m)
 
-    def _posterior(self, m, root, std, cov, scale, noise, noise_floor, depth, guess):
+    def _posterior(self, m, root, std, cov, scale, noise, noise_floor, depth, guess, precision=None):
         """Posterior median and spread where the reading plausibly comes from the domain.
 
         The proposal is centred on the root. A noisy reading can lack a root
@@ -198,6 +277,8 @@ class Localizer:
         depth where there is one) from enough effective samples, so a
         reading from outside the domain is never pulled in: it keeps its
         root and its Cramer-Rao std. The covariance is scale^2 x cov.
+        precision (3, 3, N): body-frame readings' inverse noise covariance
+        (scale 1), read instead of the noise model.
         Returns positions, std and the mask of rows whose median was kept.
         """
         lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
@@ -212,7 +293,7 @@ class Localizer:
         attempts = ((root, cov, MIN_EFFECTIVE_SAMPLES), (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK))
         for centre, centre_cov, min_ess in attempts:
             if centre_cov is None:
-                centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth)
+                centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth, precision)
             spread = scale * np.sqrt(diagonal(centre_cov))
             near = np.all((centre >= lo - NEAR_SPREADS * spread) & (centre <= hi + NEAR_SPREADS * spread), axis=0)
             rows = np.flatnonzero(pending & near & np.all(spread < MAX_SPREAD_SHARE * (hi - lo), axis=0))
@@ -230,8 +311,12 @@ class Localizer:
                 self.floor,
                 noise_floor=noise_floor,
                 depth=rows_depth,
+                precision=None if precision is None else precision[:, :, rows],
             )
-            chi2 = chi_square(self.layout, median, m[:, rows], noise, self.floor, noise_floor, rows_depth)
+            rows_precision = None if precision is None else precision[:, :, rows]
+            chi2 = chi_square(
+                self.layout, median, m[:, rows], noise, self.floor, noise_floor, rows_depth, rows_precision
+            )
             # A row without a depth has an infinite std here: its gate is the field's alone.
             gate = (
                 CHI2_GATE if rows_depth is None else np.where(np.isfinite(rows_depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
@@ -242,9 +327,20 @@ class Localizer:
             pending[rows[good]] = False
         return p, std, ~pending
 
-    def _covariance_at(self, p, scale, noise, noise_floor, depth):
+    def _covariance_at(self, p, scale, noise, noise_floor, depth, precision=None):
         """The Cramer-Rao covariance at p, of the kind _localize made: per unit noise (scale = noise) or as is."""
+        if precision is not None:
+            jac = field_stacked(self.layout, p, jacobian=True)[1]
+            return covariance_from_precision(jac, precision, None if depth is None else depth.information)
         if depth is None and noise_floor == 0:
             return fisher_covariance(self.layout, p, 0.0, self.floor)
         information = None if depth is None else depth.information
         return fisher_covariance(self.layout, p, noise, self.floor, noise_floor, information)
+
+
+def _rows(depth: Depth | None, rows: np.ndarray) -> Depth | None:
+    """The depths of some rows; None where none of them has one."""
+    if depth is None:
+        return None
+    part = depth.rows(rows)
+    return part if np.isfinite(part.z).any() else None

@@ -78,7 +78,15 @@ class RootSearch:
         e[:, retry], jac[:, :, retry] = field_stacked(self.layout, p[:, retry], jacobian=True)
         return p, converged, e, jac
 
-    def aided(self, m: np.ndarray, guess: np.ndarray, noise: float, noise_floor: float, depth: Depth) -> Roots:
+    def aided(
+        self,
+        m: np.ndarray,
+        guess: np.ndarray,
+        noise: float,
+        noise_floor: float,
+        depth: Depth,
+        field_weights: np.ndarray | None = None,
+    ) -> Roots:
         """plain() for readings with a depth: rows without one go through plain() as they are.
 
         A row with a depth solves the weighted least squares of its three
@@ -89,6 +97,8 @@ class RootSearch:
         RETRY_DEPTH_COST are retried by Gauss-Newton from where LM stopped and
         from the retry grid's x, y at the measured z; a row keeps the lowest
         cost, preferring answers inside the domain within that cost.
+        field_weights (3, N): the field's weights instead of the noise model's
+        (a body-frame reading's: 1 / sqrt of its covariance's diagonal).
         """
         aided = np.isfinite(depth.z)
         p, converged = np.empty_like(m), np.empty(m.shape[1], dtype=bool)
@@ -101,7 +111,8 @@ class RootSearch:
             return p, converged, e, jac
         mr, zm = m[:, rows], depth.z[rows]
         level = noise if noise > 0 or noise_floor > 0 else NOISE_FREE_LEVEL
-        weights = Weights(1.0 / sigma(mr, level, self.floor, noise_floor), zm, 1.0 / depth.std[rows])
+        field = 1.0 / sigma(mr, level, self.floor, noise_floor) if field_weights is None else field_weights[:, rows]
+        weights = Weights(field, zm, 1.0 / depth.std[rows])
         start = np.vstack([guess[:2, rows], zm])
         pr, cr, er, jr = levenberg_marquardt(self.layout, mr, start, self.max_step, weights)
         cost = weights.cost(er, pr, mr)
