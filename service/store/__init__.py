@@ -8,9 +8,10 @@ on first contact, or by `efiln db upgrade` once per deployment.
 The store is a repository: it reads and writes rows, and knows nothing of
 what goes into them (tables.py: the tables and the store's faults; rows.py: a
 fix as a row and the write path's driver SQL; writer.py: SQLite's group
-commit; repository.py: the Store).
+commit; aiding.py: a target's aiding samples; repository.py: the Store).
 """
 
+from efiln.service.store.aiding import SAMPLE_COLUMNS, Sample
 from efiln.service.store.repository import Batch, Head, Since, Store
 from efiln.service.store.rows import FILTERED_COLUMNS, INSERT_CHUNK, RAW_COLUMNS
 from efiln.service.store.tables import (
@@ -18,6 +19,7 @@ from efiln.service.store.tables import (
     StoreUnavailable,
     TargetMoved,
     UnknownTarget,
+    aiding_samples,
     fixes,
     metadata,
     schema_info,
@@ -28,14 +30,17 @@ __all__ = [
     "FILTERED_COLUMNS",
     "INSERT_CHUNK",
     "RAW_COLUMNS",
+    "SAMPLE_COLUMNS",
     "UNAVAILABLE",
     "Batch",
     "Head",
+    "Sample",
     "Since",
     "Store",
     "StoreUnavailable",
     "TargetMoved",
     "UnknownTarget",
+    "aiding_samples",
     "fixes",
     "metadata",
     "schema_info",

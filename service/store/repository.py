@@ -33,7 +33,7 @@ from sqlalchemy.exc import IntegrityError, ProgrammingError
 
 from efiln.service import migrate
 from efiln.service.fixes import Fix
-from efiln.service.store import rows
+from efiln.service.store import aiding, rows
 from efiln.service.store.tables import UNAVAILABLE, StoreUnavailable, TargetMoved, UnknownTarget, fixes, targets
 from efiln.service.store.writer import GroupCommit
 
@@ -255,6 +255,30 @@ class Store:
                 rows.execute(conn, statement, values)
 
         return work
+
+    # -- aiding -----------------------------------------------------------
+
+    async def write_aiding(
+        self, target_id: str, samples: list[aiding.Sample], keep_s: float, off_loop: bool = False
+    ) -> int:
+        """Store a target's aiding samples and prune its older than its newest less keep_s, in one
+        transaction (store.aiding); the number written, once committed. On SQLite through the writer
+        thread, as a commit; `off_loop`: the rows are built in a worker thread (a large batch)."""
+        if self._writer is None:
+            work = aiding.writes(self.engine.dialect.name, target_id, samples, keep_s)
+            return await anyio.to_thread.run_sync(lambda: self._run(work, True))
+        if off_loop:
+            work = await anyio.to_thread.run_sync(aiding.writes, "sqlite", target_id, samples, keep_s)
+        else:
+            work = aiding.writes("sqlite", target_id, samples, keep_s)
+        return await self._writer.write(work)
+
+    def read_aiding(
+        self, target_id: str, start: float, end: float, neighbours: bool = False, limit: int | None = None
+    ) -> list[aiding.Sample]:
+        """The target's aiding samples from start to end in time order (and with `neighbours` the nearest
+        of each series outside: store.aiding.reads)."""
+        return self._run(aiding.reads(target_id, start, end, neighbours, limit))
 
     # -- reads ------------------------------------------------------------
 

@@ -89,5 +89,23 @@ fixes = Table(
     UniqueConstraint("target_id", "kind", "t", name="uq_efiln_fix_time"),
 )
 
+# The autopilot's attitude and depth for a target's body-frame readings (revision 0006), kept for the reorder
+# window behind the newest. The key: a later sample at the same t replaces the earlier one, whole.
+aiding_samples = Table(
+    "efiln_aiding",
+    metadata,
+    Column("target_id", String(128), primary_key=True),  # no foreign key: samples may come before any fix
+    Column("t", Float(53), primary_key=True),
+    Column("qw", Float(53)),  # the attitude NED -> body, normalized; NULL: the sample states none
+    Column("qx", Float(53)),
+    Column("qy", Float(53)),
+    Column("qz", Float(53)),
+    Column("roll_std", Float(53)),  # deg; NULL: the setting's default where the sample is used
+    Column("pitch_std", Float(53)),
+    Column("yaw_std", Float(53)),
+    Column("z", Float(53)),  # local z, m; NULL: no depth
+    Column("z_std", Float(53)),  # NULL: the default
+)
+
 # Written once by the first migration; services from before migrations read it.
 schema_info = Table("efiln_schema", metadata, Column("version", Integer, nullable=False))

@@ -23,9 +23,9 @@ from efiln.tracking import TrackState
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURE = Path(__file__).with_name("data") / "store_0004.json"
-HEAD = "0005"
+HEAD = "0006"
 # The columns of revision 0001; 0002 adds cov, mode_probability, state and the reading, 0003 its stated
-# noise, 0004 the packed state, which 0005 makes the only state.
+# noise, 0004 the packed state, which 0005 makes the only state; 0006 adds the aiding samples' table.
 FIRST_COLUMNS = (
     "target_id kind seq t x y z sx sy sz vx vy vz svx svy svz residual in_domain flags model received".split()
 )
