@@ -209,6 +209,34 @@ def posterior_median(
     instead of the noise model. Returns median (3, N), std (3, N) and the
     effective sample size (N,).
     """
+    cand, w = posterior_samples(
+        layout, domain, readings, centre, cov, level, guard, samples, noise_floor, depth, precision
+    )
+    return posterior_summary(cand, w)
+
+
+def posterior_summary(cand: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-axis median (3, N), std (3, N) and effective sample size (N,) of weighted samples (3, N, K)."""
+    median = np.stack([weighted_median(cand[a], w) for a in range(3)])
+    mean = np.sum(w[None] * cand, axis=-1)
+    std = np.sqrt(np.sum(w[None] * (cand - mean[:, :, None]) ** 2, axis=-1))
+    return median, std, 1.0 / np.sum(w * w, axis=-1)
+
+
+def posterior_samples(
+    layout: Layout,
+    domain: Domain,
+    readings: np.ndarray,
+    centre: np.ndarray,
+    cov: np.ndarray,
+    level: float,
+    guard: float = RELATIVE_GUARD,
+    samples: int = POSTERIOR_SAMPLES,
+    noise_floor: float = 0.0,
+    depth: Depth | None = None,
+    precision: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """posterior_median's importance samples (3, N, K) and their normalized weights (N, K)."""
     z = standard_samples(samples)
     chol = cholesky(cov)
     cand = np.stack(
@@ -233,7 +261,4 @@ def posterior_median(
         logw -= logw.max(axis=-1, keepdims=True)
         w = np.exp(logw)
         w /= w.sum(axis=-1, keepdims=True)
-    median = np.stack([weighted_median(cand[a], w) for a in range(3)])
-    mean = np.sum(w[None] * cand, axis=-1)
-    std = np.sqrt(np.sum(w[None] * (cand - mean[:, :, None]) ** 2, axis=-1))
-    return median, std, 1.0 / np.sum(w * w, axis=-1)
+    return cand, w

@@ -28,7 +28,8 @@ from efiln.uncertainty import (
     covariance_from_jacobian,
     covariance_from_precision,
     fisher_covariance,
-    posterior_median,
+    posterior_samples,
+    posterior_summary,
     sigma,
 )
 
@@ -37,6 +38,12 @@ IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
 # spreads of the domain and whose spread is below this share of its sides.
 NEAR_SPREADS = 3
 MAX_SPREAD_SHARE = 0.5
+# Rows whose posterior is wider than that (an azimuth the reading barely fixes, widened further by an
+# attitude error) are tried last from the network's guess with the proposal's axes capped at this
+# share of the domain's shortest side: a thin sample, but a median inside the domain that explains
+# the reading beats a root far outside it.
+CAPPED_SPREAD_SHARE = 0.2
+FLOORED_SPREAD_SHARE = 0.02  # and the last try's, from the domain's best fit, no thinner than this share
 # A body-frame reading's noise covariance is kept this far (relative to |m|) from singular: an attitude
 # error alone (a noise-free reading) has a rank-deficient one.
 BODY_GUARD = 1e-9
@@ -290,10 +297,29 @@ class Localizer:
                 np.where(np.isfinite(depth.z), depth.z, 0.0), np.where(np.isfinite(depth.z), depth.std, np.inf)
             )
         guess = np.clip(guess, lo, hi)
-        attempts = ((root, cov, MIN_EFFECTIVE_SAMPLES), (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK))
-        for centre, centre_cov, min_ess in attempts:
+        attempts = (
+            (root, cov, MIN_EFFECTIVE_SAMPLES, False),
+            (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, False),
+            (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, True),
+            (None, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, False),
+        )
+        for centre, centre_cov, min_ess, capped in attempts:
+            least = 0.0
+            if not pending.any():
+                break
+            if centre is None:  # last: from the domain's own best fit
+                centre = guess.copy()
+                rows = np.flatnonzero(pending)
+                weights = sigma(m[:, rows], noise if noise > 0 else FLAG_NOISE, self.floor, noise_floor) ** -2
+                if precision is not None:
+                    weights = diagonal(precision[:, :, rows])
+                centre[:, rows] = self.search.inside(m[:, rows], weights)
+                capped, least = True, FLOORED_SPREAD_SHARE
             if centre_cov is None:
                 centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth, precision)
+            if capped:
+                side = np.min(hi - lo) / max(scale, 1e-300)
+                centre_cov = _capped(centre_cov, (CAPPED_SPREAD_SHARE * side) ** 2, (least * side) ** 2)
             spread = scale * np.sqrt(diagonal(centre_cov))
             near = np.all((centre >= lo - NEAR_SPREADS * spread) & (centre <= hi + NEAR_SPREADS * spread), axis=0)
             rows = np.flatnonzero(pending & near & np.all(spread < MAX_SPREAD_SHARE * (hi - lo), axis=0))
@@ -301,31 +327,44 @@ class Localizer:
                 continue
             cov_rows = scale * scale * centre_cov[:, :, rows]
             rows_depth = None if depth is None else depth.rows(rows)
-            median, post_std, ess = posterior_median(
-                self.layout,
-                self.domain,
-                m[:, rows],
-                centre[:, rows],
-                cov_rows,
-                noise,
-                self.floor,
-                noise_floor=noise_floor,
-                depth=rows_depth,
-                precision=None if precision is None else precision[:, :, rows],
-            )
             rows_precision = None if precision is None else precision[:, :, rows]
-            chi2 = chi_square(
-                self.layout, median, m[:, rows], noise, self.floor, noise_floor, rows_depth, rows_precision
+            median, post_std, good = self._sampled(
+                m[:, rows], centre[:, rows], cov_rows, noise, noise_floor, rows_depth, rows_precision, min_ess
             )
-            # A row without a depth has an infinite std here: its gate is the field's alone.
-            gate = (
-                CHI2_GATE if rows_depth is None else np.where(np.isfinite(rows_depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
-            )
-            good = np.all(np.isfinite(median), axis=0) & (ess >= min_ess) & (chi2 <= gate)
             p[:, rows[good]] = median[:, good]
             std[:, rows[good]] = post_std[:, good]
             pending[rows[good]] = False
         return p, std, ~pending
+
+    def _sampled(self, m, centre, cov, noise, noise_floor, depth, precision, min_ess):
+        """One proposal's answers (3, n), their spread (3, n), and which rows it answers (n,).
+
+        A row is answered by its posterior median where that explains the
+        reading (chi-square within the gate, counting the depth where there is
+        one) from at least min_ess effective samples; where the median does not
+        (a posterior bent along an arc: an azimuth the reading barely fixes,
+        an attitude error) by its best-weighted sample if that does, so the
+        answer still lies where the reading could come from.
+        """
+        cand, w = posterior_samples(
+            self.layout, self.domain, m, centre, cov, noise, self.floor, noise_floor=noise_floor, depth=depth,
+            precision=precision,
+        )  # fmt: skip
+        median, post_std, ess = posterior_summary(cand, w)
+        # A row without a depth has an infinite std here: its gate is the field's alone.
+        gate = CHI2_GATE if depth is None else np.where(np.isfinite(depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
+        sampled = np.all(np.isfinite(median), axis=0) & (ess >= min_ess)
+        good = sampled & (chi_square(self.layout, median, m, noise, self.floor, noise_floor, depth, precision) <= gate)
+        bent = np.flatnonzero(sampled & ~good)
+        if bent.size:
+            best = cand[:, bent, np.argmax(w[bent], axis=1)]
+            part = None if depth is None else depth.rows(bent)
+            part_precision = None if precision is None else precision[:, :, bent]
+            fits = chi_square(self.layout, best, m[:, bent], noise, self.floor, noise_floor, part, part_precision)
+            fits = fits <= (gate if np.ndim(gate) == 0 else gate[bent])
+            median[:, bent[fits]] = best[:, fits]
+            good[bent[fits]] = True
+        return median, post_std, good
 
     def _covariance_at(self, p, scale, noise, noise_floor, depth, precision=None):
         """The Cramer-Rao covariance at p, of the kind _localize made: per unit noise (scale = noise) or as is."""
@@ -344,3 +383,15 @@ def _rows(depth: Depth | None, rows: np.ndarray) -> Depth | None:
         return None
     part = depth.rows(rows)
     return part if np.isfinite(part.z).any() else None
+
+
+def _capped(cov: np.ndarray, limit: float, least: float = 0.0) -> np.ndarray:
+    """Covariances (3, 3, N) with their eigenvalues clipped to [least, limit] (variances): the same axes."""
+    rows = np.moveaxis(cov, -1, 0)
+    rows = 0.5 * (rows + np.swapaxes(rows, 1, 2))
+    good = np.isfinite(rows).all(axis=(1, 2))
+    out = np.broadcast_to(np.eye(3) * limit, rows.shape).copy()
+    if good.any():
+        w, v = np.linalg.eigh(rows[good])
+        out[good] = (v * np.clip(w, least, limit)[:, None, :]) @ np.swapaxes(v, 1, 2)
+    return np.moveaxis(out, 0, -1)

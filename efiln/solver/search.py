@@ -25,6 +25,10 @@ NOISE_FREE_LEVEL = 1e-9
 # row counts as converged when its best cost is within it.
 RETRY_DEPTH_COST = CHI2_GATE_DEPTH
 
+# The domain's own best fit (RootSearch.inside) is found among this many fixed uniform points.
+INSIDE_SAMPLES = 4096
+INSIDE_SEED = 20261221
+
 Roots = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # positions, converged, field, Jacobian
 
 
@@ -141,3 +145,15 @@ class RootSearch:
         rank = np.minimum(cand_cost, 1e300) - 2e300 * (fits & self.domain.contains(cand.T))
         pick = np.arange(retry.size) * k + np.argmin(rank.reshape(retry.size, k), axis=1)
         return cand[:, pick], fits[pick]
+
+    def inside(self, m: np.ndarray, precision_diagonal: np.ndarray, count: int = INSIDE_SAMPLES) -> np.ndarray:
+        """For readings (3, N) no proposal around their root or guess explains: the domain's best fit (3, N).
+
+        The point of a fixed uniform sample of the domain with the least weighted misfit
+        (precision_diagonal (3, N): 1 / sigma_i^2 of each component). A centre for the posterior, not an
+        answer: the roots of such readings (a far twin) say nothing of where inside it lies.
+        """
+        grid = np.random.default_rng(INSIDE_SEED).uniform(self.domain.min, self.domain.max, (count, 3)).T
+        e = field_stacked(self.layout, grid)[0]  # (3, K)
+        cost = np.einsum("in,ink->nk", precision_diagonal, (e[:, None, :] - m[:, :, None]) ** 2)
+        return grid[:, np.argmin(np.where(np.isfinite(cost), cost, np.inf), axis=1)]
