@@ -16,7 +16,8 @@ neither. At a time t, per series:
 - past the newest sample or before the oldest: the nearest sample's value held, not extrapolated (a held
   attitude is off by the turn over the gap, bounded by the reach; an extrapolated one by the rate's error
   times the gap, which an AHRS does not state);
-- in reach only where the series' nearest sample is at most aiding_max_gap_s from t; beyond: NaN.
+- in reach only where the series' nearest sample is at most aiding_max_gap_s from t; beyond: NaN (inside
+  the series too: between two samples further apart than twice the reach lies a span with none).
 """
 
 from __future__ import annotations

@@ -67,7 +67,10 @@ class AidingRequest(BaseModel):
 
 class AidingResponse(BaseModel):
     target_id: str
-    stored: int = Field(description="samples stored, one a t (a t repeated in the body: the later sample)")
+    stored: int = Field(
+        description="samples written, one a t (a t repeated in the body: the later sample); those older than the "
+        "reorder window and the aiding reach behind the target's newest are pruned in the same commit"
+    )
 
 
 class StoredSample(BaseModel):
