@@ -16,8 +16,13 @@ the head (with the chi-square gate's fallback to the sampler, what the
 service answers) and the sampler alone, each against the Bayes bound on the
 same readings, with its 1- and 2-sigma coverage, the share of rows that took
 each path, and readings/s on the evaluation's batch beside the network's.
-Results are merged into the manifest and written as report.md with PNGs
-beside the bundle.
+With `attitude_std` (degrees, roll / pitch / yaw), a body-frame section:
+readings as a vehicle's sensor sees them at 5 % noise, the site heading
+`site_heading`, a stated attitude with that error, localized with its std
+stated and with it ignored, against the Bayes bound that integrates the
+attitude error (training/body_frame.py, training/bayes.py), with 2-sigma
+coverage and readings/s. Results are merged into the manifest and written as
+report.md with PNGs beside the bundle.
 
 The figures are training/metrics.py's, the rendering training/report.py's;
 this module runs the sections in order, from one seed.
@@ -32,6 +37,7 @@ import numpy as np
 from efiln.bundle import load_bundle, update_metrics
 from efiln.solver import Localizer
 from efiln.training import metrics as m
+from efiln.training.body_frame import DEFAULT_HEADING_DEG, body_frame, parse_std
 from efiln.training.report import plot_trajectories, write_report
 
 
@@ -42,10 +48,14 @@ def evaluate(
     tail_points: int = 100_000,
     bayes_points: int = 1000,
     noise_floor: float = 0.0,
+    attitude_std=None,
+    site_heading: float = DEFAULT_HEADING_DEG,
 ) -> dict:
     """Evaluate a bundle, write report.md and PNGs beside it, update its manifest.
 
     noise_floor: the sensor's absolute noise floor in V/m, added to every noisy reading and stated to the solver.
+    attitude_std: 'roll,pitch,yaw' degrees (or one number, or three numbers): adds the body-frame section, its
+    readings at `site_heading` degrees; None: no such section.
     """
     path = Path(path)
     bundle = load_bundle(path)
@@ -62,6 +72,10 @@ def evaluate(
     flown = m.flights(bundle, network, 0.0, rng)
     paths = {label: m.error_metrics(truth, predicted) for label, (truth, predicted) in flown.items()}
     plot_trajectories(flown, paths, 0.0, path / "trajectories.png")
+    body = None
+    if attitude_std is not None:  # drawn last, so the other sections' figures are those of the same seed without it
+        std = parse_std(attitude_std)
+        body = body_frame(localizer, bayes_points, m.NOISE_LEVELS[1], std, site_heading, rng, batch=points)
     metrics = {
         "evaluation": {
             "seed": seed,
@@ -74,6 +88,7 @@ def evaluate(
             "depth_aided": depth,
             "out_of_domain": out_of_domain,
             "trajectories": paths,
+            **({"body_frame": body} if body else {}),
         }
     }
     update_metrics(path, metrics)

@@ -189,6 +189,39 @@ def depth_report(sections: dict) -> list[str]:
     return lines
 
 
+def body_frame_report(section: dict | None) -> list[str]:
+    """The report's body-frame section: the solver with the attitude's std stated and ignored, against the bound."""
+    if not section:
+        return []
+    bound, speed = section["bayes"], section["readings_per_s"]
+    lines = [
+        "",
+        "## Body-frame readings with an attitude error",
+        "",
+        f"{section['points']} readings as a vehicle's sensor sees them (roll and pitch within +-15 degrees, any yaw, "
+        f"site heading {section['site_heading_deg']:g} degrees), {section['noise']:.0%} noise per sensor channel, "
+        f"the stated attitude's error std {_triple(section['attitude_std_deg'], 'g')} degrees. The bound integrates "
+        f"the attitude error: per grid point the likelihood averaged over {bound['draws']} attitude draws "
+        f"(training/bayes.py, grid {bound['grid']}^3). Readings/s on {speed['batch']} readings.",
+        "",
+        "| estimator | MAE x / y / z (m) | vs bound | 2-sigma coverage x / y / z | valid |",
+        "|---|---|---|---|---|",
+        f"| Bayes bound (attitude error integrated) | {_triple(bound['mae'])} | 1.00 | | |",
+    ]
+    for label in ("attitude std stated", "attitude error ignored"):
+        r = section[label]
+        lines.append(
+            f"| {label} | {_triple(r['mae'])} | {_triple(r['vs_bound'])} | "
+            f"{_triple(r['within_2sigma_per_axis'], '.1%')} | {r['valid']:.1%} |"
+        )
+    lines += [
+        "",
+        f"Readings/s: refined with the attitude stated {speed['refined']:,.0f}, the network alone (refine off) "
+        f"{speed['network']:,.0f} ({speed['refined'] / speed['network']:.2f} x).",
+    ]
+    return lines
+
+
 def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
     """report.md: every section of the evaluation `ev` (the manifest's), in reading order."""
     o = ev["out_of_domain"]
@@ -199,6 +232,7 @@ def write_report(bundle: Bundle, ev: dict, out: Path) -> None:
         *bayes_report(ev["bayes"]),
         *paths_report(bundle, ev.get("posterior_paths", {})),
         *depth_report(ev.get("depth_aided", {})),
+        *body_frame_report(ev.get("body_frame")),
         "",
         f"Readings from {o['points']} points 15-40 m outside the domain: "
         f"{o['flagged_out']:.1%} answered `in_domain: false`.",
