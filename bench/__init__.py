@@ -12,6 +12,7 @@ BENCHES = (
     "depth_floor",
     "filter_speed",
     "filter_accuracy",
+    "attitude",
     "service",
     "ab",
     "tracking",
