@@ -28,7 +28,7 @@ import numpy as np
 from fastapi import Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from efiln.service import body, pipeline, tracks
+from efiln.service import aiding, attitude_input, body, pipeline, tracks
 from efiln.service.body import ApiError, answer
 from efiln.service.fixes import answers
 from efiln.service.metrics import REPLANS
@@ -38,6 +38,7 @@ from efiln.service.store import Batch, Store, TargetMoved
 from efiln.solver import DEFAULT_Z_STD, check_readings
 
 AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may carry besides t and field
+OPTIONAL = AIDING | attitude_input.READING_KEYS  # ... and its frame: attitude, attitude_q, attitude_std, frame
 # Commits a batch tries before its answer is a 503: each one lost means another writer's batch of the
 # target was committed meanwhile (replicas posting one target at once, where two replicas that are both
 # busy with it each win about half the time).
@@ -55,14 +56,16 @@ class IngestJob(pipeline.Job):
     t: np.ndarray = field(default_factory=lambda: np.empty(0))  # (n,) s
     order: list[int] = field(default_factory=list)  # each reading's item in the request
     repeats: list[dict] = field(default_factory=list)  # readings whose time the batch repeats, skipped
+    frames: attitude_input.Stated | None = None  # each reading's own attitude and frame; None: all layout-frame
 
     def item(self, row: int) -> str:
         return f"'readings' item {self.order[row]}"
 
 
-def reading_depths(readings: list[dict], site) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Each reading's own z or depth (NaN where it has none) and std; (None, None) when none has one."""
-    if AIDING.isdisjoint(set().union(*readings)):  # every key of every reading, in one pass
+def reading_depths(readings: list[dict], site, keys: set[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each reading's own z or depth (NaN where it has none) and std; (None, None) when none has one (keys:
+    every key of every reading)."""
+    if AIDING.isdisjoint(keys):
         return None, None
     z, std = np.full(len(readings), np.nan), np.full(len(readings), DEFAULT_Z_STD)
     for i, item in enumerate(readings):
@@ -81,13 +84,15 @@ def reading_depths(readings: list[dict], site) -> tuple[np.ndarray | None, np.nd
 def decode(raw: bytes, settings: Settings, resolve: Callable[[str | None], Served]) -> IngestJob:
     payload = body.parse_json_object(raw)
     body.unknown_keys(payload, {"readings", "model", "noise", "noise_floor"})
-    times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field", AIDING)
+    times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field", OPTIONAL)
     noise = body.optional_noise(payload, settings.ingest_noise)
     with pipeline.refused("readings", 422):
         check_readings(fields)
     served = resolve(body.optional_model(payload))
     floor = body.optional_floor(payload)
-    z, z_std = reading_depths(payload["readings"], settings.site_for(served.name))
+    keys = set().union(*payload["readings"])  # every key of every reading, in one pass
+    z, z_std = reading_depths(payload["readings"], settings.site_for(served.name), keys)
+    frames = attitude_input.reading_attitudes(payload["readings"], keys)
     # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
     order = np.argsort(times, kind="stable")
     keep = np.ones(len(order), dtype=bool)
@@ -97,8 +102,39 @@ def decode(raw: bytes, settings: Settings, resolve: Callable[[str | None], Serve
     return IngestJob(
         served, fields[order], True, noise, noise_floor=floor,
         z=None if z is None else z[order], z_std=None if z_std is None else z_std[order],
-        t=times[order], order=order.tolist(), repeats=repeats,
+        t=times[order], order=order.tolist(), repeats=repeats, frames=None if frames is None else frames.rows(order),
     )  # fmt: skip
+
+
+async def aid(job: IngestJob, store: Store, target_id: str, settings: Settings, off_loop: bool) -> None:
+    """The batch's attitude (job.attitude): body-frame readings without an attitude (or a z or depth) of their
+    own take the target's aiding at their t; a 422 naming the first with no attitude in reach, before
+    anything is solved or stored."""
+    frames = job.frames
+    if frames is None or frames.body is None or not frames.body.any():
+        return
+    need_attitude = frames.body & np.isnan(frames.degrees).any(axis=1)
+    need_z = frames.body & (True if job.z is None else np.isnan(job.z))
+    rows = np.flatnonzero(need_attitude | need_z)
+    if rows.size:
+        aided = await aiding.lookup(store, target_id, job.t[rows], settings, off_loop)
+        take = need_attitude[rows]
+        frames.degrees[rows[take]] = aided.attitude_deg[take]
+        own_std = ~np.isnan(frames.std[rows[take]])  # a reading's own std wins over the aiding's
+        frames.std[rows[take]] = np.where(own_std, frames.std[rows[take]], aided.attitude_std_deg[take])
+        missing = need_attitude & np.isnan(frames.degrees).any(axis=1)
+        if missing.any():
+            raise ApiError(
+                422, f"{job.item(int(np.argmax(missing)))} is body-frame and has no attitude: none of its own, and "
+                f"no aiding of target {target_id!r} within {settings.aiding_max_gap_s} s of its t",
+            )  # fmt: skip
+        depth = need_z[rows] & np.isfinite(aided.z)
+        if depth.any():
+            if job.z is None:
+                job.z, job.z_std = np.full(len(job.t), np.nan), np.full(len(job.t), DEFAULT_Z_STD)
+            assert isinstance(job.z_std, np.ndarray), "a batch's depths have a std each"
+            job.z[rows[depth]], job.z_std[rows[depth]] = aided.z[depth], aided.z_std[depth]
+    job.attitude = attitude_input.attitude_for(settings, job.served.name, frames)
 
 
 Step = Callable[..., Any]
@@ -156,12 +192,13 @@ async def ingest(request: Request, target_id: str, resolve: Callable[[str | None
     inline = len(raw) <= settings.ingest_inline_bytes
     step = steps(inline, state.ingest_slots)
     job = await step(decode, raw, settings, resolve)
+    await aid(job, store, target_id, settings, off_loop=not (inline and store.local))
     with pipeline.refused("readings", 422):
         fixes = await pipeline.solve(request, job, inline)
     pipeline.require_answers(fixes, 422, job.item)
     batch = await step(
         tracks.localized, target_id, job.served, job.order, job.t, job.fields, fixes, job.noise, job.noise_floor,
-        job.z, job.z_std,
+        job.z, job.z_std, job.attitude,
     )  # fmt: skip
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
     async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time

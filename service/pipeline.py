@@ -24,6 +24,7 @@ import numpy as np
 from fastapi import Request, Response
 from starlette.concurrency import run_in_threadpool
 
+from efiln.attitude import Attitude
 from efiln.service import body
 from efiln.service.body import ApiError
 from efiln.service.registry import Served
@@ -87,16 +88,17 @@ class Job:
     noise_floor: float = 0.0  # V/m, the sensor's absolute noise
     z: np.ndarray | None = None  # (N,) measured local z, NaN where a row has none
     z_std: float | np.ndarray | None = None
+    attitude: Attitude | None = None  # body-frame rows (attitude.stated): sensor-frame readings, their attitude
 
     @property
     def plain(self) -> bool:
-        """Neither a floor nor a depth: the batcher may share the solver call with others."""
-        return self.z is None and self.noise_floor == 0
+        """Neither a floor, a depth nor an attitude: the batcher may share the solver call with others."""
+        return self.z is None and self.noise_floor == 0 and self.attitude is None
 
     def localize(self) -> Fixes:
         """The solver's call for this job, in the calling thread."""
         return self.served.localizer.localize(
-            self.fields, self.refine, self.noise, self.noise_floor, self.z, self.z_std
+            self.fields, self.refine, self.noise, self.noise_floor, self.z, self.z_std, attitude=self.attitude
         )
 
 

@@ -8,9 +8,11 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 from pydantic import ConfigDict, Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from efiln.attitude import Attitude
 from efiln.geo import Site
 from efiln.solver import DEFAULT_VALID_MAX_STD
 from efiln.tracking import FilterParams
@@ -135,8 +137,27 @@ class Settings(BaseSettings):
         description='JSON {"model name": {"lat", "lon", "depth", "heading_deg"}}: per-model sites, overriding '
         "site_origin for those names",
     )
+    sensor_mount: str = Field(
+        "0,0,0",
+        description="'roll,pitch,yaw' of the field sensor's axes in the vehicle's body (FRD) frame, degrees "
+        "(m_body = R_mount m_sensor); 0,0,0: the sensor's axes are the body's",
+    )
+    attitude_std_deg: str = Field(
+        "0.5,0.5,2",
+        description="the attitude's error, std of roll, pitch and yaw in degrees ('r,p,y', or one number for all "
+        "three), where a body-frame reading or aiding sample states none",
+    )
+    aiding_max_gap_s: float = Field(
+        0.5,
+        ge=0,
+        allow_inf_nan=False,
+        description="a body-frame reading takes the target's aiding (attitude, depth) at most this far past the "
+        "newest (or before the oldest) aiding sample, s; beyond, it has none",
+    )
     _sites: dict[str, Site] = PrivateAttr(default_factory=dict)
     _site: Site | None = PrivateAttr(None)
+    _mount: tuple[float, float, float] = PrivateAttr((0.0, 0.0, 0.0))
+    _attitude_std: tuple[float, float, float] = PrivateAttr((0.5, 0.5, 2.0))
 
     @field_validator("cors_origins", "api_keys", "admin_keys", mode="before")
     @classmethod
@@ -161,6 +182,16 @@ class Settings(BaseSettings):
         return self
 
     @model_validator(mode="after")
+    def load_attitude(self) -> Settings:
+        """The mount and the default attitude error, checked once at start (a bad value stops the service)."""
+        self._mount = _angles(self.sensor_mount, "sensor_mount", "'roll,pitch,yaw' in degrees", one=False)
+        std = _angles(self.attitude_std_deg, "attitude_std_deg", "'roll,pitch,yaw' std in degrees, or one number")
+        if min(std) < 0:
+            raise ValueError(f"attitude_std_deg {self.attitude_std_deg!r}: a std is >= 0")
+        self._attitude_std = std
+        return self
+
+    @model_validator(mode="after")
     def track_names_nested(self) -> Settings:
         """A variable such as EFILN_TRACK_GATE names no setting and would go unread: refused, naming the
         nested one that does (two underscores)."""
@@ -177,6 +208,40 @@ class Settings(BaseSettings):
     def site_for(self, model: str) -> Site | None:
         """The site of a model name (its own from the site file, else the default), or None."""
         return self._sites.get(model, self._site)
+
+    @property
+    def mount_deg(self) -> tuple[float, float, float]:
+        """sensor_mount parsed: the sensor's [roll, pitch, yaw] in the body frame, degrees."""
+        return self._mount
+
+    @property
+    def attitude_std(self) -> tuple[float, float, float]:
+        """attitude_std_deg parsed: the default [roll, pitch, yaw] std, degrees."""
+        return self._attitude_std
+
+    def attitude_for(self, model: str, degrees: np.ndarray, std_deg: np.ndarray | None = None) -> Attitude:
+        """The attitude of a batch for a model name: (N, 3) [roll, pitch, yaw] degrees (NaN rows: layout-frame
+        readings), their std in degrees ((N, 3) or (3,), NaN where none is stated: the default), the mount
+        and the model's site heading (0 without a site). Raises efiln.attitude.AttitudeError."""
+        std = np.broadcast_to(
+            np.asarray(self._attitude_std if std_deg is None else std_deg, dtype=np.float64), (len(degrees), 3)
+        )
+        std = np.where(np.isnan(std), np.asarray(self._attitude_std), std)
+        site = self.site_for(model)
+        return Attitude.from_degrees(degrees, std, self._mount, 0.0 if site is None else site.heading_deg)
+
+
+def _angles(text: str, name: str, shape: str, one: bool = True) -> tuple[float, float, float]:
+    """Three finite numbers from 'a,b,c' (or one for all three where `one`)."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) == 1 and one:
+        values *= 3
+    if len(values) != 3 or not all(map(np.isfinite, values)):
+        raise ValueError(f"{name} {text!r}: expected {shape}")
+    return values[0], values[1], values[2]
 
 
 @lru_cache

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from efiln.attitude import Attitude
 from efiln.service.fixes import Fix, raw_fixes
 from efiln.service.registry import Served
 from efiln.service.store import Batch, Head, Since, Store
@@ -68,10 +69,11 @@ def fix_covariance(
     that shape. Its own scale is the linearization's, which overstates a direction the domain cuts off
     (~1e3 m on the midplane) and ignores the posterior; so the shape is the CRB's and the size the answer's.
     z_std (N,): a measured depth's std where a row has one, NaN where not. crb_shape: the solver's
-    `Fixes.crb_shape`, used where it has a row (it has none with a floor or a depth); the rest is computed.
+    `Fixes.crb_shape`, used wherever it has a finite row (a body-frame reading's, whose noise the attitude
+    error makes full, and the amortized head's); the rest is computed.
     """
     crb = np.full((len(positions), 3, 3), np.nan)
-    if crb_shape is not None and noise_floor == 0 and z_std is None:
+    if crb_shape is not None:
         crb[:] = crb_shape
     todo = ~np.isfinite(crb).all(axis=(1, 2))
     information = None if z_std is None else np.where(np.isfinite(z_std), 1.0 / (z_std * z_std), 0.0)
@@ -171,13 +173,22 @@ def localized(
     noise_floor: float = 0.0,
     z: np.ndarray | None = None,
     z_std: np.ndarray | float | None = None,
+    attitude: Attitude | None = None,
 ) -> Localized:
     """A batch's raw fixes from the solver's answers to its readings (in time order, one a time; z (n,):
-    a measured depth, NaN where none, and its std): each with its covariance, reading and stated noise."""
+    a measured depth, NaN where none, and its std): each with its covariance, reading and stated noise.
+
+    A body-frame reading (attitude.stated) is stored turned into the layout frame, with no noise stated:
+    the filter updates on its fix and the fix's covariance (the solver's, which carries the attitude
+    error), and a rerun's residual reads the layout-frame reading as any other."""
     depth_std = None if z is None else np.where(np.isfinite(z), np.asarray(z_std, dtype=np.float64), np.nan)
     cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std, fixes.crb_shape)
+    if attitude is not None:
+        fields = attitude.to_layout(fields)
     stated = np.empty((len(t), 4))
     stated[:, 0], stated[:, 1] = noise, noise_floor
+    if attitude is not None:
+        stated[attitude.stated, :2] = 0.0
     stated[:, 2] = np.nan if z is None else z
     stated[:, 3] = np.nan if depth_std is None else depth_std
     raw = raw_fixes(t.tolist(), fixes, served.model, cov, fields, stated)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 
-from efiln.service import body, pipeline
+from efiln.service import attitude_input, body, pipeline
 from efiln.service.body import answer
 from efiln.service.deps import resolve_model
 from efiln.service.schemas import ERRORS, VALIDATION_ERROR, LocalizeRequest, LocalizeResponse, request_body
@@ -13,6 +13,7 @@ from efiln.solver import Fixes
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR, route_class=body.PlainRoute)
 
 ALLOWED = {"fields", "model", "refine", "noise", "noise_floor", "z", "z_std", "depth", "depth_std"}
+ALLOWED |= {"attitude", "attitude_q", "attitude_std"}
 
 
 @router.post(
@@ -34,7 +35,9 @@ async def localize(request: Request):
         served = resolve_model(request, body.optional_model(payload))
         z, z_std = body.depth_aiding(payload, len(fields), settings.site_for(served.name))
         floor = body.optional_floor(payload)
-        return pipeline.Job(served, fields, refine, noise, noise_floor=floor, z=z, z_std=z_std)
+        stated = attitude_input.request_attitude(payload, len(fields))
+        attitude = attitude_input.attitude_for(settings, served.name, stated)
+        return pipeline.Job(served, fields, refine, noise, noise_floor=floor, z=z, z_std=z_std, attitude=attitude)
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes)}

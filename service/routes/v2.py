@@ -3,7 +3,11 @@
 A model is a bundle name; its versions are the bundle versions. `infer` takes
 the input tensor `fields` of shape [N, 3] (FP32 or FP64), and optionally `z`
 of shape [N] (FP32 or FP64; NaN, or null in JSON, where a row has no depth:
-depth aiding in the local frame, its std the parameter `z_std`), and returns
+depth aiding in the local frame, its std the parameter `z_std`), and the
+vehicle's attitude, `ATTITUDE` [N, 3] ([roll, pitch, yaw] degrees) or
+`ATTITUDE_Q` [N, 4] ([w, x, y, z]), NaN or null rows for layout-frame
+readings, with `ATTITUDE_STD` [N, 3] or [1, 3] (degrees), as /v1/localize's
+attitude, attitude_q and attitude_std; and returns
 `positions` [N, 3], `std` [N, 3], `residual` [N] (FP64), `in_domain` [N]
 (BOOL), `flags` [N] (BYTES, comma-separated) and `valid` [N] (BOOL).
 Request parameters `refine` (bool), `noise` and `noise_floor` (numbers) mean
@@ -24,8 +28,9 @@ from fastapi import APIRouter, Request, Response
 from fastapi.routing import APIRoute
 
 from efiln import __version__
+from efiln.attitude import Attitude
 from efiln.bundle import is_version
-from efiln.service import body, pipeline
+from efiln.service import attitude_input, body, pipeline
 from efiln.service.body import ApiError, V2Error
 from efiln.service.deps import ModelByName, ModelByVersion, RegistryDep, SettingsDep
 from efiln.service.registry import Registry, Served
@@ -79,6 +84,10 @@ OUTPUTS = {
 }
 assert set(OUTPUTS) == set(pipeline.OUTPUT_FIELDS)
 INVALID = 400  # this protocol answers every refused request 400
+# input name -> columns of its [N, columns] shape (None: [N]), fields first and then the optional ones
+INPUTS = {"fields": 3, "z": None, "ATTITUDE": 3, "ATTITUDE_Q": 4, "ATTITUDE_STD": 3}
+NULLABLE = frozenset({"z", "ATTITUDE", "ATTITUDE_Q"})  # null (NaN) for a row with no value
+OPTIONAL = [(name, columns) for name, columns in INPUTS.items() if name != "fields"]
 
 
 @router.get("", response_model=V2ServerMetadata)
@@ -105,17 +114,24 @@ def _metadata(registry: Registry, served: Served) -> dict:
         "name": served.name,
         "versions": [str(v) for v in versions],
         "platform": "efiln",
-        "inputs": [{"name": "fields", "datatype": "FP64", "shape": [-1, 3]}],
+        "inputs": [{"name": "fields", "datatype": "FP64", "shape": [-1, 3]}]
+        + [
+            {"name": n, "datatype": "FP64", "shape": [-1] if c is None else [-1, c], "optional": True}
+            for n, c in OPTIONAL
+        ],
         "outputs": [{"name": n, "datatype": d, "shape": [-1, *s]} for n, (d, s) in OUTPUTS.items()],
     }
 
 
-@router.get("/models/{name}", response_model=V2ModelMetadata, responses=V2_ERRORS)
+METADATA = {"response_model": V2ModelMetadata, "responses": V2_ERRORS, "response_model_exclude_none": True}
+
+
+@router.get("/models/{name}", **METADATA)
 async def model_metadata(served: ModelByName, registry: RegistryDep):
     return _metadata(registry, served)
 
 
-@router.get("/models/{name}/versions/{version}", response_model=V2ModelMetadata, responses=V2_ERRORS)
+@router.get("/models/{name}/versions/{version}", **METADATA)
 async def model_version_metadata(served: ModelByVersion, registry: RegistryDep):
     return _metadata(registry, served)
 
@@ -152,7 +168,9 @@ async def _infer(request: Request, served: Served, settings) -> Response:
 
     def decode(raw: bytes) -> pipeline.Job:
         request_json, tail = _split_body(raw, header_length)
-        fields, z = _inputs(request_json, tail, settings.max_rows)
+        values = _inputs(request_json, tail, settings.max_rows)
+        fields, z = values["fields"], values.get("z")
+        attitude = _attitude(values, settings, served)
         refine, noise = _parameters(request_json, settings.default_noise)
         params = _object(request_json, "parameters", "'parameters'")
         try:
@@ -166,7 +184,9 @@ async def _infer(request: Request, served: Served, settings) -> Response:
             raise V2Error(400, "parameter 'z_std' needs the input 'z'")
         asked = _requested(request_json)
         extra = {"asked": asked, "id": request_json.get("id")}
-        return pipeline.Job(served, fields, refine, noise, extra, noise_floor=floor, z=z, z_std=z_std)
+        return pipeline.Job(
+            served, fields, refine, noise, extra, noise_floor=floor, z=z, z_std=z_std, attitude=attitude
+        )
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         values, rows = pipeline.outputs(fixes), len(job.fields)
@@ -198,36 +218,61 @@ def _split_body(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
     return body.parse_json_object(raw[:size]), raw[size:]
 
 
-def _inputs(request_json: dict, tail: bytes, max_rows: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """The `fields` tensor (N, 3) and the optional `z` tensor (N,); binary data lies in the tail in input order."""
+def _inputs(request_json: dict, tail: bytes, max_rows: int) -> dict[str, np.ndarray]:
+    """The input tensors by name: `fields` (N, 3), and the optional ones of INPUTS, each (N, columns) or (N,)
+    (ATTITUDE_STD (1, 3) too); binary data lies in the tail in input order."""
     inputs = request_json.get("inputs")
-    if not isinstance(inputs, list) or not 1 <= len(inputs) <= 2 or not all(isinstance(t, dict) for t in inputs):
-        raise V2Error(400, "'inputs' must hold the tensor 'fields', and optionally 'z'")
+    if (
+        not isinstance(inputs, list)
+        or not 1 <= len(inputs) <= len(INPUTS)
+        or not all(isinstance(t, dict) for t in inputs)
+    ):
+        raise V2Error(
+            400, f"'inputs' must hold the tensor 'fields', and optionally {', '.join(repr(n) for n, _ in OPTIONAL)}"
+        )
     names = [t.get("name") for t in inputs]
-    unknown = [n for n in names if n not in ("fields", "z")]
+    unknown = [n for n in names if n not in INPUTS]
     if unknown or len(set(names)) != len(names) or "fields" not in names:
-        raise V2Error(400, f"inputs {names!r}: 'fields' once, and optionally 'z' once")
-    fields = z = None
-    offset = 0
+        raise V2Error(400, f"inputs {names!r}: 'fields' once, and optionally each of {list(INPUTS)[1:]} once")
+    values, offset = {}, 0
     for tensor in inputs:
-        if tensor["name"] == "fields":
-            fields, used = _tensor_values(tensor, tail[offset:], max_rows, columns=3)
-            fields = fields.reshape(-1, 3)
-        else:
-            z, used = _tensor_values(tensor, tail[offset:], max_rows, columns=None)
+        name, columns = tensor["name"], INPUTS[tensor["name"]]
+        array, used = _tensor_values(tensor, tail[offset:], max_rows, columns, name in NULLABLE)
+        values[name] = array if columns is None else array.reshape(-1, columns)
         offset += used
-    assert fields is not None
-    if z is not None and len(z) != len(fields):
-        raise V2Error(400, f"'z' has {len(z)} rows; 'fields' has {len(fields)}")
-    return fields, z
+    rows = len(values["fields"])
+    for name, array in values.items():
+        if len(array) != rows and not (name == "ATTITUDE_STD" and len(array) == 1):
+            raise V2Error(400, f"{name!r} has {len(array)} rows; 'fields' has {rows}")
+    return values
 
 
-def _tensor_values(tensor: dict, tail: bytes, max_rows: int, columns: int | None) -> tuple[np.ndarray, int]:
-    """One input's numbers as float64 (flat) and the binary bytes it used; shape [N, columns] or [N]."""
+def _attitude(values: dict[str, np.ndarray], settings, served: Served) -> Attitude | None:
+    """The batch's attitude of ATTITUDE or ATTITUDE_Q, with ATTITUDE_STD; None without either."""
+    if "ATTITUDE" in values and "ATTITUDE_Q" in values:
+        raise V2Error(400, "give the input 'ATTITUDE' or 'ATTITUDE_Q', not both")
+    if "ATTITUDE" not in values and "ATTITUDE_Q" not in values:
+        if "ATTITUDE_STD" in values:
+            raise V2Error(400, "'ATTITUDE_STD' needs the input 'ATTITUDE' or 'ATTITUDE_Q'")
+        return None
+    try:
+        stated = attitude_input.tensor_attitude(
+            values.get("ATTITUDE"), values.get("ATTITUDE_Q"), values.get("ATTITUDE_STD"), len(values["fields"])
+        )
+        return attitude_input.attitude_for(settings, served.name, stated)
+    except ApiError as exc:
+        raise V2Error(400, exc.detail) from None
+
+
+def _tensor_values(
+    tensor: dict, tail: bytes, max_rows: int, columns: int | None, nullable: bool = False
+) -> tuple[np.ndarray, int]:
+    """One input's numbers as float64 (flat) and the binary bytes it used; shape [N, columns] or [N]
+    (`nullable`: null in JSON is NaN, no value for that row)."""
     name, datatype, shape = tensor["name"], tensor.get("datatype"), tensor.get("shape")
     if datatype not in INPUT_DTYPES:
         raise V2Error(400, f"{name!r} datatype must be FP32 or FP64, not {datatype!r}")
-    want = "[N, 3]" if columns else "[N]"
+    want = f"[N, {columns}]" if columns else "[N]"
     if not (
         isinstance(shape, list)
         and len(shape) == (2 if columns else 1)
@@ -249,22 +294,25 @@ def _tensor_values(tensor: dict, tail: bytes, max_rows: int, columns: int | None
     data = tensor.get("data")
     if not isinstance(data, list):
         raise V2Error(400, f"{name!r} needs 'data' (or binary data)")
+    kinds = body.NUMBER_TYPES | ({type(None)} if nullable else set())
     if columns:
-        flat = data if all(type(v) in body.NUMBER_TYPES for v in data) else _flatten(data)
-    elif all(v is None or type(v) in body.NUMBER_TYPES for v in data):
-        flat = [np.nan if v is None else v for v in data]  # null: no depth for that row
+        flat = data if all(type(v) in kinds for v in data) else _flatten(data, name, kinds)
+    elif all(type(v) in kinds for v in data):
+        flat = data
     else:
-        raise V2Error(400, f"{name!r} data must be numbers or null")
+        raise V2Error(400, f"{name!r} data must be numbers{' or null' if nullable else ''}")
+    if nullable:
+        flat = [np.nan if v is None else v for v in flat]  # null: no value for that row
     if len(flat) != count:
         raise V2Error(400, f"{name!r} data has {len(flat)} numbers; shape {shape} needs {count}")
     return np.array(flat, dtype=np.float64), 0
 
 
-def _flatten(data: list) -> list:
+def _flatten(data: list, name: str, kinds: set[type]) -> list:
     flat = []
     for row in data:
-        if not isinstance(row, list) or not all(type(v) in body.NUMBER_TYPES for v in row):
-            raise V2Error(400, "'fields' data must be numbers, flat or as [N][3] rows")
+        if not isinstance(row, list) or not all(type(v) in kinds for v in row):
+            raise V2Error(400, f"{name!r} data must be numbers, flat or as rows")
         flat.extend(row)
     return flat
 

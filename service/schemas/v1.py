@@ -11,11 +11,25 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic.config import JsonDict
 
 from efiln.service.schemas.openapi import MAX_ROWS, depth_aiding
 
 Vector = Annotated[list[float], Field(min_length=3, max_length=3)]
 Std = Annotated[float, Field(gt=0)]
+Quaternion = Annotated[list[float], Field(min_length=4, max_length=4)]
+AngleStd = Annotated[float, Field(ge=0)]
+AngleStds = Annotated[list[AngleStd], Field(min_length=3, max_length=3)]
+ATTITUDE = "[roll, pitch, yaw] in degrees, Tait-Bryan ZYX from NED to the body (yaw clockwise from true north)"
+QUATERNION = "[w, x, y, z], the same rotation (MAVLink's ATTITUDE_QUATERNION)"
+ATTITUDE_STD = "the attitude's error, degrees: [roll, pitch, yaw] std, or one number for all three"
+
+
+def attitude_or_quaternion(schema: JsonDict) -> JsonDict:
+    """`schema` and the rule no field states: not both an attitude and a quaternion (null is neither)."""
+    given: JsonDict = {"not": {"type": "null"}}
+    both: JsonDict = {"required": ["attitude", "attitude_q"], "properties": {"attitude": given, "attitude_q": given}}
+    return {**schema, "not": both}
 
 
 class ModelRef(BaseModel):
@@ -34,7 +48,7 @@ ModelSelector = Annotated[
 
 
 class LocalizeRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra=depth_aiding({"type": "array"}))
+    model_config = ConfigDict(extra="forbid", json_schema_extra=attitude_or_quaternion(depth_aiding({"type": "array"})))
     fields: list[Vector] = Field(
         min_length=1, description="readings [Ex, Ey, Ez] in V/m, finite numbers", json_schema_extra=MAX_ROWS
     )
@@ -52,6 +66,20 @@ class LocalizeRequest(BaseModel):
         None, description="measured depth per reading, m below the surface (instead of z; needs a site)"
     )
     depth_std: Std | list[Std] | None = Field(None, description="std of depth, m: a number or one per reading")
+    attitude: Vector | list[Vector | None] | None = Field(
+        None,
+        description=f"the vehicle's attitude, {ATTITUDE}: one row for every reading, or a list aligned with fields "
+        "(null: a layout-frame reading); the fields of a row with one are in the sensor's frame (the body's FRD "
+        "axes turned by EFILN_SENSOR_MOUNT), and its answer in the layout frame, as every answer",
+    )
+    attitude_q: Quaternion | list[Quaternion | None] | None = Field(
+        None, description=f"instead of attitude: {QUATERNION}; one row for all, or aligned with fields (null: none)"
+    )
+    attitude_std: AngleStd | AngleStds | list[AngleStd | AngleStds | None] | None = Field(
+        None,
+        description=f"with attitude or attitude_q: {ATTITUDE_STD}; or a list of them aligned with fields (null: "
+        "the default); EFILN_ATTITUDE_STD_DEG when absent. A list of three numbers is [roll, pitch, yaw]",
+    )
 
 
 class LocalizeResponse(BaseModel):
@@ -133,13 +161,28 @@ class Readiness(BaseModel):
 
 
 class TimedReading(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra=depth_aiding({"type": "number"}))
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra=attitude_or_quaternion(depth_aiding({"type": "number"}))
+    )
     t: float = Field(description="time of the reading, s (Unix epoch seconds from the vehicle's clock)")
     field: Vector = Field(description="[Ex, Ey, Ez] in V/m")
     z: float | None = Field(None, description="measured local z, m")
     z_std: float | None = Field(None, gt=0, description="std of z, m (0.05)")
     depth: float | None = Field(None, description="measured depth, m below the surface (instead of z; needs a site)")
     depth_std: float | None = Field(None, gt=0, description="std of depth, m (0.05)")
+    attitude: Vector | None = Field(
+        None, description=f"the vehicle's attitude, {ATTITUDE}: field is then in the sensor's frame (body-frame)"
+    )
+    attitude_q: Quaternion | None = Field(None, description=f"instead of attitude: {QUATERNION}")
+    attitude_std: AngleStd | AngleStds | None = Field(
+        None, description=f"{ATTITUDE_STD}; EFILN_ATTITUDE_STD_DEG (or the aiding's) when absent"
+    )
+    frame: Literal["layout", "body"] | None = Field(
+        None,
+        description="'layout' (default): field in the layout frame; 'body': in the sensor's frame, and without an "
+        "attitude (or z, depth) of its own it takes the target's aiding at t (refused if no attitude is in reach); "
+        "a reading with an attitude is 'body'",
+    )
 
 
 class IngestRequest(BaseModel):

@@ -39,6 +39,7 @@ class V2TensorMetadata(BaseModel):
     name: str
     datatype: str
     shape: list[int]
+    optional: bool | None = Field(None, description="inputs: true for an input a request may leave out")
 
 
 class V2ModelMetadata(BaseModel):
@@ -103,6 +104,35 @@ class V2DepthTensor(V2Tensor):
     data: list[float | None] | None = Field(None, description="one z per row, null where none (absent with binary)")
 
 
+class V2AttitudeTensor(V2Tensor):
+    """Optional: the vehicle's attitude per row of `fields`, which are then in the sensor's frame (null or NaN
+    rows: layout-frame readings); as /v1/localize's attitude."""
+
+    name: Literal["ATTITUDE"] = Field(description="[roll, pitch, yaw] degrees, Tait-Bryan ZYX from NED to the body")
+    shape: list[int] = _shape(ROWS, {"const": 3}, description="[N, 3], N as in fields")
+    data: list[float | None] | list[list[float | None]] | None = Field(
+        None, description="row-major, flat or as [N][3] rows; null rows: none (absent with binary data)"
+    )
+
+
+class V2AttitudeQuaternionTensor(V2Tensor):
+    """Optional, instead of ATTITUDE: the same rotation as quaternions; as /v1/localize's attitude_q."""
+
+    name: Literal["ATTITUDE_Q"] = Field(description="[w, x, y, z] (MAVLink's ATTITUDE_QUATERNION)")
+    shape: list[int] = _shape(ROWS, {"const": 4}, description="[N, 4], N as in fields")
+    data: list[float | None] | list[list[float | None]] | None = Field(
+        None, description="row-major, flat or as [N][4] rows; null rows: none (absent with binary data)"
+    )
+
+
+class V2AttitudeStdTensor(V2Tensor):
+    """Optional, with ATTITUDE or ATTITUDE_Q: the attitude's error (EFILN_ATTITUDE_STD_DEG without it)."""
+
+    name: Literal["ATTITUDE_STD"] = Field(description="[roll, pitch, yaw] std, degrees, >= 0")
+    shape: list[int] = _shape(ROWS, {"const": 3}, description="[N, 3] (one per row) or [1, 3] (one for all)")
+    data: list[float] | list[Vector] | None = Field(None, description="row-major numbers (absent with binary data)")
+
+
 V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags", "valid"]
 
 
@@ -124,10 +154,10 @@ class V2Parameters(BaseModel):
 
 
 def _fields_then_depth(schema: dict[str, Any]) -> None:
-    """inputs' order in the schema: item 0 is the fields tensor, item 1 (optional) the z tensor; and the
+    """inputs' order in the schema: item 0 is the fields tensor, then (optional) the others; and the
     parameter z_std only with the z tensor (no parameters, none stating z_std, or inputs holding z)."""
     inputs = schema["properties"]["inputs"]
-    inputs["prefixItems"] = list(inputs["items"]["anyOf"])
+    inputs["prefixItems"] = list(inputs["items"]["anyOf"])[:1]
     no_z_std = {"anyOf": [{"type": "null"}, {"properties": {"z_std": {"type": "null"}}}]}
     with_z = {"contains": {"properties": {"name": {"const": "z"}}, "required": ["name"]}}
     schema["anyOf"] = [{"properties": {"parameters": no_z_std}}, {"properties": {"inputs": with_z}}]
@@ -137,8 +167,12 @@ class V2InferRequest(BaseModel):
     model_config = ConfigDict(json_schema_extra=_fields_then_depth)
     id: str | None = None
     parameters: V2Parameters | None = None
-    inputs: list[V2InputTensor | V2DepthTensor] = Field(
-        min_length=1, max_length=2, description="fields first, then optionally z"
+    inputs: list[
+        V2InputTensor | V2DepthTensor | V2AttitudeTensor | V2AttitudeQuaternionTensor | V2AttitudeStdTensor
+    ] = Field(
+        min_length=1,
+        max_length=4,
+        description="fields first, then optionally z, ATTITUDE or ATTITUDE_Q, and ATTITUDE_STD (each once)",
     )
     outputs: list[V2RequestedOutput] | None = None
 

@@ -60,9 +60,15 @@ async def test_v2_input_name_and_datatype_are_enums_in_the_schema(client):
     document = (await client.get("/openapi.json")).json()
     body = document["paths"]["/v2/models/{name}/infer"]["post"]["requestBody"]["content"]["application/json"]
     inputs = body["schema"]["properties"]["inputs"]
-    tensor, depth = inputs["prefixItems"]  # fields first, then optionally z
-    assert {t["properties"]["name"]["const"] for t in inputs["items"]["anyOf"]} == {"fields", "z"}
-    assert tensor["properties"]["name"]["const"] == "fields" and depth["properties"]["name"]["const"] == "z"
+    (tensor,) = inputs["prefixItems"]  # fields first, then optionally the others
+    by_name = {t["properties"]["name"]["const"]: t for t in inputs["items"]["anyOf"]}
+    assert set(by_name) == {"fields", "z", "ATTITUDE", "ATTITUDE_Q", "ATTITUDE_STD"}
+    assert tensor["properties"]["name"]["const"] == "fields"
+    depth = by_name["z"]
+    assert [by_name[n]["properties"]["shape"]["prefixItems"][1] for n in ("ATTITUDE", "ATTITUDE_Q")] == [
+        {"const": 3},
+        {"const": 4},
+    ]
     assert depth["properties"]["shape"]["maxItems"] == 1
     assert tensor["properties"]["datatype"]["enum"] == ["FP32", "FP64"]
     shape = tensor["properties"]["shape"]

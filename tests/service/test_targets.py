@@ -260,11 +260,13 @@ def test_a_fixs_covariance_reuses_the_amortized_heads_crb_shape_and_computes_the
         np.testing.assert_allclose(reused, fresh, rtol=1e-9, atol=1e-12 * np.abs(fresh).max())
     np.testing.assert_array_equal(fix_covariance(localizer, fixes.positions, fixes.std, 0.05, crb_shape=shape)[::7],
                                   fresh[::7])  # fmt: skip
-    # with a floor or a depth the shape is not the head's: computed afresh
-    depth = np.full(len(readings), 0.5)
+    # with a depth the solver gives no shape of the head's (the head declines): computed afresh with it
+    z, depth = fixes.positions[:, 2].copy(), np.full(len(readings), 0.5)
+    aided = localizer.localize(readings, True, 0.05, z=z, z_std=0.5)
+    assert aided.crb_shape is None or not np.isfinite(aided.crb_shape).all(axis=(1, 2)).any()
     np.testing.assert_array_equal(
-        fix_covariance(localizer, fixes.positions, fixes.std, 0.05, 0.0, depth, fixes.crb_shape),
-        fix_covariance(localizer, fixes.positions, fixes.std, 0.05, 0.0, depth),
+        fix_covariance(localizer, aided.positions, aided.std, 0.05, 0.0, depth, aided.crb_shape),
+        fix_covariance(localizer, aided.positions, aided.std, 0.05, 0.0, depth),
     )
 
 

@@ -32,7 +32,14 @@ def test_health_and_metadata(service):
     assert not client.is_model_ready("nope")
     meta = client.get_model_metadata("efiln")
     assert meta["versions"] == ["2", "1"]
-    assert meta["inputs"] == [{"name": "fields", "datatype": "FP64", "shape": [-1, 3]}]
+    assert meta["inputs"][0] == {"name": "fields", "datatype": "FP64", "shape": [-1, 3]}
+    # the rest are optional, and say so
+    assert [(t["name"], t["shape"], t["optional"]) for t in meta["inputs"][1:]] == [
+        ("z", [-1], True),
+        ("ATTITUDE", [-1, 3], True),
+        ("ATTITUDE_Q", [-1, 4], True),
+        ("ATTITUDE_STD", [-1, 3], True),
+    ]
     assert {o["name"] for o in meta["outputs"]} == {"positions", "std", "residual", "in_domain", "flags", "valid"}
 
 
