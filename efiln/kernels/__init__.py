@@ -13,7 +13,7 @@ slow and meant to be read; tests/core/test_kernels.py holds the two alike.
 - flags: each answer's flags as bits.
 """
 
-from efiln.kernels.algebra import cholesky, diagonal, inverse3, solve_symmetric, solve_symmetric_reference
+from efiln.kernels.algebra import capped, cholesky, diagonal, inverse3, solve_symmetric, solve_symmetric_reference
 from efiln.kernels.flags import (
     AZIMUTH_SHARE,
     BELOW_FLOOR_MULTIPLE,
@@ -38,6 +38,7 @@ __all__ = [
     "RESIDUAL_NOISE_MULTIPLE",
     "UNOBSERVABLE_STD_PER_NOISE",
     "Weights",
+    "capped",
     "cholesky",
     "diagonal",
     "flag_codes",

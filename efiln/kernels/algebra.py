@@ -64,3 +64,15 @@ def solve_symmetric_reference(a: np.ndarray, v: np.ndarray) -> np.ndarray:
         return np.linalg.solve(a, v)
     except np.linalg.LinAlgError:
         return np.full(3, np.nan)
+
+
+def capped(cov: np.ndarray, limit: float, least: float = 0.0) -> np.ndarray:
+    """Covariances (3, 3, N) with their eigenvalues clipped to [least, limit] (variances): the same axes."""
+    rows = np.moveaxis(cov, -1, 0)
+    rows = 0.5 * (rows + np.swapaxes(rows, 1, 2))
+    good = np.isfinite(rows).all(axis=(1, 2))
+    out = np.broadcast_to(np.eye(3) * limit, rows.shape).copy()
+    if good.any():
+        w, v = np.linalg.eigh(rows[good])
+        out[good] = (v * np.clip(w, least, limit)[:, None, :]) @ np.swapaxes(v, 1, 2)
+    return np.moveaxis(out, 0, -1)

@@ -12,16 +12,19 @@ from __future__ import annotations
 import numpy as np
 
 from efiln.attitude import Attitude
-from efiln.kernels import FLAG_NOISE, diagonal, flag_codes, inverse3
+from efiln.kernels import FLAG_NOISE, capped, diagonal, flag_codes, inverse3
+from efiln.kernels.posterior import posterior_rows
 from efiln.physics import Domain, Layout, field_stacked
 from efiln.solver.fixes import AMORTIZED, DEFAULT_VALID_MAX_STD, FLAG_SETS, NETWORK, ROOT, SAMPLED, Fixes, merged, valid
-from efiln.solver.readings import ReadingsError, check_readings, measured_depth, relative_miss, squared
+from efiln.solver.readings import ReadingsError, check_readings, depth_rows, measured_depth, relative_miss, squared
 from efiln.solver.search import RootSearch
 from efiln.uncertainty import (
     CHI2_GATE,
     CHI2_GATE_DEPTH,
     MIN_EFFECTIVE_SAMPLES,
     MIN_EFFECTIVE_SAMPLES_FALLBACK,
+    POSTERIOR_SAMPLES,
+    PROPOSAL_SCALE,
     RELATIVE_GUARD,
     Depth,
     chi_square,
@@ -31,6 +34,7 @@ from efiln.uncertainty import (
     posterior_samples,
     posterior_summary,
     sigma,
+    standard_samples,
 )
 
 IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
@@ -129,10 +133,10 @@ class Localizer:
         """The body-frame rows by _body, the others as without an attitude (the head included)."""
         body = attitude.stated
         rows, others = np.flatnonzero(body), np.flatnonzero(~body)
-        part = self._body(readings[rows], refine, noise, noise_floor, _rows(depth, rows), attitude.rows(rows))
+        part = self._body(readings[rows], refine, noise, noise_floor, depth_rows(depth, rows), attitude.rows(rows))
         if others.size == 0:
             return part
-        rest_depth = _rows(depth, others)
+        rest_depth = depth_rows(depth, others)
         if head is not None and noise > 0 and head.covers(noise, noise_floor, rest_depth is not None):
             rest = self._amortized(readings[others], noise)
         else:
@@ -303,7 +307,7 @@ class Localizer:
             (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, True),
             (None, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, False),
         )
-        for centre, centre_cov, min_ess, capped in attempts:
+        for centre, centre_cov, min_ess, cap in attempts:
             least = 0.0
             if not pending.any():
                 break
@@ -314,12 +318,12 @@ class Localizer:
                 if precision is not None:
                     weights = diagonal(precision[:, :, rows])
                 centre[:, rows] = self.search.inside(m[:, rows], weights)
-                capped, least = True, FLOORED_SPREAD_SHARE
+                cap, least = True, FLOORED_SPREAD_SHARE
             if centre_cov is None:
                 centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth, precision)
-            if capped:
+            if cap:
                 side = np.min(hi - lo) / max(scale, 1e-300)
-                centre_cov = _capped(centre_cov, (CAPPED_SPREAD_SHARE * side) ** 2, (least * side) ** 2)
+                centre_cov = capped(centre_cov, (CAPPED_SPREAD_SHARE * side) ** 2, (least * side) ** 2)
             spread = scale * np.sqrt(diagonal(centre_cov))
             near = np.all((centre >= lo - NEAR_SPREADS * spread) & (centre <= hi + NEAR_SPREADS * spread), axis=0)
             rows = np.flatnonzero(pending & near & np.all(spread < MAX_SPREAD_SHARE * (hi - lo), axis=0))
@@ -346,18 +350,25 @@ class Localizer:
         an attitude error) by its best-weighted sample if that does, so the
         answer still lies where the reading could come from.
         """
-        cand, w = posterior_samples(
-            self.layout, self.domain, m, centre, cov, noise, self.floor, noise_floor=noise_floor, depth=depth,
-            precision=precision,
-        )  # fmt: skip
-        median, post_std, ess = posterior_summary(cand, w)
+        if precision is None:
+            cand, w = posterior_samples(
+                self.layout, self.domain, m, centre, cov, noise, self.floor, noise_floor=noise_floor, depth=depth
+            )
+            median, post_std, ess = posterior_summary(cand, w)
+            best = cand[:, np.arange(m.shape[1]), np.argmax(w, axis=1)]
+        else:  # the compiled twin of the two calls above, with a precision (efiln.kernels.posterior)
+            z = standard_samples(POSTERIOR_SAMPLES)
+            rows_depth = None if depth is None else (depth.z, depth.std)
+            median, post_std, ess, best = posterior_rows(
+                self.layout, self.domain, m, centre, cov, precision, z, PROPOSAL_SCALE, rows_depth
+            )
         # A row without a depth has an infinite std here: its gate is the field's alone.
         gate = CHI2_GATE if depth is None else np.where(np.isfinite(depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
         sampled = np.all(np.isfinite(median), axis=0) & (ess >= min_ess)
         good = sampled & (chi_square(self.layout, median, m, noise, self.floor, noise_floor, depth, precision) <= gate)
         bent = np.flatnonzero(sampled & ~good)
         if bent.size:
-            best = cand[:, bent, np.argmax(w[bent], axis=1)]
+            best = best[:, bent]
             part = None if depth is None else depth.rows(bent)
             part_precision = None if precision is None else precision[:, :, bent]
             fits = chi_square(self.layout, best, m[:, bent], noise, self.floor, noise_floor, part, part_precision)
@@ -375,23 +386,3 @@ class Localizer:
             return fisher_covariance(self.layout, p, 0.0, self.floor)
         information = None if depth is None else depth.information
         return fisher_covariance(self.layout, p, noise, self.floor, noise_floor, information)
-
-
-def _rows(depth: Depth | None, rows: np.ndarray) -> Depth | None:
-    """The depths of some rows; None where none of them has one."""
-    if depth is None:
-        return None
-    part = depth.rows(rows)
-    return part if np.isfinite(part.z).any() else None
-
-
-def _capped(cov: np.ndarray, limit: float, least: float = 0.0) -> np.ndarray:
-    """Covariances (3, 3, N) with their eigenvalues clipped to [least, limit] (variances): the same axes."""
-    rows = np.moveaxis(cov, -1, 0)
-    rows = 0.5 * (rows + np.swapaxes(rows, 1, 2))
-    good = np.isfinite(rows).all(axis=(1, 2))
-    out = np.broadcast_to(np.eye(3) * limit, rows.shape).copy()
-    if good.any():
-        w, v = np.linalg.eigh(rows[good])
-        out[good] = (v * np.clip(w, least, limit)[:, None, :]) @ np.swapaxes(v, 1, 2)
-    return np.moveaxis(out, 0, -1)

@@ -54,3 +54,11 @@ def relative_miss(e: np.ndarray, m: np.ndarray) -> np.ndarray:
     """|e - m| / |m| per column of (3, N) fields; inf where not finite."""
     miss = np.sqrt(squared(e - m) / squared(m))
     return np.where(np.isfinite(miss), miss, np.inf)
+
+
+def depth_rows(depth: Depth | None, rows: np.ndarray) -> Depth | None:
+    """The depths of some rows; None where none of them has one."""
+    if depth is None:
+        return None
+    part = depth.rows(rows)
+    return part if np.isfinite(part.z).any() else None

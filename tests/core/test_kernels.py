@@ -346,3 +346,41 @@ def test_a_row_without_a_depth_is_stepped_as_a_plain_one(spread):
     assert not np.array_equal(p[:, 200:], plain[0][:, 200:])
     cost = aided.cost(e, p, m)
     np.testing.assert_allclose(cost[:200], (relative_miss(e, m) ** 2)[:200], rtol=1e-12, atol=1e-300)
+
+
+def test_the_compiled_posterior_is_the_readable_one():
+    """efiln.kernels.posterior (body-frame readings' fast path) against uncertainty's numpy sampler."""
+    from efiln import physics, uncertainty
+    from efiln.attitude import Attitude
+    from efiln.kernels import inverse3
+    from efiln.kernels.posterior import posterior_rows
+
+    layout, domain = physics.paper_layout(), physics.Domain()
+    rng = np.random.default_rng(12)
+    truth = domain.sample(300, rng)
+    att = np.column_stack([rng.uniform(-15, 15, 300), rng.uniform(-15, 15, 300), rng.uniform(-180, 180, 300)])
+    body = Attitude.from_degrees(att, [0.5, 0.5, 3.0], heading_deg=30.0)
+    sensor = np.einsum("nji,nj->ni", body.rotation(), physics.field(layout, truth)) * (
+        1 + 0.05 * rng.standard_normal((300, 3))
+    )
+    precision = inverse3(np.moveaxis(body.noise_covariance(sensor, 0.05), 0, -1))
+    m = body.to_layout(sensor).T
+    cov = uncertainty.fisher_covariance(layout, truth.T, 0.05) * 4
+    depth = uncertainty.Depth(truth[:, 2] + 0.05 * rng.standard_normal(300), np.full(300, 0.05))
+    for rows_depth in (None, depth):
+        cand, w = uncertainty.posterior_samples(
+            layout, domain, m, truth.T, cov, 0.05, depth=rows_depth, precision=precision
+        )
+        median, std, ess = uncertainty.posterior_summary(cand, w)
+        z = uncertainty.standard_samples(uncertainty.POSTERIOR_SAMPLES)
+        fast = posterior_rows(
+            layout, domain, m, truth.T, cov, precision, z, uncertainty.PROPOSAL_SCALE,
+            None if rows_depth is None else (rows_depth.z, rows_depth.std),
+        )  # fmt: skip
+        ok = np.isfinite(ess)
+        assert ok.mean() > 0.95
+        assert np.allclose(fast[0][:, ok], median[:, ok], atol=1e-9)
+        assert np.allclose(fast[1][:, ok], std[:, ok], atol=1e-9)
+        assert np.allclose(fast[2][ok], ess[ok], rtol=1e-9)
+        best = cand[:, np.arange(300), np.argmax(w, axis=1)]
+        assert np.allclose(fast[3][:, ok], best[:, ok], atol=1e-12)
