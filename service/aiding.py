@@ -3,11 +3,11 @@
 POST /v1/targets/{id}/aiding (routes/aiding.py) posts samples {t, attitude | attitude_q, attitude_std?,
 depth | z, depth_std | z_std?}; `decode` checks them all before anything is stored (a 422 names the first
 sample refused) and `store_samples` writes them in one transaction: an Euler attitude as its quaternion, a
-quaternion normalized, a depth as the local z of the site of the body's model (the default model's when it
-names none), an unstated std as NULL (the setting's default where the sample is used). A later sample at
-the same t replaces the earlier one, whole. The target keeps its samples for the track's reorder window
-and the aiding reach (aiding_max_gap_s) behind its newest: a reading the filter may still take in order
-finds the aiding of its time.
+quaternion normalized, a depth as the local z at the default model's site (a sample names no model), an
+unstated std as NULL (the setting's default where the sample is used). A later sample at the same t
+replaces the earlier one, whole. The target keeps its samples for the track's reorder window and the
+aiding reach (aiding_max_gap_s) behind its newest: a reading the filter may still take in order finds the
+aiding of its time.
 
 `lookup` (ingest's, for body-frame readings with no attitude or depth of their own) treats the attitude
 and the depth as two series: a sample with only one of them takes part in that one alone, and breaks
@@ -36,7 +36,7 @@ from efiln.service.store import SAMPLE_COLUMNS, Sample, Store
 from efiln.solver import DEFAULT_Z_STD
 
 SAMPLE_KEYS = frozenset({"t", "attitude", "attitude_q", "attitude_std", "z", "z_std", "depth", "depth_std"})
-BODY_KEYS = {"samples", "model"}
+BODY_KEYS = {"samples"}
 NAN3, NAN4 = (math.nan,) * 3, (math.nan,) * 4
 assert SAMPLE_COLUMNS == ("t", "qw", "qx", "qy", "qz", "roll_std", "pitch_std", "yaw_std", "z", "z_std")
 
@@ -93,8 +93,7 @@ def decode(raw: bytes, settings: Settings) -> Samples:
         raise ApiError(422, "'samples' must be a non-empty list of sample objects")
     if len(items) > settings.max_rows:
         raise ApiError(413, f"{len(items)} rows in 'samples' is over the limit of {settings.max_rows}")
-    selector = body.optional_model(payload)
-    site = settings.site_for(settings.default_model if selector is None else selector.partition("@")[0])
+    site = settings.site_for(settings.default_model)
     t, z, z_std = np.empty(len(items)), np.empty(len(items)), np.empty(len(items))
     q, std, euler = np.full((len(items), 4), np.nan), np.empty((len(items), 3)), np.full((len(items), 3), np.nan)
     for i, item in enumerate(items):

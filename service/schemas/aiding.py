@@ -9,7 +9,6 @@ from pydantic import BaseModel, ConfigDict, Field
 from pydantic.config import JsonDict
 
 from efiln.service.schemas.openapi import MAX_ROWS, NEEDS_SITE, depth_aiding
-from efiln.service.schemas.v1 import ModelSelector
 
 Angles = Annotated[list[float], Field(min_length=3, max_length=3)]
 AngleStd = Annotated[float, Field(ge=0)]
@@ -62,7 +61,6 @@ class AidingRequest(BaseModel):
         description="any order; a later sample at a stored t replaces that one, whole",
         json_schema_extra=MAX_ROWS,
     )
-    model: ModelSelector = Field(None, description="the model whose site turns a depth into z (the default's)")
 
 
 class AidingResponse(BaseModel):

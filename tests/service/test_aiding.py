@@ -163,7 +163,7 @@ async def test_a_bad_body_is_refused_and_a_large_one_is_stored_as_a_small_one(ma
         ({"samples": []}, 422),
         ({"samples": {"t": 1}}, 422),
         ({"samples": [{"t": 1, "z": 1}], "extra": 1}, 422),
-        ({"samples": [{"t": 1, "z": 1}], "model": 3}, 422),
+        ({"samples": [{"t": 1, "z": 1}], "model": "efiln"}, 422),
         ({"samples": [{"t": float(i), "z": 1.0} for i in range(4)]}, 413),
     ]:
         r = await client.post(path(), json=body)
