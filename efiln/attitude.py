@@ -190,12 +190,29 @@ class Attitude:
         sensor frame, turned into the layout's, plus J S J^T for the attitude
         error, J = d(R m) / d[roll, pitch, yaw].
         """
+        return NoiseParts.of(self, readings).covariance(level, noise_floor)
+
+
+@dataclass(frozen=True)
+class NoiseParts:
+    """A body-frame batch's noise covariance in parts, for any level and floor: channels (N, 3, 3), the
+    channels' relative noise turned into the layout frame per unit level; turned (N, 3, 3), J S J^T, the
+    attitude error's. A floor is the same in every frame: floor^2 I."""
+
+    channels: np.ndarray
+    turned: np.ndarray
+
+    @classmethod
+    def of(cls, attitude: Attitude, readings: np.ndarray) -> NoiseParts:
         m = np.asarray(readings, dtype=np.float64)
         guard = RELATIVE_GUARD * np.sqrt(np.einsum("ni,ni->n", m, m))[:, None]
-        channel = (level * np.maximum(np.abs(m), guard)) ** 2 + noise_floor * noise_floor
-        r = self.rotation()
-        cov = np.einsum("nij,nj,nkj->nik", r, channel, r)
-        ln = layout_from_ned(self.heading_deg)
-        body = np.einsum("ij,nj->ni", self.mount, m)
-        jac = np.einsum("ij,anjk,nk->nia", ln, euler_derivatives(self.radians), body)  # (N, 3, 3 angles)
-        return cov + np.einsum("nia,na,nja->nij", jac, self.std * self.std, jac)
+        r = attitude.rotation()
+        channels = np.einsum("nij,nj,nkj->nik", r, np.maximum(np.abs(m), guard) ** 2, r)
+        body = np.einsum("ij,nj->ni", attitude.mount, m)
+        ln = layout_from_ned(attitude.heading_deg)
+        jac = np.einsum("ij,anjk,nk->nia", ln, euler_derivatives(attitude.radians), body)  # (N, 3, 3 angles)
+        return cls(channels, np.einsum("nia,na,nja->nij", jac, attitude.std * attitude.std, jac))
+
+    def covariance(self, level: float, noise_floor: float = 0.0) -> np.ndarray:
+        """The covariance (N, 3, 3) at a relative level and an absolute floor (V/m)."""
+        return level * level * self.channels + noise_floor * noise_floor * np.eye(3) + self.turned

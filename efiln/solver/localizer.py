@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from efiln.attitude import Attitude
+from efiln.attitude import Attitude, NoiseParts
 from efiln.kernels import FLAG_NOISE, capped, diagonal, flag_codes, inverse3
 from efiln.kernels.posterior import posterior_rows
 from efiln.physics import Domain, Layout, field_stacked
@@ -158,7 +158,8 @@ class Localizer:
         if not (noise > 0 or noise_floor > 0 or (attitude.std > 0).any()):
             return self._localize(m.T, refine, 0.0, 0.0, depth)
         guard = _EYE * (BODY_GUARD * BODY_GUARD * squared(m))
-        noise_cov = np.moveaxis(attitude.noise_covariance(readings, noise, noise_floor), 0, -1) + guard
+        parts = NoiseParts.of(attitude, readings)
+        noise_cov = np.moveaxis(parts.covariance(noise, noise_floor), 0, -1) + guard
         precision = inverse3(noise_cov)
         guess = np.ascontiguousarray(self.predictor.predict(m.T).T)
         if not refine:
@@ -171,7 +172,7 @@ class Localizer:
             p, converged, e, jac = self.search.aided(m, guess, noise, noise_floor, depth, weights)
         information = None if depth is None else depth.information
         cov = covariance_from_precision(jac, precision, information)
-        flag_noise = np.moveaxis(attitude.noise_covariance(readings, FLAG_NOISE, noise_floor), 0, -1) + guard
+        flag_noise = np.moveaxis(parts.covariance(FLAG_NOISE, noise_floor), 0, -1) + guard
         flag_cov = covariance_from_precision(jac, inverse3(flag_noise), information) / (FLAG_NOISE * FLAG_NOISE)
         std = np.sqrt(diagonal(cov))
         paths = [NETWORK if not refine else ROOT] * m.shape[1]
@@ -182,8 +183,7 @@ class Localizer:
                 paths[row] = SAMPLED
         else:
             residual = relative_miss(e, m)
-        turned = np.moveaxis(attitude.noise_covariance(readings, 0.0), 0, -1)  # the attitude error's part alone
-        share = np.sqrt(np.einsum("iin->n", turned) / squared(m))
+        share = np.sqrt(np.einsum("nii->n", parts.turned) / squared(m))  # the attitude error's share of |m|
         fixes = self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths, share)
         fixes.crb_shape = np.moveaxis(cov, -1, 0).copy()
         return fixes
