@@ -27,8 +27,9 @@ def sensor_readings(points: np.ndarray, degrees: np.ndarray, heading_deg: float 
     return out
 
 
-async def test_exact_attitude_answers_the_truth_and_euler_and_quaternion_agree(make_client):
-    client = await make_client(**SITE)
+@pytest.mark.parametrize("threads", [False, True])
+async def test_exact_attitude_answers_the_truth_and_euler_and_quaternion_agree(make_client, threads):
+    client = await make_client(**SITE, **({"inline_bytes": 0, "inline_rows": 0} if threads else {}))
     truth = DOMAIN.sample(60, np.random.default_rng(1))
     degrees = attitudes(60)
     fields = sensor_readings(truth, degrees).tolist()
@@ -141,8 +142,10 @@ def ingest_batch(t, truth, degrees, noise=0.0, **extra):
     return {"readings": readings, "noise": noise, **extra}
 
 
-async def test_ingest_with_attitude_per_reading_stores_the_truth(make_client):
-    client = await make_client(**SITE)
+@pytest.mark.parametrize("threads", [False, True])
+async def test_ingest_with_attitude_per_reading_stores_the_truth(make_client, threads):
+    """On the event loop, and in worker threads (a body over ingest_inline_bytes) alike."""
+    client = await make_client(**SITE, **({"ingest_inline_bytes": 0, "inline_bytes": 0} if threads else {}))
     truth = DOMAIN.sample(12, np.random.default_rng(5))
     degrees = attitudes(12, seed=5)
     degrees[::4] = np.nan  # some layout-frame readings among them
@@ -244,3 +247,53 @@ async def test_v2_bad_attitude_inputs_are_400(client, inputs, message):
     fields = v2_tensor("fields", physics.field(LAYOUT, np.array([[60.0, 40.0, 80.0]])), 3)
     r = await client.post("/v2/models/efiln/infer", json={"inputs": [fields, *inputs]})
     assert r.status_code == 400 and message in r.json()["error"], r.text
+
+
+async def test_body_frame_readings_take_the_targets_aiding_and_none_in_reach_is_refused(make_client):
+    """A hovering vehicle: its aiding posted, its readings only t, field and "frame": "body"."""
+    client = await make_client(**SITE)
+    truth = DOMAIN.sample(1, np.random.default_rng(8))
+    one = np.array([[4.0, -6.0, 75.0]])
+    t0 = 1_765_600_000.0
+    samples = [{"t": t0 + dt, "attitude": one[0].tolist(), "attitude_std": 0, "z": float(truth[0, 2])} for dt in (0, 1)]
+    r = await client.post("/v1/targets/hover/aiding", json={"samples": samples})
+    assert r.status_code == 201, r.text
+    field = sensor_readings(truth, one)[0].tolist()
+    readings = [{"t": t0 + dt, "field": field, "frame": "body"} for dt in (0.25, 0.5, 1.4)]
+    r = await client.post("/v1/targets/hover/fixes", json={"readings": readings, "noise": 0})
+    assert r.status_code == 201, r.text
+    np.testing.assert_allclose([f["position"] for f in r.json()["fixes"]], np.repeat(truth, 3, axis=0), atol=1e-6)
+    # beyond the aiding's reach (0.5 s past the newest sample by default): refused, nothing stored
+    late = [{"t": t0 + 1.45, "field": field, "frame": "body"}, {"t": t0 + 2.0, "field": field, "frame": "body"}]
+    r = await client.post("/v1/targets/hover/fixes", json={"readings": late, "noise": 0})
+    assert r.status_code == 422 and "'readings' item 1" in r.json()["detail"], r.text
+    track = (await client.get("/v1/targets/hover/track")).json()
+    assert max(f["t"] for f in track["fixes"]) == t0 + 1.4
+    # a target with no aiding at all
+    r = await client.post("/v1/targets/unaided/fixes", json={"readings": readings[:1]})
+    assert r.status_code == 422 and "'readings' item 0" in r.json()["detail"], r.text
+    assert (await client.get("/v1/targets/unaided/latest")).status_code == 404
+
+
+async def test_noisy_body_frame_readings_are_filtered_on_their_fixes(make_client):
+    """5 % noise and an attitude error: the raw fixes carry the attitude error in their covariance, and the
+    filter (which takes a body-frame fix, not its reading) answers finite fixes near the truth."""
+    client = await make_client(**SITE)
+    rng = np.random.default_rng(9)
+    t = 1_765_600_000.0 + np.arange(20) * 0.1
+    truth = np.tile([[60.0, 40.0, 70.0]], (20, 1))
+    degrees = attitudes(20, seed=9)
+    fields = physics.add_noise(sensor_readings(truth, degrees), 0.05, rng)
+    readings = [
+        {"t": float(ti), "field": f, "attitude": a, "attitude_std": [0.5, 0.5, 3]}
+        for ti, f, a in zip(t, fields.tolist(), degrees.tolist(), strict=True)
+    ]
+    r = await client.post("/v1/targets/noisy/fixes", json={"readings": readings, "noise": 0.05})
+    assert r.status_code == 201, r.text
+    raw, filtered = r.json()["fixes"], r.json()["filtered"]
+    for fix in raw:
+        cov = np.array(fix["cov"])
+        np.testing.assert_allclose(np.sqrt(np.diag(cov)), fix["std"], rtol=1e-9)
+        assert np.linalg.eigvalsh(cov).min() > 0
+    last = np.array(filtered[-1]["position"])
+    assert np.isfinite(last).all() and np.abs(last - truth[0]).max() < 3 * max(filtered[-1]["std"]) + 1.0
