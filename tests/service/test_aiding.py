@@ -11,7 +11,7 @@ import pytest
 from efiln.attitude import euler_quaternion
 from efiln.service import aiding
 from efiln.service.settings import Settings
-from efiln.service.store import Store
+from efiln.service.store import Store, StoreUnavailable
 
 pytestmark = pytest.mark.anyio
 SITE = "10,20,30"  # the origin 30 m below the surface: a depth d is z = 30 - d
@@ -227,3 +227,14 @@ async def test_a_target_keeps_the_reorder_window_and_the_reach_behind_its_newest
     assert (await client.post(path(), json={"samples": [{"t": 11.0, "z": 0.0}]})).status_code == 201
     assert [s["t"] for s in await stored(client)] == [8.5, 9.0, 9.5, 10.0, 11.0]
     assert len(await stored(client, "other")) == 1
+
+
+async def test_a_store_out_of_reach_is_a_503_and_the_lookup_says_so(make_client):
+    down = "postgresql+psycopg://postgres@127.0.0.1:1/test"
+    client = await make_client(database_url=down)
+    r = await client.post(path(), json={"samples": [{"t": 1.0, "z": -1.0}]})
+    assert r.status_code == 503 and r.headers["retry-after"] == "5" and "unavailable" in r.json()["detail"]
+    r = await client.get(path())
+    assert r.status_code == 503 and r.headers["retry-after"] == "5"
+    with pytest.raises(StoreUnavailable):
+        await aiding.lookup(Store(down), "auv-1", np.array([1.0]), Settings())
