@@ -51,12 +51,14 @@ def attitude_for(settings: Settings, model: str, stated: Stated | None) -> Attit
 
 def _numbers(rows: list, width: int, label: Label, what: str) -> np.ndarray:
     """rows, each a list of `width` numbers, as (n, width) float64; a 422 naming the first that is not
-    (label(i) names row i)."""
-    for i, row in enumerate(rows):
-        if type(row) is not list or len(row) != width or not set(map(type, row)) <= NUMBER_TYPES:
-            raise ApiError(422, f"{label(i)} must be {what}")
+    (label(i) names row i). Judged whole first, row by row only to name the one refused."""
+    flat = list(chain.from_iterable(rows)) if set(map(type, rows)) == {list} else None
+    if flat is None or set(map(len, rows)) != {width} or not set(map(type, flat)) <= NUMBER_TYPES:
+        for i, row in enumerate(rows):
+            if type(row) is not list or len(row) != width or not set(map(type, row)) <= NUMBER_TYPES:
+                raise ApiError(422, f"{label(i)} must be {what}")
     try:
-        array = np.array(list(chain.from_iterable(rows)), dtype=np.float64).reshape(-1, width)
+        array = np.array(flat, dtype=np.float64).reshape(-1, width)
     except OverflowError:
         raise ApiError(422, f"{label(0)}: an integer beyond float64") from None
     finite = np.isfinite(array).all(axis=1)
@@ -147,7 +149,7 @@ def reading_attitudes(readings: list[dict], keys: set[str]) -> Stated | None:
     if READING_KEYS.isdisjoint(keys):
         return None
     n = len(readings)
-    degrees, std, body = np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.zeros(n, dtype=bool)
+    degrees = np.full((n, 3), np.nan)
     for key in KEYS:
         rows = [i for i, r in enumerate(readings) if r.get(key) is not None]
         if rows:
@@ -162,18 +164,40 @@ def reading_attitudes(readings: list[dict], keys: set[str]) -> Stated | None:
                 )
             degrees[rows] = values
     own = ~np.isnan(degrees).any(axis=1)
-    for i, reading in enumerate(readings):
-        frame = reading.get("frame")
-        if frame is not None and frame not in FRAMES:
-            raise ApiError(422, f"'readings' item {i}: 'frame' must be 'layout' or 'body', not {frame!r}")
-        if frame == "layout" and own[i]:
-            raise ApiError(422, f"'readings' item {i}: a reading with an attitude is body-frame, not 'layout'")
-        body[i] = own[i] or frame == "body"
-        if reading.get("attitude_std") is not None:
-            if not body[i]:
-                raise ApiError(422, f"'readings' item {i}: 'attitude_std' needs an attitude or \"frame\": \"body\"")
-            std[i] = _std_row(reading["attitude_std"], f"'readings' item {i} 'attitude_std'")
-    return Stated(degrees, std, body)
+    frames = [r.get("frame") for r in readings]
+    if not set(frames) <= {None, *FRAMES}:
+        i = next(i for i, f in enumerate(frames) if f not in (None, *FRAMES))
+        raise ApiError(422, f"'readings' item {i}: 'frame' must be 'layout' or 'body', not {frames[i]!r}")
+    layout = np.array([f == "layout" for f in frames])
+    if (layout & own).any():
+        i = int(np.argmax(layout & own))
+        raise ApiError(422, f"'readings' item {i}: a reading with an attitude is body-frame, not 'layout'")
+    body = own | np.array([f == "body" for f in frames])
+    return Stated(degrees, _reading_stds(readings, body), body)
+
+
+def _reading_stds(readings: list[dict], body: np.ndarray) -> np.ndarray:
+    """Each reading's own attitude_std (n, 3) degrees, NaN where it states none; only body-frame ones may."""
+    std = np.full((len(readings), 3), np.nan)
+    rows = [i for i, r in enumerate(readings) if r.get("attitude_std") is not None]
+    if not rows:
+        return std
+    if not body[rows].all():
+        i = rows[int(np.argmin(body[rows]))]
+        raise ApiError(422, f"'readings' item {i}: 'attitude_std' needs an attitude or \"frame\": \"body\"")
+    one = [i for i in rows if type(readings[i]["attitude_std"]) in NUMBER_TYPES]  # a number for all three
+    each = [i for i in rows if type(readings[i]["attitude_std"]) not in NUMBER_TYPES]
+    what = "a number or [roll, pitch, yaw], degrees"
+    if one:
+        std[one] = _numbers(
+            [[readings[i]["attitude_std"] for i in one]], len(one), _item_label(one, "attitude_std"), what
+        ).T
+    if each:
+        std[each] = _numbers([readings[i]["attitude_std"] for i in each], 3, _item_label(each, "attitude_std"), what)
+    negative = (std[rows] < 0).any(axis=1)
+    if negative.any():
+        raise ApiError(422, f"'readings' item {rows[int(np.argmax(negative))]} 'attitude_std' must be >= 0 (degrees)")
+    return std
 
 
 def tensor_attitude(attitude: np.ndarray | None, q: np.ndarray | None, std: np.ndarray | None, count: int) -> Stated:
