@@ -82,3 +82,17 @@ def test_a_checkout_runs_its_own_service_and_training(tmp_path):
     overlay = other.prepare()
     assert (overlay / "efiln" / "service").resolve() == root / "service"
     assert (overlay / "bench").resolve() == ROOT / "bench"
+
+
+def test_the_attitude_bench_runs_in_process(tmp_path):
+    """`bench attitude` on a handful of readings: the bound, the solver's rows, the bound's cache, the speeds."""
+    cache = tmp_path / "bound.npz"
+    args = ("attitude", "--points", "2", "--sanity-points", "0", "--batch", "50", "--bound-cache", str(cache))
+    first = bench(*args)
+    assert first.returncode == 0, first.stderr
+    assert "Bayes bound MAE" in first.stdout and "attitude std stated MAE" in first.stdout and cache.is_file()
+    again = bench(*args)
+    assert again.returncode == 0, again.stderr
+    bound = [line for line in first.stdout.splitlines() if "Bayes bound MAE" in line]
+    assert bound == [line for line in again.stdout.splitlines() if "Bayes bound MAE" in line]
+    assert "refined, attitude stated" in again.stdout
