@@ -196,9 +196,6 @@ def section_http(url: str, localizer: Localizer, batch: int, args, tmp: Path, rn
     for _ in range(args.rounds):
         for name, script in scripts.items():
             runs[name].append(wrk(f"{url}/v1/localize", args.duration, args.connections, script)["rps"] * batch)
-    ratios = [
-        a / b for a, b in zip(runs["attitude stated, 5 % noise"], runs["refine off (the network alone)"], strict=True)
-    ]
     print(
         f"3. HTTP /v1/localize batch {batch:,}, one uvicorn worker (wrk -t2 -c{args.connections} -d{args.duration}s x "
         f"{args.rounds} rounds; the answers' MAE {axes(mae)} m)"
