@@ -1,9 +1,11 @@
-"""The bridge's MAVLink output: GPS_INPUT (what ArduSub's GPS_TYPE=14 takes) and VISION_POSITION_ESTIMATE."""
+"""The bridge's MAVLink link: GPS_INPUT (what ArduSub's GPS_TYPE=14 takes) and VISION_POSITION_ESTIMATE out, and
+with --aiding the autopilot's messages in (clients/aiding.py reads them)."""
 
 from __future__ import annotations
 
 import math
 import os
+import threading
 from typing import Any
 
 import numpy as np
@@ -15,6 +17,7 @@ NO_FIX_DOP = 65535.0  # hdop/vdop with no fix
 MAV_SYSTEM, MAV_COMPONENT = 1, 220  # the vehicle's system id; MAV_COMP_ID_GPS
 GPS_EPOCH = 315964800  # 1980-01-06 in Unix seconds
 GPS_LEAP_SECONDS = 18  # GPS time runs ahead of UTC by this since 2017
+DRAIN_MAX = 256  # messages read at one go, so a flooded link never holds the lock for long
 ATTITUDE_VARIANCE = math.pi**2  # rad^2: the bridge knows no attitude; VISION_POSITION_ESTIMATE says so
 
 
@@ -103,6 +106,7 @@ class MavlinkOut(Link):
         mavutil.set_dialect("ardupilotmega")
         super().__init__(endpoint)
         self.mavutil = mavutil
+        self.lock = threading.Lock()  # with --aiding a second thread sends and reads on the same connection
 
     def _open(self) -> Any:
         return self.mavutil.mavlink_connection(
@@ -120,4 +124,19 @@ class MavlinkOut(Link):
             pass
 
     def send(self, name: str, fields: dict[str, Any]) -> None:
-        self.deliver((name, fields))
+        with self.lock:
+            self.deliver((name, fields))
+
+    def receive(self, types: list[str]) -> list[Any]:
+        """The messages of those types that have arrived (none while the link is down), without waiting."""
+        with self.lock:
+            return self.attempt(lambda: self._drain(types)) or []
+
+    def _drain(self, types: list[str]) -> list[Any]:
+        messages: list[Any] = []
+        while len(messages) < DRAIN_MAX:
+            message = self.conn.recv_match(type=types, blocking=False)
+            if message is None:
+                break
+            messages.append(message)
+        return messages

@@ -6,11 +6,13 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 
 log = logging.getLogger("efiln.bridge")
+T = TypeVar("T")
 
 RECONNECT_S = 1.0  # an output that failed is tried again after this long
 SATELLITES = 10  # reported with a fix: ArduPilot's EKF wants at least 6 before it trusts a GPS
@@ -55,21 +57,27 @@ class Link:
 
     def deliver(self, payload: Any) -> None:
         """Send `payload`, or drop it while the receiver cannot be reached."""
+        self.attempt(lambda: self._write(payload))
+
+    def attempt(self, action: Callable[[], T]) -> T | None:
+        """`action()` on the open connection (opened first if need be); None while it cannot be reached."""
         try:
             if self.conn is None:
                 if time.monotonic() < self.retry_at:
-                    return
+                    return None
                 self.conn = self._open()
-            self._write(payload)
+            result = action()
             if self.failing:
                 log.info("%s to %s: sending again", self.kind, self.endpoint)
                 self.failing = False
+            return result
         except self.failures as exc:
             if not self.failing:
                 log.warning("%s to %s failed (%s); retrying every %g s", self.kind, self.endpoint, exc, RECONNECT_S)
                 self.failing = True
             self.close()
             self.retry_at = time.monotonic() + RECONNECT_S
+            return None
 
     def close(self) -> None:
         if self.conn is not None:

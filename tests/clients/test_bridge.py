@@ -36,6 +36,16 @@ def report(url: str, target: str = "auv", n: int = 1) -> float:
     return now
 
 
+def report_until_fixed(url: str, receiver: "Receiver", timeout: float = 10.0) -> None:
+    """The vehicle reports every tick until the bridge sends a fix: a loaded machine can take longer than
+    STALE_S to start the bridge, so readings sent before it started may be stale by its first poll."""
+    since, deadline = time.monotonic(), time.monotonic() + timeout
+    while not any(m.fix_type == 3 for _, m in receiver.gps(since)):
+        assert time.monotonic() < deadline, f"no fix sent within {timeout} s"
+        report(url)
+        time.sleep(1 / RATE)
+
+
 class Receiver:
     """Collects every MAVLink message and NMEA sentence, each with its arrival time."""
 
@@ -114,7 +124,7 @@ def test_gps_input_at_the_rate_with_the_fix_geo_going_stale_and_back(models_dir,
         report(url, n=3)
         proc = start_bridge(url, receiver, "--vision")
         try:
-            receiver.wait_for(lambda m: m.fix_type == 3, timeout=5)
+            report_until_fixed(url, receiver)
             for _ in range(6):  # the vehicle reports for a while
                 time.sleep(0.25)
                 last_t = report(url)
