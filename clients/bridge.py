@@ -18,6 +18,10 @@ fix changed (the messages are clients/mavlink.py's and clients/nmea.py's):
 - NMEA `GGA`, `RMC` and `RATLL`, checksummed, quality 0 / status V / lost
   when not usable.
 
+With `aiding` it also reads the autopilot's attitude and depth on the same
+MAVLink connection and posts them as the target's aiding (clients/aiding.py),
+so a sensor driver may post body-frame readings with only `t` and `field`.
+
 It never stops for the service: unreachable, restarting, answering errors or
 not knowing the target, it keeps sending "no fix" once the last fix ages
 out, and picks up again when the service answers. It logs once per change
@@ -35,6 +39,7 @@ from typing import Any
 
 import httpx
 
+from efiln.clients.aiding import Aiding, AidingOptions, from_cli
 from efiln.clients.mavlink import MavlinkOut, gps_input, vision_position
 from efiln.clients.nmea import NmeaOut, nmea_sentences
 
@@ -163,21 +168,27 @@ def run(
     mavlink: str | None = None,
     vision: bool = False,
     nmea: str | None = None,
+    aiding: AidingOptions | None = None,
     stop: threading.Event | None = None,
 ) -> None:
-    """Poll and send at `rate` Hz until `stop` is set."""
+    """Poll and send at `rate` Hz until `stop` is set; with `aiding`, post the autopilot's attitude and depth."""
     if not rate > 0 or not stale_s > 0:
         raise ValueError("--rate and --stale-s must be positive")
     if mavlink is None and nmea is None:
         raise ValueError("nothing to send to: give --mavlink and/or --nmea")
+    if aiding is not None and mavlink is None:
+        raise ValueError("--aiding reads the autopilot on --mavlink: give --mavlink")
     stop = stop or threading.Event()
     period = 1.0 / rate
     poller = Poller(url, target, key, timeout=max(0.05, 0.5 * period))
     outputs = Outputs(mavlink, vision, nmea)
+    aider = Aiding(outputs.mav, url, target, key, aiding) if aiding is not None and outputs.mav is not None else None
     shown = ""
     log.info("bridge: %s target %s at %g Hz -> %s", url, target, rate, ", ".join(filter(None, (mavlink, nmea))))
     tick = time.monotonic()
     try:
+        if aider is not None:
+            aider.start()
         while not stop.is_set():
             latest = poller.poll()
             now = time.time()
@@ -189,6 +200,8 @@ def run(
                 tick = time.monotonic()
             stop.wait(max(0.0, tick - time.monotonic()))
     finally:
+        if aider is not None:
+            aider.close()
         poller.close()
         outputs.close()
         log.info("bridge stopped")
@@ -200,4 +213,5 @@ def run_until_signalled(**kwargs) -> None:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    run(stop=stop, **kwargs)
+    aiding = from_cli(kwargs)  # the aiding options, out of the bridge's own
+    run(stop=stop, aiding=aiding, **kwargs)
