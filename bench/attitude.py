@@ -20,11 +20,14 @@ the stated attitude is the true one plus N(0, std^2), std 0.5 / 0.5 / 3 degrees.
    with a 3-degree heading error alone. --draws-check N: the bound on the
    first N readings at K = 32, 64, 128.
 2. Readings/s in process, batch --batch, cases interleaved: the network
-   alone (refine off), refined with the attitude stated, and refined
-   layout-frame readings at 5 % noise (no attitude).
+   alone (refine off) on the body-frame readings and on layout-frame ones,
+   refined with the attitude's std stated and ignored, and refined
+   layout-frame readings at 5 % noise (no attitude). Run with
+   OPENBLAS_NUM_THREADS=1 (the network's products are not spread over busy cores).
 3. --http: `efiln serve` with the site heading, wrk posting /v1/localize batch
-   --batch with attitude and attitude_std at 5 % noise, beside the same body
-   with refine off (the network alone), round after round.
+   --batch with attitude and attitude_std at 5 % noise, beside two network-alone
+   baselines (refine off): layout-frame fields, and the same body-frame body;
+   round after round.
 4. --spiral: the paper's spiral at 1.5 m/s, 10 Hz, flown with body-frame
    readings (yaw along the track, roll and pitch swaying within +-15
    degrees): each batch of 100 posts its aiding samples {t, attitude,
