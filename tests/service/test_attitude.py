@@ -297,3 +297,60 @@ async def test_noisy_body_frame_readings_are_filtered_on_their_fixes(make_client
         assert np.linalg.eigvalsh(cov).min() > 0
     last = np.array(filtered[-1]["position"])
     assert np.isfinite(last).all() and np.abs(last - truth[0]).max() < 3 * max(filtered[-1]["std"]) + 1.0
+
+
+async def test_v2_binary_attitude_with_nan_rows(make_client):
+    """The binary tensor extension: ATTITUDE as FP32 little-endian bytes, NaN rows layout-frame readings."""
+    import orjson
+
+    client = await make_client(**SITE)
+    truth = DOMAIN.sample(6, np.random.default_rng(10))
+    degrees = attitudes(6, seed=10).astype(np.float32).astype(np.float64)  # exactly what FP32 carries
+    degrees[[1, 4]] = np.nan
+    fields = sensor_readings(truth, degrees)
+    tensors = [("fields", "FP64", fields, [6, 3]), ("ATTITUDE", "FP32", degrees.astype("<f4"), [6, 3])]
+    tail = b"".join(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes() for _, _, a, _ in tensors)
+    inputs = [
+        {"name": n, "datatype": d, "shape": s, "parameters": {"binary_data_size": a.nbytes}} for n, d, a, s in tensors
+    ]
+    header = orjson.dumps(
+        {"inputs": inputs + [v2_tensor("ATTITUDE_STD", [[0.0, 0.0, 0.0]], 3)], "outputs": [{"name": "positions"}]}
+    )
+    r = await client.post(
+        "/v2/models/efiln/infer",
+        content=header + tail,
+        headers={"Inference-Header-Content-Length": str(len(header)), "content-type": "application/octet-stream"},
+    )
+    assert r.status_code == 200, r.text
+    np.testing.assert_allclose(np.reshape(r.json()["outputs"][0]["data"], (-1, 3)), truth, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("setting", "value", "message"),
+    [
+        ("sensor_mount", "1,2", "sensor_mount"),
+        ("sensor_mount", "0,0,north", "sensor_mount"),
+        ("sensor_mount", "5", "sensor_mount"),  # a mount is three angles, not one for all
+        ("attitude_std_deg", "0.5,-1,2", ">= 0"),
+        ("attitude_std_deg", "nan", "attitude_std_deg"),
+        ("aiding_max_gap_s", "-1", "aiding_max_gap_s"),
+    ],
+)
+def test_a_bad_attitude_setting_stops_the_start_with_the_reason(monkeypatch, setting, value, message):
+    from pydantic import ValidationError
+
+    from efiln.service.settings import Settings
+
+    monkeypatch.setenv(f"EFILN_{setting.upper()}", value)
+    with pytest.raises(ValidationError, match=message):
+        Settings()
+
+
+def test_the_attitude_settings_parsed():
+    from efiln.service.settings import Settings
+
+    settings = Settings(sensor_mount="180, 0, 90", attitude_std_deg="1.5")
+    assert settings.mount_deg == (180.0, 0.0, 90.0) and settings.attitude_std == (1.5, 1.5, 1.5)
+    defaults = Settings()
+    assert defaults.mount_deg == (0.0, 0.0, 0.0) and defaults.attitude_std == (0.5, 0.5, 2.0)
+    assert defaults.aiding_max_gap_s == 0.5
