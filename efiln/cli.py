@@ -99,13 +99,27 @@ def add_evaluate(sub) -> None:
     p.add_argument(
         "--noise-floor", type=float, default=0.0, help="the sensor's absolute noise floor in V/m (default 0)"
     )
+    p.add_argument(
+        "--attitude-std",
+        default=None,
+        help="add the body-frame section: the stated attitude's error std, 'roll,pitch,yaw' degrees or one number "
+        "(e.g. 0.5,0.5,3)",
+    )
+    p.add_argument("--site-heading", type=float, default=30.0, help="the body-frame section's site heading, degrees")
 
 
 def run_evaluate(args) -> None:
     need("train", "matplotlib")
     from efiln.training.evaluate import evaluate
 
-    evaluate(args.bundle, points=args.points, seed=args.seed, noise_floor=args.noise_floor)
+    evaluate(
+        args.bundle,
+        points=args.points,
+        seed=args.seed,
+        noise_floor=args.noise_floor,
+        attitude_std=args.attitude_std,
+        site_heading=args.site_heading,
+    )
     print(open(f"{args.bundle}/report.md").read())
 
 
@@ -225,12 +239,23 @@ def add_bridge(sub) -> None:
     )
     p.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
     p.add_argument("--target", required=True, help="target id")
-    p.add_argument("--key", help="API key, when reads need one")
+    p.add_argument("--key", help="API key, when reads need one (and for --aiding's posts, when writes do)")
     p.add_argument("--rate", type=float, default=4.0, help="polls and messages per second (default 4)")
     p.add_argument("--stale-s", type=float, default=2.0, help="a fix older than this is sent as no fix (default 2)")
     p.add_argument("--mavlink", help="pymavlink connection: udpout:HOST:PORT, tcp:HOST:PORT or a serial device")
     p.add_argument("--vision", action="store_true", help="also VISION_POSITION_ESTIMATE (local NED, covariance)")
     p.add_argument("--nmea", help="udp:HOST:PORT or tcp:HOST:PORT for GGA, RMC and RATLL")
+    a = p.add_argument_group("aiding", "the autopilot's attitude and depth, read on --mavlink, posted as the target's")
+    a.add_argument("--aiding", action="store_true", help="post ATTITUDE and depth as the target's aiding")
+    a.add_argument("--aiding-rate", type=float, default=10.0, help="Hz asked of the autopilot for them (default 10)")
+    a.add_argument(
+        "--attitude-message", choices=["ATTITUDE", "ATTITUDE_QUATERNION"], default="ATTITUDE", help="default ATTITUDE"
+    )
+    a.add_argument("--attitude-std", help="AHRS error, deg: roll,pitch,yaw or one number (default: the service's)")
+    a.add_argument("--water-density", type=float, help="kg/m^3: depth from SCALED_PRESSURE2 instead of VFR_HUD.alt")
+    a.add_argument("--surface-pressure", type=float, default=1013.25, help="hPa, for --water-density (default 1013.25)")
+    a.add_argument("--depth-std", type=float, help="m (default: the service's)")
+    a.add_argument("--no-aiding-depth", action="store_true", help="attitude only (a depth needs a site on the service)")
 
 
 def run_bridge(args) -> None:

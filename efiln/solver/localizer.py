@@ -49,8 +49,9 @@ MAX_SPREAD_SHARE = 0.5
 CAPPED_SPREAD_SHARE = 0.2
 FLOORED_SPREAD_SHARE = 0.02  # and the last try's, from the domain's best fit, no thinner than this share
 # A body-frame reading's noise covariance is kept this far (relative to |m|) from singular: an attitude
-# error alone (a noise-free reading) has a rank-deficient one.
-BODY_GUARD = 1e-9
+# error alone (a noise-free reading) has a rank-deficient one, which the 3x3 inverses cannot take much
+# closer (1e-6 left some rows' std NaN). Far below any sensor's noise.
+BODY_GUARD = 1e-4
 _EYE = np.eye(3)[:, :, None]
 
 

@@ -162,3 +162,14 @@ def test_a_batch_with_some_depths_flags_none_of_the_others(localizer):
     z[1::2] = np.nan
     fixes = localizer.localize(readings, noise=0.05, z=z, z_std=0.05)
     assert all("inconsistent-reading" not in f for f in fixes.flags[1::2])
+
+
+def test_an_attitude_error_alone_has_an_answer(localizer):
+    """Noise-free readings with an uncertain attitude (the bridge's default): every row answered, the error
+    bar the attitude's."""
+    truth, att, readings = sensor_readings(localizer, 500, seed=9)
+    fixes = localizer.localize(
+        readings, noise=0.0, attitude=Attitude.from_degrees(att, [0.5, 0.5, 2.0], heading_deg=30.0)
+    )
+    assert fixes.answerable.all() and np.isfinite(fixes.std).all()
+    assert ((np.abs(fixes.positions - truth) <= 3 * fixes.std).mean(axis=0) > 0.95).all()
