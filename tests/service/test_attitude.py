@@ -65,16 +65,18 @@ async def test_one_row_for_all_is_the_aligned_list_and_null_rows_are_layout_fram
     np.testing.assert_allclose(r.json()["positions"], truth, atol=1e-6, rtol=0)
 
 
-@pytest.mark.xfail(reason="core: noise 0 with attitude_std > 0 leaves some root rows' std NaN", strict=False)
 async def test_a_noise_free_reading_with_an_attitude_error_is_answered(make_client):
-    """The default attitude_std with the default noise (0): every row answered, near the truth."""
+    """The default attitude_std with the default noise (0): every row answered, the truth within its error bar
+    (which is the attitude error's alone)."""
     client = await make_client(**SITE)
     truth = DOMAIN.sample(8, np.random.default_rng(2))
     one = [5.0, -8.0, 120.0]
     fields = sensor_readings(truth, np.tile(one, (8, 1))).tolist()
     r = await client.post("/v1/localize", json={"fields": fields, "attitude": one})
     assert r.status_code == 200, r.text
-    np.testing.assert_allclose(r.json()["positions"], truth, atol=1e-3, rtol=0)
+    std = np.array(r.json()["std"])
+    assert (std > 0).all()
+    assert (np.abs(np.array(r.json()["positions"]) - truth) <= 5 * std).all()
 
 
 async def test_the_mount_and_the_default_std_are_settings(make_client):
