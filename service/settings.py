@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import ConfigDict, Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from efiln.attitude import Attitude
+from efiln.attitude import Attitude, quaternion_euler
 from efiln.geo import Site
 from efiln.solver import DEFAULT_VALID_MAX_STD
 from efiln.tracking import FilterParams
@@ -219,10 +219,24 @@ class Settings(BaseSettings):
         """attitude_std_deg parsed: the default [roll, pitch, yaw] std, degrees."""
         return self._attitude_std
 
-    def attitude_for(self, model: str, degrees: np.ndarray, std_deg: np.ndarray | None = None) -> Attitude:
-        """The attitude of a batch for a model name: (N, 3) [roll, pitch, yaw] degrees (NaN rows: layout-frame
-        readings), their std in degrees ((N, 3) or (3,), NaN where none is stated: the default), the mount
-        and the model's site heading (0 without a site). Raises efiln.attitude.AttitudeError."""
+    def attitude_for(
+        self,
+        model: str,
+        degrees: np.ndarray | None = None,
+        std_deg: np.ndarray | None = None,
+        quaternions: np.ndarray | None = None,
+    ) -> Attitude:
+        """The attitude of a batch for a model name: (N, 3) [roll, pitch, yaw] degrees, or (N, 4) quaternions
+        [w, x, y, z] (NaN rows either way: layout-frame readings), their std in degrees ((N, 3) or (3,), NaN
+        where none is stated: the default), the mount and the model's site heading (0 without a site).
+        Raises efiln.attitude.AttitudeError."""
+        if quaternions is not None:
+            q = np.asarray(quaternions, dtype=np.float64).reshape(-1, 4)
+            rows = ~np.isnan(q).any(axis=1)
+            degrees = np.full((len(q), 3), np.nan)
+            degrees[rows] = np.degrees(quaternion_euler(q[rows]))
+        if degrees is None:
+            raise TypeError("attitude_for needs degrees or quaternions")
         std = np.broadcast_to(
             np.asarray(self._attitude_std if std_deg is None else std_deg, dtype=np.float64), (len(degrees), 3)
         )

@@ -356,3 +356,12 @@ def test_the_attitude_settings_parsed():
     defaults = Settings()
     assert defaults.mount_deg == (0.0, 0.0, 0.0) and defaults.attitude_std == (0.5, 0.5, 2.0)
     assert defaults.aiding_max_gap_s == 0.5
+    # the helper the routes share: degrees or quaternions, NaN rows layout-frame, the site's heading
+    sited = Settings(**SITE)
+    degrees = np.array([[5.0, -8.0, 120.0], [np.nan] * 3])
+    q = euler_quaternion(np.radians(np.nan_to_num(degrees)))
+    q[1] = np.nan
+    euler, quaternion = sited.attitude_for("efiln", degrees), sited.attitude_for("efiln", quaternions=q)
+    assert euler.heading_deg == quaternion.heading_deg == 30.0 and euler.stated.tolist() == [True, False]
+    np.testing.assert_allclose(quaternion.rotation()[0], euler.rotation()[0], atol=1e-12)
+    np.testing.assert_allclose(np.degrees(euler.std), [[0.5, 0.5, 2.0]] * 2)
