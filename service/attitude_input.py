@@ -96,14 +96,27 @@ def _aligned(value, key: str, count: int) -> np.ndarray:
     return out
 
 
-def _std_row(value, label: str) -> np.ndarray:
-    """One std: a number for all three angles or [roll, pitch, yaw], degrees, finite and >= 0 (null: NaN)."""
-    if value is None:
-        return np.full(3, np.nan)
-    row = [value] * 3 if type(value) in NUMBER_TYPES else value
-    std = _numbers([row], 3, lambda _: label, "a number or [roll, pitch, yaw], degrees")[0]
-    if (std < 0).any():
-        raise ApiError(422, f"{label} must be >= 0 (degrees)")
+STD = "a number or [roll, pitch, yaw], degrees"
+
+
+def _stds(values: list, label: Label) -> np.ndarray:
+    """Stds, each a number for all three angles, [roll, pitch, yaw] degrees, or null (NaN: the default), as
+    (n, 3); each finite and >= 0. Numbers and lists each judged at once (label(i) names value i)."""
+    std = np.full((len(values), 3), np.nan)
+    one = [i for i, v in enumerate(values) if type(v) in NUMBER_TYPES]
+    each = [i for i, v in enumerate(values) if v is not None and type(v) not in NUMBER_TYPES]
+    if one:
+        try:
+            std[one] = _numbers([[values[i] for i in one]], len(one), lambda _: label(one[0]), STD).T
+        except ApiError:  # an integer beyond float64: the one that is, named
+            for i in one:
+                _numbers([[values[i]]], 1, _fixed(label(i)), STD)
+            raise
+    if each:
+        std[each] = _numbers([values[i] for i in each], 3, lambda i: label(each[i]), STD)
+    negative = (std < 0).any(axis=1)
+    if negative.any():
+        raise ApiError(422, f"{label(int(np.argmax(negative)))} must be >= 0 (degrees)")
     return std
 
 
@@ -115,12 +128,10 @@ def _std(value, count: int) -> np.ndarray:
         or type(value) in NUMBER_TYPES
         or (isinstance(value, list) and len(value) == 3 and all(type(v) in NUMBER_TYPES for v in value))
     ):
-        return np.tile(_std_row(value, "'attitude_std'"), (count, 1))
+        return np.repeat(_stds([value], lambda _: "'attitude_std'"), count, axis=0)
     if not isinstance(value, list) or len(value) != count:
-        raise ApiError(
-            422, f"'attitude_std' must be a number, [roll, pitch, yaw], or a list of {count} of them (degrees)"
-        )
-    return np.array([_std_row(v, f"'attitude_std' row {i}") for i, v in enumerate(value)]).reshape(count, 3)
+        raise ApiError(422, f"'attitude_std' must be {STD}, or a list of {count} of them (one per reading)")
+    return _stds(value, lambda i: f"'attitude_std' row {i}")
 
 
 def request_attitude(payload: dict, count: int) -> Stated | None:
@@ -137,6 +148,10 @@ def request_attitude(payload: dict, count: int) -> Stated | None:
     rows = _aligned(payload[key], key, count)
     degrees = rows if key == "attitude" else _euler(rows, lambda i: f"'attitude_q' row {i}")
     return Stated(degrees, _std(payload.get("attitude_std"), count))
+
+
+def _fixed(text: str) -> Label:
+    return lambda _: text
 
 
 def _item_label(rows: list[int], key: str) -> Label:
@@ -178,26 +193,12 @@ def reading_attitudes(readings: list[dict], keys: set[str]) -> Stated | None:
 
 def _reading_stds(readings: list[dict], body: np.ndarray) -> np.ndarray:
     """Each reading's own attitude_std (n, 3) degrees, NaN where it states none; only body-frame ones may."""
-    std = np.full((len(readings), 3), np.nan)
-    rows = [i for i, r in enumerate(readings) if r.get("attitude_std") is not None]
-    if not rows:
-        return std
-    if not body[rows].all():
-        i = rows[int(np.argmin(body[rows]))]
+    values = [r.get("attitude_std") for r in readings]
+    stated = np.array([v is not None for v in values])
+    if (stated & ~body).any():
+        i = int(np.argmax(stated & ~body))
         raise ApiError(422, f"'readings' item {i}: 'attitude_std' needs an attitude or \"frame\": \"body\"")
-    one = [i for i in rows if type(readings[i]["attitude_std"]) in NUMBER_TYPES]  # a number for all three
-    each = [i for i in rows if type(readings[i]["attitude_std"]) not in NUMBER_TYPES]
-    what = "a number or [roll, pitch, yaw], degrees"
-    if one:
-        std[one] = _numbers(
-            [[readings[i]["attitude_std"] for i in one]], len(one), _item_label(one, "attitude_std"), what
-        ).T
-    if each:
-        std[each] = _numbers([readings[i]["attitude_std"] for i in each], 3, _item_label(each, "attitude_std"), what)
-    negative = (std[rows] < 0).any(axis=1)
-    if negative.any():
-        raise ApiError(422, f"'readings' item {rows[int(np.argmax(negative))]} 'attitude_std' must be >= 0 (degrees)")
-    return std
+    return _stds(values, lambda i: f"'readings' item {i} 'attitude_std'")
 
 
 def tensor_attitude(attitude: np.ndarray | None, q: np.ndarray | None, std: np.ndarray | None, count: int) -> Stated:
