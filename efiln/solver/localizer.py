@@ -38,21 +38,17 @@ from efiln.uncertainty import (
 )
 
 IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
-# The posterior is sampled only for rows whose centre lies within this many
-# spreads of the domain and whose spread is below this share of its sides.
+# The posterior is sampled only for rows whose centre lies within this many spreads of the domain and
+# whose spread is below this share of its sides.
 NEAR_SPREADS = 3
 MAX_SPREAD_SHARE = 0.5
-# Rows whose posterior is wider than that (an azimuth the reading barely fixes, widened further by an
-# attitude error) are tried last from the network's guess with the proposal's axes capped at this
-# share of the domain's shortest side: a thin sample, but a median inside the domain that explains
-# the reading beats a root far outside it.
+# Wider rows (an azimuth barely fixed, an attitude error) are tried last with the proposal's axes capped
+# at this share of the shortest side: a median inside that explains the reading beats a far root.
 CAPPED_SPREAD_SHARE = 0.2
 FLOORED_SPREAD_SHARE = 0.02  # and the last try's, from the domain's best fit, no thinner than this share
-# A body-frame reading's noise covariance is kept this far (relative to |m|) from singular: an attitude
-# error alone (a noise-free reading) has a rank-deficient one, which the 3x3 inverses cannot take much
-# closer (1e-6 left some rows' std NaN). Far below any sensor's noise.
-BODY_GUARD = 1e-4
-_EYE = np.eye(3)[:, :, None]
+# A body-frame reading's noise kept this far (relative to |m|) from singular: an attitude error alone
+# keeps the field's magnitude, a shell much thinner than this the sampler cannot follow. Below any sensor.
+BODY_GUARD = 3e-3
 
 
 class Localizer:
@@ -131,7 +127,7 @@ class Localizer:
             return self._localize(readings, refine, float(noise), float(noise_floor), depth)
 
     def _with_attitude(self, readings, refine, noise, noise_floor, depth, attitude: Attitude, head) -> Fixes:
-        """The body-frame rows by _body, the others as without an attitude (the head included)."""
+        """The body-frame rows by _body, the others as without an attitude."""
         body = attitude.stated
         rows, others = np.flatnonzero(body), np.flatnonzero(~body)
         part = self._body(readings[rows], refine, noise, noise_floor, depth_rows(depth, rows), attitude.rows(rows))
@@ -158,7 +154,7 @@ class Localizer:
         m = np.ascontiguousarray(attitude.to_layout(readings).T)
         if not (noise > 0 or noise_floor > 0 or (attitude.std > 0).any()):
             return self._localize(m.T, refine, 0.0, 0.0, depth)
-        guard = _EYE * (BODY_GUARD * BODY_GUARD * squared(m))
+        guard = np.eye(3)[:, :, None] * (BODY_GUARD * BODY_GUARD * squared(m))
         parts = NoiseParts.of(attitude, readings)
         noise_cov = np.moveaxis(parts.covariance(noise, noise_floor), 0, -1) + guard
         precision = inverse3(noise_cov)
@@ -322,6 +318,7 @@ class Localizer:
                 cap, least = True, FLOORED_SPREAD_SHARE
             if centre_cov is None:
                 centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth, precision)
+            wide = scale * np.sqrt(diagonal(centre_cov))  # the Cramer-Rao spread there, before any cap
             if cap:
                 side = np.min(hi - lo) / max(scale, 1e-300)
                 centre_cov = capped(centre_cov, (CAPPED_SPREAD_SHARE * side) ** 2, (least * side) ** 2)
@@ -336,10 +333,24 @@ class Localizer:
             median, post_std, good = self._sampled(
                 m[:, rows], centre[:, rows], cov_rows, noise, noise_floor, rows_depth, rows_precision, min_ess
             )
+            if cap:  # a capped proposal sees no wider than itself: the spread is at least the bound's,
+                # up to a uniform spread over the domain
+                post_std = np.maximum(post_std, np.minimum(wide[:, rows], (hi - lo) / np.sqrt(12.0)))
+            post_std = self._unseen(
+                median, post_std, spread[:, rows], scale, noise, noise_floor, rows_depth, rows_precision
+            )
             p[:, rows[good]] = median[:, good]
             std[:, rows[good]] = post_std[:, good]
             pending[rows[good]] = False
         return p, std, ~pending
+
+    def _unseen(self, answer, post_std, proposal, scale, noise, noise_floor, depth, precision):
+        """The spread (3, n): where the Cramer-Rao spread at the answer exceeds the proposal's, widened, the
+        sample saw part of a wider posterior (a twin, a bent ridge): the bound's there, up to a uniform one."""
+        lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
+        at = scale * np.sqrt(diagonal(self._covariance_at(answer, scale, noise, noise_floor, depth, precision)))
+        unseen = at > PROPOSAL_SCALE * proposal
+        return np.where(unseen, np.maximum(post_std, np.minimum(at, (hi - lo) / np.sqrt(12.0))), post_std)
 
     def _sampled(self, m, centre, cov, noise, noise_floor, depth, precision, min_ess):
         """One proposal's answers (3, n), their spread (3, n), and which rows it answers (n,).
