@@ -7,14 +7,18 @@ worker thread, a hop that costs more than a small localization. POST
 
 from __future__ import annotations
 
+import re
+from contextlib import contextmanager
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
+from starlette.concurrency import run_in_threadpool
 
+from efiln.service import ingest, tracks
 from efiln.service.body import ApiError
 from efiln.service.registry import Registry, Served, UnknownModel
 from efiln.service.settings import Settings
-from efiln.service.store import Store
+from efiln.service.store import Store, StoreUnavailable, UnknownTarget
 
 
 async def get_registry(request: Request) -> Registry:
@@ -70,3 +74,30 @@ ResolverDep = Annotated[ModelResolver, Depends(get_resolver)]
 # The model a path names: /models/{name}/... (its default version) or /models/{name}/versions/{version}/...
 ModelByName = Annotated[Served, Depends(model_by_name)]
 ModelByVersion = Annotated[Served, Depends(model_by_version)]
+
+
+# A target's id, as every target route takes it.
+TARGET_ID, TARGET_ID_RULE = re.compile(r"^[A-Za-z0-9._:-]{1,128}$"), "letters, digits and . _ : -"
+TargetId = Annotated[str, Path(pattern=TARGET_ID.pattern, description=TARGET_ID_RULE)]
+RETRY_AFTER_S = "5"  # s: a store fault's answer asks for a retry after this
+
+
+@contextmanager
+def store_faults():
+    """The store's and the track's faults as answers: an unreachable store is a 503, never a 500."""
+    try:
+        yield
+    except StoreUnavailable as exc:
+        raise ApiError(503, f"the store is unavailable: {exc}", {"Retry-After": RETRY_AFTER_S}) from None
+    except ingest.Contended as exc:
+        raise ApiError(503, str(exc), {"Retry-After": RETRY_AFTER_S}) from None
+    except UnknownTarget as exc:
+        raise ApiError(404, str(exc)) from None
+    except tracks.Unanswerable as exc:
+        raise ApiError(422, str(exc)) from None
+
+
+async def in_store(work, *args):
+    """Run a store call off the event loop, its faults as answers."""
+    with store_faults():
+        return await run_in_threadpool(work, *args)

@@ -142,6 +142,19 @@ def test_the_store_is_a_repository():
     assert not bad, bad
 
 
+def test_no_route_imports_another():
+    """Routes are thin, one file per resource: what two share lives in deps.py (or below), not in a route."""
+    routes = {n: p for n, p in modules().items() if n.startswith("efiln.service.routes.")}
+    assert routes, "no route modules found"
+    bad = [
+        f"{name} imports {target}"
+        for name, path in routes.items()
+        for target in imported(path)
+        if target.startswith("efiln.service.routes.") and not target.startswith(name)
+    ]
+    assert not bad, bad
+
+
 def test_a_module_is_one_job():
     long = {name: n for name, path in modules().items() if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES}
     assert not long, f"modules over {MAX_MODULE_LINES} lines: {long}"

@@ -11,8 +11,7 @@ from starlette.concurrency import run_in_threadpool
 from efiln.service import aiding, pipeline
 from efiln.service.auth import READ_KEY, require_write_key
 from efiln.service.body import answer
-from efiln.service.deps import SettingsDep, StoreDep
-from efiln.service.routes.targets import TargetId, in_store, store_faults
+from efiln.service.deps import SettingsDep, StoreDep, TargetId, in_store, store_faults
 from efiln.service.schemas import ERRORS, STORE_ERRORS, VALIDATION_ERROR, request_body
 from efiln.service.schemas.aiding import AidingList, AidingRequest, AidingResponse
 

@@ -9,19 +9,26 @@ the target list are kept on the target's row, tracks are read by cursor.
 from __future__ import annotations
 
 import asyncio
-import re
 import time
 import weakref
-from contextlib import contextmanager
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, Query, Request, Response
-from starlette.concurrency import run_in_threadpool
+from fastapi import APIRouter, Query, Request, Response
 
 from efiln.service import body, ingest, tracks
 from efiln.service.auth import READ_KEY, require_write_key
 from efiln.service.body import ApiError, answer
-from efiln.service.deps import ModelResolver, RegistryDep, SettingsDep, StoreDep
+from efiln.service.deps import (
+    TARGET_ID,
+    TARGET_ID_RULE,
+    ModelResolver,
+    RegistryDep,
+    SettingsDep,
+    StoreDep,
+    TargetId,
+    in_store,
+    store_faults,
+)
 from efiln.service.fixes import answers
 from efiln.service.registry import Registry, UnknownModel
 from efiln.service.schemas import (
@@ -35,13 +42,10 @@ from efiln.service.schemas import (
     Track,
     request_body,
 )
-from efiln.service.store import StoreUnavailable, UnknownTarget
 from efiln.solver import Localizer
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
-TARGET_ID, TARGET_ID_RULE = re.compile(r"^[A-Za-z0-9._:-]{1,128}$"), "letters, digits and . _ : -"
-TargetId = Annotated[str, Path(pattern=TARGET_ID.pattern, description=TARGET_ID_RULE)]
 # The path parameter as FastAPI writes it for the routes that declare TargetId (ingest, a PlainRoute,
 # declares none).
 TARGET_ID_PARAMETER = {
@@ -56,7 +60,6 @@ TrackKind = Annotated[
     Literal["raw", "filtered", "smoothed"],
     Query(description="raw fixes, the filtered track, or the filtered track smoothed (RTS) over the window"),
 ]
-RETRY_AFTER_S = "5"
 
 
 def localizers(registry: Registry):
@@ -72,27 +75,6 @@ def localizers(registry: Registry):
         return None
 
     return localizer_for
-
-
-@contextmanager
-def store_faults():
-    """The store's and the track's faults as answers: an unreachable store is a 503, never a 500."""
-    try:
-        yield
-    except StoreUnavailable as exc:
-        raise ApiError(503, f"the store is unavailable: {exc}", {"Retry-After": RETRY_AFTER_S}) from None
-    except ingest.Contended as exc:
-        raise ApiError(503, str(exc), {"Retry-After": RETRY_AFTER_S}) from None
-    except UnknownTarget as exc:
-        raise ApiError(404, str(exc)) from None
-    except tracks.Unanswerable as exc:
-        raise ApiError(422, str(exc)) from None
-
-
-async def in_store(work, *args):
-    """Run a store call off the event loop, its faults as answers."""
-    with store_faults():
-        return await run_in_threadpool(work, *args)
 
 
 class Turns:
