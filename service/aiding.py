@@ -177,12 +177,7 @@ def _attitude_std(value, has_attitude: bool) -> tuple[float, ...]:
 def _depth(item: dict, site) -> tuple[float, float]:
     """(z, z_std) of a sample's `z` (local) or `depth` (below the surface, through the site), as a reading's
     (efiln.service.body.depth_aiding, one value); (NaN, NaN) when it states neither, NaN std: the default."""
-    if "z" in item and "depth" in item:
-        raise ApiError(422, "give 'z' (local) or 'depth' (below the surface), not both")
-    key = "depth" if "depth" in item else "z"
-    other = "z_std" if key == "depth" else "depth_std"
-    if other in item:
-        raise ApiError(422, f"{other!r} goes with {other.removesuffix('_std')!r}, not {key!r}")
+    key = body.depth_key(item)
     value, spread = item.get(key), item.get(f"{key}_std")
     if value is None:
         if spread is not None:

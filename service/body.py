@@ -241,16 +241,23 @@ def _std(value, key: str, count: int) -> float | np.ndarray:
     return std
 
 
-def depth_aiding(body: dict, count: int, site) -> tuple[np.ndarray | None, float | np.ndarray | None]:
-    """`z` (local, m) or `depth` (m below the surface, through `site`) aligned with the readings, with
-    `z_std` / `depth_std` (a number or one per reading): (z with NaN where a row has none, its std),
-    or (None, None) when the body states neither."""
+def depth_key(body: dict) -> str:
+    """Which of `z` (local) and `depth` (below the surface) a body or item states ("z" when neither), its std
+    named to match: ApiError for both, or for the other's std."""
     if "z" in body and "depth" in body:
         raise ApiError(422, "give 'z' (local) or 'depth' (below the surface), not both")
     key = "depth" if "depth" in body else "z"
     other = "z_std" if key == "depth" else "depth_std"
     if other in body:
         raise ApiError(422, f"{other!r} goes with {other.removesuffix('_std')!r}, not {key!r}")
+    return key
+
+
+def depth_aiding(body: dict, count: int, site) -> tuple[np.ndarray | None, float | np.ndarray | None]:
+    """`z` (local, m) or `depth` (m below the surface, through `site`) aligned with the readings, with
+    `z_std` / `depth_std` (a number or one per reading): (z with NaN where a row has none, its std),
+    or (None, None) when the body states neither."""
+    key = depth_key(body)
     if body.get(key) is None:
         if body.get(f"{key}_std") is not None:
             raise ApiError(422, f"'{key}_std' needs {key!r}")
