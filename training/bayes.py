@@ -212,7 +212,9 @@ def _body_loglik(reading, attitude: Attitude, level, noise_floor, draws, tilt_li
     radians = attitude.radians[0] + offsets
     logw = np.zeros(len(radians))
     if tilt_limit is not None:
-        logw[np.any(np.abs(radians[:, :2]) > tilt_limit, axis=1)] = -np.inf
+        beyond = np.any(np.abs(radians[:, :2]) > tilt_limit, axis=1)
+        if not beyond.all():  # a stated tilt so far past the limit that every draw is beyond it: no limit
+            logw[beyond] = -np.inf
     moved = Attitude(radians, np.zeros_like(radians), attitude.mount, attitude.heading_deg)
     rt = np.ascontiguousarray(np.swapaxes(moved.rotation(), 1, 2))  # c = R^T E, sensor from layout
     m = np.ascontiguousarray(reading, dtype=np.float64)

@@ -111,3 +111,17 @@ def test_evaluate_with_an_attitude_std_reports_the_body_frame_section(tiny_bundl
     for label in ("attitude std stated", "attitude error ignored"):
         assert len(body[label]["within_2sigma_per_axis"]) == 3 and len(body[label]["vs_bound"]) == 3
     assert "Body-frame readings with an attitude error" in (path / "report.md").read_text()
+
+
+def test_the_bound_has_an_answer_for_a_tilt_stated_past_its_limit():
+    """A stated roll so far beyond the true tilt's limit that every attitude draw lies past it: the limit
+    is dropped for that reading, not the reading's posterior (which would be empty, its median NaN)."""
+    from efiln.physics import Domain, field, paper_layout
+
+    layout, domain = paper_layout(), Domain()
+    truth = np.array([[60.0, 40.0, 70.0]])
+    true_turn = Attitude.from_degrees([[14.9, 0.0, 30.0]], 0.0, heading_deg=30.0).rotation()
+    reading = np.einsum("nji,nj->ni", true_turn, field(layout, truth))
+    stated = Attitude.from_degrees([[16.8, 0.0, 30.0]], [0.5, 0.5, 3.0], heading_deg=30.0)
+    bound = bayes.body_bayes_bound(layout, domain, truth, reading, stated, 0.05, tilt_limit_deg=15.0)
+    assert np.isfinite(bound["mae"]).all()
