@@ -122,9 +122,13 @@ class Localizer:
             with np.errstate(all="ignore"):
                 return self._with_attitude(readings, refine, float(noise), float(noise_floor), depth, attitude, head)
         with np.errstate(all="ignore"):
-            if head is not None and noise > 0 and head.covers(float(noise), float(noise_floor), depth is not None):
-                return self._amortized(readings, float(noise))
-            return self._localize(readings, refine, float(noise), float(noise_floor), depth)
+            return self._layout_frame(readings, refine, float(noise), float(noise_floor), depth, head)
+
+    def _layout_frame(self, readings, refine, noise, noise_floor, depth, head) -> Fixes:
+        """Layout-frame readings: the amortized head where it covers them, else the root and the sampler."""
+        if head is not None and noise > 0 and head.covers(noise, noise_floor, depth is not None):
+            return self._amortized(readings, noise)
+        return self._localize(readings, refine, noise, noise_floor, depth)
 
     def _with_attitude(self, readings, refine, noise, noise_floor, depth, attitude: Attitude, head) -> Fixes:
         """The body-frame rows by _body, the others as without an attitude."""
@@ -133,11 +137,7 @@ class Localizer:
         part = self._body(readings[rows], refine, noise, noise_floor, depth_rows(depth, rows), attitude.rows(rows))
         if others.size == 0:
             return part
-        rest_depth = depth_rows(depth, others)
-        if head is not None and noise > 0 and head.covers(noise, noise_floor, rest_depth is not None):
-            rest = self._amortized(readings[others], noise)
-        else:
-            rest = self._localize(readings[others], refine, noise, noise_floor, rest_depth)
+        rest = self._layout_frame(readings[others], refine, noise, noise_floor, depth_rows(depth, others), head)
         return merged(len(readings), [(rows, part), (others, rest)])
 
     def _body(self, readings, refine, noise, noise_floor, depth, attitude: Attitude) -> Fixes:
@@ -159,27 +159,16 @@ class Localizer:
         noise_cov = np.moveaxis(parts.covariance(noise, noise_floor), 0, -1) + guard
         precision = inverse3(noise_cov)
         guess = np.ascontiguousarray(self.predictor.predict(m.T).T)
-        if not refine:
-            p, converged = guess, np.ones(m.shape[1], dtype=bool)
-            e, jac = field_stacked(self.layout, p, jacobian=True)
-        elif depth is None:
-            p, converged, e, jac = self.search.plain(m, guess)
-        else:
-            weights = 1.0 / np.sqrt(diagonal(noise_cov))
-            p, converged, e, jac = self.search.aided(m, guess, noise, noise_floor, depth, weights)
+        weights = None if depth is None else 1.0 / np.sqrt(diagonal(noise_cov))
+        p, converged, e, jac = self._roots(m, guess, refine, noise, noise_floor, depth, weights)
         information = None if depth is None else depth.information
         cov = covariance_from_precision(jac, precision, information)
         flag_noise = np.moveaxis(parts.covariance(FLAG_NOISE, noise_floor), 0, -1) + guard
         flag_cov = covariance_from_precision(jac, inverse3(flag_noise), information) / (FLAG_NOISE * FLAG_NOISE)
         std = np.sqrt(diagonal(cov))
-        paths = [NETWORK if not refine else ROOT] * m.shape[1]
-        if refine:
-            p, std, sampled = self._posterior(m, p, std, cov, 1.0, noise, noise_floor, depth, guess, precision)
-            residual = self._misses(p, m)
-            for row in np.flatnonzero(sampled).tolist():
-                paths[row] = SAMPLED
-        else:
-            residual = relative_miss(e, m)
+        p, std, residual, paths = self._answers(
+            m, p, e, std, cov, 1.0, noise, noise_floor, depth, guess, refine, True, precision
+        )
         share = np.sqrt(np.einsum("nii->n", parts.turned) / squared(m))  # the attitude error's share of |m|
         fixes = self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths, share)
         fixes.crb_shape = np.moveaxis(cov, -1, 0).copy()
@@ -213,13 +202,7 @@ class Localizer:
     def _localize(self, readings, refine, noise, noise_floor, depth) -> Fixes:
         m = np.ascontiguousarray(readings.T)
         guess = np.ascontiguousarray(self.predictor.predict(readings).T)
-        if refine:
-            p, converged, e, jac = (
-                self.search.plain(m, guess) if depth is None else self.search.aided(m, guess, noise, noise_floor, depth)
-            )
-        else:
-            p, converged = guess, np.ones(m.shape[1], dtype=bool)
-            e, jac = field_stacked(self.layout, p, jacobian=True)
+        p, converged, e, jac = self._roots(m, guess, refine, noise, noise_floor, depth)
         # The covariance is scale^2 x cov. Relative noise alone (no floor, no
         # depth): cov per unit noise, scale the level, and the flags read cov.
         # With a floor or a depth, which do not scale with the level: cov as
@@ -236,15 +219,30 @@ class Localizer:
             if noisy:
                 cov, scale = covariance_from_jacobian(e, jac, noise, self.floor, noise_floor, information), 1.0
         std = scale * np.sqrt(diagonal(cov))
-        paths = [NETWORK if not refine else ROOT] * m.shape[1]
-        if refine and noisy:
-            p, std, sampled = self._posterior(m, p, std, cov, scale, noise, noise_floor, depth, guess)
-            residual = self._misses(p, m)  # the answer moved off the root
-            for row in np.flatnonzero(sampled).tolist():
-                paths[row] = SAMPLED
-        else:
-            residual = relative_miss(e, m)
+        p, std, residual, paths = self._answers(
+            m, p, e, std, cov, scale, noise, noise_floor, depth, guess, refine, noisy
+        )
         return self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths)
+
+    def _roots(self, m, guess, refine, noise, noise_floor, depth, field_weights=None):
+        """Each row's root from the network's guess (with a depth, the weighted one), or the guess as is
+        (refine off): positions, converged, and the field and Jacobian there."""
+        if not refine:
+            return (guess, np.ones(m.shape[1], dtype=bool), *field_stacked(self.layout, guess, jacobian=True))
+        if depth is None:
+            return self.search.plain(m, guess)
+        return self.search.aided(m, guess, noise, noise_floor, depth, field_weights)
+
+    def _answers(self, m, p, e, std, cov, scale, noise, noise_floor, depth, guess, refine, noisy, precision=None):
+        """The answers from the roots: refined with noise stated, the posterior's where a median explains the
+        reading, the roots' elsewhere; positions, std, residual and each one's path."""
+        paths = [NETWORK if not refine else ROOT] * m.shape[1]
+        if not (refine and noisy):
+            return p, std, relative_miss(e, m), paths
+        p, std, sampled = self._posterior(m, p, std, cov, scale, noise, noise_floor, depth, guess, precision)
+        for row in np.flatnonzero(sampled).tolist():
+            paths[row] = SAMPLED
+        return p, std, self._misses(p, m), paths  # the answer moved off the root
 
     def _fixes(
         self, p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths, attitude_share=None

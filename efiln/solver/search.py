@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from efiln.kernels import Weights, levenberg_marquardt, newton_best
@@ -146,14 +148,19 @@ class RootSearch:
         pick = np.arange(retry.size) * k + np.argmin(rank.reshape(retry.size, k), axis=1)
         return cand[:, pick], fits[pick]
 
-    def inside(self, m: np.ndarray, precision_diagonal: np.ndarray, count: int = INSIDE_SAMPLES) -> np.ndarray:
+    def inside(self, m: np.ndarray, precision_diagonal: np.ndarray) -> np.ndarray:
         """For readings (3, N) no proposal around their root or guess explains: the domain's best fit (3, N).
 
         The point of a fixed uniform sample of the domain with the least weighted misfit
         (precision_diagonal (3, N): 1 / sigma_i^2 of each component). A centre for the posterior, not an
         answer: the roots of such readings (a far twin) say nothing of where inside it lies.
         """
-        grid = np.random.default_rng(INSIDE_SEED).uniform(self.domain.min, self.domain.max, (count, 3)).T
-        e = field_stacked(self.layout, grid)[0]  # (3, K)
+        grid, e = self._inside_points
         cost = np.einsum("in,ink->nk", precision_diagonal, (e[:, None, :] - m[:, :, None]) ** 2)
         return grid[:, np.argmin(np.where(np.isfinite(cost), cost, np.inf), axis=1)]
+
+    @functools.cached_property
+    def _inside_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The fixed uniform points (3, K) of `inside` and their field (3, K), drawn once."""
+        grid = np.random.default_rng(INSIDE_SEED).uniform(self.domain.min, self.domain.max, (INSIDE_SAMPLES, 3)).T
+        return grid, field_stacked(self.layout, grid)[0]
