@@ -120,6 +120,13 @@ def test_serving_loads_no_torch():
     assert out.stdout.strip() == "[]", out.stdout
 
 
+def imports_where(prefix: str, wrong) -> list[str]:
+    """'<module> imports <name>' for each import that wrong(module, name) names, in the modules under prefix."""
+    found = {name: path for name, path in modules().items() if name.startswith(prefix)}
+    assert found, f"no modules under {prefix}"
+    return [f"{name} imports {t}" for name, path in found.items() for t in imported(path) if wrong(name, t)]
+
+
 def test_the_store_is_a_repository():
     """The store reads and writes rows: it knows nothing of tracks, filters, routes or HTTP."""
     forbidden = (
@@ -131,27 +138,18 @@ def test_the_store_is_a_repository():
         "fastapi",
         "starlette",
     )
-    store = {name: path for name, path in modules().items() if name.startswith("efiln.service.store")}
-    assert store, "no store modules found"
-    bad = [
-        f"{name} imports {target}"
-        for name, path in store.items()
-        for target in imported(path)
-        if any(target == f or target.startswith(f + ".") for f in forbidden)
-    ]
+
+    def wrong(_, target):
+        return any(target == f or target.startswith(f + ".") for f in forbidden)
+
+    bad = imports_where("efiln.service.store", wrong)
     assert not bad, bad
 
 
 def test_no_route_imports_another():
     """Routes are thin, one file per resource: what two share lives in deps.py (or below), not in a route."""
-    routes = {n: p for n, p in modules().items() if n.startswith("efiln.service.routes.")}
-    assert routes, "no route modules found"
-    bad = [
-        f"{name} imports {target}"
-        for name, path in routes.items()
-        for target in imported(path)
-        if target.startswith("efiln.service.routes.") and not target.startswith(name)
-    ]
+    routes = "efiln.service.routes."
+    bad = imports_where(routes, lambda name, target: target.startswith(routes) and not target.startswith(name))
     assert not bad, bad
 
 
