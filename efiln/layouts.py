@@ -14,6 +14,16 @@ A layout file (TOML or JSON) holds the medium, the electrodes and the domain:
     position = [60, 60, 0]
     current = 20.0             # A (a charge in C for an electrostatic medium)
 
+    [tolerances]               # optional: how well it is known, each a std (efiln calibrate's priors)
+    position = 1.0             # m, each coordinate of each electrode
+    current = 0.1              # relative, each electrode
+    gain = 0.05                # relative, each sensor channel
+    offset = 1e-6              # V/m, each sensor channel
+
+    [sensor]                   # optional, written by efiln calibrate: reading = gain * E + offset
+    gain = [1.02, 0.99, 1.0]
+    offset = [0, 0, 0]
+
 Refused (LayoutError): a malformed file; no electrodes; two electrodes at the
 same place; an electrode inside the domain (the field is singular there);
 all strengths zero (no field). Warned about: an electrode of zero strength
@@ -33,7 +43,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from efiln.bundle import DomainModel
-from efiln.physics import MEDIA, Domain, Electrode, Layout, paper_layout
+from efiln.physics import MEDIA, Domain, Electrode, Layout, Sensor, Tolerances, paper_layout
 
 SEAWATER_CONDUCTIVITY = 4.0  # S/m
 
@@ -67,11 +77,27 @@ class _Electrode(BaseModel):
     current: float | None = None
 
 
+class _Sensor(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class _Tolerances(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    position: float = Field(Tolerances.position, gt=0)
+    current: float = Field(Tolerances.current, gt=0)
+    gain: float = Field(Tolerances.gain, gt=0)
+    offset: float = Field(Tolerances.offset, gt=0)
+
+
 class LayoutFile(BaseModel):
     model_config = ConfigDict(extra="forbid")
     medium: _Medium
     electrodes: list[_Electrode] = Field(min_length=1)
     domain: DomainModel = DomainModel(**Domain().to_dict())
+    sensor: _Sensor = _Sensor()
+    tolerances: _Tolerances | None = None
 
 
 def build(spec: LayoutFile) -> tuple[Layout, Domain]:
@@ -82,7 +108,11 @@ def build(spec: LayoutFile) -> tuple[Layout, Domain]:
         if strength is None or wrong is not None:
             raise LayoutError(f"electrode {i}: a {spec.medium.kind} medium gives each electrode a '{strength_key}'")
         electrodes.append(Electrode(e.position, strength))
-    layout = Layout(tuple(electrodes), spec.medium.kind, getattr(spec.medium, constant_key))
+    sensor = Sensor(spec.sensor.gain, spec.sensor.offset)
+    if not all(np.isfinite(sensor.gain)) or 0.0 in sensor.gain or not all(np.isfinite(sensor.offset)):
+        raise LayoutError(f"sensor: gains must be finite and non-zero, offsets finite; got {sensor.to_dict()}")
+    tolerances = None if spec.tolerances is None else Tolerances(**spec.tolerances.model_dump())
+    layout = Layout(tuple(electrodes), spec.medium.kind, getattr(spec.medium, constant_key), sensor, tolerances)
     return layout, Domain(spec.domain.min, spec.domain.max)
 
 

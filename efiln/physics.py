@@ -67,6 +67,46 @@ class Electrode:
     strength: float  # charge in C (electrostatic) or current in A (conductive)
 
 
+@dataclass(frozen=True)
+class Sensor:
+    """What a field sensor's channels read of the field E: gain_i * E_i + offset_i, in its own frame.
+
+    The layout's sensor is identity (unit gain, no offset) until a calibration
+    (efiln calibrate) measures it; the solver corrects every reading by it
+    before anything else, so the rest of the physics stays E itself."""
+
+    gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # V/m
+
+    @property
+    def identity(self) -> bool:
+        return self.gain == (1.0, 1.0, 1.0) and self.offset == (0.0, 0.0, 0.0)
+
+    def measure(self, fields: np.ndarray) -> np.ndarray:
+        """What the sensor reads of fields (..., 3)."""
+        return np.asarray(fields) * np.asarray(self.gain) + np.asarray(self.offset)
+
+    def correct(self, readings: np.ndarray) -> np.ndarray:
+        """The field behind readings (..., 3): measure's inverse."""
+        return (np.asarray(readings) - np.asarray(self.offset)) / np.asarray(self.gain)
+
+    def to_dict(self) -> dict:
+        return {"gain": list(self.gain), "offset": list(self.offset)}
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """How well a layout is known: one std each, the priors of a calibration (efiln calibrate)."""
+
+    position: float = 1.0  # m, each coordinate of each electrode
+    current: float = 0.1  # relative, each electrode's strength
+    gain: float = 0.05  # relative, each sensor channel
+    offset: float = 1e-6  # V/m, each sensor channel
+
+    def to_dict(self) -> dict:
+        return {"position": self.position, "current": self.current, "gain": self.gain, "offset": self.offset}
+
+
 def _read_only(array: np.ndarray) -> np.ndarray:
     array.flags.writeable = False
     return array
@@ -86,6 +126,8 @@ class Layout:
     electrodes: tuple[Electrode, ...]
     medium: Literal["electrostatic", "conductive"] = "electrostatic"
     constant: float = EPSILON_0  # permittivity (F/m) or conductivity (S/m)
+    sensor: Sensor = Sensor()  # the sensor's gains and offsets, as calibrated (identity: as planned)
+    tolerances: Tolerances | None = None  # how well it is known, where the layout file states it
 
     # Built once (the solver evaluates the field several times a request) and
     # read-only, since every caller shares them.
@@ -101,10 +143,15 @@ class Layout:
 
     def to_dict(self) -> dict:
         constant_key, strength_key = MEDIA[self.medium]
-        return {
+        data: dict = {
             "medium": {"kind": self.medium, constant_key: self.constant},
             "electrodes": [{"position": list(e.position), strength_key: e.strength} for e in self.electrodes],
         }
+        if not self.sensor.identity:
+            data["sensor"] = self.sensor.to_dict()
+        if self.tolerances is not None:
+            data["tolerances"] = self.tolerances.to_dict()
+        return data
 
     @classmethod
     def from_dict(cls, data: dict) -> Layout:
@@ -113,7 +160,12 @@ class Layout:
             raise ValueError(f"unknown medium kind {kind!r}; expected one of {sorted(MEDIA)}")
         constant_key, strength_key = MEDIA[kind]
         electrodes = tuple(Electrode(vector3(e["position"]), float(e[strength_key])) for e in data["electrodes"])
-        return cls(electrodes, kind, float(data["medium"][constant_key]))
+        sensor = data.get("sensor") or {}
+        sensor = Sensor(vector3(sensor.get("gain", (1, 1, 1))), vector3(sensor.get("offset", (0, 0, 0))))
+        if not all(np.isfinite(sensor.gain)) or min(map(abs, sensor.gain)) == 0 or not all(np.isfinite(sensor.offset)):
+            raise ValueError(f"sensor gains must be finite and non-zero, offsets finite; got {sensor.to_dict()}")
+        tolerances = None if data.get("tolerances") is None else Tolerances(**data["tolerances"])
+        return cls(electrodes, kind, float(data["medium"][constant_key]), sensor, tolerances)
 
 
 def paper_layout() -> Layout:

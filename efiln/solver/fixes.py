@@ -58,6 +58,10 @@ class Fixes:
     # (N, 3, 3) or None: a covariance with the Cramer-Rao shape at each answer, at any positive scale, where
     # the path computed one there anyway (the amortized head's, with no floor nor depth); NaN rows where not
     crb_shape: np.ndarray | None = None
+    # (N,) or None: the chi-square of each reading that over-determines its answer (a depth beside the
+    # field: one degree of freedom), at its best fit, with noise stated; NaN for the other rows. The
+    # evidence that the layout's field is off (a drift), which a reading with three components alone hides.
+    fit_chi2: np.ndarray | None = None
 
     def rows(self, start: int, end: int) -> Fixes:
         return Fixes(
@@ -70,6 +74,7 @@ class Fixes:
             self.valid[start:end],
             self.posterior[start:end],
             None if self.crb_shape is None else self.crb_shape[start:end],
+            None if self.fit_chi2 is None else self.fit_chi2[start:end],
         )
 
     def put(self, index: np.ndarray, other: Fixes) -> None:
@@ -78,6 +83,10 @@ class Fixes:
             getattr(self, name)[index] = getattr(other, name)
         if self.crb_shape is not None:
             self.crb_shape[index] = np.nan if other.crb_shape is None else other.crb_shape
+        if self.fit_chi2 is not None or other.fit_chi2 is not None:
+            if self.fit_chi2 is None:
+                self.fit_chi2 = np.full(len(self.positions), np.nan)
+            self.fit_chi2[index] = np.nan if other.fit_chi2 is None else other.fit_chi2
         for row, flags, path in zip(index.tolist(), other.flags, other.posterior, strict=True):
             self.flags[row], self.posterior[row] = flags, path
 
@@ -91,6 +100,7 @@ def merged(count: int, parts: list[tuple[np.ndarray, Fixes]]) -> Fixes:
     out = Fixes(
         np.empty((count, 3)), np.empty((count, 3)), np.empty(count), np.zeros(count, dtype=bool), [()] * count,
         np.zeros(count, dtype=bool), np.zeros(count, dtype=bool), [ROOT] * count, np.full((count, 3, 3), np.nan),
+        np.full(count, np.nan),
     )  # fmt: skip
     for index, part in parts:
         out.put(index, part)

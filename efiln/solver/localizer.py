@@ -13,28 +13,30 @@ import numpy as np
 
 from efiln.attitude import Attitude, NoiseParts
 from efiln.kernels import FLAG_NOISE, capped, diagonal, flag_codes, inverse3
-from efiln.kernels.posterior import posterior_rows
 from efiln.physics import Domain, Layout, field_stacked
 from efiln.solver.fixes import AMORTIZED, DEFAULT_VALID_MAX_STD, FLAG_SETS, NETWORK, ROOT, SAMPLED, Fixes, merged, valid
-from efiln.solver.readings import ReadingsError, check_readings, depth_rows, measured_depth, relative_miss, squared
+from efiln.solver.readings import (
+    ReadingsError,
+    check_readings,
+    corrected,
+    depth_rows,
+    measured_depth,
+    relative_miss,
+    source_scales,
+    squared,
+)
+from efiln.solver.sampling import Sampler
 from efiln.solver.search import RootSearch
 from efiln.uncertainty import (
     CHI2_GATE,
-    CHI2_GATE_DEPTH,
     MIN_EFFECTIVE_SAMPLES,
     MIN_EFFECTIVE_SAMPLES_FALLBACK,
-    POSTERIOR_SAMPLES,
-    PROPOSAL_SCALE,
     RELATIVE_GUARD,
     Depth,
     chi_square,
     covariance_from_jacobian,
     covariance_from_precision,
-    fisher_covariance,
-    posterior_samples,
-    posterior_summary,
     sigma,
-    standard_samples,
 )
 
 IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
@@ -75,6 +77,7 @@ class Localizer:
         self.floor = floor  # the noise model's relative guard (uncertainty.RELATIVE_GUARD), not a sensor's floor
         self.valid_max_std = valid_max_std
         self.search = RootSearch(layout, domain, floor)
+        self.sampler = Sampler(layout, domain, floor)
         self.span = self.search.span
 
     @classmethod
@@ -92,6 +95,7 @@ class Localizer:
         z_std: float | np.ndarray | None = None,
         amortized: bool = True,
         attitude: Attitude | None = None,
+        source_scale: float | np.ndarray | None = None,
     ) -> Fixes:
         """Positions, std, residual, in_domain, flags, validity and path for (N, 3) readings.
 
@@ -103,13 +107,21 @@ class Localizer:
         path, the reference the head is held to). attitude: the rows it states
         (Attitude.stated) are body-frame readings, in the sensor's frame
         (efiln.attitude); their positions are the layout frame's, as every row's.
+        source_scale: the source's measured current over its nominal, a number or
+        (N,): the field scales with it, so the reading is divided by it (and the
+        floor with it). Every reading is first corrected by the layout's sensor.
         """
         readings = np.asarray(readings, dtype=np.float64)
-        check_readings(readings)
         if not (np.isfinite(noise) and noise >= 0):
             raise ValueError("noise must be a finite number >= 0")
         if not (np.isfinite(noise_floor) and noise_floor >= 0):
             raise ValueError("noise_floor must be a finite number >= 0 (V/m)")
+        scales = source_scales(source_scale, len(readings)) if readings.ndim == 2 else None
+        if scales is not None and noise_floor > 0 and np.ptp(scales) > 0:  # a floor per scale
+            return self._by_scale(readings, scales, refine, noise, noise_floor, z, z_std, amortized, attitude)
+        readings = corrected(readings, self.layout.sensor, scales)
+        noise_floor = noise_floor if scales is None else noise_floor / float(scales[0])
+        check_readings(readings)
         depth = None if z is None else measured_depth(z, z_std, len(readings))
         # Overflow and division warnings are expected on the way (singular
         # rows, far-field trials); every result is checked, so keep logs quiet.
@@ -123,6 +135,19 @@ class Localizer:
                 return self._with_attitude(readings, refine, float(noise), float(noise_floor), depth, attitude, head)
         with np.errstate(all="ignore"):
             return self._layout_frame(readings, refine, float(noise), float(noise_floor), depth, head)
+
+    def _by_scale(self, readings, scales, refine, noise, noise_floor, z, z_std, amortized, attitude) -> Fixes:
+        """localize() on each group of rows sharing a source scale, whose floor it divides alike."""
+        parts = []
+        for scale in np.unique(scales):
+            rows = np.flatnonzero(scales == scale)
+            std = z_std if np.ndim(z_std) == 0 else np.asarray(z_std)[rows]
+            part = self.localize(
+                readings[rows], refine, noise, noise_floor, None if z is None else np.asarray(z)[rows], std,
+                amortized, None if attitude is None else attitude.rows(rows), scale,
+            )  # fmt: skip
+            parts.append((rows, part))
+        return merged(len(readings), parts)
 
     def _layout_frame(self, readings, refine, noise, noise_floor, depth, head) -> Fixes:
         """Layout-frame readings: the amortized head where it covers them, else the root and the sampler."""
@@ -161,6 +186,7 @@ class Localizer:
         guess = np.ascontiguousarray(self.predictor.predict(m.T).T)
         weights = None if depth is None else 1.0 / np.sqrt(diagonal(noise_cov))
         p, converged, e, jac = self._roots(m, guess, refine, noise, noise_floor, depth, weights)
+        root = p
         information = None if depth is None else depth.information
         cov = covariance_from_precision(jac, precision, information)
         flag_noise = np.moveaxis(parts.covariance(FLAG_NOISE, noise_floor), 0, -1) + guard
@@ -172,6 +198,7 @@ class Localizer:
         share = np.sqrt(np.einsum("nii->n", parts.turned) / squared(m))  # the attitude error's share of |m|
         fixes = self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths, share)
         fixes.crb_shape = np.moveaxis(cov, -1, 0).copy()
+        fixes.fit_chi2 = self._fit_chi2(m, root, p, noise, noise_floor, depth, precision)
         return fixes
 
     def _amortized(self, readings, noise) -> Fixes:
@@ -219,10 +246,22 @@ class Localizer:
             if noisy:
                 cov, scale = covariance_from_jacobian(e, jac, noise, self.floor, noise_floor, information), 1.0
         std = scale * np.sqrt(diagonal(cov))
+        root = p
         p, std, residual, paths = self._answers(
             m, p, e, std, cov, scale, noise, noise_floor, depth, guess, refine, noisy
         )
-        return self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths)
+        fixes = self._fixes(p, std, residual, flag_cov, converged, m, noise, noise_floor, depth, paths)
+        if noisy:
+            fixes.fit_chi2 = self._fit_chi2(m, root, p, noise, noise_floor, depth)
+        return fixes
+
+    def _fit_chi2(self, m, root, answer, noise, noise_floor, depth, precision=None):
+        """Each row's chi-square at its best fit where a depth over-determines it (NaN elsewhere): the
+        lesser of the root's (the weighted least squares) and the answer's, both bounds on the least."""
+        if depth is None:
+            return None
+        at = [chi_square(self.layout, p, m, noise, self.floor, noise_floor, depth, precision) for p in (root, answer)]
+        return np.fmin(*at)
 
     def _roots(self, m, guess, refine, noise, noise_floor, depth, field_weights=None):
         """Each row's root from the network's guess (with a depth, the weighted one), or the guess as is
@@ -262,9 +301,9 @@ class Localizer:
         return Fixes(positions, std_rows, residual, in_domain, flags, answerable, ok, paths)
 
     def misfit(self, positions: np.ndarray, readings: np.ndarray) -> np.ndarray:
-        """Relative misfit |E(p) - m| / |m| of (N, 3) positions against (N, 3) readings."""
+        """Relative misfit |E(p) - m| / |m| of (N, 3) positions against (N, 3) readings (sensor-corrected)."""
         p = np.ascontiguousarray(np.asarray(positions, dtype=np.float64).T)
-        m = np.ascontiguousarray(np.asarray(readings, dtype=np.float64).T)
+        m = np.ascontiguousarray(corrected(np.asarray(readings, dtype=np.float64), self.layout.sensor, None).T)
         with np.errstate(all="ignore"):
             return self._misses(p, m)
 
@@ -315,7 +354,7 @@ class Localizer:
                 centre[:, rows] = self.search.inside(m[:, rows], weights)
                 cap, least = True, FLOORED_SPREAD_SHARE
             if centre_cov is None:
-                centre_cov = self._covariance_at(centre, scale, noise, noise_floor, depth, precision)
+                centre_cov = self.sampler.covariance_at(centre, scale, noise, noise_floor, depth, precision)
             wide = scale * np.sqrt(diagonal(centre_cov))  # the Cramer-Rao spread there, before any cap
             if cap:
                 side = np.min(hi - lo) / max(scale, 1e-300)
@@ -328,71 +367,16 @@ class Localizer:
             cov_rows = scale * scale * centre_cov[:, :, rows]
             rows_depth = None if depth is None else depth.rows(rows)
             rows_precision = None if precision is None else precision[:, :, rows]
-            median, post_std, good = self._sampled(
+            median, post_std, good = self.sampler.sampled(
                 m[:, rows], centre[:, rows], cov_rows, noise, noise_floor, rows_depth, rows_precision, min_ess
             )
             if cap:  # a capped proposal sees no wider than itself: the spread is at least the bound's,
                 # up to a uniform spread over the domain
                 post_std = np.maximum(post_std, np.minimum(wide[:, rows], (hi - lo) / np.sqrt(12.0)))
-            post_std = self._unseen(
+            post_std = self.sampler.unseen(
                 median, post_std, spread[:, rows], scale, noise, noise_floor, rows_depth, rows_precision
             )
             p[:, rows[good]] = median[:, good]
             std[:, rows[good]] = post_std[:, good]
             pending[rows[good]] = False
         return p, std, ~pending
-
-    def _unseen(self, answer, post_std, proposal, scale, noise, noise_floor, depth, precision):
-        """The spread (3, n): where the Cramer-Rao spread at the answer exceeds the proposal's, widened, the
-        sample saw part of a wider posterior (a twin, a bent ridge): the bound's there, up to a uniform one."""
-        lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
-        at = scale * np.sqrt(diagonal(self._covariance_at(answer, scale, noise, noise_floor, depth, precision)))
-        unseen = at > PROPOSAL_SCALE * proposal
-        return np.where(unseen, np.maximum(post_std, np.minimum(at, (hi - lo) / np.sqrt(12.0))), post_std)
-
-    def _sampled(self, m, centre, cov, noise, noise_floor, depth, precision, min_ess):
-        """One proposal's answers (3, n), their spread (3, n), and which rows it answers (n,).
-
-        A row is answered by its posterior median where that explains the
-        reading (chi-square within the gate, counting the depth where there is
-        one) from at least min_ess effective samples; where the median does not
-        (a posterior bent along an arc: an azimuth the reading barely fixes,
-        an attitude error) by its best-weighted sample if that does, so the
-        answer still lies where the reading could come from.
-        """
-        if precision is None:
-            cand, w = posterior_samples(
-                self.layout, self.domain, m, centre, cov, noise, self.floor, noise_floor=noise_floor, depth=depth
-            )
-            median, post_std, ess = posterior_summary(cand, w)
-            best = cand[:, np.arange(m.shape[1]), np.argmax(w, axis=1)]
-        else:  # the compiled twin of the two calls above, with a precision (efiln.kernels.posterior)
-            z = standard_samples(POSTERIOR_SAMPLES)
-            rows_depth = None if depth is None else (depth.z, depth.std)
-            median, post_std, ess, best = posterior_rows(
-                self.layout, self.domain, m, centre, cov, precision, z, PROPOSAL_SCALE, rows_depth
-            )
-        # A row without a depth has an infinite std here: its gate is the field's alone.
-        gate = CHI2_GATE if depth is None else np.where(np.isfinite(depth.std), CHI2_GATE_DEPTH, CHI2_GATE)
-        sampled = np.all(np.isfinite(median), axis=0) & (ess >= min_ess)
-        good = sampled & (chi_square(self.layout, median, m, noise, self.floor, noise_floor, depth, precision) <= gate)
-        bent = np.flatnonzero(sampled & ~good)
-        if bent.size:
-            best = best[:, bent]
-            part = None if depth is None else depth.rows(bent)
-            part_precision = None if precision is None else precision[:, :, bent]
-            fits = chi_square(self.layout, best, m[:, bent], noise, self.floor, noise_floor, part, part_precision)
-            fits = fits <= (gate if np.ndim(gate) == 0 else gate[bent])
-            median[:, bent[fits]] = best[:, fits]
-            good[bent[fits]] = True
-        return median, post_std, good
-
-    def _covariance_at(self, p, scale, noise, noise_floor, depth, precision=None):
-        """The Cramer-Rao covariance at p, of the kind _localize made: per unit noise (scale = noise) or as is."""
-        if precision is not None:
-            jac = field_stacked(self.layout, p, jacobian=True)[1]
-            return covariance_from_precision(jac, precision, None if depth is None else depth.information)
-        if depth is None and noise_floor == 0:
-            return fisher_covariance(self.layout, p, 0.0, self.floor)
-        information = None if depth is None else depth.information
-        return fisher_covariance(self.layout, p, noise, self.floor, noise_floor, information)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from efiln.physics import Sensor
 from efiln.uncertainty import Depth
 
 DEFAULT_Z_STD = 0.05  # m: a depth sensor's std when a reading gives none
@@ -29,6 +30,28 @@ def check_readings(readings: np.ndarray) -> None:
     huge = ~np.isfinite(squared)
     if huge.any():
         raise ReadingsError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
+
+
+def source_scales(source_scale, count: int) -> np.ndarray | None:
+    """Each row's source scale (measured over nominal current), checked; None where none is stated."""
+    if source_scale is None:
+        return None
+    scales = np.asarray(source_scale, dtype=np.float64)
+    if scales.ndim > 1 or (scales.ndim == 1 and scales.shape != (count,)):
+        raise ReadingsError(f"source_scale must be a number or one per reading ({count},), got shape {scales.shape}")
+    scales = np.broadcast_to(scales, (count,))
+    bad = ~(np.isfinite(scales) & (scales > 0))
+    if bad.any():
+        raise ReadingsError(f"source_scale of row {int(np.argmax(bad))} must be a finite number > 0")
+    return scales
+
+
+def corrected(readings: np.ndarray, sensor: Sensor, scales: np.ndarray | None) -> np.ndarray:
+    """The field the layout's nominal sources would give behind each reading: the sensor's gains and
+    offsets undone (efiln.physics.Sensor), then divided by its source scale (every current scales alike)."""
+    if not sensor.identity:
+        readings = sensor.correct(readings)
+    return readings if scales is None else readings / scales[:, None]
 
 
 def measured_depth(z, z_std, count: int) -> Depth:
