@@ -13,6 +13,7 @@ BENCHES = (
     "filter_speed",
     "filter_accuracy",
     "attitude",
+    "calibration",
     "service",
     "ab",
     "tracking",
