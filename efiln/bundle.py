@@ -24,6 +24,7 @@ from safetensors.numpy import load as load_safetensors
 from safetensors.numpy import save as save_safetensors
 
 from efiln import __version__
+from efiln.calibration import CalibrationModel
 from efiln.network import (
     ACTIVATIONS,
     AMORTIZED_PREFIX,
@@ -139,10 +140,11 @@ class Manifest(BaseModel):
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     code_version: str
     amortized: AmortizedModel | None = None  # absent from bundles without a head
+    calibration: CalibrationModel | None = None  # absent from bundles no survey made
 
     def to_json(self) -> str:
-        """The manifest file's text; a bundle without a head has no `amortized` key at all."""
-        exclude = {"amortized"} if self.amortized is None else None
+        """The manifest file's text; a bundle without a head (a calibration) has no `amortized` (`calibration`) key."""
+        exclude = {k for k in ("amortized", "calibration") if getattr(self, k) is None}
         return self.model_dump_json(indent=2, exclude=exclude) + "\n"
 
     @field_validator("format")
@@ -217,12 +219,14 @@ def save_bundle(
     extra_files: dict[str, bytes] | None = None,
     amortized: AmortizedModel | None = None,
     amortized_tensors: dict[str, np.ndarray] | None = None,
+    calibration: CalibrationModel | None = None,
 ) -> Path:
     """Write a new version of `name` under `models_root` and return its path.
 
     With `amortized` (the head's manifest section) and `amortized_tensors`
     (its layers by layer_names, unprefixed), the head is written beside the
-    network, its tensors prefixed `amortized.` in the same weights file.
+    network, its tensors prefixed `amortized.` in the same weights file;
+    `calibration` is the manifest's section of that name.
     The bundle is assembled in a hidden temporary folder and renamed into
     place, so a reader never sees half a bundle and two writers never share a
     version number.
@@ -262,6 +266,7 @@ def save_bundle(
             sha256=hashlib.sha256(weights).hexdigest(),
             code_version=code_version(),
             amortized=amortized,
+            calibration=calibration,
         )
         (staging / MANIFEST).write_text(manifest.to_json())
         try:

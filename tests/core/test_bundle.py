@@ -179,3 +179,46 @@ def test_a_head_section_naming_bad_levels_is_refused(tiny_bundle, tmp_path):
     (path / MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(BundleError, match="amortized.loss"):
         load_bundle(path)
+
+
+def calibration_section():
+    from efiln.calibration import CalibrationModel
+
+    return CalibrationModel(
+        based_on=1,
+        survey_sha256="ab" * 32,
+        survey_readings=60,
+        fit=["currents", "gains"],
+        parameters=[{"name": "current[0]", "planned": 1.0, "fitted": 1.06, "std": 0.01}],
+        chi2_before=3510.0,
+        chi2_after=171.5,
+        dof=172.4,
+        unseparated=[{"kind": "correlated", "parameters": ["current[0]", "gain[x]"], "correlation": -0.99}],
+        created="2026-12-21T18:00:00Z",
+    )
+
+
+def test_a_calibration_section_round_trips_and_is_absent_without_one(tiny_bundle, tmp_path):
+    from safetensors.numpy import load_file
+
+    from efiln.bundle import save_bundle
+
+    assert "calibration" not in json.loads((tiny_bundle / MANIFEST).read_text())
+    assert load_bundle(tiny_bundle).manifest.calibration is None
+    base = load_bundle(tiny_bundle)
+    args = (load_file(tiny_bundle / WEIGHTS), base.predictor.arch, base.predictor.feature_scale)
+    rest = (base.predictor.position_scale, base.layout, base.domain, base.manifest.training)
+    path = save_bundle(tmp_path, base.name, *args, *rest, calibration=calibration_section())
+    written = load_bundle(path)
+    assert written.manifest.calibration == calibration_section()
+    assert written.manifest.sha256 == base.manifest.sha256
+    section = json.loads((path / MANIFEST).read_text())["calibration"]
+    assert section["based_on"] == 1 and section["parameters"][0]["fitted"] == 1.06
+    assert "amortized" not in json.loads((path / MANIFEST).read_text())
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["calibration"]["survey_sha256"] = "not a digest"
+    del manifest["calibration"]["dof"]
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(BundleError) as err:
+        load_bundle(path)
+    assert "calibration.survey_sha256" in str(err.value) and "calibration.dof: Field required" in str(err.value)
