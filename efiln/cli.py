@@ -105,11 +105,51 @@ def add_evaluate(sub) -> None:
         help="add the body-frame section: the stated attitude's error std, 'roll,pitch,yaw' degrees or one number "
         "(e.g. 0.5,0.5,3)",
     )
-    p.add_argument("--site-heading", type=float, default=30.0, help="the body-frame section's site heading, degrees")
+    p.add_argument(
+        "--site-heading",
+        type=float,
+        default=None,
+        help="the site heading, degrees: the body-frame section's (default 30), a survey's body-frame readings' "
+        "(needed when it has some)",
+    )
+    s = p.add_argument_group("survey", "instead of the evaluation: how well the bundle's layout explains a survey")
+    s.add_argument("--survey", help="a survey file, JSON Lines of {position, field, attitude?, noise?, noise_floor?}")
+    s.add_argument("--noise", type=float, default=0.01, help="a survey reading's relative noise when it states none")
+    s.add_argument("--mount", type=mount, default=(0.0, 0.0, 0.0), help="the sensor's mount, roll,pitch,yaw degrees")
+    s.add_argument("--json", action="store_true", help="the survey's report as JSON")
+
+
+def mount(text: str) -> tuple[float, float, float]:
+    """'roll,pitch,yaw' degrees (argparse's type: its ValueError reads as a usage error)."""
+    values = tuple(float(v) for v in text.split(","))
+    if len(values) != 3:
+        raise ValueError(f"expected roll,pitch,yaw in degrees, got {text!r}")
+    return values
+
+
+def run_evaluate_survey(args) -> None:
+    need("train", "scipy")
+    import json
+
+    from efiln.bundle import BundleError, load_bundle
+    from efiln.training import survey
+
+    try:
+        bundle = load_bundle(args.bundle)
+    except BundleError as exc:
+        raise ValueError(str(exc)) from None
+    data = survey.read_survey(args.survey, noise=args.noise, noise_floor=args.noise_floor,
+                              heading_deg=args.site_heading, mount_deg=args.mount)  # fmt: skip
+    report = {"bundle": str(bundle.path), **survey.explain(bundle.layout, data)}
+    print(json.dumps(report, indent=2) if args.json else survey.format_explain(report, str(bundle.path)))
 
 
 def run_evaluate(args) -> None:
+    if args.survey:
+        run_evaluate_survey(args)
+        return
     need("train", "matplotlib")
+    from efiln.training.body_frame import DEFAULT_HEADING_DEG
     from efiln.training.evaluate import evaluate
 
     evaluate(
@@ -118,9 +158,40 @@ def run_evaluate(args) -> None:
         seed=args.seed,
         noise_floor=args.noise_floor,
         attitude_std=args.attitude_std,
-        site_heading=args.site_heading,
+        site_heading=DEFAULT_HEADING_DEG if args.site_heading is None else args.site_heading,
     )
     print(open(f"{args.bundle}/report.md").read())
+
+
+def add_calibrate(sub) -> None:
+    p = sub.add_parser(
+        "calibrate", help="fit a bundle's layout (currents, positions, sensor gains/offsets) to a survey; a new version"
+    )
+    p.add_argument("--model", required=True, help="the bundle's name")
+    p.add_argument("--survey", required=True, help="JSON Lines of {position, field, attitude?, noise?, noise_floor?}")
+    p.add_argument("--models-dir", default="models", help="models root (default models)")
+    p.add_argument("--version", type=int, help="the version to calibrate (default: the newest)")
+    p.add_argument("--fit", default="currents,positions,gains", help="of currents,positions,gains,offsets")
+    p.add_argument("--noise", type=float, default=0.01, help="a reading's relative noise when it states none")
+    p.add_argument("--noise-floor", type=float, default=0.0, help="a reading's noise floor, V/m, when it states none")
+    p.add_argument("--position-std", type=float, help="prior std of each electrode coordinate, m (default: layout's)")
+    p.add_argument("--current-std", type=float, help="prior std of each current, relative (default: layout's)")
+    p.add_argument("--gain-std", type=float, help="prior std of each sensor gain, relative (default: layout's)")
+    p.add_argument("--offset-std", type=float, help="prior std of each sensor offset, V/m (default: layout's)")
+    p.add_argument("--site-heading", type=float, help="site heading, degrees (needed for body-frame readings)")
+    p.add_argument("--mount", type=mount, default=(0.0, 0.0, 0.0), help="the sensor's mount, roll,pitch,yaw degrees")
+    p.add_argument("--dry-run", action="store_true", help="report only, write nothing")
+    p.add_argument("--json", action="store_true", help="the report as JSON")
+
+
+def run_calibrate(args) -> None:
+    need("train", "scipy")
+    import json
+
+    from efiln.training import calibrated
+
+    report = calibrated.run(**options(args, "json"))
+    print(json.dumps(report, indent=2) if args.json else calibrated.format_report(report))
 
 
 def add_serve(sub) -> None:
@@ -272,6 +343,7 @@ COMMANDS = {
     "train": (add_train, run_train),
     "train-amortized": (add_train_amortized, run_train_amortized),
     "evaluate": (add_evaluate, run_evaluate),
+    "calibrate": (add_calibrate, run_calibrate),
     "serve": (add_serve, run_serve),
     "simulate": (add_simulate, run_simulate),
     "layout": (add_layout, run_layout),
@@ -288,7 +360,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     try:
         COMMANDS[args.command][1](args)
-    except ValueError as exc:  # bad settings: say what, not a traceback
+    except ValueError as exc:  # bad settings, a bad survey (SurveyError): say what, not a traceback
         sys.exit(f"efiln {args.command}: {exc}")
 
 
