@@ -140,7 +140,9 @@ def run_evaluate_survey(args) -> None:
         raise ValueError(str(exc)) from None
     data = survey.read_survey(args.survey, noise=args.noise, noise_floor=args.noise_floor,
                               heading_deg=args.site_heading, mount_deg=args.mount)  # fmt: skip
-    report = {"bundle": str(bundle.path), **survey.explain(bundle.layout, data)}
+    calibration = bundle.manifest.calibration  # a layout fitted to this very survey has fewer dof left
+    dof = calibration.dof if calibration is not None and calibration.survey_sha256 == data.sha256 else None
+    report = {"bundle": str(bundle.path), **survey.explain(bundle.layout, data, dof)}
     print(json.dumps(report, indent=2) if args.json else survey.format_explain(report, str(bundle.path)))
 
 

@@ -116,12 +116,14 @@ def run(
     data = read_survey(survey, noise=noise, noise_floor=noise_floor, heading_deg=site_heading, mount_deg=mount)
     tolerances = tolerances_for(bundle, position=position_std, current=current_std, gain=gain_std, offset=offset_std)
     result = calibrate(bundle.layout, data, fit, tolerances)
+    warnings = layouts.check(result.layout, bundle.domain)  # LayoutError if the fit broke it (into the domain)
     rep = {
         "bundle": str(bundle.path),
         "survey": str(survey),
         "survey_sha256": data.sha256,
         "body_frame": data.body_frame,
         **report(result, len(data)),
+        "warnings": warnings,
     }
     rep["written"] = None if dry_run else str(write(bundle, result, data, rep))
     return rep
@@ -132,16 +134,17 @@ def _value(row: dict, key: str) -> str:
 
 
 def parameter_table(rep: dict) -> list[str]:
-    out = [f"{'parameter':<12}{'planned':>12}{'fitted':>12}{'change':>20}{'std':>11}{'std/prior':>10}  correlations"]
+    out = [f"{'parameter':<12}{'planned':>13}{'fitted':>13}{'change':>21}{'std':>10}{'std/prior':>10}  correlations"]
     for p in rep["parameters"]:
         change = f"{p['change']:+.4g}"
         if p["kind"] in RELATIVE and p["planned"] != 0:
             change += f" ({100 * p['change'] / p['planned']:+.2f} %)"
         corr = ", ".join(f"{k} {v:+.2f}" for k, v in p["correlations"].items())
-        out.append(
-            f"{p['name']:<12}{_value(p, 'planned'):>12}{_value(p, 'fitted'):>12}{change:>20}"
-            f"{p['std']:>11.3g}{p['std'] / p['prior_std']:>10.2f}  {corr}"
+        line = (
+            f"{p['name']:<12} {_value(p, 'planned'):>12} {_value(p, 'fitted'):>12} {change:>20}"
+            f" {p['std']:>9.3g}{p['std'] / p['prior_std']:>10.2f}  {corr}"
         )
+        out.append(line.rstrip())
     return out
 
 
@@ -187,6 +190,7 @@ def format_report(rep: dict) -> str:
         "",
         *unseparated_lines(rep),
         "",
+        *(f"warning: {w}" for w in rep["warnings"]),
         f"written: {rep['written']}" if rep["written"] else "dry run: nothing written",
     ]
     return "\n".join(out)

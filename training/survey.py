@@ -187,11 +187,12 @@ def verdict(chi2: float, dof: float) -> str:
     return f"calibration due: chi2/dof = {chi2 / dof:.3g}, p = {p:.3g}"
 
 
-def explain(layout: physics.Layout, survey: Survey) -> dict:
-    """How well `layout` explains `survey`: chi-square, dof (every component, nothing fitted), p, worst rows."""
+def explain(layout: physics.Layout, survey: Survey, fitted_dof: float | None = None) -> dict:
+    """How well `layout` explains `survey`: chi-square, dof, p, the worst rows. dof is every component's
+    unless the layout was fitted to this very survey: then its fit's (`fitted_dof`, fewer)."""
     residuals = normalized_residuals(layout, survey)
     per_row = np.sum(residuals * residuals, axis=1)
-    chi2, dof = float(per_row.sum()), 3 * len(survey)
+    chi2, dof = float(per_row.sum()), 3 * len(survey) if fitted_dof is None else fitted_dof
     worst = np.argsort(per_row)[::-1][:WORST]
     return {
         "readings": len(survey),
@@ -199,6 +200,7 @@ def explain(layout: physics.Layout, survey: Survey) -> dict:
         "survey_sha256": survey.sha256,
         "chi2": chi2,
         "dof": dof,
+        "fitted_to_it": fitted_dof is not None,
         "chi2_per_dof": chi2 / dof,
         "p": chi_square_p(chi2, dof),
         "worst": [
@@ -213,8 +215,9 @@ def format_explain(report: dict, name: str = "") -> str:
     """The report of `explain` as text."""
     out = [
         f"survey of {report['readings']} readings ({report['body_frame']} body-frame) against {name or 'the layout'}",
-        f"chi2 = {report['chi2']:.1f} over {report['dof']} dof: chi2/dof = {report['chi2_per_dof']:.3f}, "
-        f"p = {report['p']:.3g}",
+        f"chi2 = {report['chi2']:.1f} over {report['dof']:.4g} dof: chi2/dof = {report['chi2_per_dof']:.3f}, "
+        f"p = {report['p']:.3g}"
+        + (" (this survey calibrated the layout: dof are its fit's)" if report["fitted_to_it"] else ""),
         "worst readings (chi2 of 3 components, expected ~3):",
     ]
     out += [

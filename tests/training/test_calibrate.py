@@ -138,6 +138,10 @@ def test_the_calibrated_bundle_keeps_the_weights_and_records_the_fit(models):
     layout, domain, _ = layouts.load(Path(rep["written"]) / "layout.json")
     assert layout == bundle.layout and domain == bundle.domain
     assert "currents against the gains" in calibrated.format_report(rep)
+    again = calibrated.run("seabed-hub", str(survey), str(models / "models"))  # the newest: version 2
+    assert load_bundle(again["written"]).manifest.calibration.based_on == 2
+    assert again["chi2_before"] == pytest.approx(rep["chi2_after"], rel=1e-6)
+    assert again["chi2_after"] > 0.95 * again["chi2_before"]  # the survey has little left to explain
 
 
 def test_the_cli_calibrates_and_evaluates_a_survey(models, capsys):
@@ -148,7 +152,11 @@ def test_the_cli_calibrates_and_evaluates_a_survey(models, capsys):
     rep = json.loads(capsys.readouterr().out)
     assert rep["written"].endswith("seabed-hub/2") and rep["chi2_after"] < rep["dof"] * 1.6
     main(["evaluate", f"{root}/seabed-hub/2", "--survey", survey, "--json"])
-    assert json.loads(capsys.readouterr().out)["verdict"].startswith("the layout explains")
+    explained = json.loads(capsys.readouterr().out)
+    assert explained["verdict"].startswith("the layout explains") and explained["chi2"] == pytest.approx(
+        rep["chi2_after"]
+    )
+    assert explained["fitted_to_it"] and explained["dof"] == pytest.approx(rep["dof"])
     (models / "bad.jsonl").write_text('{"position": [1, 2, 3], "field": [1, 2, 3]}\n{"position": "x"}\n')
     bad = str(models / "bad.jsonl")
     expected = {
