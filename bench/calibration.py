@@ -1,7 +1,7 @@
 """A field as it is laid: `efiln calibrate` on a perturbed seabed hub, source_scale, and drift over HTTP.
 
     python -m bench calibration [--bundle models/seabed-hub/1] [--cases 3] [--survey 60] [--points 1000]
-                                [--bound-points 300] [--drift 300] [--seed 31] [--skip-bound] [--skip-http]
+                                [--bound-points 1000] [--drift 300] [--seed 31] [--skip-bound] [--skip-http]
 
 Each case is a field as laid, our own perturbation of the bundle's planned
 layout: every current off by up to +-6 %, one return electrode 0.5 m from
@@ -192,7 +192,7 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--cases", type=int, default=3)
     parser.add_argument("--survey", type=int, default=60)
     parser.add_argument("--points", type=int, default=1000)
-    parser.add_argument("--bound-points", type=int, default=300)
+    parser.add_argument("--bound-points", type=int, default=1000)
     parser.add_argument("--drift", type=int, default=300)
     parser.add_argument("--seed", type=int, default=31)
     parser.add_argument("--skip-bound", action="store_true")
