@@ -26,6 +26,13 @@ from efiln.solver import Fixes, ReadingsError, check_readings
 class _Waiting:
     fields: np.ndarray
     future: asyncio.Future
+    scale: float | np.ndarray | None = None  # the source scale, a number or one per reading; None: nominal
+
+    def scales(self) -> np.ndarray:
+        """(n,) each reading's source scale (1: nominal)."""
+        return np.broadcast_to(
+            np.asarray(1.0 if self.scale is None else self.scale, dtype=np.float64), len(self.fields)
+        )
 
 
 class Batcher:
@@ -34,9 +41,11 @@ class Batcher:
         self._pending: dict[tuple, tuple[object, list[_Waiting]]] = {}
         self._scheduled = False
 
-    async def localize(self, localizer, fields: np.ndarray, refine: bool, noise: float) -> Fixes:
+    async def localize(
+        self, localizer, fields: np.ndarray, refine: bool, noise: float, scale: float | np.ndarray | None = None
+    ) -> Fixes:
         loop = asyncio.get_running_loop()
-        waiting = _Waiting(fields, loop.create_future())
+        waiting = _Waiting(fields, loop.create_future(), scale)
         key = (id(localizer), refine, noise)
         self._pending.setdefault(key, (localizer, []))[1].append(waiting)
         if not self._scheduled:
@@ -53,8 +62,11 @@ class Batcher:
                 self._solve(localizer, live, refine, noise)
 
     def _solve(self, localizer, group: list[_Waiting], refine: bool, noise: float) -> None:
+        # A source scale divides its own rows (no floor here, so the solver keeps them in one call).
+        scales = None if all(w.scale is None for w in group) else np.concatenate([w.scales() for w in group])
         try:
-            fixes = localizer.localize(np.concatenate([w.fields for w in group]), refine=refine, noise=noise)
+            fields = np.concatenate([w.fields for w in group])
+            fixes = localizer.localize(fields, refine=refine, noise=noise, source_scale=scales)
         except Exception:
             # One bad request must not fail its batch-mates, nor cost each of
             # them a check up front: only now are the readings checked per
@@ -82,6 +94,7 @@ class Batcher:
     @staticmethod
     def _solve_alone(localizer, waiting: _Waiting, refine: bool, noise: float) -> None:
         try:
-            waiting.future.set_result(localizer.localize(waiting.fields, refine=refine, noise=noise))
+            fixes = localizer.localize(waiting.fields, refine=refine, noise=noise, source_scale=waiting.scale)
+            waiting.future.set_result(fixes)
         except Exception as exc:
             waiting.future.set_exception(exc)

@@ -241,6 +241,28 @@ def _std(value, key: str, count: int) -> float | np.ndarray:
     return std
 
 
+SCALE = "a number > 0 (the source's measured over its nominal current)"
+
+
+def source_scale(value, key: str, count: int, default: float | None) -> float | np.ndarray | None:
+    """A source scale: a number for every reading, or a list of `count` (null: `default` for that row);
+    `default` (the model's setting; None: nominal) where absent. Each finite and > 0, else a 422."""
+    if value is None:
+        return default
+    if type(value) in NUMBER_TYPES:
+        scale: float | np.ndarray = float(value) if abs(value) < 1e308 else np.inf  # float(10**400) overflows
+    elif isinstance(value, list) and len(value) == count:
+        scale = _numbers(value, key, count, nullable=True)
+        scale[np.isnan(scale)] = 1.0 if default is None else default
+    else:
+        raise ApiError(422, f"{key!r} must be {SCALE}, or a list of {count} of them (one per reading, null: none)")
+    bad = ~(np.isfinite(scale) & (np.asarray(scale) > 0))
+    if np.any(bad):
+        where = f" row {int(np.argmax(bad))}" if np.ndim(scale) else ""
+        raise ApiError(422, f"{key!r}{where} must be {SCALE}")
+    return scale
+
+
 def depth_key(body: dict) -> str:
     """Which of `z` (local) and `depth` (below the surface) a body or item states ("z" when neither), its std
     named to match: ApiError for both, or for the other's std."""

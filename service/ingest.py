@@ -39,6 +39,7 @@ from efiln.solver import DEFAULT_Z_STD, check_readings
 
 AIDING = frozenset({"z", "z_std", "depth", "depth_std"})  # what a reading may carry besides t and field
 OPTIONAL = AIDING | attitude_input.READING_KEYS  # ... and its frame: attitude, attitude_q, attitude_std, frame
+OPTIONAL |= {"source_scale"}  # ... and its source's measured over nominal current
 # Commits a batch tries before its answer is a 503: each one lost means another writer's batch of the
 # target was committed meanwhile (replicas posting one target at once, where two replicas that are both
 # busy with it each win about half the time).
@@ -81,9 +82,23 @@ def reading_depths(readings: list[dict], site, keys: set[str]) -> tuple[np.ndarr
     return z, std
 
 
+def reading_scales(payload: dict, default: float | None, keys: set[str]) -> float | np.ndarray | None:
+    """The batch's source scales: each reading's own, else the request's, else `default` (the model's
+    setting; None: nominal); a number for all, or (n,) in the request's order where a reading states one."""
+    request = payload.get("source_scale")
+    if isinstance(request, list):
+        raise ApiError(422, f"'source_scale' must be {body.SCALE} for the batch (each reading may state its own)")
+    scale = body.source_scale(request, "source_scale", 1, default)
+    if "source_scale" not in keys:
+        return scale
+    readings = payload["readings"]
+    own = [item.get("source_scale") for item in readings]
+    return body.source_scale(own, "readings[].source_scale", len(own), None if scale is None else float(scale))
+
+
 def decode(raw: bytes, settings: Settings, resolve: Callable[[str | None], Served]) -> IngestJob:
     payload = body.parse_json_object(raw)
-    body.unknown_keys(payload, {"readings", "model", "noise", "noise_floor"})
+    body.unknown_keys(payload, {"readings", "model", "noise", "noise_floor", "source_scale"})
     times, fields = body.timed_vectors(payload, "readings", settings.max_rows, "field", OPTIONAL)
     noise = body.optional_noise(payload, settings.ingest_noise)
     with pipeline.refused("readings", 422):
@@ -93,6 +108,7 @@ def decode(raw: bytes, settings: Settings, resolve: Callable[[str | None], Serve
     keys = set().union(*payload["readings"])  # every key of every reading, in one pass
     z, z_std = reading_depths(payload["readings"], settings.site_for(served.name), keys)
     frames = attitude_input.reading_attitudes(payload["readings"], keys)
+    scale = reading_scales(payload, settings.source_scale_for(served.name), keys)
     # Time order, and one reading per time: a repeat inside the batch is skipped like a stored one.
     order = np.argsort(times, kind="stable")
     keep = np.ones(len(order), dtype=bool)
@@ -103,6 +119,7 @@ def decode(raw: bytes, settings: Settings, resolve: Callable[[str | None], Serve
         served, fields[order], True, noise, noise_floor=floor,
         z=None if z is None else z[order], z_std=None if z_std is None else z_std[order],
         t=times[order], order=order.tolist(), repeats=repeats, frames=None if frames is None else frames.rows(order),
+        source_scale=scale[order] if isinstance(scale, np.ndarray) else scale,
     )  # fmt: skip
 
 
@@ -198,7 +215,7 @@ async def ingest(request: Request, target_id: str, resolve: Callable[[str | None
     pipeline.require_answers(fixes, 422, job.item)
     batch = await step(
         tracks.localized, target_id, job.served, job.order, job.t, job.fields, fixes, job.noise, job.noise_floor,
-        job.z, job.z_std, job.attitude,
+        job.z, job.z_std, job.attitude, job.source_scale,
     )  # fmt: skip
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
     async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time

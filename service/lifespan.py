@@ -35,6 +35,7 @@ async def lifespan(app: FastAPI):
     else:
         log.error("default model %r not found under %s", settings.default_model, settings.models_dir)
     app.state.registry = registry
+    app.state.fit.serve(registry.served())  # a drift window (and gauges) for each served version
     try:  # an unreachable store must not keep localization down: ingest retries it
         app.state.store.ensure_schema()
     except StoreUnavailable:

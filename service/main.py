@@ -11,6 +11,7 @@ from fastapi.staticfiles import StaticFiles
 from efiln import __version__
 from efiln.service import errors, schemas
 from efiln.service.batcher import Batcher
+from efiln.service.fit import FitMonitor
 from efiln.service.lifespan import lifespan
 from efiln.service.metrics import MetricsMiddleware
 from efiln.service.registry import Registry
@@ -29,6 +30,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
     app.state.ingest_turns = targets.Turns()
     app.state.localize_slots = asyncio.Semaphore(settings.localize_concurrency)
+    app.state.fit = FitMonitor(settings.fit_window, settings.fit_min_readings, settings.drift_confidence)
     errors.install(app)
     if settings.cors_origins:
         app.add_middleware(

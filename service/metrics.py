@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 
-from prometheus_client import Counter, Histogram
+from prometheus_client import Counter, Gauge, Histogram
 
 REQUESTS = Counter("efiln_requests_total", "HTTP requests", ["route", "method", "status", "model"])
 LATENCY = Histogram(
@@ -25,6 +25,14 @@ GROUP_COMMIT = Histogram(
 # Ingest batches read and planned again because their commit found the target stored by another writer
 # since (replicas posting one target at once).
 REPLANS = Counter("efiln_ingest_replans", "Ingest batches planned again after another writer stored their target")
+
+# Drift (fit.py): each served bundle's window of the chi-square of readings a depth over-determines.
+FIT_READINGS = Gauge("efiln_fit_readings", "Readings with a depth in the drift window", ["model", "version"])
+FIT_CHI2_PER_DOF = Gauge(
+    "efiln_fit_chi2_per_dof", "Mean winsorized chi-square of the drift window (about 1 on a true layout)",
+    ["model", "version"],
+)  # fmt: skip
+FIT_DRIFT = Gauge("efiln_fit_drift", "1 when the drift window's chi-square is past its quantile", ["model", "version"])
 
 
 class MetricsMiddleware:

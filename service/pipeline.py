@@ -89,17 +89,20 @@ class Job:
     z: np.ndarray | None = None  # (N,) measured local z, NaN where a row has none
     z_std: float | np.ndarray | None = None
     attitude: Attitude | None = None  # body-frame rows (attitude.stated): sensor-frame readings, their attitude
+    source_scale: float | np.ndarray | None = None  # the source's measured over nominal current; None: nominal
 
     @property
     def plain(self) -> bool:
-        """Neither a floor, a depth nor an attitude: the batcher may share the solver call with others."""
+        """Neither a floor, a depth nor an attitude: the batcher may share the solver call with others (a
+        source scale it takes row by row)."""
         return self.z is None and self.noise_floor == 0 and self.attitude is None
 
     def localize(self) -> Fixes:
         """The solver's call for this job, in the calling thread."""
         return self.served.localizer.localize(
-            self.fields, self.refine, self.noise, self.noise_floor, self.z, self.z_std, attitude=self.attitude
-        )
+            self.fields, self.refine, self.noise, self.noise_floor, self.z, self.z_std, attitude=self.attitude,
+            source_scale=self.source_scale,
+        )  # fmt: skip
 
 
 Decode = Callable[[bytes], Job]
@@ -109,14 +112,20 @@ Encode = Callable[[Job, Fixes], Response]
 async def solve(request: Request, job: Job, inline: bool | None = None) -> Fixes:
     """Fixes for one job on the event loop when small (`inline`; None: up to the setting inline_rows
     readings), batched with others when plain; else in a worker thread, a few at a time (shared by every
-    route that localizes)."""
+    route that localizes). Every answer is shown to the drift monitor (fit.py) here, or in `_whole`."""
     state = request.app.state
     if len(job.fields) <= state.settings.inline_rows if inline is None else inline:
         if job.plain:
-            return await state.batcher.localize(job.served.localizer, job.fields, job.refine, job.noise)
-        return job.localize()
-    async with state.localize_slots:
-        return await run_in_threadpool(job.localize)
+            fixes = await state.batcher.localize(
+                job.served.localizer, job.fields, job.refine, job.noise, job.source_scale
+            )
+        else:
+            fixes = job.localize()
+    else:
+        async with state.localize_slots:
+            fixes = await run_in_threadpool(job.localize)
+    state.fit.observe(job.served, fixes.fit_chi2)
+    return fixes
 
 
 async def localize(request: Request, raw: bytes, decode: Decode, encode: Encode, status: int) -> Response:
@@ -135,6 +144,7 @@ def _whole(request: Request, raw: bytes, decode: Decode, encode: Encode, status:
     job = decode(raw)
     with refused("fields", status):
         fixes = job.localize()
+    request.app.state.fit.observe(job.served, fixes.fit_chi2)
     return _encode(request, job, fixes, encode, status)
 
 

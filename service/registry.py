@@ -183,6 +183,10 @@ class Registry:
             served.localizer.localize(batch, refine=True, noise=0.05, noise_floor=1e-9, z=z)
         tracking.warm(served.bundle.layout)  # the tracking filter's step, compiled too
 
+    def served(self) -> list[Served]:
+        """Every served version of every name."""
+        return [served for versions in self.models.values() for served in versions.values()]
+
     def labels(self) -> set[str]:
         return {f"{name}@{v}" for name, versions in self.models.items() for v in versions}
 

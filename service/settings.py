@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from functools import lru_cache
 from pathlib import Path
@@ -154,7 +155,25 @@ class Settings(BaseSettings):
         description="a body-frame reading takes the target's aiding (attitude, depth) at most this far past the "
         "newest (or before the oldest) aiding sample, s; beyond, it has none",
     )
+    source_scale: str | None = Field(
+        None,
+        description="'name=scale,...': each model's source scale (the transmitter's measured over its nominal "
+        "current), used where a request states none, e.g. 'seabed-hub=0.97,efiln=1.0'; unset: nominal",
+    )
+    fit_window: int = Field(
+        500, ge=1, description="drift: how many of each model version's latest depth-aided readings are judged"
+    )
+    fit_min_readings: int = Field(
+        30, ge=1, description="drift: readings the window must hold before it may call a drift"
+    )
+    drift_confidence: float = Field(
+        0.999,
+        gt=0.5,
+        lt=1,
+        description="drift: the window's chi-square must pass its quantile at this confidence to call a drift",
+    )
     _sites: dict[str, Site] = PrivateAttr(default_factory=dict)
+    _source_scales: dict[str, float] = PrivateAttr(default_factory=dict)
     _site: Site | None = PrivateAttr(None)
     _mount: tuple[float, float, float] = PrivateAttr((0.0, 0.0, 0.0))
     _attitude_std: tuple[float, float, float] = PrivateAttr((0.5, 0.5, 2.0))
@@ -179,6 +198,20 @@ class Settings(BaseSettings):
             if not isinstance(entries, dict):
                 raise ValueError(f'site file {self.site_file}: expected {{"model name": {{"lat", ...}}}}')
             self._sites = {str(name): Site.from_dict(entry) for name, entry in entries.items()}
+        return self
+
+    @model_validator(mode="after")
+    def load_source_scales(self) -> Settings:
+        """source_scale parsed once at start: a bad entry stops the service with the reason."""
+        for entry in filter(None, (e.strip() for e in (self.source_scale or "").split(","))):
+            name, sep, value = (part.strip() for part in entry.partition("="))
+            try:
+                scale = float(value)
+            except ValueError:
+                scale = math.nan
+            if not (sep and name and math.isfinite(scale) and scale > 0):
+                raise ValueError(f"source_scale {entry!r}: expected 'model name=scale' with a scale > 0")
+            self._source_scales[name] = scale
         return self
 
     @model_validator(mode="after")
@@ -208,6 +241,10 @@ class Settings(BaseSettings):
     def site_for(self, model: str) -> Site | None:
         """The site of a model name (its own from the site file, else the default), or None."""
         return self._sites.get(model, self._site)
+
+    def source_scale_for(self, model: str) -> float | None:
+        """A model name's source scale from the setting source_scale; None: nominal (none set)."""
+        return self._source_scales.get(model)
 
     @property
     def mount_deg(self) -> tuple[float, float, float]:

@@ -31,6 +31,7 @@ from efiln.service.fixes import Fix, raw_fixes
 from efiln.service.registry import Served
 from efiln.service.store import Batch, Head, Since, Store
 from efiln.solver import Fixes, Localizer
+from efiln.solver.readings import corrected
 from efiln.tracking import Estimate, Filtered, FilterParams, Reading, Readings, TrackFilter, TrackState, smooth
 from efiln.uncertainty import fisher_covariance
 
@@ -120,7 +121,9 @@ def reading_of(fix: Fix, bundle: LocalizerFor) -> Reading | None:
         return None
     assert fix.stated is not None, "a stored reading has its noise stated"
     level, floor, z, z_std = fix.stated
-    return Reading(localizer.layout, fix.reading, level, floor, z, z_std, localizer.floor)
+    sensor = localizer.layout.sensor  # the filter's physics is the field itself (see `nominal`)
+    field = fix.reading if sensor.identity else sensor.correct(np.asarray(fix.reading)).tolist()
+    return Reading(localizer.layout, field, level, floor, z, z_std, localizer.floor)
 
 
 def bundles(served: Served, localizer_for: LocalizerFor) -> LocalizerFor:
@@ -145,6 +148,22 @@ def filtered_fixes(inputs: Sequence[Fix], run: Filtered, misses: list[float]) ->
             misses, run.states(), strict=True,
         )
     ]  # fmt: skip
+
+
+def nominal(
+    localizer: Localizer, fields: np.ndarray, scale: float | np.ndarray | None, attitude: Attitude | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """A batch's readings as the filter updates on them and as they are stored: the field the layout's
+    nominal sources give behind each (the sensor's gains and offsets undone and divided by its source
+    scale, as the solver does), in the layout frame; and that field as the layout's sensor would read it,
+    which is what a stored reading is (a rerun's residual corrects it by the sensor, `Localizer.misfit`).
+    A reading at nominal current, in the layout frame, through an identity sensor is stored as it came."""
+    scales = None if scale is None else np.broadcast_to(np.asarray(scale, dtype=np.float64), len(fields))
+    field = corrected(fields, localizer.layout.sensor, scales)
+    if attitude is not None:
+        field = attitude.to_layout(field)
+    sensor = localizer.layout.sensor
+    return field, field if sensor.identity else sensor.measure(field)
 
 
 @dataclass
@@ -174,26 +193,29 @@ def localized(
     z: np.ndarray | None = None,
     z_std: np.ndarray | float | None = None,
     attitude: Attitude | None = None,
+    source_scale: float | np.ndarray | None = None,
 ) -> Localized:
     """A batch's raw fixes from the solver's answers to its readings (in time order, one a time; z (n,):
     a measured depth, NaN where none, and its std): each with its covariance, reading and stated noise.
 
     A body-frame reading (attitude.stated) is stored turned into the layout frame, with no noise stated:
     the filter updates on its fix and the fix's covariance (the solver's, which carries the attitude
-    error), and a rerun's residual reads the layout-frame reading as any other."""
+    error), and a rerun's residual reads the layout-frame reading as any other. A reading with a source
+    scale is stored as its nominal sources would have made it (`nominal`), its floor divided alike: the
+    store keeps no scale, and a rerun needs none."""
     depth_std = None if z is None else np.where(np.isfinite(z), np.asarray(z_std, dtype=np.float64), np.nan)
     cov = fix_covariance(served.localizer, fixes.positions, fixes.std, noise, noise_floor, depth_std, fixes.crb_shape)
-    if attitude is not None:
-        fields = attitude.to_layout(fields)
+    field, stored = nominal(served.localizer, fields, source_scale, attitude)
     stated = np.empty((len(t), 4))
-    stated[:, 0], stated[:, 1] = noise, noise_floor
+    stated[:, 0] = noise
+    stated[:, 1] = noise_floor if source_scale is None else noise_floor / np.asarray(source_scale, dtype=np.float64)
     if attitude is not None:
         stated[attitude.stated, :2] = 0.0
     stated[:, 2] = np.nan if z is None else z
     stated[:, 3] = np.nan if depth_std is None else depth_std
-    raw = raw_fixes(t.tolist(), fixes, served.model, cov, fields, stated)
+    raw = raw_fixes(t.tolist(), fixes, served.model, cov, stored, stated)
     level, floor, z_stated, z_std_stated = stated.T
-    readings = Readings(served.localizer.layout, fields, level, floor, z_stated, z_std_stated, served.localizer.floor)
+    readings = Readings(served.localizer.layout, field, level, floor, z_stated, z_std_stated, served.localizer.floor)
     return Localized(target_id, served, raw, order, t, fixes.positions, cov, readings)
 
 

@@ -13,7 +13,7 @@ from efiln.solver import Fixes
 router = APIRouter(tags=["localize"], responses=VALIDATION_ERROR, route_class=body.PlainRoute)
 
 ALLOWED = {"fields", "model", "refine", "noise", "noise_floor", "z", "z_std", "depth", "depth_std"}
-ALLOWED |= {"attitude", "attitude_q", "attitude_std"}
+ALLOWED |= {"attitude", "attitude_q", "attitude_std", "source_scale"}
 
 
 @router.post(
@@ -37,7 +37,12 @@ async def localize(request: Request):
         floor = body.optional_floor(payload)
         stated = attitude_input.request_attitude(payload, len(fields))
         attitude = attitude_input.attitude_for(settings, served.name, stated)
-        return pipeline.Job(served, fields, refine, noise, noise_floor=floor, z=z, z_std=z_std, attitude=attitude)
+        scale = body.source_scale(
+            payload.get("source_scale"), "source_scale", len(fields), settings.source_scale_for(served.name)
+        )
+        return pipeline.Job(
+            served, fields, refine, noise, noise_floor=floor, z=z, z_std=z_std, attitude=attitude, source_scale=scale
+        )
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes)}

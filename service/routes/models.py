@@ -13,6 +13,7 @@ from efiln.service import body, pipeline
 from efiln.service.auth import ADMIN_KEY
 from efiln.service.body import ApiError, answer
 from efiln.service.deps import RegistryDep, SettingsDep
+from efiln.service.fit import FitMonitor
 from efiln.service.registry import PinFailed, Registry, ReloadRefused, Served, UnknownModel, reload
 from efiln.service.schemas import (
     ADMIN_ERRORS,
@@ -32,7 +33,7 @@ log = logging.getLogger("efiln.registry")
 router = APIRouter(tags=["models"], responses=VALIDATION_ERROR)
 
 
-def model_info(registry: Registry, served: Served, settings: Settings) -> dict:
+def model_info(registry: Registry, served: Served, settings: Settings, fit: FitMonitor | None = None) -> dict:
     m = served.bundle.manifest
     t = m.training
     summary = {
@@ -58,6 +59,10 @@ def model_info(registry: Registry, served: Served, settings: Settings) -> dict:
     site = settings.site_for(m.name)
     if site is not None:
         info["site"] = site.to_dict()
+    if m.calibration is not None:  # a version `efiln calibrate` wrote: the survey, the fit and its residuals
+        info["calibration"] = m.calibration.model_dump(mode="json")
+    if fit is not None:
+        info["fit"] = fit.report(served)
     return info
 
 
@@ -69,23 +74,20 @@ def versions_of(registry: Registry, name: str) -> dict[int, Served]:
 
 
 @router.get("/v1/models", response_model=ModelList, response_model_exclude_unset=True)
-async def list_models(registry: RegistryDep, settings: SettingsDep):
+async def list_models(request: Request, registry: RegistryDep, settings: SettingsDep):
     """Every served version of every model."""
-    return {
-        "models": [
-            model_info(registry, s, settings) for versions in registry.models.values() for s in versions.values()
-        ]
-    }
+    fit = request.app.state.fit
+    return {"models": [model_info(registry, s, settings, fit) for s in registry.served()]}
 
 
 @router.get("/v1/models/{name}", response_model=ModelVersions, responses=ERRORS, response_model_exclude_unset=True)
-async def model_versions(name: str, registry: RegistryDep, settings: SettingsDep):
+async def model_versions(name: str, request: Request, registry: RegistryDep, settings: SettingsDep):
     """That name's versions, newest first, and which is the default."""
-    versions = versions_of(registry, name)
+    versions, fit = versions_of(registry, name), request.app.state.fit
     return {
         "name": name,
         "default": str(registry.default_version(name)),
-        "versions": [model_info(registry, versions[v], settings) for v in sorted(versions, reverse=True)],
+        "versions": [model_info(registry, versions[v], settings, fit) for v in sorted(versions, reverse=True)],
     }
 
 
@@ -95,11 +97,11 @@ async def model_versions(name: str, registry: RegistryDep, settings: SettingsDep
     responses=ERRORS,
     response_model_exclude_unset=True,
 )
-async def model_version(name: str, version: str, registry: RegistryDep, settings: SettingsDep):
+async def model_version(name: str, version: str, request: Request, registry: RegistryDep, settings: SettingsDep):
     """One version's ModelInfo."""
     versions_of(registry, name)
     try:
-        return model_info(registry, registry.resolve(f"{name}@{version}"), settings)
+        return model_info(registry, registry.resolve(f"{name}@{version}"), settings, request.app.state.fit)
     except UnknownModel as exc:
         raise ApiError(404, str(exc)) from None
 
@@ -115,6 +117,7 @@ async def reload_models(app: FastAPI) -> dict:
     async with _reload_lock:
         fresh, report = await run_in_threadpool(reload, app.state.registry)
         app.state.registry = fresh
+        app.state.fit.serve(fresh.served())  # a new version starts with an empty drift window
         return report
 
 
@@ -155,4 +158,4 @@ async def pin_default(name: str, request: Request, settings: SettingsDep):
             await run_in_threadpool(registry.warm)
         request.app.state.registry = registry
     log.info("default of %s pinned to version %s", name, version)
-    return await model_versions(name, registry, settings)
+    return await model_versions(name, request, registry, settings)

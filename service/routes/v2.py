@@ -7,7 +7,8 @@ depth aiding in the local frame, its std the parameter `z_std`), and the
 vehicle's attitude, `ATTITUDE` [N, 3] ([roll, pitch, yaw] degrees) or
 `ATTITUDE_Q` [N, 4] ([w, x, y, z]), NaN or null rows for layout-frame
 readings, with `ATTITUDE_STD` [N, 3] or [1, 3] (degrees), as /v1/localize's
-attitude, attitude_q and attitude_std; and returns
+attitude, attitude_q and attitude_std; `SOURCE_SCALE` [N] or [1], the source's
+measured over nominal current (/v1/localize's source_scale); and returns
 `positions` [N, 3], `std` [N, 3], `residual` [N] (FP64), `in_domain` [N]
 (BOOL), `flags` [N] (BYTES, comma-separated) and `valid` [N] (BOOL).
 Request parameters `refine` (bool), `noise` and `noise_floor` (numbers) mean
@@ -85,7 +86,8 @@ OUTPUTS = {
 assert set(OUTPUTS) == set(pipeline.OUTPUT_FIELDS)
 INVALID = 400  # this protocol answers every refused request 400
 # input name -> columns of its [N, columns] shape (None: [N]), fields first and then the optional ones
-INPUTS = {"fields": 3, "z": None, "ATTITUDE": 3, "ATTITUDE_Q": 4, "ATTITUDE_STD": 3}
+INPUTS = {"fields": 3, "z": None, "ATTITUDE": 3, "ATTITUDE_Q": 4, "ATTITUDE_STD": 3, "SOURCE_SCALE": None}
+ONE_FOR_ALL = frozenset({"ATTITUDE_STD", "SOURCE_SCALE"})  # may hold one row for every row of fields
 NULLABLE = frozenset({"z", "ATTITUDE", "ATTITUDE_Q"})  # null (NaN) for a row with no value
 OPTIONAL = [(name, columns) for name, columns in INPUTS.items() if name != "fields"]
 
@@ -184,9 +186,11 @@ async def _infer(request: Request, served: Served, settings) -> Response:
             raise V2Error(400, "parameter 'z_std' needs the input 'z'")
         asked = _requested(request_json)
         extra = {"asked": asked, "id": request_json.get("id")}
+        scale = _source_scale(values.get("SOURCE_SCALE"), settings.source_scale_for(served.name))
         return pipeline.Job(
-            served, fields, refine, noise, extra, noise_floor=floor, z=z, z_std=z_std, attitude=attitude
-        )
+            served, fields, refine, noise, extra, noise_floor=floor, z=z, z_std=z_std, attitude=attitude,
+            source_scale=scale,
+        )  # fmt: skip
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         values, rows = pipeline.outputs(fixes), len(job.fields)
@@ -242,7 +246,7 @@ def _inputs(request_json: dict, tail: bytes, max_rows: int) -> dict[str, np.ndar
         offset += used
     rows = len(values["fields"])
     for name, array in values.items():
-        if len(array) != rows and not (name == "ATTITUDE_STD" and len(array) == 1):
+        if len(array) != rows and not (name in ONE_FOR_ALL and len(array) == 1):
             raise V2Error(400, f"{name!r} has {len(array)} rows; 'fields' has {rows}")
     return values
 
@@ -262,6 +266,16 @@ def _attitude(values: dict[str, np.ndarray], settings, served: Served) -> Attitu
         return attitude_input.attitude_for(settings, served.name, stated)
     except ApiError as exc:
         raise V2Error(400, exc.detail) from None
+
+
+def _source_scale(tensor: np.ndarray | None, default: float | None) -> float | np.ndarray | None:
+    """SOURCE_SCALE, [N] or [1] (one for all), each finite and > 0; the model's setting without it."""
+    if tensor is None:
+        return default
+    bad = ~(np.isfinite(tensor) & (tensor > 0))
+    if bad.any():
+        raise V2Error(400, f"'SOURCE_SCALE' row {int(np.argmax(bad))} must be {body.SCALE}")
+    return float(tensor[0]) if len(tensor) == 1 else tensor
 
 
 def _tensor_values(

@@ -69,6 +69,7 @@ from efiln.service.schemas.v2 import (
     V2Ready,
     V2RequestedOutput,
     V2ServerMetadata,
+    V2SourceScaleTensor,
     V2TensorMetadata,
 )
 
@@ -130,6 +131,7 @@ __all__ = [
     "V2Ready",
     "V2RequestedOutput",
     "V2ServerMetadata",
+    "V2SourceScaleTensor",
     "V2TensorMetadata",
     "Vector",
     "bound_batches",

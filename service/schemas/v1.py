@@ -23,6 +23,8 @@ AngleStds = Annotated[list[AngleStd], Field(min_length=3, max_length=3)]
 ATTITUDE = "[roll, pitch, yaw] in degrees, Tait-Bryan ZYX from NED to the body (yaw clockwise from true north)"
 QUATERNION = "[w, x, y, z], the same rotation (MAVLink's ATTITUDE_QUATERNION)"
 ATTITUDE_STD = "the attitude's error, degrees: [roll, pitch, yaw] std, or one number for all three"
+SOURCE_SCALE = "the source's measured over its nominal current (0.9: 90 %), > 0; EFILN_SOURCE_SCALE when absent"
+Scale = Annotated[float, Field(gt=0)]
 
 
 def attitude_or_quaternion(schema: JsonDict) -> JsonDict:
@@ -80,6 +82,9 @@ class LocalizeRequest(BaseModel):
         description=f"with attitude or attitude_q: {ATTITUDE_STD}; or a list of them aligned with fields (null: "
         "the default); EFILN_ATTITUDE_STD_DEG when absent. A list of three numbers is [roll, pitch, yaw]",
     )
+    source_scale: Scale | list[Scale | None] | None = Field(
+        None, description=f"{SOURCE_SCALE}: a number for every reading, or one per reading (null: the setting's)"
+    )
 
 
 class LocalizeResponse(BaseModel):
@@ -124,6 +129,22 @@ class Site(BaseModel):
     heading_deg: float = Field(description="bearing of the local x axis, degrees clockwise from true north")
 
 
+class Fit(BaseModel):
+    """How well the layout explains what this version answered: the drift monitor's window (per process)."""
+
+    readings: int = Field(description="readings in the window: those with a depth (z) and a noise stated")
+    chi2_per_dof: float | None = Field(
+        description="their mean chi-square, each winsorized at 25 (about 1 while the layout explains the field); "
+        "null with no reading"
+    )
+    drift: bool = Field(
+        description="the window's chi-square is past its quantile at `confidence` (and it holds at least "
+        "EFILN_FIT_MIN_READINGS): the field has drifted from the layout, a calibration is due"
+    )
+    confidence: float = Field(description="EFILN_DRIFT_CONFIDENCE")
+    window: int = Field(description="the most readings held, the newest (EFILN_FIT_WINDOW)")
+
+
 class ModelInfo(BaseModel):
     name: str
     version: str
@@ -137,6 +158,13 @@ class ModelInfo(BaseModel):
     architecture: dict[str, Any]
     code_version: str
     site: Site | None = Field(None, description="where the local frame lies on the Earth; only when a site is set")
+    calibration: dict[str, Any] | None = Field(
+        None,
+        description="only on a version `efiln calibrate` wrote: the version it was based on, the survey's sha256 "
+        "and readings, each fitted parameter (planned, fitted, std), chi-square before and after, what the survey "
+        "could not separate (docs/calibration.md)",
+    )
+    fit: Fit | None = Field(None, description="drift: the chi-square of the readings a depth over-determines")
 
 
 class ModelList(BaseModel):
@@ -177,6 +205,7 @@ class TimedReading(BaseModel):
     attitude_std: AngleStd | AngleStds | None = Field(
         None, description=f"{ATTITUDE_STD}; EFILN_ATTITUDE_STD_DEG (or the aiding's) when absent"
     )
+    source_scale: Scale | None = Field(None, description=f"{SOURCE_SCALE} (or the batch's)")
     frame: Literal["layout", "body"] | None = Field(
         None,
         description="'layout' (default): field in the layout frame; 'body': in the sensor's frame, and without an "
@@ -195,6 +224,7 @@ class IngestRequest(BaseModel):
         None, ge=0, le=1, description="relative noise of the readings; EFILN_INGEST_NOISE otherwise"
     )
     noise_floor: float | None = Field(None, ge=0, description="absolute sensor noise, V/m (as on /v1/localize)")
+    source_scale: Scale | None = Field(None, description=f"{SOURCE_SCALE}, for every reading stating none")
 
 
 class GeoPoint(BaseModel):

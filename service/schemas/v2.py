@@ -133,6 +133,15 @@ class V2AttitudeStdTensor(V2Tensor):
     data: list[float] | list[Vector] | None = Field(None, description="row-major numbers (absent with binary data)")
 
 
+class V2SourceScaleTensor(V2Tensor):
+    """Optional: the source's measured over its nominal current (EFILN_SOURCE_SCALE, or nominal, without it);
+    as /v1/localize's source_scale."""
+
+    name: Literal["SOURCE_SCALE"] = Field(description="measured over nominal current, > 0")
+    shape: list[int] = _shape(ROWS, description="[N] (one per row) or [1] (one for all)")
+    data: list[float] | None = Field(None, description="numbers (absent with binary data)")
+
+
 V2OutputName = Literal["positions", "std", "residual", "in_domain", "flags", "valid"]
 
 
@@ -168,11 +177,17 @@ class V2InferRequest(BaseModel):
     id: str | None = None
     parameters: V2Parameters | None = None
     inputs: list[
-        V2InputTensor | V2DepthTensor | V2AttitudeTensor | V2AttitudeQuaternionTensor | V2AttitudeStdTensor
+        V2InputTensor
+        | V2DepthTensor
+        | V2AttitudeTensor
+        | V2AttitudeQuaternionTensor
+        | V2AttitudeStdTensor
+        | V2SourceScaleTensor
     ] = Field(
         min_length=1,
-        max_length=4,
-        description="fields first, then optionally z, ATTITUDE or ATTITUDE_Q, and ATTITUDE_STD (each once)",
+        max_length=5,
+        description="fields first, then optionally z, ATTITUDE or ATTITUDE_Q, ATTITUDE_STD and SOURCE_SCALE (each "
+        "once)",
     )
     outputs: list[V2RequestedOutput] | None = None
 

@@ -62,7 +62,7 @@ async def test_v2_input_name_and_datatype_are_enums_in_the_schema(client):
     inputs = body["schema"]["properties"]["inputs"]
     (tensor,) = inputs["prefixItems"]  # fields first, then optionally the others
     by_name = {t["properties"]["name"]["const"]: t for t in inputs["items"]["anyOf"]}
-    assert set(by_name) == {"fields", "z", "ATTITUDE", "ATTITUDE_Q", "ATTITUDE_STD"}
+    assert set(by_name) == {"fields", "z", "ATTITUDE", "ATTITUDE_Q", "ATTITUDE_STD", "SOURCE_SCALE"}
     assert tensor["properties"]["name"]["const"] == "fields"
     depth = by_name["z"]
     assert [by_name[n]["properties"]["shape"]["prefixItems"][1] for n in ("ATTITUDE", "ATTITUDE_Q")] == [

@@ -287,3 +287,56 @@ async def test_a_bundle_with_an_amortized_head_answers_through_it(make_client, t
     assert fast["posterior_path"].count("amortized") >= 38
     outside = (await other.post("/v1/localize", json={"fields": noisy, "noise": 0.2})).json()
     assert set(outside["posterior_path"]) <= {"sampled", "root"}
+
+
+async def test_a_source_scale_localizes_a_weak_source_as_exactly_as_the_nominal_one(client):
+    """The transmitter's measured over its nominal current: the reading is divided by it."""
+    truth = DOMAIN.sample(20, np.random.default_rng(11))
+    nominal = np.asarray(readings(truth))
+    for noise in (0.0, 0.05):
+        plain = (await client.post("/v1/localize", json={"fields": nominal.tolist(), "noise": noise})).json()
+        weak = {"fields": (0.9 * nominal).tolist(), "noise": noise, "source_scale": 0.9}
+        scaled = (await client.post("/v1/localize", json=weak)).json()
+        np.testing.assert_allclose(scaled["positions"], plain["positions"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(scaled["std"], plain["std"], rtol=1e-6)
+        unstated = (await client.post("/v1/localize", json={"fields": weak["fields"], "noise": noise})).json()
+        assert np.abs(np.array(unstated["positions"]) - plain["positions"]).max() > 0.1  # it matters
+    # one per reading (null: nominal), on the batched path and the worker thread's alike
+    for rows in (3, INLINE_ROWS + 1):
+        scale = np.resize([0.9, 1.2, None], rows)
+        factor = np.array([1.0 if s is None else s for s in scale])
+        fields = np.resize(nominal, (rows, 3)) * factor[:, None]
+        body = {"fields": fields.tolist(), "source_scale": scale.tolist()}
+        answer = (await client.post("/v1/localize", json=body)).json()
+        np.testing.assert_allclose(answer["positions"], np.resize(truth, (rows, 3)), atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("scale", "says"),
+    [
+        (0, "'source_scale' must be a number > 0"),
+        (-0.9, "'source_scale' must be a number > 0"),
+        ("0.9", "'source_scale' must be a number > 0"),
+        (True, "'source_scale' must be a number > 0"),
+        ([0.9, 0.9], "list of 3"),
+        ([0.9, 0, 1.0], "'source_scale' row 1 must be a number > 0"),
+        ([0.9, "a", 1.0], "must hold numbers or null"),
+        (10**400, "not finite"),
+    ],
+)
+async def test_a_bad_source_scale_is_422(client, scale, says):
+    """(NaN is no JSON; the v2 binary tensors' NaN is refused in test_v2.)"""
+    r = await client.post(
+        "/v1/localize", json={"fields": readings(DOMAIN.sample(3, np.random.default_rng(0))), "source_scale": scale}
+    )
+    assert r.status_code == 422 and says in r.json()["detail"], r.text
+
+
+async def test_the_site_setting_gives_each_model_its_source_scale(make_client):
+    client = await make_client(source_scale="efiln=0.9,other=1.1")
+    truth = DOMAIN.sample(10, np.random.default_rng(12))
+    weak = (0.9 * np.asarray(readings(truth))).tolist()
+    answer = (await client.post("/v1/localize", json={"fields": weak})).json()
+    np.testing.assert_allclose(answer["positions"], truth, atol=1e-6)
+    stated = (await client.post("/v1/localize", json={"fields": readings(truth), "source_scale": 1.0})).json()
+    np.testing.assert_allclose(stated["positions"], truth, atol=1e-6)  # a request's own wins

@@ -49,7 +49,7 @@ async def test_openapi_document_validates_and_describes_the_batch_bodies(client)
     assert set(body["properties"]) == {
         *("fields", "model", "refine", "noise"),
         *("noise_floor", "z", "z_std", "depth", "depth_std"),
-        *("attitude", "attitude_q", "attitude_std"),
+        *("attitude", "attitude_q", "attitude_std", "source_scale"),
     }
     ok = doc["paths"]["/v1/localize"]["post"]["responses"]["200"]["content"]["application/json"]["schema"]
     assert ok == {"$ref": "#/components/schemas/LocalizeResponse"}

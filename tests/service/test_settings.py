@@ -35,6 +35,10 @@ OTHERS = {
     "EFILN_VALID_MAX_STD": "2",
     "EFILN_SITE_ORIGIN": "10,20,30",
     "EFILN_SITE_HEADING_DEG": "45",
+    "EFILN_SOURCE_SCALE": "seabed-hub=0.97,efiln__x=1.0",
+    "EFILN_FIT_WINDOW": "50",
+    "EFILN_FIT_MIN_READINGS": "10",
+    "EFILN_DRIFT_CONFIDENCE": "0.99",
 }
 
 
@@ -81,3 +85,25 @@ def test_the_nested_delimiter_changes_no_other_variable(monkeypatch):
     nested, flat = Settings().model_dump(exclude={"track"}), Flat().model_dump(exclude={"track"})
     assert nested == flat
     assert nested["api_keys"] == ["k1__a", "k2"] and nested["database_url"] == OTHERS["EFILN_DATABASE_URL"]
+
+
+def test_the_source_scale_setting_gives_each_model_its_own(monkeypatch):
+    monkeypatch.setenv("EFILN_SOURCE_SCALE", " seabed-hub = 0.97, efiln=1.0 ,")
+    settings = Settings()
+    assert settings.source_scale_for("seabed-hub") == 0.97 and settings.source_scale_for("efiln") == 1.0
+    assert settings.source_scale_for("other") is None  # nominal
+    assert Settings(source_scale=None).source_scale_for("efiln") is None
+
+
+@pytest.mark.parametrize("value", ["seabed-hub", "seabed-hub=0", "seabed-hub=-1", "=0.9", "a=nan", "a=inf", "a=x"])
+def test_a_bad_source_scale_setting_stops_the_start(value):
+    with pytest.raises(ValidationError, match="source_scale"):
+        Settings(source_scale=value)
+
+
+@pytest.mark.parametrize(
+    "values", [{"fit_window": 0}, {"fit_min_readings": 0}, {"drift_confidence": 1.0}, {"drift_confidence": 0.3}]
+)
+def test_the_drift_settings_are_bounded(values):
+    with pytest.raises(ValidationError):
+        Settings(**values)

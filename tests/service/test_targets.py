@@ -336,3 +336,51 @@ async def test_a_batch_whose_target_another_replica_stores_meanwhile_is_planned_
     assert [f["t"] for f in raw] == t.tolist()
     filtered = (await client.get("/v1/targets/a/track")).json()["fixes"]
     assert [f["t"] for f in filtered] == t.tolist() and filtered[-1]["seq"] == 40
+
+
+async def test_a_source_scale_per_batch_and_per_reading_tracks_as_at_nominal_current(make_client):
+    """Readings from a source at 0.9 (one at 1.2) of its nominal current, stated so, give the fixes and the
+    filtered track the nominal readings give, a rerun from the stored readings included."""
+    client = await make_client()
+    t, truth = flight(41)
+    nominal = batch(t, truth)
+    late = nominal["readings"].pop(20)
+    late["t"] = t[10] + 0.05  # behind the filter once the rest is in: a rerun over stored readings
+    scaled = {"readings": [{**r, "field": [0.9 * v for v in r["field"]]} for r in nominal["readings"]]}
+    scaled |= {"noise": nominal["noise"], "source_scale": 0.9}
+    scaled["readings"][5] |= {"field": [1.2 * v for v in nominal["readings"][5]["field"]], "source_scale": 1.2}
+    weak_late = {**late, "field": [0.9 * v for v in late["field"]], "source_scale": 0.9}
+    answers = {}
+    for target, body, last in (("at-nominal", nominal, late), ("weak", scaled, weak_late)):
+        first = await client.post(f"/v1/targets/{target}/fixes", json=body)
+        again = await client.post(f"/v1/targets/{target}/fixes", json={"readings": [last], "noise": 0.05})
+        assert first.status_code == again.status_code == 201, (first.text, again.text)
+        track = (await client.get(f"/v1/targets/{target}/track", params={"kind": "filtered"})).json()["fixes"]
+        answers[target] = first.json()["fixes"], track
+    (raw, track), (raw_weak, track_weak) = answers["at-nominal"], answers["weak"]
+    np.testing.assert_allclose([f["position"] for f in raw_weak], [f["position"] for f in raw], atol=1e-6)
+    assert [f["t"] for f in track_weak] == [f["t"] for f in track] and len(track) == 41
+    np.testing.assert_allclose([f["position"] for f in track_weak], [f["position"] for f in track], atol=1e-6)
+    np.testing.assert_allclose([f["residual"] for f in track_weak], [f["residual"] for f in track], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("where", "scale", "says"),
+    [
+        ("reading", 0, "'readings[].source_scale' row 2 must be a number > 0"),
+        ("reading", "x", "must hold numbers or null"),
+        ("batch", -1, "'source_scale' must be a number > 0"),
+        ("batch", [0.9], "for the batch"),
+    ],
+)
+async def test_a_bad_source_scale_stores_nothing(make_client, where, scale, says):
+    client = await make_client()
+    t, truth = flight(5)
+    body = batch(t, truth)
+    if where == "reading":
+        body["readings"][2]["source_scale"] = scale
+    else:
+        body["source_scale"] = scale
+    r = await client.post("/v1/targets/auv-1/fixes", json=body)
+    assert r.status_code == 422 and says in r.json()["detail"], r.text
+    assert (await client.get("/v1/targets/auv-1")).status_code == 404

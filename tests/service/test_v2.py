@@ -39,6 +39,7 @@ def test_health_and_metadata(service):
         ("ATTITUDE", [-1, 3], True),
         ("ATTITUDE_Q", [-1, 4], True),
         ("ATTITUDE_STD", [-1, 3], True),
+        ("SOURCE_SCALE", [-1], True),
     ]
     assert {o["name"] for o in meta["outputs"]} == {"positions", "std", "residual", "in_domain", "flags", "valid"}
 
@@ -188,3 +189,26 @@ def test_a_float_binary_size_and_odd_version_digits_are_refused(service):
         assert httpx.get(f"{service}{path}").status_code == 404
     r = httpx.post(f"{service}/v1/localize", json={"fields": FIELDS[:1].tolist(), "model": "efiln@²"})
     assert r.status_code == 404
+
+
+def test_a_source_scale_input_gives_what_the_nominal_readings_give(service):
+    """SOURCE_SCALE [N] (or [1], one for all): the source's measured over nominal current, as on v1."""
+    client = triton.InferenceServerClient(service.removeprefix("http://"))
+    nominal = client.infer("efiln", [fields_input(FIELDS)], parameters={"noise": 0.05}).as_numpy("positions")
+    scale = np.where(np.arange(len(FIELDS)) % 2, 0.9, 1.1)
+    for factor in (scale, np.array([0.9])):
+        tensor = triton.InferInput("SOURCE_SCALE", [len(factor)], "FP64")
+        tensor.set_data_from_numpy(factor, binary_data=True)
+        weak = np.broadcast_to(factor, len(FIELDS))[:, None] * FIELDS
+        result = client.infer("efiln", [fields_input(weak), tensor], parameters={"noise": 0.05})
+        np.testing.assert_allclose(result.as_numpy("positions"), nominal, rtol=0, atol=1e-6)
+    url = f"{service}/v2/models/efiln/infer"
+    fields = {"name": "fields", "datatype": "FP64", "shape": [2, 3], "data": FIELDS[:2].ravel().tolist()}
+    for data, says in (([0.9, 0.0], "'SOURCE_SCALE' row 1 must be a number > 0"), ([0.9, 0.9, 0.9], "3 rows")):
+        tensor = {"name": "SOURCE_SCALE", "datatype": "FP64", "shape": [len(data)], "data": data}
+        r = httpx.post(url, json={"inputs": [fields, tensor]})
+        assert r.status_code == 400 and says in r.json()["error"], r.text
+    nan = triton.InferInput("SOURCE_SCALE", [1], "FP64")
+    nan.set_data_from_numpy(np.array([np.nan]), binary_data=True)
+    with pytest.raises(InferenceServerException, match="'SOURCE_SCALE' row 0 must be a number > 0"):
+        client.infer("efiln", [fields_input(FIELDS), nan])
