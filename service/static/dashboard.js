@@ -12,8 +12,10 @@ const MAX_POINTS = 5000; // per track and kind: enough for minutes at 10 Hz
 const SMOOTH_WINDOW_S = 60;
 const COLOURS = ["#4cc9f0", "#f72585", "#b5e48c", "#ffb703", "#9d4edd", "#2ec4b6", "#ff9f1c", "#e0aaff"];
 
+const FIT_EVERY_S = 10; // how often the models' drift windows are read again
+
 const state = {
-  model: null, targets: new Map(), key: localStorage.getItem("efiln-key") || "",
+  model: null, models: [], fitRead: 0, targets: new Map(), key: localStorage.getItem("efiln-key") || "",
   smoothed: localStorage.getItem("efiln-smoothed") === "1",
 };
 
@@ -73,7 +75,12 @@ async function poll() {
     if (!state.model) {
       const models = (await api("/v1/models")).models;
       state.model = models.find(m => m.default) || models[0];
+      state.models = models; state.fitRead = Date.now();
       document.getElementById("model").textContent = `model: ${state.model.name}@${state.model.version}`;
+    }
+    if (Date.now() - state.fitRead > FIT_EVERY_S * 1000) {
+      state.models = (await api("/v1/models")).models;
+      state.fitRead = Date.now();
     }
     const { targets } = await api("/v1/targets");
     for (const summary of targets) {
@@ -180,11 +187,35 @@ function drawTable() {
   }));
 }
 
+function drawFit() {
+  // Per served model version: its drift window (GET /v1/models' fit), a badge for its verdict.
+  const body = document.querySelector("#fit tbody");
+  body.replaceChildren(...state.models.filter(m => m.fit).map(m => {
+    const row = document.createElement("tr");
+    row.dataset.model = `${m.name}@${m.version}`;
+    const fit = m.fit, judged = fit.drift || fit.readings > 0;
+    const cells = [
+      `${m.name}@${m.version}${m.default ? " (default)" : ""}`,
+      String(fit.readings),
+      fit.chi2_per_dof === null ? "–" : fit.chi2_per_dof.toFixed(2),
+    ];
+    for (const text of cells) { const cell = document.createElement("td"); cell.append(text); row.append(cell); }
+    const badge = document.createElement("span");
+    badge.className = `badge ${fit.drift ? "drift" : judged ? "ok" : "wait"}`;
+    badge.textContent = fit.drift ? "drift" : judged ? "fits" : "no depth yet";
+    const cell = document.createElement("td");
+    cell.append(badge);
+    row.append(cell);
+    return row;
+  }));
+}
+
 function draw() {
   if (!state.model) return;
   drawView(document.getElementById("plan"), [0, 1]);
   drawView(document.getElementById("side"), [0, 2]);
   drawTable();
+  drawFit();
   // What is drawn, for tests and for anyone curious: points per target and kind.
   window.efilnDrawn = Object.fromEntries([...state.targets.values()].map(
     t => [t.id, { raw: t.raw.length, filtered: t.filtered.length, smoothed: t.smoothed.length }]));

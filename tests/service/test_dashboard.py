@@ -63,6 +63,10 @@ def test_dashboard_draws_live_and_stale_targets(server):
         # the fix column applies the validity rule (a stale target has no fix)
         assert page.inner_text('tr[data-target="auv-live"] td:last-child') == "valid"
         assert page.inner_text('tr[data-target="auv-old"] td:last-child') == "no fix"
+        # each served version's drift window (no reading with a depth yet: nothing judged)
+        page.wait_for_selector('#fit tr[data-model="efiln@2"]', timeout=15_000)
+        assert page.inner_text('#fit tr[data-model="efiln@2"] .badge') == "no depth yet"
+        assert page.locator("#fit tbody tr").count() == 2
         # both views have the track drawn in the live target's colour (#4cc9f0 or the second one)
         painted = page.evaluate("""() => ['plan', 'side'].map(id => {
             const c = document.getElementById(id), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
