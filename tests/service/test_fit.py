@@ -187,7 +187,7 @@ async def test_a_calibrated_version_is_served_after_a_reload_with_its_calibratio
     """The issue's loop: the drifted field flags version 1; `efiln calibrate` on 60 surveyed readings writes
     version 2, served on reload with its calibration in /v1/models, and the same field fits it."""
     pytest.importorskip("scipy")  # the calibration's solver: the train extra
-    from training.calibrated import run
+    from efiln.training.calibrated import run
 
     root = tmp_path / "models"
     shutil.copytree(hub_models, root)
