@@ -294,14 +294,16 @@ def record_into(i, means, covs, probabilities, flag, rejected, out_means, out_co
 def imm_run(
     means, covs, probabilities, t_last, rejected, times, z, r, use_reading, readings, noise, guard, depth,
     positions, coefficients, settings, start, out_means, out_covs, out_probabilities, out_flags, out_rejected,
-    out_merged,
+    out_merged, out_nis,
 ):  # fmt: skip
     """The filter over fixes in time order, from the state (means, covs, probabilities, t_last: NaN for
     none, rejected). Per fix i: position z[i], clamped covariance r[i], and where use_reading[i] its
     reading (3,), noise [level, floor], guard, depth [z, z_std] (NaN: none). settings: q_quiet,
     q_manoeuvre, quiet and manoeuvre sojourns, initial speed std, gate, reset_after, max_gap_s,
-    reading_max_std. Writes each fix's state, flag, rejected count and merged estimate (7, 6).
-    Returns -1, or the index of a fix whose covariance is not positive-definite (nothing after it written)."""
+    reading_max_std. Writes each fix's state, flag, rejected count and merged estimate (7, 6), and into
+    out_nis (2,) its update's normalized innovation squared (the models' d^2 weighted by their predicted
+    probabilities; NaN at a restart, which updates on nothing) and dimension. Returns -1, or the index of
+    a fix whose covariance is not positive-definite (nothing after it written)."""
     n_models = means.shape[0]
     noises = settings[0:2].copy()
     speed_var = settings[4] * settings[4]
@@ -311,6 +313,7 @@ def imm_run(
     pred_m, pred_p, pred_w = np.empty_like(m), np.empty_like(p), np.empty_like(w)
     for i in range(times.shape[0]):
         t = times[i]
+        out_nis[i, 0], out_nis[i, 1] = np.nan, 0.0
         if not np.isfinite(t_last) or t - t_last > settings[7]:
             rejected, flag = 0, FLAG_RESET
         else:
@@ -329,6 +332,10 @@ def imm_run(
                 mode = MEASURE_FIX
             if k < 0:
                 return i
+            nis = 0.0
+            for j in range(n_models):
+                nis += pred_w[j] * d2[j]
+            out_nis[i, 0], out_nis[i, 1] = nis, k
             rejected, flag = outcome(d2, k, settings[5], rejected, settings[6])
         # The step wrote into spare arrays; the state becomes one of them by a swap, not a copy.
         if flag == FLAG_RESET:

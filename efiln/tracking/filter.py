@@ -90,25 +90,32 @@ class TrackFilter:
         )  # fmt: skip
         out_means, out_covs, out_p = np.empty((n, n_models, 6)), np.empty((n, n_models, 6, 6)), np.empty((n, n_models))
         out_flags, out_rejected, out_merged = np.empty(n, np.int64), np.empty(n, np.int64), np.empty((n, 7, 6))
+        out_nis = np.empty((n, 2))
         # (the ignore: numba's stub for a compiled function takes a few arguments only)
         bad = imm_run(  # type: ignore[call-arg]
             s.means, s.covs, s.probabilities, math.nan if s.t is None else s.t, s.rejected, t, z, r, use, fields,
             noise, guard, depth, *sources, settings, np.array(START_PROBABILITIES), out_means, out_covs, out_p,
-            out_flags, out_rejected, out_merged,
+            out_flags, out_rejected, out_merged, out_nis,
         )  # fmt: skip
         if bad >= 0:
             raise ValueError("a fix to filter must have a positive-definite covariance")
         packed = pack(t, out_rejected, out_flags, out_p, out_means, out_covs)  # each fix's state
         s.t, s.rejected, s.flags = float(t[-1]), int(out_rejected[-1]), FLAGS[int(out_flags[-1])]
         s.means, s.covs, s.probabilities = out_means[-1].copy(), out_covs[-1].copy(), out_p[-1].copy()
-        return Filtered(t.copy(), out_merged[:, 0], out_merged[:, 1:], out_p[:, 1].copy(), out_flags, packed)
+        return Filtered(
+            t.copy(), out_merged[:, 0], out_merged[:, 1:], out_p[:, 1].copy(), out_flags, packed, out_nis[:, 0],
+            out_nis[:, 1].astype(np.int64),
+        )  # fmt: skip
 
 
 @dataclass
 class Filtered:
     """What a run gives, as arrays over its n fixes: each one's merged estimate (mean (n, 6), covariance
     (n, 6, 6)), the manoeuvre model's probability, its flag (a FLAGS code) and the state after it, packed
-    (n, 3 + 43 M) as `TrackState.to_bytes` lays one out; `estimates` is the same as a list."""
+    (n, 3 + 43 M) as `TrackState.to_bytes` lays one out; `estimates` is the same as a list. nis and
+    nis_dof: each update's normalized innovation squared (the models' d^2 weighted by their predicted
+    probabilities; NaN at a restart) and its degrees of freedom (3, or 4 with a depth; 0 at a restart):
+    its mean is the dof on a track the filter's models explain, above it where they do not."""
 
     t: np.ndarray
     mean: np.ndarray
@@ -116,11 +123,13 @@ class Filtered:
     mode_probability: np.ndarray
     flags: np.ndarray
     packed: np.ndarray
+    nis: np.ndarray
+    nis_dof: np.ndarray
 
     @classmethod
     def empty(cls, n_models: int) -> Filtered:
         return cls(np.empty(0), np.empty((0, 6)), np.empty((0, 6, 6)), np.empty(0), np.empty(0, np.int64),
-                   np.empty((0, 3 + 43 * n_models), dtype=PACKED))  # fmt: skip
+                   np.empty((0, 3 + 43 * n_models), dtype=PACKED), np.empty(0), np.empty(0, np.int64))  # fmt: skip
 
     @classmethod
     def concatenate(cls, parts: Sequence[Filtered]) -> Filtered:

@@ -2,6 +2,7 @@
 restarts, manoeuvres and the reading update."""
 
 import functools
+import math
 
 import numpy as np
 import pytest
@@ -215,3 +216,22 @@ def test_readings_as_arrays_filter_as_reading_by_reading():
     b = TrackFilter(FilterParams()).run(t, fixes, covs, as_arrays)
     for name in ("t", "mean", "cov", "mode_probability", "flags", "packed"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_the_innovations_average_their_dof_on_the_right_field_and_show_a_wrong_one_with_a_depth():
+    """Each update's normalized innovation squared averages its dimension where the readings come from
+    the filter's own layout (1 % noise). From a field 10 % stronger, three components alone still fit (the
+    track shifts); with a depth beside them the misfit shows, well above the dimension."""
+    layout, t, truth, readings, z, fixes, covs = reading_run(trajectories.circle, 0, 0.01, 0.05, count=600)
+    for scale, depth, dof, lo, hi in ((1.0, False, 3, 2.4, 3.5), (1.1, False, 3, 2.4, 3.5), (1.0, True, 4, 3.3, 4.6),
+                                      (1.1, True, 4, 7.0, np.inf)):  # fmt: skip
+        rows = [
+            Reading(layout, (scale * r).tolist(), 0.01, z=zi if depth else math.nan, z_std=0.05)
+            for r, zi in zip(readings, z, strict=True)
+        ]
+        run = TrackFilter().run(t, fixes, covs, rows)
+        assert np.isnan(run.nis[0]) and run.nis_dof[0] == 0  # the start updates on nothing
+        assert set(run.nis_dof[1:].tolist()) == {dof}
+        assert lo < run.nis[100:].mean() < hi, (scale, depth, run.nis[100:].mean())
+    both = type(run).concatenate([run, run])
+    assert len(both.nis) == len(both.nis_dof) == 2 * len(t)
