@@ -277,7 +277,9 @@ def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since |
     track = TrackFilter(params, state)
     if replace_after is None and len(inputs) == len(batch.raw):  # all of it new (as a fleet posts): its arrays
         run = track.run(batch.t, batch.positions, batch.cov, batch.readings)
-        misses = batch.served.localizer.misfit(run.mean[:, :3], batch.readings.fields).tolist()
+        sensor, fields = batch.served.localizer.layout.sensor, batch.readings.fields  # the field, corrected
+        readings = fields if sensor.identity else sensor.measure(fields)  # as misfit takes them: as read
+        misses = batch.served.localizer.misfit(run.mean[:, :3], readings).tolist()
     else:  # fix by fix: a rerun takes stored fixes, maybe of other bundles
         run = track.run(
             [f.t for f in inputs], [f.position for f in inputs], [f.cov for f in inputs],

@@ -221,3 +221,13 @@ async def test_a_calibrated_version_is_served_after_a_reload_with_its_calibratio
     assert (await fit_of(client, version="1"))["drift"] is True
     fit = await fit_of(client, version="2")
     assert fit["readings"] == 300 and fit["drift"] is False and fit["chi2_per_dof"] < 1.2, fit
+    # ingest on the calibrated version: the raw and the filtered fixes' residuals read the reading once
+    # through the calibrated sensor (noise-free along a line at 1 m/s: the field's own positions, residuals ~0)
+    line = np.array([30.0, 40.0, 50.0]) + np.outer(np.arange(20), [0.8, 0.6, 0.0])
+    readings = sensor.measure(physics.field(truth, line))
+    pairs = enumerate(zip(readings.tolist(), line.tolist(), strict=True))
+    items = [{"t": 100.0 + i, "field": f, "z": p[2]} for i, (f, p) in pairs]
+    answer = await client.post("/v1/targets/cal/fixes", json={"readings": items, "model": "seabed-hub@2", "noise": 0})
+    assert answer.status_code == 201, answer.text
+    for kind in ("fixes", "filtered"):
+        assert max(f["residual"] for f in answer.json()[kind]) < 2e-3, kind
