@@ -19,10 +19,11 @@ random direction, z included), and the sensor's gains off by up to 2 %.
    its noise alike, so the likelihood is the same).
 3. source_scale: readings from a source at 0.9 x nominal, with source_scale
    0.9 stated, against the nominal readings: noise-free and at 5 % noise.
-4. Drift over HTTP (--drift readings with z, std 0.05 m, at 1 % noise, ingested
-   as one target per case): the planned bundle on the planned field and on the
-   true field, then the calibrated bundle on the true field; `fit` from
-   /v1/models after each (EFILN_FIT_WINDOW = --drift).
+4. Drift over HTTP (--drift readings with z, std 0.05 m, at 1 % noise, along the
+   paper's spiral, ingested as one target a run): the planned bundle on the
+   planned field and on the true field, then the calibrated bundle on the true
+   field; `fit` from /v1/models after each, the readings' chi-square and the
+   track's innovations (EFILN_FIT_WINDOW = --drift).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import httpx
 import numpy as np
 
 from bench.loadgen import serve
-from efiln import physics
+from efiln import physics, trajectories
 from efiln.bundle import find_bundles, load_bundle
 from efiln.solver import Localizer
 from efiln.training.bayes import bayes_bound
@@ -148,12 +149,15 @@ def section_scale(planned: Localizer, count: int, rng) -> None:
 
 
 def ingest(url: str, target: str, model: str, layout, domain, count: int, rng) -> dict:
-    points = domain.sample(count, rng)
+    """`count` readings along the paper's spiral (1.5 m/s, sampled evenly over its whole length) into a target."""
+    t, truth = trajectories.fly(trajectories.spiral, domain, 1.5, 10.0)
+    pick = np.linspace(0, len(t) - 1, count).round().astype(int)
+    t, points = t[pick], truth[pick]
     fields = readings_of(layout, points, DRIFT_NOISE, rng)
     z = points[:, 2] + Z_STD * rng.standard_normal(count)
     items = [
-        {"t": 1000.0 + 0.1 * i, "field": f.tolist(), "z": float(zi), "z_std": Z_STD}
-        for i, (f, zi) in enumerate(zip(fields, z, strict=True))
+        {"t": 1000.0 + ti, "field": f, "z": zi, "z_std": Z_STD}
+        for ti, f, zi in zip(t.tolist(), fields.tolist(), z.tolist(), strict=True)
     ]
     with httpx.Client(base_url=url, timeout=120) as client:
         for start in range(0, count, 100):
@@ -181,8 +185,10 @@ def section_drift(bundle, models_dir: Path, truth, count: int, tmp: Path, case: 
         )
         for i, (label, model, layout) in enumerate(runs):
             fit = ingest(server.url, f"drift-{case}-{i}", model, layout, bundle.domain, count, rng)
+            tracks = fit["tracks"]
             print(
-                f"   4. {label}: {fit['readings']} readings, chi2/dof {fit['chi2_per_dof']:.3f}, drift {fit['drift']}"
+                f"   4. {label}: {fit['readings']} readings, chi2/dof {fit['chi2_per_dof']:.3f}; the track's "
+                f"{tracks['updates']} updates with a depth, NIS/dof {tracks['nis_per_dof']:.3f}; drift {fit['drift']}"
             )
 
 

@@ -19,6 +19,14 @@ capped, it adds 25, and 29 ordinary readings beside it sum to ~54, under the
 above 1, still carry the sum far past it. The cap moves the expectation by
 nothing measurable (P(chi2_1 > 25) = 6e-7).
 
+The tracking filter adds its own evidence. Where ingest's filter updates on a
+reading and its depth (4 degrees of freedom against 3 unknowns), each update's
+normalized innovation squared (`Filtered.nis`) averages 4 on a field the layout
+describes, and grows on one it does not. A second window per bundle holds those
+of each batch's new updates (winsorized at TRACK_CAP), and `drift` is true when
+either window is past its quantile. An update on a fix alone (no depth) says
+nothing about the field (the track shifts with it) and is not counted.
+
 The monitor is per process: each worker and replica keeps its own window of
 what it answered, and a restart or a reload that serves a new version starts
 it empty.
@@ -36,8 +44,11 @@ import numpy as np
 from efiln.service.metrics import FIT_CHI2_PER_DOF as CHI2_PER_DOF
 from efiln.service.metrics import FIT_DRIFT as DRIFT
 from efiln.service.metrics import FIT_READINGS as READINGS
+from efiln.service.metrics import FIT_TRACK_NIS as TRACK_NIS
 
 CAP = 25.0  # a chi-square with 1 degree of freedom at 5 sigma: what one reading may add at most
+TRACK_CAP = 36.0  # and with 4 (a track's update on a reading and its depth): P(chi2_4 > 36) = 3e-7
+TRACK_DOF = 4
 
 
 def chi2_quantile(confidence: float, dof: float) -> float:
@@ -57,6 +68,7 @@ class Window:
 
     sha256: str
     size: int
+    cap: float = CAP
     values: np.ndarray = field(init=False)
     count: int = 0  # how many are held (at most size)
     head: int = 0  # where the next one goes
@@ -65,7 +77,7 @@ class Window:
         self.values = np.zeros(self.size)
 
     def add(self, chi2: np.ndarray) -> None:
-        new = np.minimum(chi2[np.isfinite(chi2)], CAP)[-self.size :]
+        new = np.minimum(chi2[np.isfinite(chi2)], self.cap)[-self.size :]
         if not len(new):
             return
         self.values[(self.head + np.arange(len(new))) % self.size] = new
@@ -82,62 +94,86 @@ class FitMonitor:
     def __init__(self, window: int, min_readings: int, confidence: float) -> None:
         self.size, self.min_readings, self.confidence = window, min_readings, confidence
         self._windows: dict[tuple[str, int], Window] = {}
+        self._tracks: dict[tuple[str, int], Window] = {}  # the filter's innovations, TRACK_DOF each
         self._lock = threading.Lock()
 
     def serve(self, bundles) -> None:
         """The bundles now served (each with name, version and bundle.manifest.sha256): a window for each one
         new (empty), none for those no longer served, their gauges with them."""
         with self._lock:
-            keep = {}
+            keep, tracks = {}, {}
             for served in bundles:
                 key, sha = (served.name, served.version), served.bundle.manifest.sha256
-                old = self._windows.get(key)
+                old, track = self._windows.get(key), self._tracks.get(key)
                 keep[key] = old if old is not None and old.sha256 == sha else Window(sha, self.size)
+                tracks[key] = track if track is not None and track.sha256 == sha else Window(sha, self.size, TRACK_CAP)
             for key in self._windows.keys() - keep.keys():
-                for gauge in (READINGS, CHI2_PER_DOF, DRIFT):
+                for gauge in (READINGS, CHI2_PER_DOF, DRIFT, TRACK_NIS):
                     try:
                         gauge.remove(key[0], str(key[1]))
                     except KeyError:  # never published
                         pass
-            self._windows = keep
+            self._windows, self._tracks = keep, tracks
             for key in keep:
                 self._publish(key)
 
     def observe(self, served, chi2: np.ndarray | None) -> None:
         """The chi-square of readings that `served` answered (None, or NaN rows: no depth, nothing to add)."""
-        if chi2 is None:
+        self._add(self._windows, served, chi2, CAP)
+
+    def observe_track(self, served, nis: np.ndarray) -> None:
+        """The innovations squared of a track's new updates on a reading and its depth, on `served`'s layout."""
+        self._add(self._tracks, served, nis, TRACK_CAP)
+
+    def _add(self, windows: dict[tuple[str, int], Window], served, values: np.ndarray | None, cap: float) -> None:
+        if values is None or not len(values):
             return
         key, sha = (served.name, served.version), served.bundle.manifest.sha256
         with self._lock:
-            window = self._windows.get(key)
+            window = windows.get(key)
             if window is None or window.sha256 != sha:  # served before `serve` saw it (an app built in memory)
-                window = self._windows[key] = Window(sha, self.size)
+                window = windows[key] = Window(sha, self.size, cap)
             before = window.count, window.head
-            window.add(np.asarray(chi2, dtype=np.float64))
+            window.add(np.asarray(values, dtype=np.float64))
             if (window.count, window.head) != before:
                 self._publish(key)
 
     def report(self, served) -> dict:
         """`fit` as /v1/models answers it for a served bundle."""
         with self._lock:
-            window = self._windows.get((served.name, served.version))
-            if window is None or window.sha256 != served.bundle.manifest.sha256:
-                window = Window(served.bundle.manifest.sha256, self.size)
-            return self._summary(window)
+            return self._summary(*self._held(served.name, served.version, served.bundle.manifest.sha256))
 
-    def _summary(self, window: Window) -> dict:
-        n, total = window.count, window.total()
-        drift = n >= self.min_readings and total > chi2_quantile(self.confidence, n)
+    def _held(self, name: str, version: int, sha: str) -> tuple[Window, Window]:
+        windows = []
+        for held, cap in ((self._windows, CAP), (self._tracks, TRACK_CAP)):
+            window = held.get((name, version))
+            windows.append(window if window is not None and window.sha256 == sha else Window(sha, self.size, cap))
+        return windows[0], windows[1]
+
+    def _past(self, window: Window, dof: int) -> bool:
+        n = window.count
+        return n >= self.min_readings and window.total() > chi2_quantile(self.confidence, n * dof)
+
+    def _summary(self, readings: Window, tracks: Window) -> dict:
+        n, m = readings.count, tracks.count
         return {
             "readings": n,
-            "chi2_per_dof": total / n if n else None,
-            "drift": drift,
+            "chi2_per_dof": readings.total() / n if n else None,
+            "drift": self._past(readings, 1) or self._past(tracks, TRACK_DOF),
             "confidence": self.confidence,
             "window": self.size,
+            "tracks": {
+                "updates": m,
+                "nis_per_dof": tracks.total() / (m * TRACK_DOF) if m else None,
+                "drift": self._past(tracks, TRACK_DOF),
+            },
         }
 
     def _publish(self, key: tuple[str, int]) -> None:
-        summary, labels = self._summary(self._windows[key]), (key[0], str(key[1]))
+        window = self._windows.get(key) or self._tracks[key]
+        summary, labels = self._summary(*self._held(key[0], key[1], window.sha256)), (key[0], str(key[1]))
         READINGS.labels(*labels).set(summary["readings"])
         CHI2_PER_DOF.labels(*labels).set(math.nan if summary["chi2_per_dof"] is None else summary["chi2_per_dof"])
+        nis = summary["tracks"]["nis_per_dof"]
+        TRACK_NIS.labels(*labels).set(math.nan if nis is None else nis)
         DRIFT.labels(*labels).set(1.0 if summary["drift"] else 0.0)

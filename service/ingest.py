@@ -220,5 +220,6 @@ async def ingest(request: Request, target_id: str, resolve: Callable[[str | None
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
     async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time
         plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline)
+    state.fit.observe_track(job.served, plan.innovations)
     request.scope["efiln.rows"] = len(batch.raw)
     return encode(plan.batch, job.repeats + plan.skipped, settings)

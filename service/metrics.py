@@ -32,7 +32,13 @@ FIT_CHI2_PER_DOF = Gauge(
     "efiln_fit_chi2_per_dof", "Mean winsorized chi-square of the drift window (about 1 on a true layout)",
     ["model", "version"],
 )  # fmt: skip
-FIT_DRIFT = Gauge("efiln_fit_drift", "1 when the drift window's chi-square is past its quantile", ["model", "version"])
+FIT_DRIFT = Gauge(
+    "efiln_fit_drift", "1 when the readings' or the tracks' drift window is past its quantile", ["model", "version"]
+)  # fmt: skip
+FIT_TRACK_NIS = Gauge(
+    "efiln_fit_track_nis_per_dof", "Mean winsorized innovation squared per dof of the tracks' updates with a depth",
+    ["model", "version"],
+)  # fmt: skip
 
 
 class MetricsMiddleware:

@@ -258,6 +258,9 @@ def triage(head: Head, batch: Localized, reorder_s: float) -> Triage:
 class Plan:
     batch: Batch
     skipped: list[dict]
+    # the filter's normalized innovations squared of the batch's own new updates that a depth
+    # over-determines (4 degrees of freedom: a reading and its depth), the track's drift evidence
+    innovations: np.ndarray = dataclasses.field(default_factory=lambda: np.empty(0))
 
 
 def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since | None, bundle: LocalizerFor) -> Plan:
@@ -293,7 +296,11 @@ def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since |
             if not math.isfinite(miss) and id(fix) in item:
                 raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
     filtered = filtered_fixes(inputs, run, misses)
-    return Plan(Batch(batch.target_id, fresh, filtered, track.state.to_bytes(), replace_after), triaged.duplicates)
+    new = {id(fix) for fix in fresh}  # a rerun's stored fixes were counted when they came
+    own = np.fromiter((id(fix) in new for fix in inputs), dtype=bool, count=len(inputs))
+    innovations = run.nis[own & (run.nis_dof == 4)]
+    batch_out = Batch(batch.target_id, fresh, filtered, track.state.to_bytes(), replace_after)
+    return Plan(batch_out, triaged.duplicates, innovations)
 
 
 def _smoothed(filtered: Fix, e: Estimate) -> Fix:

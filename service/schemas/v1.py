@@ -129,6 +129,17 @@ class Site(BaseModel):
     heading_deg: float = Field(description="bearing of the local x axis, degrees clockwise from true north")
 
 
+class TrackFit(BaseModel):
+    """The tracking filter's evidence: its updates on a reading and its depth (4 degrees of freedom)."""
+
+    updates: int = Field(description="ingest's filter updates in the window that a depth over-determines")
+    nis_per_dof: float | None = Field(
+        description="their mean normalized innovation squared per degree of freedom, each winsorized at 36 "
+        "(about 1 while the layout explains the field); null with none"
+    )
+    drift: bool = Field(description="the tracks' window is past its quantile at `confidence`")
+
+
 class Fit(BaseModel):
     """How well the layout explains what this version answered: the drift monitor's window (per process)."""
 
@@ -138,11 +149,12 @@ class Fit(BaseModel):
         "null with no reading"
     )
     drift: bool = Field(
-        description="the window's chi-square is past its quantile at `confidence` (and it holds at least "
-        "EFILN_FIT_MIN_READINGS): the field has drifted from the layout, a calibration is due"
+        description="the readings' window (or the tracks') is past its quantile at `confidence` (and holds at "
+        "least EFILN_FIT_MIN_READINGS): the field has drifted from the layout, a calibration is due"
     )
     confidence: float = Field(description="EFILN_DRIFT_CONFIDENCE")
     window: int = Field(description="the most readings held, the newest (EFILN_FIT_WINDOW)")
+    tracks: TrackFit | None = Field(None, description="the tracking filter's innovations, a second window")
 
 
 class ModelInfo(BaseModel):

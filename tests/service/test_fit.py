@@ -2,6 +2,7 @@
 /v1/models and /metrics; and the source scale a request or a setting states."""
 
 import dataclasses
+import math
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
@@ -10,7 +11,7 @@ import numpy as np
 import orjson
 import pytest
 
-from efiln import physics
+from efiln import physics, trajectories
 from efiln.bundle import load_bundle
 from efiln.service.fit import CAP, FitMonitor, chi2_quantile
 
@@ -47,6 +48,7 @@ def test_the_window_keeps_the_newest_winsorized_and_one_wild_reading_does_not_fl
         "drift": False,
         "confidence": 0.999,
         "window": 40,
+        "tracks": {"updates": 0, "nis_per_dof": None, "drift": False},
     }
     monitor.observe(hub, np.r_[np.ones(29), 1e4])  # one glitch among 29 ordinary readings
     fit = monitor.report(hub)
@@ -60,11 +62,25 @@ def test_the_window_keeps_the_newest_winsorized_and_one_wild_reading_does_not_fl
         "drift": False,
         "confidence": 0.999,
         "window": 40,
+        "tracks": {"updates": 0, "nis_per_dof": None, "drift": False},
     }
     # a bundle replaced on disk (another sha) starts again; a version no longer served is dropped
     assert monitor.report(served(sha="b"))["readings"] == 0
     monitor.serve([served(version=2)])
     assert monitor.report(hub)["readings"] == 0
+
+
+def test_the_tracks_innovations_are_a_second_window_of_four_degrees_of_freedom_each():
+    monitor = FitMonitor(window=100, min_readings=30, confidence=0.999)
+    hub = served()
+    monitor.observe(hub, np.ones(50))  # the readings fit
+    monitor.observe_track(hub, np.full(50, 4.0))  # and so do the tracks: NIS 4 on 4 dof
+    fit = monitor.report(hub)
+    assert fit["tracks"] == {"updates": 50, "nis_per_dof": 1.0, "drift": False} and not fit["drift"]
+    monitor.observe_track(hub, np.r_[np.full(50, 9.0), 1e5])  # the tracks' misfit alone turns drift on
+    fit = monitor.report(hub)
+    assert fit["tracks"]["drift"] and fit["drift"] and fit["chi2_per_dof"] == 1.0
+    assert fit["tracks"]["nis_per_dof"] == pytest.approx((50 * 9 + 36 + 49 * 4) / 100 / 4)  # the newest 100
 
 
 def test_too_few_readings_never_call_a_drift():
@@ -132,6 +148,7 @@ async def test_readings_from_the_planned_field_leave_drift_false(hub):
     assert fit["readings"] == 300 and 0.7 < fit["chi2_per_dof"] < 1.3 and fit["drift"] is False, fit
     assert fit["window"] == 500 and fit["confidence"] == 0.999
     metrics = gauges((await hub.get("/metrics")).text)
+    assert math.isnan(metrics.pop("efiln_fit_track_nis_per_dof"))  # localize has no track
     assert metrics == {
         "efiln_fit_readings": 300,
         "efiln_fit_chi2_per_dof": pytest.approx(fit["chi2_per_dof"]),
@@ -231,3 +248,28 @@ async def test_a_calibrated_version_is_served_after_a_reload_with_its_calibratio
     assert answer.status_code == 201, answer.text
     for kind in ("fixes", "filtered"):
         assert max(f["residual"] for f in answer.json()[kind]) < 2e-3, kind
+
+
+async def test_a_tracks_innovations_with_a_depth_show_a_drifted_field_too(make_client, hub_models):
+    """Ingest along a spiral at 1.5 m/s with the depth: the filter's updates on the reading and its depth
+    average 1 per degree of freedom on the planned field, and far more on the drifted one."""
+    bundle = load_bundle(HUB)
+    t, truth = trajectories.fly(trajectories.spiral, bundle.domain, 1.5, 2.0)
+    t, truth = t[:300], truth[:300]
+    rng = np.random.default_rng(11)
+    sensor = physics.Sensor(gain=(1.02, 0.99, 1.0))
+    for name, layout, drift in (("planned", bundle.layout, False), ("drifted", drifted(bundle.layout), True)):
+        client = await make_client(models_dir=hub_models, default_model="seabed-hub")
+        fields = physics.field(layout, truth)
+        fields = physics.add_noise(fields if not drift else sensor.measure(fields), 0.01, rng)
+        z = truth[:, 2] + rng.normal(0, 0.05, len(t))
+        readings = [
+            {"t": ti, "field": f, "z": zi, "z_std": 0.05}
+            for ti, f, zi in zip(t.tolist(), fields.tolist(), z.tolist(), strict=True)
+        ]
+        for start in range(0, len(readings), 100):
+            body = {"readings": readings[start : start + 100], "noise": 0.01}
+            assert (await client.post(f"/v1/targets/{name}/fixes", json=body)).status_code == 201
+        tracks = (await fit_of(client))["tracks"]
+        assert tracks["updates"] > 250 and tracks["drift"] is drift, tracks
+        assert (0.7 < tracks["nis_per_dof"] < 1.4) if not drift else tracks["nis_per_dof"] > 3, tracks
