@@ -341,6 +341,27 @@ def run_bridge(args) -> None:
     run_until_signalled(**options(args))
 
 
+def add_export(sub) -> None:
+    p = sub.add_parser(
+        "export", help="a target's track from a running service as a GPX, KML, GeoJSON, CSV or MCAP file"
+    )
+    p.add_argument("target", help="target id")
+    p.add_argument("--format", required=True, choices=["gpx", "kml", "geojson", "csv", "mcap"])
+    p.add_argument("--kind", default="filtered", choices=["raw", "filtered", "smoothed"])
+    p.add_argument("--from", dest="start", type=float, help="earliest t, s")
+    p.add_argument("--to", dest="end", type=float, help="latest t, s")
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
+    p.add_argument("--out", help="the file (default: TARGET-KIND.FORMAT)")
+    p.add_argument("--api-key", help="API key, when reads need one")
+
+
+def run_export(args) -> None:
+    need("serve", "httpx")
+    from efiln.clients.export import export
+
+    print(f"written: {export(**options(args))}")
+
+
 COMMANDS = {
     "train": (add_train, run_train),
     "train-amortized": (add_train_amortized, run_train_amortized),
@@ -351,6 +372,7 @@ COMMANDS = {
     "layout": (add_layout, run_layout),
     "db": (add_db, run_db),
     "bridge": (add_bridge, run_bridge),
+    "export": (add_export, run_export),
 }
 
 

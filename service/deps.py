@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import re
 from contextlib import contextmanager
-from typing import Annotated
+from typing import Annotated, Literal
 
-from fastapi import Depends, Path, Request
+from fastapi import Depends, Path, Query, Request
 from starlette.concurrency import run_in_threadpool
 
 from efiln.service import ingest, tracks
@@ -19,6 +19,7 @@ from efiln.service.body import ApiError
 from efiln.service.registry import Registry, Served, UnknownModel
 from efiln.service.settings import Settings
 from efiln.service.store import Store, StoreUnavailable, UnknownTarget
+from efiln.solver import Localizer
 
 
 async def get_registry(request: Request) -> Registry:
@@ -79,6 +80,11 @@ ModelByVersion = Annotated[Served, Depends(model_by_version)]
 # A target's id, as every target route takes it.
 TARGET_ID, TARGET_ID_RULE = re.compile(r"^[A-Za-z0-9._:-]{1,128}$"), "letters, digits and . _ : -"
 TargetId = Annotated[str, Path(pattern=TARGET_ID.pattern, description=TARGET_ID_RULE)]
+# The track routes' kind (the track and its exports).
+TrackKind = Annotated[
+    Literal["raw", "filtered", "smoothed"],
+    Query(description="raw fixes, the filtered track, or the filtered track smoothed (RTS) over the window"),
+]
 RETRY_AFTER_S = "5"  # s: a store fault's answer asks for a retry after this
 
 
@@ -101,3 +107,18 @@ async def in_store(work, *args):
     """Run a store call off the event loop, its faults as answers."""
     with store_faults():
         return await run_in_threadpool(work, *args)
+
+
+def localizers(registry: Registry):
+    """The localizer of a stored fix's model ("name@version"; a version no longer served: the name's
+    default, the same layout as a rule), for residuals; None when the name is not served either."""
+
+    def localizer_for(model: str) -> Localizer | None:
+        for selector in (model, model.rpartition("@")[0]):
+            try:
+                return registry.resolve(selector).localizer
+            except UnknownModel:
+                continue
+        return None
+
+    return localizer_for

@@ -26,11 +26,12 @@ from efiln.service.deps import (
     SettingsDep,
     StoreDep,
     TargetId,
+    TrackKind,
     in_store,
+    localizers,
     store_faults,
 )
 from efiln.service.fixes import answers
-from efiln.service.registry import Registry, UnknownModel
 from efiln.service.schemas import (
     ERRORS,
     STORE_ERRORS,
@@ -42,7 +43,6 @@ from efiln.service.schemas import (
     Track,
     request_body,
 )
-from efiln.solver import Localizer
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 
@@ -56,25 +56,6 @@ TARGET_ID_PARAMETER = {
     "description": TARGET_ID_RULE,
 }
 Kind = Annotated[Literal["raw", "filtered"], Query(description="raw fixes or the filtered track")]
-TrackKind = Annotated[
-    Literal["raw", "filtered", "smoothed"],
-    Query(description="raw fixes, the filtered track, or the filtered track smoothed (RTS) over the window"),
-]
-
-
-def localizers(registry: Registry):
-    """The localizer of a stored fix's model ("name@version"; a version no longer served: the name's
-    default, the same layout as a rule), for residuals; None when the name is not served either."""
-
-    def localizer_for(model: str) -> Localizer | None:
-        for selector in (model, model.rpartition("@")[0]):
-            try:
-                return registry.resolve(selector).localizer
-            except UnknownModel:
-                continue
-        return None
-
-    return localizer_for
 
 
 class Turns:
