@@ -68,6 +68,11 @@ def iso_time(t: float) -> datetime:
     return datetime.fromtimestamp(t, UTC)
 
 
+def utc_text(t: float) -> str:
+    """A fix's t in ISO 8601, UTC, to the microsecond: 2025-12-13T04:26:40.100000Z."""
+    return iso_time(t).isoformat().replace("+00:00", "Z")
+
+
 def title(track: Track) -> str:
     return f"{track.target} ({track.kind})"
 
@@ -115,7 +120,7 @@ def kml(track: Track) -> Iterator[bytes]:
         fixes = list(on_earth(page))
         if not fixes:
             continue
-        whens = "".join(f"<when>{iso_time(f['t']).isoformat().replace('+00:00', 'Z')}</when>" for f in fixes)
+        whens = "".join(f"<when>{utc_text(f['t'])}</when>" for f in fixes)
         coords = "".join(
             f"<gx:coord>{f['geo']['lon']!r} {f['geo']['lat']!r} {-f['geo']['depth']!r}</gx:coord>" for f in fixes
         )
@@ -130,7 +135,7 @@ def feature(fix: Answer, kind: str) -> geojson.Feature:
     properties = {
         "seq": fix["seq"],
         "t": fix["t"],
-        "time": iso_time(fix["t"]).isoformat().replace("+00:00", "Z"),
+        "time": utc_text(fix["t"]),
         "kind": kind,
         "x": x,
         "y": y,
@@ -170,7 +175,7 @@ def csv_columns(kind: str, geo: bool) -> list[str]:
 
 
 def csv_row(fix: Answer, kind: str, geo: bool) -> list[Any]:
-    row = [fix["seq"], repr(fix["t"]), iso_time(fix["t"]).isoformat().replace("+00:00", "Z")]
+    row = [fix["seq"], fix["t"], utc_text(fix["t"])]
     row += [*fix["position"], *fix["std"]]
     if kind != "raw":
         row += fix["velocity"] or ["", "", ""]

@@ -87,7 +87,7 @@ async def test_kml_is_one_multitrack_at_absolute_altitude(sited):
     for (lon, lat, alt), fix in zip(coords, fixes, strict=True):
         assert (lat, lon) == pytest.approx((fix["geo"]["lat"], fix["geo"]["lon"]), abs=DEG)
         assert alt == pytest.approx(-fix["geo"]["depth"], abs=MM)
-    assert whens[0] == exports.iso_time(fixes[0]["t"]).isoformat().replace("+00:00", "Z")
+    assert whens[0] == exports.utc_text(fixes[0]["t"])
 
 
 async def test_geojson_is_a_valid_feature_collection_of_points(sited):
