@@ -220,6 +220,9 @@ async def ingest(request: Request, target_id: str, resolve: Callable[[str | None
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
     async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time
         plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline)
+    written = plan.batch.raw + plan.batch.filtered
+    if written:  # this replica's streams of the target read now, not at their next poll
+        state.streams.committed(target_id, max(fix.seq for fix in written))
     state.fit.observe_track(job.served, plan.innovations)
     request.scope["efiln.rows"] = len(batch.raw)
     return encode(plan.batch, job.repeats + plan.skipped, settings)

@@ -50,6 +50,10 @@ async def lifespan(app: FastAPI):
     except (RuntimeError, ValueError, NotImplementedError):
         log.warning("SIGHUP reload unavailable here; POST /v1/models/reload still works")
     yield
+    await app.state.streams.stop()
     blas_limit.restore_original_limits()
-    loop.remove_signal_handler(signal.SIGHUP)
+    try:  # as at start: a loop outside the main thread took no handler
+        loop.remove_signal_handler(signal.SIGHUP)
+    except (RuntimeError, ValueError, NotImplementedError):
+        pass
     app.state.store.dispose()

@@ -9,13 +9,14 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 from efiln import __version__
-from efiln.service import errors, schemas
+from efiln.service import errors, schemas, streams
 from efiln.service.batcher import Batcher
 from efiln.service.fit import FitMonitor
 from efiln.service.lifespan import lifespan
 from efiln.service.metrics import MetricsMiddleware
 from efiln.service.registry import Registry
 from efiln.service.routes import aiding, dashboard, forward, health, localize, models, targets, v2
+from efiln.service.routes import streams as stream_routes
 from efiln.service.settings import Settings, get_settings
 from efiln.service.store import Store
 
@@ -29,6 +30,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.store = Store(settings.database_url, settings.migrate_on_start)  # connects on first use
     app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
     app.state.ingest_turns = targets.Turns()
+    app.state.streams = streams.Hub(app.state.store, settings.stream_poll_s, settings.max_streams)
     app.state.localize_slots = asyncio.Semaphore(settings.localize_concurrency)
     app.state.fit = FitMonitor(settings.fit_window, settings.fit_min_readings, settings.drift_confidence)
     errors.install(app)
@@ -37,7 +39,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"], allow_headers=["*"]
         )
     app.add_middleware(MetricsMiddleware)
-    for module in (localize, health, models, forward, targets, aiding, v2, dashboard):
+    for module in (localize, health, models, forward, targets, stream_routes, aiding, v2, dashboard):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC), name="static")
     schemas.bound_batches(app, settings.max_rows, settings.has_sites)

@@ -172,6 +172,17 @@ class Settings(BaseSettings):
         lt=1,
         description="drift: the window's chi-square must pass its quantile at this confidence to call a drift",
     )
+    stream_poll_s: float = Field(
+        0.25,
+        gt=0,
+        le=60,
+        description="streams: how often a process with a stream open reads every target's cursor from the store, "
+        "s (what brings another replica's fixes; this replica's own arrive at once)",
+    )
+    max_streams: int = Field(256, ge=1, description="streams open at once in one process (429 beyond)")
+    stream_send_timeout_s: float = Field(
+        10.0, gt=0, description="a stream whose client has not taken an event for this long is closed, s"
+    )
     _sites: dict[str, Site] = PrivateAttr(default_factory=dict)
     _source_scales: dict[str, float] = PrivateAttr(default_factory=dict)
     _site: Site | None = PrivateAttr(None)

@@ -295,6 +295,12 @@ class Store:
 
         return self._run(work)
 
+    def cursors(self) -> dict[str, int]:
+        """Every target's last_seq: what a stream polls to learn which tracks moved (one small read)."""
+        return self._run(
+            lambda conn: {r.id: r.last_seq for r in conn.execute(select(targets.c.id, targets.c.last_seq))}
+        )
+
     def latest(self, target_id: str, kind: str) -> Fix:
         """The newest fix of `kind` (its seq makes the ETag)."""
 
