@@ -183,6 +183,21 @@ def test_the_proxy_reaches_every_replica_and_re_resolves_them():
     assert limit and int(limit.group(1)) * 2**20 >= Settings.model_fields["max_body_bytes"].default
 
 
+def test_the_proxy_streams_events_unbuffered():
+    """The stream paths have a location of their own: nothing buffered, an idle stream kept for an hour."""
+    conf = "\n".join(line.split("#")[0] for line in nginx_template().splitlines())
+    locations = dict(re.findall(r"location\s+~\s+(\S+)\s*\{([^}]*)\}", conf))
+    streams = [body for pattern, body in locations.items() if re.search(pattern, "/v1/targets/auv-1/stream")]
+    assert len(streams) == 1, "one location for the stream paths"
+    (body,) = streams
+    assert re.search(pattern := next(p for p, b in locations.items() if b == body), "/v1/targets/stream")
+    assert not re.search(pattern, "/v1/targets/auv-1/track") and not re.search(pattern, "/v1/targets/auv-1/fixes")
+    directives = dict(re.findall(r"^\s*(\w+)\s+([^;]+);", body, flags=re.M))
+    assert directives["proxy_buffering"] == "off" and directives["proxy_http_version"] == "1.1"
+    assert directives["proxy_read_timeout"] in {"1h", "3600s", "3600"}
+    assert directives["proxy_pass"].startswith("$")  # the same re-resolved replicas
+
+
 def test_the_stand_ins_are_named_as_the_product_names_them():
     """deploy/standins/ builds the images compose and the Dockerfile pull, under their names."""
     build = (ROOT / "deploy/standins/build.sh").read_text()
