@@ -1,6 +1,9 @@
 // EFILN fleet dashboard: polls the HTTP API once a second and draws every
-// target in plan (x-y) and side (x-z) views. Only what is new is fetched:
-// each track is read with the cursor of the previous answer. A filtered fix
+// target in plan (x-y) and side (x-z) views. The tracks come pushed by the
+// every-target stream (/v1/targets/stream, one per kind) while it is open;
+// without it (a key is needed, which an EventSource cannot send, or the
+// stream is down or refused) they are polled, only what is new: each track
+// is read with the cursor of the previous answer. A filtered fix
 // may come again with a newer seq (an out-of-order reading refiltered it):
 // fixes are kept by t, the newest one for each t wins. With "smoothed" on,
 // the last SMOOTH_WINDOW_S of each track is read smoothed every poll (a
@@ -48,10 +51,36 @@ function inTimeOrder(byT) {
 
 async function pollTrack(t, kind) {
   const page = await api(`/v1/targets/${encodeURIComponent(t.id)}/track?kind=${kind}&after=${t.cursor[kind]}&limit=10000`);
-  t.cursor[kind] = page.next;
-  if (!page.fixes.length) return;
+  t.cursor[kind] = Math.max(t.cursor[kind], page.next);
+  addFixes(t, kind, page.fixes);
+}
+
+// Streams open, by kind: true once open (the polls skip that kind's tracks after one catch-up poll begun
+// since, which fetches what was stored before the stream's "from now"); false while (re)connecting.
+const live = { raw: false, filtered: false }, caughtUp = { raw: false, filtered: false };
+let drawPending = false;
+
+function openStream(kind) {
+  if (state.key || !window.EventSource) return; // polled instead
+  const source = new EventSource(`/v1/targets/stream?kind=${kind}`);
+  const onFix = event => {
+    const f = JSON.parse(event.data), t = target(f.target_id);
+    t.cursor[kind] = Math.max(t.cursor[kind], f.seq);
+    addFixes(t, kind, [f]);
+    window.efilnStreamed = (window.efilnStreamed || 0) + 1;
+    if (!drawPending && state.model) { drawPending = true; requestAnimationFrame(() => { drawPending = false; draw(); }); }
+  };
+  source.addEventListener("fix", onFix);
+  source.addEventListener("correction", onFix); // kept by t like any fix: the newest seq wins
+  source.onopen = () => { live[kind] = true; caughtUp[kind] = false; };
+  // Reconnecting (it resumes with Last-Event-ID) or closed for good (refused): poll meanwhile.
+  source.onerror = () => { live[kind] = false; };
+}
+
+function addFixes(t, kind, fixes) {
+  if (!fixes.length) return;
   const byT = t.fixes[kind];
-  for (const f of page.fixes) { byT.delete(f.t); byT.set(f.t, f.position); } // pages come in seq order
+  for (const f of fixes) { byT.delete(f.t); byT.set(f.t, f.position); } // pages and events come in seq order
   if (byT.size > MAX_POINTS) {
     const oldest = [...byT.keys()].sort((a, b) => a - b).slice(0, byT.size - MAX_POINTS);
     for (const k of oldest) byT.delete(k);
@@ -82,12 +111,16 @@ async function poll() {
       state.models = (await api("/v1/models")).models;
       state.fitRead = Date.now();
     }
+    const openAtStart = { ...live };
+    const polled = ["raw", "filtered"].filter(kind => !(live[kind] && caughtUp[kind]));
     const { targets } = await api("/v1/targets");
     for (const summary of targets) {
       const t = target(summary.id);
       t.summary = summary;
-      await Promise.all([pollTrack(t, "raw"), pollTrack(t, "filtered"), pollSmoothed(t)]);
+      await Promise.all([...polled.map(kind => pollTrack(t, kind)), pollSmoothed(t)]);
     }
+    for (const kind of polled) caughtUp[kind] = openAtStart[kind] && live[kind];
+    window.efilnLive = { ...live };
     status.textContent = `updated ${new Date().toLocaleTimeString()}`;
     status.classList.remove("error");
   } catch (error) {
@@ -235,4 +268,6 @@ document.getElementById("key-form").addEventListener("submit", event => {
   document.getElementById("key-form").hidden = true;
 });
 
+openStream("raw");
+openStream("filtered");
 poll();

@@ -75,9 +75,11 @@ def test_dashboard_draws_live_and_stale_targets(server):
         # the smoothed toggle draws each track's last minute smoothed (all 15 s of auv-live's)
         page.check("#smoothed")
         page.wait_for_function("window.efilnDrawn['auv-live'].smoothed === 150", timeout=10_000)
-        # polling fetches only what is new: a new batch appears without a reload
+        # the tracks come pushed by the every-target stream, one per kind: a new batch appears without a reload
+        page.wait_for_function("window.efilnLive && window.efilnLive.raw && window.efilnLive.filtered")
         post_track(server, "auv-live", now + 5.0, n=10)
         page.wait_for_function("window.efilnDrawn['auv-live'].raw === 160", timeout=10_000)
+        page.wait_for_function("window.efilnStreamed >= 20", timeout=10_000)  # its 10 raw and 10 filtered fixes
         shot = os.environ.get("EFILN_DASHBOARD_SCREENSHOT")
         if shot:
             page.screenshot(path=shot, full_page=True)
