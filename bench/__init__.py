@@ -17,6 +17,7 @@ BENCHES = (
     "service",
     "ab",
     "tracking",
+    "streams",
     "reload",
     "soak",
     "paper_tables",
