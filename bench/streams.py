@@ -2,6 +2,7 @@
 
     python -m bench streams [--fixes 200] [--rate 20] [--kind raw]
     python -m bench streams --database-url postgresql+psycopg://postgres@127.0.0.1:5432/test --replicas 2
+    python -m bench streams --idle 200
 
 One client holds `GET /v1/targets/bench-stream/stream` open; another posts
 --fixes batches of one reading, one after the other at about --rate a second,
@@ -10,11 +11,15 @@ server on the same store, so the event comes through its poll of the store,
 EFILN_STREAM_POLL_S). For each fix: when its 201 came back and when its event
 arrived, both on this machine's clock; the figures are event minus 201 (below
 0 when the event came first): median, p95, max. Every fix must arrive once.
+With --idle N, N more streams of another target (which nothing posts to) are
+held open on the watched server meanwhile: its resident memory before and
+after they open, and the posts' own 201 times with them open.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import tempfile
 import threading
@@ -45,6 +50,32 @@ def listen(url: str, kind: str, after: int, arrived: dict[int, float], ready: th
                 json.loads(line[6:])  # a client parses what it gets: part of the latency
 
 
+def hold_idle(url: str, n: int, opened: threading.Event, stop: threading.Event) -> None:
+    """n streams of the idle target held open (their pings read) until `stop`."""
+
+    async def one(client: httpx.AsyncClient, count: list[int]) -> None:
+        async with client.stream("GET", f"{url}/v1/targets/{TARGET}-idle/stream?after=1000000") as stream:
+            stream.raise_for_status()
+            count.append(1)
+            if len(count) == n:
+                opened.set()
+            async for _ in stream.aiter_lines():
+                pass
+
+    async def run() -> None:
+        limits = httpx.Limits(max_connections=n + 1)
+        async with httpx.AsyncClient(timeout=None, limits=limits) as client:
+            count: list[int] = []
+            tasks = [asyncio.create_task(one(client, count)) for _ in range(n)]
+            while not stop.is_set():
+                await asyncio.sleep(0.1)
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    asyncio.run(run())
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fixes", type=int, default=200)
@@ -52,6 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--kind", choices=["raw", "filtered"], default="raw")
     parser.add_argument("--database-url", help="default: a SQLite file of the run's own")
     parser.add_argument("--replicas", type=int, choices=[1, 2], default=1, help="2: the stream on a second server")
+    parser.add_argument("--idle", type=int, default=0, help="idle streams held open on the watched server meanwhile")
     args = parser.parse_args(argv)
     if args.replicas == 2 and not (args.database_url or "").startswith("postgresql"):
         parser.error("--replicas 2 needs --database-url postgresql+psycopg://...")
@@ -75,6 +107,16 @@ def main(argv: list[str] | None = None) -> None:
             return [f["seq"] for f in answer["fixes" if args.kind == "raw" else "filtered"]], acked
 
         first, _ = post(0)  # the target exists before the stream opens (an unknown one is a 404)
+        idle_stop, idle_open, rss = threading.Event(), threading.Event(), [servers[-1].rss_mb()]
+        if args.idle:
+            body = {"readings": [{"t": t0, "field": fields[-1]}], "noise": 0.05}
+            httpx.post(f"{ingest}/v1/targets/{TARGET}-idle/fixes", json=body, timeout=30).raise_for_status()
+            holder = threading.Thread(target=hold_idle, args=(watched, args.idle, idle_open, idle_stop))
+            holder.start()
+            if not idle_open.wait(60):
+                raise RuntimeError(f"{args.idle} idle streams did not open")
+            time.sleep(1.0)
+            rss.append(servers[-1].rss_mb())
         arrived: dict[int, float] = {}
         ready = threading.Event()
         reader = threading.Thread(target=listen, args=(watched, args.kind, first[-1], arrived, ready, args.fixes))
@@ -82,12 +124,15 @@ def main(argv: list[str] | None = None) -> None:
         ready.wait(30)
         time.sleep(0.5)  # the stream's first read is done: the events measured are the new ones
         acked: dict[int, float] = {}
+        posts_ms = []
         for i in range(1, args.fixes + 1):
             start = time.perf_counter()
             seqs, at = post(i)
+            posts_ms.append((at - start) * 1000)
             acked.update(dict.fromkeys(seqs, at))
             time.sleep(max(0.0, 1 / args.rate - (time.perf_counter() - start)))
         reader.join(timeout=30)
+        idle_stop.set()
     missing = sorted(set(acked) - set(arrived))
     lag_ms = np.array([(arrived[s] - acked[s]) * 1000 for s in acked if s in arrived])
     where = "the same replica" if args.replicas == 1 else "another replica (its poll of the store)"
@@ -97,3 +142,6 @@ def main(argv: list[str] | None = None) -> None:
         median, p95 = np.percentile(lag_ms, [50, 95])
         print(f"  201 -> event: median {median:.1f} ms, p95 {p95:.1f} ms, max {lag_ms.max():.1f} ms")
     print(f"  events missing: {len(missing)}, received: {len(arrived)}")
+    print(f"  a post's 201: median {np.median(posts_ms):.1f} ms, p95 {np.percentile(posts_ms, 95):.1f} ms")
+    if args.idle:
+        print(f"  {args.idle} idle streams: the watched server's RSS {rss[0]:.1f} -> {rss[1]:.1f} MB")
