@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from efiln import physics, tracking
+from efiln.attitude import Attitude
 from efiln.bundle import Bundle, BundleError, find_bundles, is_version, load_bundle
 from efiln.solver import DEFAULT_VALID_MAX_STD, Localizer
 
@@ -181,6 +182,10 @@ class Registry:
             # depth aiding and a noise floor take loops of their own
             z = np.full(len(batch), (lo[2] + hi[2]) / 2)
             served.localizer.localize(batch, refine=True, noise=0.05, noise_floor=1e-9, z=z)
+            # a body-frame reading's posterior has its own compiled loop (with and without a depth)
+            level = Attitude.from_degrees(np.zeros((len(batch), 3)), (0.5, 0.5, 2.0))
+            served.localizer.localize(batch, refine=True, noise=0.05, attitude=level)
+            served.localizer.localize(batch, refine=True, noise=0.05, z=z, attitude=level)
         tracking.warm(served.bundle.layout)  # the tracking filter's step, compiled too
 
     def served(self) -> list[Served]:
