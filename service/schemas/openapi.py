@@ -40,6 +40,9 @@ def openapi_limits(node: Any, max_rows: int, sites: bool = True) -> Any:
     if not isinstance(node, dict):
         return node
     out = {k: openapi_limits(v, max_rows, sites) for k, v in node.items() if k not in ("x-efiln-max-rows", NEEDS_SITE)}
+    if "itemSchema" in out:  # OpenAPI 3.2's streamed items (FastAPI's SSE), which a 3.1 document cannot hold:
+        out["x-item-schema"] = out.pop("itemSchema")  # kept as an extension, the body a plain text stream
+        out.setdefault("schema", {"type": "string"})
     if node.get("x-efiln-max-rows"):
         out["maxItems" if node.get("type") == "array" else "maximum"] = max_rows
     return out
