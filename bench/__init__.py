@@ -18,6 +18,7 @@ BENCHES = (
     "grpc",
     "ab",
     "tracking",
+    "isolation",
     "streams",
     "exports",
     "ugps",

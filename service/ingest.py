@@ -20,6 +20,7 @@ that localizes), and the building of its commit's rows.
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,6 +30,7 @@ from fastapi import Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from efiln.service import aiding, attitude_input, body, pipeline, tracks
+from efiln.service.admission import Turn
 from efiln.service.body import ApiError, answer
 from efiln.service.fixes import answers
 from efiln.service.metrics import REPLANS
@@ -161,6 +163,7 @@ def steps(inline: bool, slots) -> Step:
     """How a step of the pipeline runs: on the event loop (`inline`), or in a worker thread, one of `slots`."""
 
     async def on_loop(work, *args):
+        await asyncio.sleep(0)  # a turn of the loop between steps: a health check waits for one step, not a batch
         return work(*args)
 
     async def in_thread(work, *args):
@@ -171,18 +174,25 @@ def steps(inline: bool, slots) -> Step:
 
 
 async def record(
-    store: Store, batch: tracks.Localized, track: TrackSettings, bundle, step: Step, large: bool = False
+    store: Store,
+    batch: tracks.Localized,
+    track: TrackSettings,
+    bundle,
+    step: Step,
+    large: bool = False,
+    turn: Turn | None = None,
 ) -> tracks.Plan:
     """Plan the batch onto the target's stored track and commit it; if another writer stored the target in
     between, read it again and plan again. The plan, its fixes numbered, once committed. `large`: the
-    commit's rows are built off the event loop."""
+    commit's rows are built off the event loop. `turn`: the batch's admission, released once its commit is
+    queued."""
     for _ in range(COMMIT_ATTEMPTS):
         head = await step(store.head, batch.target_id, batch.raw[0].t, batch.raw[-1].t)
         triaged = tracks.triage(head, batch, track.reorder_s)
         since = None if triaged.rerun_from is None else await step(store.since, batch.target_id, triaged.rerun_from)
         plan = await step(tracks.plan, track, batch, triaged, since, bundle)
         try:
-            await store.commit(plan.batch, expected=head.last_seq, off_loop=large)
+            await store.commit(plan.batch, expected=head.last_seq, off_loop=large, queued=turn and turn.release)
         except TargetMoved:
             REPLANS.inc()
             continue
@@ -200,9 +210,12 @@ def encode(written: Batch, skipped: list[dict], settings: Settings) -> Response:
     return answer(content, status_code=201)
 
 
-async def ingest(request: Request, target_id: str, resolve: Callable[[str | None], Served], bundles) -> Response:
+async def ingest(
+    request: Request, target_id: str, resolve: Callable[[str | None], Served], bundles, turn: Turn | None = None
+) -> Response:
     """A batch of one target's readings localized, filtered onto its track and stored; the stored fixes.
-    bundles: the registry's localizer of a stored fix's model (a rerun's residuals)."""
+    bundles: the registry's localizer of a stored fix's model (a rerun's residuals). turn: its admission
+    (admission.py), released once its commit is queued."""
     state = request.app.state
     settings, store = state.settings, state.store
     raw = await pipeline.read_body(request)
@@ -219,7 +232,7 @@ async def ingest(request: Request, target_id: str, resolve: Callable[[str | None
     )  # fmt: skip
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
     async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time
-        plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline)
+        plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline, turn)
     written = plan.batch.raw + plan.batch.filtered
     if written:  # this replica's streams of the target read now, not at their next poll
         state.streams.committed(target_id, max(fix.seq for fix in written))

@@ -10,6 +10,7 @@ from fastapi.staticfiles import StaticFiles
 
 from efiln import __version__
 from efiln.service import errors, schemas, streams
+from efiln.service.admission import Admission
 from efiln.service.batcher import Batcher
 from efiln.service.fit import FitMonitor
 from efiln.service.lifespan import lifespan
@@ -29,6 +30,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.batcher = Batcher(settings.batch_window_ms / 1000)
     app.state.registry = Registry(settings.default_model, settings.models_dir)  # empty until the lifespan has loaded
     app.state.store = Store(settings.database_url, settings.migrate_on_start)  # connects on first use
+    app.state.admission = Admission(settings.ingest_active, settings.ingest_queue_s)
     app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
     app.state.ingest_turns = targets.Turns()
     app.state.streams = streams.Hub(app.state.store, settings.stream_poll_s, settings.max_streams)

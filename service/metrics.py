@@ -25,6 +25,9 @@ GROUP_COMMIT = Histogram(
 # Ingest batches read and planned again because their commit found the target stored by another writer
 # since (replicas posting one target at once).
 REPLANS = Counter("efiln_ingest_replans", "Ingest batches planned again after another writer stored their target")
+# Admission (admission.py): batches waiting for a turn, and those answered 429 after waiting too long.
+INGEST_WAITING = Gauge("efiln_ingest_waiting", "Ingest batches waiting for a turn in the pipeline")
+INGEST_REFUSED = Counter("efiln_ingest_refused", "Ingest batches answered 429: no turn within ingest_queue_s")
 
 # Drift (fit.py): each served bundle's window of the chi-square of readings a depth over-determines.
 FIT_READINGS = Gauge("efiln_fit_readings", "Readings with a depth in the drift window", ["model", "version"])

@@ -112,6 +112,19 @@ class Settings(BaseSettings):
         description="large localize or v2 infer requests (bodies over inline_bytes, or over inline_rows readings) "
         "solved at once in worker threads; more wait their turn",
     )
+    ingest_active: int = Field(
+        1,
+        ge=1,
+        description="ingest batches worked on at once in a process, from reading the body until the commit is "
+        "queued (the commits overlap); more wait their turn, so that health checks and small requests do not "
+        "queue behind a fleet's batches",
+    )
+    ingest_queue_s: float = Field(
+        0.5,
+        gt=0,
+        description="the longest an ingest batch waits for its turn (ingest_active); past it, 429 with "
+        "Retry-After, nothing read or stored",
+    )
     ingest_concurrency: int = Field(
         2,
         ge=1,

@@ -36,6 +36,7 @@ from efiln.service.schemas import (
     ERRORS,
     STORE_ERRORS,
     VALIDATION_ERROR,
+    ErrorBody,
     Fix,
     IngestRequest,
     IngestResponse,
@@ -45,6 +46,12 @@ from efiln.service.schemas import (
 )
 
 router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
+OVER_CAPACITY = {
+    429: {
+        "model": ErrorBody,
+        "description": "ingest is over capacity: no turn within EFILN_INGEST_QUEUE_S; retry after Retry-After seconds",
+    }
+}
 
 # The path parameter as FastAPI writes it for the routes that declare TargetId (ingest, a PlainRoute,
 # declares none).
@@ -80,8 +87,11 @@ async def ingest_fixes(request: Request) -> Response:
     target_id = request.path_params["target_id"]
     if not TARGET_ID.fullmatch(target_id):
         raise ApiError(422, f"path.target_id: {TARGET_ID_RULE}")
-    with store_faults():
-        return await ingest.ingest(request, target_id, ModelResolver(request), localizers(request.app.state.registry))
+    async with request.app.state.admission.turn() as turn:  # a few batches at once; past ingest_queue_s, 429
+        with store_faults():
+            return await ingest.ingest(
+                request, target_id, ModelResolver(request), localizers(request.app.state.registry), turn
+            )
 
 
 router.add_api_route(
@@ -90,7 +100,7 @@ router.add_api_route(
     methods=["POST"],
     status_code=201,
     response_model=IngestResponse,
-    responses=ERRORS | STORE_ERRORS,
+    responses=ERRORS | STORE_ERRORS | OVER_CAPACITY,
     openapi_extra=request_body(IngestRequest) | {"parameters": [TARGET_ID_PARAMETER]},
     route_class_override=body.PlainRoute,  # FastAPI's request handling costs a share of a batch's CPU
 )

@@ -23,6 +23,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import anyio
@@ -204,21 +205,28 @@ class Store:
 
         return self._run(work)
 
-    async def commit(self, batch: Batch, expected: int, off_loop: bool = False) -> Batch:
+    async def commit(
+        self, batch: Batch, expected: int, off_loop: bool = False, queued: Callable[[], None] | None = None
+    ) -> Batch:
         """Write the batch if the target's last_seq is still `expected` (else TargetMoved, and nothing is
         written); the batch, its fixes numbered, once committed. On SQLite the write is queued for the
         writer thread from the event loop; elsewhere it runs in a worker thread. `off_loop`: the rows are
-        built in a worker thread too (a large batch, which would hold the loop while they are)."""
+        built in a worker thread too (a large batch, which would hold the loop while they are). `queued`:
+        called as the write is handed over, before waiting for it."""
         if not batch.raw and not batch.filtered:
             return batch  # nothing new: what the batch repeats is stored already
         if self._writer is None:
-            await anyio.to_thread.run_sync(lambda: self._run(self._prepare(batch, expected), True))
-            return batch
-        if off_loop:
-            work = await anyio.to_thread.run_sync(self._prepare, batch, expected)
+            handed = anyio.to_thread.run_sync(lambda: self._run(self._prepare(batch, expected), True))
         else:
-            work = self._prepare(batch, expected)
-        await self._writer.write(work)
+            work = (
+                await anyio.to_thread.run_sync(self._prepare, batch, expected)
+                if off_loop
+                else self._prepare(batch, expected)
+            )
+            handed = self._writer.write(work)
+        if queued is not None:
+            queued()
+        await handed
         return batch
 
     def _prepare(self, batch: Batch, expected: int):
