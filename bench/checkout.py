@@ -69,6 +69,9 @@ class Checkout:
                 link.unlink()
         for name, target in wanted.items():
             _link(package / name, target)
+        for name in SUBPACKAGES:  # a checkout from before they were installed as efiln.* imports them top-level
+            if (self.root / name).is_dir():
+                _link(self.overlay / name, self.root / name)
         _link(self.overlay / "bench", HERE / "bench")
         return self.overlay
 

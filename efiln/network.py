@@ -26,10 +26,35 @@ from efiln.physics import compiled, loop_input
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 
 
+def _simd_tanh_types() -> frozenset[str]:
+    """The dtype codes ('f', 'd') whose np.tanh runs a SIMD loop on this CPU (numpy's own dispatch report);
+    none where numpy cannot say."""
+    try:
+        from numpy.lib.introspect import opt_func_info
+
+        loops = opt_func_info(func_name="^tanh$").get("tanh", {})
+    except (ImportError, AttributeError):
+        return frozenset()
+    return frozenset(
+        sig[0] for sig, info in loops.items() if not info.get("current", "baseline").startswith("baseline")
+    )
+
+
+SIMD_TANH = _simd_tanh_types()
+
+
 def tanh(x: np.ndarray) -> np.ndarray:
-    """tanh as 1 - 2 / (exp(2x) + 1), in place on a temporary: numpy's float64 exp is faster than its
-    tanh, and the activations are the serving network's largest cost. Within rounding of np.tanh (a
+    """np.tanh where numpy runs it as a SIMD loop on this CPU (AVX2/AVX-512 builds: the fastest at every
+    size); elsewhere 1 - 2 / (exp(2x) + 1), in place on a temporary, as numpy's exp is vectorized where its
+    tanh is not. The activations are the serving network's largest cost. The two agree to rounding (a
     test); |x| past 20 is +-1 in float64 either way, so clipping there keeps exp finite."""
+    if x.dtype.char in SIMD_TANH:
+        return np.tanh(x)
+    return exp_tanh(x)
+
+
+def exp_tanh(x: np.ndarray) -> np.ndarray:
+    """tanh by one exp (see tanh)."""
     out = np.clip(x, -20.0, 20.0)
     out *= 2.0
     np.exp(out, out=out)

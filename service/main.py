@@ -25,7 +25,14 @@ from efiln.service.store import Store
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
-    app = FastAPI(title="EFILN localization service", version=__version__, lifespan=lifespan)
+    # FastAPI's own OpenTelemetry hooks off: /metrics is Prometheus, and asking for a provider on every
+    # request is a share of a small request's time.
+    app = FastAPI(
+        title="EFILN localization service",
+        version=__version__,
+        lifespan=lifespan,
+        telemetry={"tracing": False, "metrics": False, "logs": False},
+    )
     app.state.settings = settings
     app.state.batcher = Batcher(settings.batch_window_ms / 1000)
     app.state.registry = Registry(settings.default_model, settings.models_dir)  # empty until the lifespan has loaded

@@ -7,7 +7,7 @@ import math
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal, cast
 
 import numpy as np
 from pydantic import ConfigDict, Field, PrivateAttr, field_validator, model_validator
@@ -295,11 +295,17 @@ class Settings(BaseSettings):
     def site_for(self, model: str) -> Site | None:
         """The site of a model name, or of a fix's model label `name@version` (its own from the site file,
         else the default), or None."""
-        return self._sites.get(model.rpartition("@")[0] or model, self._site)
+        private = self._private()
+        return private["_sites"].get(model.rpartition("@")[0] or model, private["_site"])
 
     def source_scale_for(self, model: str) -> float | None:
         """A model name's source scale from the setting source_scale; None: nominal (none set)."""
-        return self._source_scales.get(model)
+        return self._private()["_source_scales"].get(model)
+
+    def _private(self) -> dict[str, Any]:
+        """The private attributes in one slot read: pydantic's __getattr__, name by name, costs a small
+        request's site and scale lookups ~10 µs."""
+        return cast(dict[str, Any], self.__pydantic_private__)
 
     @property
     def mount_deg(self) -> tuple[float, float, float]:

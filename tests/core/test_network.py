@@ -4,10 +4,12 @@ import pytest
 from efiln import physics
 from efiln.network import (
     CHUNK_ROWS,
+    SIMD_TANH,
     AmortizedPredictor,
     Architecture,
     MinMax,
     Predictor,
+    exp_tanh,
     field_features,
     layer_names,
     tanh,
@@ -137,7 +139,14 @@ def test_the_serving_tanh_is_numpys_to_rounding_and_leaves_its_input(dtype, atol
     x = np.concatenate([np.linspace(-30, 30, 20_001), [0.0, -0.0, 1e-300, -1e-300, 710.0, -710.0, 3e38]])
     x = x.astype(dtype)
     before = x.copy()
-    got = tanh(x)
-    assert got.dtype == dtype and np.isfinite(got).all()
-    np.testing.assert_allclose(got, np.tanh(x), rtol=0, atol=atol)
-    np.testing.assert_array_equal(x, before)
+    for form in (tanh, exp_tanh):  # the one this CPU serves with, and the exp form wherever it is not it
+        got = form(x)
+        assert got.dtype == dtype and np.isfinite(got).all()
+        np.testing.assert_allclose(got, np.tanh(x), rtol=0, atol=atol)
+        np.testing.assert_array_equal(x, before)
+
+
+@pytest.mark.parametrize("char", ["f", "d"])
+def test_the_serving_tanh_is_numpys_where_its_loop_is_simd_and_the_exp_form_elsewhere(char):
+    x = np.linspace(-5, 5, 101).astype(np.dtype(char))
+    np.testing.assert_array_equal(tanh(x), np.tanh(x) if char in SIMD_TANH else exp_tanh(x))
