@@ -64,9 +64,9 @@ services:
       - pgdata:/var/lib/postgresql/data
     healthcheck:
       test: ["CMD-SHELL", "pg_isready -U efiln -d efiln"]
-      interval: 5s
+      interval: 1s  # the API replicas wait for it: polled often, they start within a second of it
       timeout: 3s
-      retries: 10
+      retries: 30
     restart: unless-stopped
 
   trainer:

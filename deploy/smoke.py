@@ -9,6 +9,7 @@ developer's own .env is never touched) with podman-compose, and checks through
 http://localhost:8000:
 
 - compose refuses to start while a secret is missing;
+- the serving image alone (read-only, as compose runs it): seconds from `podman run` to /readyz 200;
 - /readyz (time to ready reported); an exact localize of a known point;
 - ingest needs the key, and with it stores a track that every replica serves;
 - a target's live stream through :8000: every fix posted arrives unbuffered
@@ -264,8 +265,35 @@ def cleanup(dep: Deployment, volumes_before: set[str], strict: bool) -> None:
         check(not dep.containers(running=False) and not left, f"down -v leaves nothing behind {sorted(left) or ''}")
 
 
+def alone_ready_s(timeout: float = 120) -> float:
+    """The serving image by itself, as compose runs it (read-only, tmpfs /tmp and /data; SQLite): seconds from
+    `podman run` to /readyz 200, polled every 0.1 s from the host. Its compiled loops come from the cache
+    warmed at build (efiln.service.warm), so nothing compiles."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    name = f"{PROJECT}-alone"
+    start = time.monotonic()
+    sh("podman", "run", "-d", "--rm", "--name", name, "--read-only", "--tmpfs", "/tmp", "--tmpfs", "/data",
+       "-p", f"127.0.0.1:{port}:8000", SERVE_IMAGE, quiet=True)  # fmt: skip
+    try:
+        while time.monotonic() - start < timeout:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                    return time.monotonic() - start
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        logs = sh("podman", "logs", "--tail", "20", name, check_rc=False)
+        raise SmokeFailure(f"the serving image alone not ready after {timeout:.0f} s: {logs.stderr[-1500:]}")
+    finally:
+        sh("podman", "rm", "-f", name, check_rc=False, quiet=True)
+
+
 def checks(dep: Deployment, client: httpx.Client) -> dict[str, float]:
     figures: dict[str, float] = {}
+    figures["alone_ready_s"] = alone_ready_s()
+    check(True, f"the serving image alone: /readyz 200 {figures['alone_ready_s']:.1f} s after `podman run`")
     t0 = time.monotonic()
     dep.run("up", "-d", "--no-build")
     figures["ready_s"] = wait_ready(dep, client)
@@ -375,7 +403,8 @@ def main() -> int:
         f"build {figures['build_serve_s'] + figures['build_trainer_s']:.0f} s "
         f"(stand-ins {figures['standins_s']:.0f} s, serving {figures['build_serve_s']:.0f} s, "
         f"trainer {figures['build_trainer_s']:.0f} s), "
-        f"ready {figures['ready_s']:.1f} s (again after down/up {figures['ready_again_s']:.1f} s), "
+        f"ready {figures['ready_s']:.1f} s (again after down/up {figures['ready_again_s']:.1f} s; the serving "
+        f"image alone {figures['alone_ready_s']:.1f} s after podman run), "
         f"stream 201 -> event p95 {figures['stream_p95_ms']:.0f} ms (max {figures['stream_max_ms']:.0f}), "
         f"serving image {figures['serve_mb_over_base']:.0f} MB over {PYTHON_IMAGE}, "
         f"trainer image {figures['trainer_mb']:.0f} MB"
