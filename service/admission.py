@@ -56,8 +56,9 @@ class Admission:
 
 
 class Turn:
-    """A batch's place past the door. A batch whose commit is queued releases it (`release`): waiting for
-    the disk costs the loop nothing, and the next batch's work overlaps it."""
+    """A batch's place past the door. A batch whose commit is queued, or that waits for its target's previous
+    batch to commit, releases it (`release`): waiting for the disk costs the loop nothing, and the next
+    batch's work overlaps it."""
 
     def __init__(self, slots: asyncio.Semaphore) -> None:
         self._slots: asyncio.Semaphore | None = slots

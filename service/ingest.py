@@ -231,7 +231,10 @@ async def ingest(
         job.z, job.z_std, job.attitude, job.source_scale,
     )  # fmt: skip
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
-    async with state.ingest_turns(target_id):  # this process's batches of the target, one at a time
+    one_at_a_time = state.ingest_turns(target_id)  # this process's batches of the target, from plan to commit
+    if one_at_a_time.locked() and turn is not None:
+        turn.release()  # the target's previous batch is committing: the next batch need not wait for it too
+    async with one_at_a_time:
         plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline, turn)
     written = plan.batch.raw + plan.batch.filtered
     if written:  # this replica's streams of the target read now, not at their next poll
