@@ -10,7 +10,7 @@ connection, and records each answer's latency. Printed: ingest readings/s and it
 two polls' p50/p99/max, and how many polls failed.
 
 With --flood N, a second spell drives ingest over N connections (past what the server can take) and checks
-the backpressure: the share of 429s, that every 429 carries Retry-After, the slowest answer, and that every
+the backpressure: the share of 429s, that every 429 carries Retry-After, how long answers took, and that every
 acknowledged batch (201) is in the store afterwards. Each VARIANT (EFILN_* settings, "A=1 B=2"; "" the
 defaults) and each --checkout gets a server of its own, in turn, for --rounds rounds.
 """
@@ -105,12 +105,13 @@ def spell(server: Server, tmp: Path, duration: int, connections: int, base: floa
 
 def flood(server: Server, connections: int, duration: float) -> None:
     """Ingest past capacity from Python threads (wrk does not report statuses one by one): 429s with
-    Retry-After, the slowest answer, and every 201 in the store."""
+    Retry-After, how long answers took (as the clients saw them: their threads share one GIL), and every
+    201 in the store."""
     layout, domain = default_model(server.url)
     rng = np.random.default_rng(2)
     fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng).tolist()
     counts = {"201": 0, "429": 0, "other": 0, "429 without Retry-After": 0}
-    slowest = [0.0]
+    took_s: list[float] = []
     lock = threading.Lock()
     end = time.monotonic() + duration
 
@@ -125,7 +126,7 @@ def flood(server: Server, connections: int, duration: float) -> None:
                 r = http.post(f"/v1/targets/bench-flood-{k % 8}/fixes", json=body)
                 took = time.perf_counter() - start
                 with lock:
-                    slowest[0] = max(slowest[0], took)
+                    took_s.append(took)
                     key = str(r.status_code) if r.status_code in (201, 429) else "other"
                     counts[key] += 1
                     if r.status_code == 429 and "retry-after" not in r.headers:
@@ -142,7 +143,7 @@ def flood(server: Server, connections: int, duration: float) -> None:
     stored = stored_raw(server.url) - before
     flooded = sum(1 for t in httpx.get(f"{server.url}/v1/targets").json()["targets"] if "flood" in t["id"])
     print(
-        f"   flood, {connections} clients for {duration:.0f} s: {counts}; slowest answer {slowest[0] * 1e3:.0f} ms; "
+        f"   flood, {connections} clients for {duration:.0f} s: {counts}; answers {percentiles(took_s)}; "
         f"acknowledged {counts['201'] * BATCH:,} readings, stored {stored:,} ({flooded} targets)",
         flush=True,
     )
