@@ -287,7 +287,7 @@ def alone_ready_s(timeout: float = 120) -> float:
         logs = sh("podman", "logs", "--tail", "20", name, check_rc=False)
         raise SmokeFailure(f"the serving image alone not ready after {timeout:.0f} s: {logs.stderr[-1500:]}")
     finally:
-        sh("podman", "rm", "-f", name, check_rc=False, quiet=True)
+        sh("podman", "rm", "-f", "-v", name, check_rc=False, quiet=True)  # -v: the image's anonymous volumes too
 
 
 def checks(dep: Deployment, client: httpx.Client) -> dict[str, float]:
