@@ -297,6 +297,7 @@ def checks(dep: Deployment, client: httpx.Client) -> dict[str, float]:
     t0 = time.monotonic()
     dep.run("up", "-d", "--no-build")
     figures["ready_s"] = wait_ready(dep, client)
+    figures["up_s"] = time.monotonic() - t0  # from `up` itself, its containers' creation included
     check(True, f"/readyz 200 through :8000, store up, {len(dep.replicas())} replicas healthy")
 
     fields = physics.field(physics.paper_layout(), TRUTH).tolist()
@@ -403,8 +404,9 @@ def main() -> int:
         f"build {figures['build_serve_s'] + figures['build_trainer_s']:.0f} s "
         f"(stand-ins {figures['standins_s']:.0f} s, serving {figures['build_serve_s']:.0f} s, "
         f"trainer {figures['build_trainer_s']:.0f} s), "
-        f"ready {figures['ready_s']:.1f} s (again after down/up {figures['ready_again_s']:.1f} s; the serving "
-        f"image alone {figures['alone_ready_s']:.1f} s after podman run), "
+        f"ready {figures['ready_s']:.1f} s after up returned, {figures['up_s']:.1f} s from up (again after "
+        f"down: {figures['ready_again_s']:.1f} s, {figures['up_again_s']:.1f} s; the serving image alone "
+        f"{figures['alone_ready_s']:.1f} s after podman run), "
         f"stream 201 -> event p95 {figures['stream_p95_ms']:.0f} ms (max {figures['stream_max_ms']:.0f}), "
         f"serving image {figures['serve_mb_over_base']:.0f} MB over {PYTHON_IMAGE}, "
         f"trainer image {figures['trainer_mb']:.0f} MB"
