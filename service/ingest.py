@@ -211,14 +211,18 @@ def encode(written: Batch, skipped: list[dict], settings: Settings) -> Response:
 
 
 async def ingest(
-    request: Request, target_id: str, resolve: Callable[[str | None], Served], bundles, turn: Turn | None = None
+    request: Request,
+    raw: bytes,
+    target_id: str,
+    resolve: Callable[[str | None], Served],
+    bundles,
+    turn: Turn | None = None,
 ) -> Response:
-    """A batch of one target's readings localized, filtered onto its track and stored; the stored fixes.
-    bundles: the registry's localizer of a stored fix's model (a rerun's residuals). turn: its admission
-    (admission.py), released once its commit is queued."""
+    """A batch of one target's readings (the body `raw`) localized, filtered onto its track and stored; the
+    stored fixes. bundles: the registry's localizer of a stored fix's model (a rerun's residuals). turn: its
+    admission (admission.py), released once its commit is queued."""
     state = request.app.state
     settings, store = state.settings, state.store
-    raw = await pipeline.read_body(request)
     inline = len(raw) <= settings.ingest_inline_bytes
     step = steps(inline, state.ingest_slots)
     job = await step(decode, raw, settings, resolve)

@@ -115,7 +115,7 @@ class Settings(BaseSettings):
     ingest_active: int = Field(
         1,
         ge=1,
-        description="ingest batches worked on at once in a process, from reading the body until the commit is "
+        description="ingest batches worked on at once in a process, from decoding the body until the commit is "
         "queued (the commits overlap); more wait their turn, so that health checks and small requests do not "
         "queue behind a fleet's batches",
     )
@@ -123,7 +123,7 @@ class Settings(BaseSettings):
         0.5,
         gt=0,
         description="the longest an ingest batch waits for its turn (ingest_active); past it, 429 with "
-        "Retry-After, nothing read or stored",
+        "Retry-After, nothing decoded or stored",
     )
     ingest_concurrency: int = Field(
         2,

@@ -15,7 +15,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request, Response
 
-from efiln.service import body, ingest, tracks
+from efiln.service import body, ingest, pipeline, tracks
 from efiln.service.auth import READ_KEY, require_write_key
 from efiln.service.body import ApiError, answer
 from efiln.service.deps import (
@@ -87,10 +87,11 @@ async def ingest_fixes(request: Request) -> Response:
     target_id = request.path_params["target_id"]
     if not TARGET_ID.fullmatch(target_id):
         raise ApiError(422, f"path.target_id: {TARGET_ID_RULE}")
+    raw = await pipeline.read_body(request)  # before the turn: a slow upload must not hold it
     async with request.app.state.admission.turn() as turn:  # a few batches at once; past ingest_queue_s, 429
         with store_faults():
             return await ingest.ingest(
-                request, target_id, ModelResolver(request), localizers(request.app.state.registry), turn
+                request, raw, target_id, ModelResolver(request), localizers(request.app.state.registry), turn
             )
 
 
