@@ -49,8 +49,11 @@ import numpy as np
 from efiln import physics
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run as a script: its sibling stream_check
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # ... and the repository's bench/
 import grpc_check  # noqa: E402
 import stream_check  # noqa: E402
+
+from bench.loadgen import wait_ready as wait_until_ready  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = "efilnsmoke"
@@ -267,27 +270,23 @@ def cleanup(dep: Deployment, volumes_before: set[str], strict: bool) -> None:
 
 def alone_ready_s(timeout: float = 120) -> float:
     """The serving image by itself, as compose runs it (read-only, tmpfs /tmp and /data; SQLite): seconds from
-    `podman run` to /readyz 200, polled every 0.1 s from the host. Its compiled loops come from the cache
-    warmed at build (efiln.service.warm), so nothing compiles."""
+    `podman run` to /readyz 200, polled every 0.1 s from the host (bench.loadgen.wait_ready, as the benches
+    time `efiln serve`). Its compiled loops come from the cache warmed at build, so nothing compiles."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     name = f"{PROJECT}-alone"
-    start = time.monotonic()
-    sh("podman", "run", "-d", "--rm", "--name", name, "--read-only", "--tmpfs", "/tmp", "--tmpfs", "/data",
-       "-p", f"127.0.0.1:{port}:8000", SERVE_IMAGE, quiet=True)  # fmt: skip
+    command = ["podman", "run", "--rm", "--name", name, "--read-only", "--tmpfs", "/tmp", "--tmpfs", "/data"]
+    container = subprocess.Popen(
+        [*command, "-p", f"127.0.0.1:{port}:8000", SERVE_IMAGE], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     try:
-        while time.monotonic() - start < timeout:
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                    return time.monotonic() - start
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        logs = sh("podman", "logs", "--tail", "20", name, check_rc=False)
-        raise SmokeFailure(f"the serving image alone not ready after {timeout:.0f} s: {logs.stderr[-1500:]}")
+        return wait_until_ready(f"http://127.0.0.1:{port}", container, timeout)
+    except RuntimeError as exc:
+        raise SmokeFailure(f"the serving image alone: {exc}") from None
     finally:
         sh("podman", "rm", "-f", "-v", name, check_rc=False, quiet=True)  # -v: the image's anonymous volumes too
+        container.wait(timeout=60)
 
 
 def checks(dep: Deployment, client: httpx.Client) -> dict[str, float]:
