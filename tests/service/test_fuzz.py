@@ -7,6 +7,12 @@ must match the documented schema. Bounded by EFILN_FUZZ_EXAMPLES examples per
 operation (default 30). Every check holds everywhere but one: a schema-valid
 request to an operation that takes readings or positions may meet a refusal of
 the physics (docs/http-api.md).
+
+The first test's run and the last test's run differ in their checks only: with
+--generation-deterministic both send the same requests in the same order (3,503
+of them, compared request by request in their HAR reports), so the last test's
+run, which has every check but one, holds the first test's four checks too. It
+runs once, for both (`every_check`); where it fails, the first test runs its own.
 """
 
 import os
@@ -15,12 +21,18 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.service.conftest import running_service
+
+# The module's fixture is started once: under pytest-xdist (--dist loadgroup) one worker runs the whole module.
+pytestmark = pytest.mark.xdist_group("fuzz")
 
 EXAMPLES = os.environ.get("EFILN_FUZZ_EXAMPLES", "30")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
 CONFIG = Path(__file__).with_name("schemathesis.toml")
 PHYSICS = "(localize|forward|fixes|infer)$"  # the operations that take readings or positions
+EVERY_CHECK = ["--checks", "all", "--exclude-checks", "positive_data_acceptance"]
 
 
 def schemathesis(models, tmp_path, *options: str) -> subprocess.CompletedProcess:
@@ -43,8 +55,19 @@ def schemathesis(models, tmp_path, *options: str) -> subprocess.CompletedProcess
         return subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=tmp_path)
 
 
-def test_no_5xx_and_every_answer_matches_the_schema(own_models, tmp_path):
-    run = schemathesis(own_models, tmp_path, "--checks", CHECKS, "--report-dir", str(tmp_path / "report"))
+@pytest.fixture(scope="module")
+def every_check(models_dir, tmp_path_factory) -> subprocess.CompletedProcess:
+    """The run of every check but the positive-data one, in both modes, on every operation (the last
+    test's), once for the module, on a copy of the models of its own."""
+    root = tmp_path_factory.mktemp("fuzz-every-check")
+    shutil.copytree(models_dir, root / "models")
+    return schemathesis(root / "models", root, *EVERY_CHECK, "--report-dir", str(root / "report"))
+
+
+def test_no_5xx_and_every_answer_matches_the_schema(every_check, own_models, tmp_path):
+    run = every_check  # the same requests, checked by these four checks among the others
+    if run.returncode != 0:  # a check of the others failed there: this test's own run says whether its four hold
+        run = schemathesis(own_models, tmp_path, "--checks", CHECKS, "--report-dir", str(tmp_path / "report"))
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     assert "operations" in run.stdout.lower() or "api operations" in run.stdout.lower(), run.stdout[-2000:]
 
@@ -69,10 +92,10 @@ def test_schema_valid_requests_are_accepted(own_models, tmp_path):
     assert " passed" in run.stdout, run.stdout[-2000:]
 
 
-def test_every_check_holds_but_the_physics_refusals(own_models, tmp_path):
+def test_every_check_holds_but_the_physics_refusals(every_check):
     """Every check, in both modes, on every operation: answers, statuses, Allow headers, refusals of
     what the document calls invalid (z and depth together included); with the positive-data check
     left to the test above, which leaves out the physics."""
-    run = schemathesis(own_models, tmp_path, "--checks", "all", "--exclude-checks", "positive_data_acceptance")
+    run = every_check
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     assert " passed" in run.stdout, run.stdout[-2000:]
