@@ -12,6 +12,9 @@ from tritonclient.utils import InferenceServerException
 from efiln import physics
 from tests.service.conftest import free_port, running_service
 
+# The module's fixture is started once: under pytest-xdist (--dist loadgroup) one worker runs the whole module.
+pytestmark = pytest.mark.xdist_group("stats")
+
 FIELDS = physics.field(physics.paper_layout(), physics.Domain().sample(12, np.random.default_rng(7)))
 PHASES = ("queue", "compute_input", "compute_infer", "compute_output")
 

@@ -16,6 +16,9 @@ from efiln.geo import Site
 from efiln.service import ugps
 from tests.service.conftest import running_service
 
+# The module's fixture is started once: under pytest-xdist (--dist loadgroup) one worker runs the whole module.
+pytestmark = pytest.mark.xdist_group("ugps")
+
 SITE = Site(59.91, 10.75, 35.0, 30.0)  # origin 35 m below the surface, x at a bearing of 30 degrees
 KEY = "vehicle-key"
 MAX_AGE_S = 2.0

@@ -9,6 +9,9 @@ from tritonclient.utils import InferenceServerException
 from efiln import physics
 from tests.service.conftest import running_service
 
+# The module's fixture is started once: under pytest-xdist (--dist loadgroup) one worker runs the whole module.
+pytestmark = pytest.mark.xdist_group("v2")
+
 TRUTH = physics.Domain().sample(40, np.random.default_rng(3))
 FIELDS = physics.add_noise(physics.field(physics.paper_layout(), TRUTH), 0.05, np.random.default_rng(4))
 

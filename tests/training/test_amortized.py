@@ -17,6 +17,9 @@ from efiln.training.amortized import (
     publish_from,
 )
 
+# The module's fixture is started once: under pytest-xdist (--dist loadgroup) one worker runs the whole module.
+pytestmark = pytest.mark.xdist_group("amortized")
+
 
 def tiny(base, out, **overrides):
     values = dict(base=str(base), out=str(out), points=5000, batch_size=512, steps=250, lr=3e-3, eval_points=300)
