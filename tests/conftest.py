@@ -7,6 +7,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def pytest_collection_finish(session):
+    """One torch thread in the test process (each xdist worker's). The tests' networks are a few hundred
+    weights: torch's second thread only adds hand-offs, and beside the other worker it fights that worker
+    for a core (tests/training on two workers: 31 s and 56 s of CPU on torch's two threads each, 22 s and
+    40 s of CPU on one)."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
 @pytest.fixture(scope="session")
 def tiny_config():
     """A training run small enough for a unit test (seconds on a CPU)."""
