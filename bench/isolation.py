@@ -27,9 +27,10 @@ import httpx
 import numpy as np
 
 from bench import checkout
+from bench.ab import settings
 from bench.checkout import Checkout
 from bench.loadgen import Server, default_model, serve, wrk
-from bench.tracking import BATCH, INGEST_SCRIPT, stored_raw
+from bench.tracking import BATCH, ingest_script, stored_raw
 from efiln import physics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,21 +75,11 @@ class Poller(threading.Thread):
                 self.stop.wait(max(0.0, PERIOD_S - (time.perf_counter() - turn)))
 
 
-def ingest_script(server: Server, tmp: Path, base: float) -> Path:
-    layout, domain = default_model(server.url)
-    rng = np.random.default_rng(0)
-    fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
-    listed = ", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())
-    script = tmp / f"isolation-{base:.0f}.lua"
-    script.write_text(INGEST_SCRIPT.format(fields=listed, base=repr(base)))
-    return script
-
-
 def spell(server: Server, tmp: Path, duration: int, connections: int, base: float) -> None:
     layout, domain = default_model(server.url)
     one = physics.field(layout, domain.sample(1, np.random.default_rng(1)))[0].tolist()
     poller = Poller(server.url, one)
-    script = ingest_script(server, tmp, base)
+    script = ingest_script(server.url, tmp / f"isolation-{base:.0f}.lua", base)
     poller.start()
     result = wrk(f"{server.url}/v1/targets", duration, connections, script)
     poller.stop.set()
@@ -147,11 +138,6 @@ def flood(server: Server, connections: int, duration: float) -> None:
         f"acknowledged {counts['201'] * BATCH:,} readings, stored {stored:,} ({flooded} targets)",
         flush=True,
     )
-
-
-def settings(variant: str) -> dict[str, str]:
-    """A variant's EFILN_* settings: "EFILN_INGEST_ACTIVE=1 EFILN_X=y" ("": the defaults)."""
-    return dict(item.split("=", 1) for item in variant.split())
 
 
 def run(where: Checkout | None, variant: str, base: float, args: argparse.Namespace) -> None:

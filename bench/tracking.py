@@ -72,6 +72,17 @@ end
 """
 
 
+def ingest_script(url: str, path: Path, base: float) -> Path:
+    """The wrk script of section 2 at `path`: BATCH readings of the served model's domain at 5 % noise,
+    timestamps from `base` on."""
+    layout, domain = default_model(url)
+    rng = np.random.default_rng(0)
+    fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
+    listed = ", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())
+    path.write_text(INGEST_SCRIPT.format(fields=listed, base=repr(base)))
+    return path
+
+
 def stored_raw(url: str) -> int:
     return sum(t["count"] for t in httpx.get(f"{url}/v1/targets").json()["targets"] if t["id"].startswith("bench-"))
 
@@ -121,12 +132,7 @@ def ingest(
     store needs a later one, or its readings are all repeats). `healthz`: also GET /healthz on one more
     connection meanwhile (from 1 s in to 1 s before the end), and say how long it waited."""
     url = server.url
-    layout, domain = default_model(url)
-    rng = np.random.default_rng(0)
-    fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng)
-    script = tmp / f"ingest-{url.rpartition(':')[2]}.lua"
-    listed = ", ".join(f"'[{a!r},{b!r},{c!r}]'" for a, b, c in fields.tolist())
-    script.write_text(INGEST_SCRIPT.format(fields=listed, base=repr(base)))
+    script = ingest_script(url, tmp / f"ingest-{url.rpartition(':')[2]}.lua", base)
     beside: dict[str, dict] = {}
 
     def poll() -> None:

@@ -53,6 +53,7 @@ sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # ... and the repo
 import grpc_check  # noqa: E402
 import stream_check  # noqa: E402
 
+from bench.loadgen import free_port  # noqa: E402
 from bench.loadgen import wait_ready as wait_until_ready  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -272,9 +273,7 @@ def alone_ready_s(timeout: float = 120) -> float:
     """The serving image by itself, as compose runs it (read-only, tmpfs /tmp and /data; SQLite): seconds from
     `podman run` to /readyz 200, polled every 0.1 s from the host (bench.loadgen.wait_ready, as the benches
     time `efiln serve`). Its compiled loops come from the cache warmed at build, so nothing compiles."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     name = f"{PROJECT}-alone"
     command = ["podman", "run", "--rm", "--name", name, "--read-only", "--tmpfs", "/tmp", "--tmpfs", "/data"]
     container = subprocess.Popen(

@@ -3,9 +3,10 @@
 On one event loop, every ingest batch in progress puts its steps (decode, solve, plan, encode) in the
 loop's queue, and a health check or a batch-1 localize that arrives waits behind all of them. So at most
 `active` batches are past the door at once (ingest_active); a batch beyond them waits, costing the loop
-nothing, in arrival order. One that has waited `queue_s` (ingest_queue_s) is answered 429 with
-Retry-After before anything of it was read or stored: a fleet over capacity gets told so within a
-bounded time instead of a queue that grows without end. docs/http-api.md (Ingest), docs/benchmarks.md.
+nothing, in arrival order. The door is after the body is read (a slow upload holds no turn) and before
+it is decoded. One that has waited `queue_s` (ingest_queue_s) is answered 429 with Retry-After, nothing
+of it decoded or stored: a fleet over capacity gets told so within a bounded time instead of a queue
+that grows without end. docs/http-api.md (Ingest), docs/benchmarks.md.
 """
 
 from __future__ import annotations

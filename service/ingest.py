@@ -192,7 +192,9 @@ async def record(
         since = None if triaged.rerun_from is None else await step(store.since, batch.target_id, triaged.rerun_from)
         plan = await step(tracks.plan, track, batch, triaged, since, bundle)
         try:
-            await store.commit(plan.batch, expected=head.last_seq, off_loop=large, queued=turn and turn.release)
+            await store.commit(
+                plan.batch, expected=head.last_seq, off_loop=large, queued=None if turn is None else turn.release
+            )
         except TargetMoved:
             REPLANS.inc()
             continue

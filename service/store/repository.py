@@ -218,11 +218,10 @@ class Store:
         if self._writer is None:
             handed = anyio.to_thread.run_sync(lambda: self._run(self._prepare(batch, expected), True))
         else:
-            work = (
-                await anyio.to_thread.run_sync(self._prepare, batch, expected)
-                if off_loop
-                else self._prepare(batch, expected)
-            )
+            if off_loop:
+                work = await anyio.to_thread.run_sync(self._prepare, batch, expected)
+            else:
+                work = self._prepare(batch, expected)
             handed = self._writer.write(work)
         if queued is not None:
             queued()
