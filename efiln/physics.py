@@ -204,6 +204,8 @@ def loop_input(a) -> np.ndarray:
     """a as the compiled loops take their arrays (float64, C order,
     writeable), so one compilation serves every call: numba compiles anew
     for each layout and for read-only arrays."""
+    if type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+        return a  # as np.require would return it, without its cost (a share of a small request's time)
     return np.require(a, np.float64, ["C", "W"])
 
 

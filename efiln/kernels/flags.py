@@ -5,6 +5,7 @@ A flag code is an int64 per row, bit b standing for FLAG_NAMES[b].
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from efiln.physics import compiled, loop_input
@@ -36,29 +37,39 @@ FLAG_NAMES = (
 )
 
 
+# The rule for one row, inlined by numba into each loop that flags (here and efiln.kernels.answers).
+_inlined = numba.njit(nogil=True, error_model="numpy", inline="always")
+
+
+@_inlined
+def flag_code(x, y, c00, c11, c01, c10, c22, converged, residual, in_domain, allowance, depth_miss, below, span):
+    """One row's flags as bits, in FLAG_NAMES' order: position (x, y), covariance entries per unit noise."""
+    total = c00 + c11 + c22  # >= the largest eigenvalue
+    # The variance along the azimuth: the horizontal tangent (-y, x, 0).
+    norm = max(np.sqrt(x**2 + y**2), 1e-300)
+    tx, ty = -y / norm, x / norm
+    azimuth_var = tx * tx * c00 + tx * ty * (c01 + c10) + ty * ty * c11
+    unobservable = not (np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * span)  # NaN included
+    along_azimuth = azimuth_var >= AZIMUTH_SHARE * total
+    return (
+        (not converged)
+        | (unobservable and along_azimuth) << 1
+        | (unobservable and not along_azimuth) << 2
+        | (not in_domain) << 3
+        | (not (residual <= allowance and depth_miss <= RESIDUAL_NOISE_MULTIPLE)) << 4
+        | below << 5
+    )
+
+
 @compiled
 def _flag_codes(p, unit_cov, converged, residual, in_domain, allowance, depth_miss, below_floor, span, codes):
-    """Each row's flags as bits, in FLAG_NAMES' order."""
+    """Each row's flags as bits (flag_code)."""
     for n in range(p.shape[1]):
-        total = unit_cov[0, 0, n] + unit_cov[1, 1, n] + unit_cov[2, 2, n]  # >= the largest eigenvalue
-        # The variance along the azimuth: the horizontal tangent (-y, x, 0).
-        norm = max(np.sqrt(p[0, n] ** 2 + p[1, n] ** 2), 1e-300)
-        tx, ty = -p[1, n] / norm, p[0, n] / norm
-        azimuth_var = (
-            tx * tx * unit_cov[0, 0, n]
-            + tx * ty * (unit_cov[0, 1, n] + unit_cov[1, 0, n])
-            + ty * ty * unit_cov[1, 1, n]
-        )
-        unobservable = not (np.sqrt(total) <= UNOBSERVABLE_STD_PER_NOISE * span)  # NaN included
-        along_azimuth = azimuth_var >= AZIMUTH_SHARE * total
-        codes[n] = (
-            (not converged[n])
-            | (unobservable and along_azimuth) << 1
-            | (unobservable and not along_azimuth) << 2
-            | (not in_domain[n]) << 3
-            | (not (residual[n] <= allowance[n] and depth_miss[n] <= RESIDUAL_NOISE_MULTIPLE)) << 4
-            | below_floor[n] << 5
-        )
+        codes[n] = flag_code(
+            p[0, n], p[1, n], unit_cov[0, 0, n], unit_cov[1, 1, n], unit_cov[0, 1, n], unit_cov[1, 0, n],
+            unit_cov[2, 2, n], converged[n], residual[n], in_domain[n], allowance[n], depth_miss[n],
+            below_floor[n], span,
+        )  # fmt: skip
 
 
 def residual_allowance(

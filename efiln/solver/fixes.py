@@ -32,6 +32,15 @@ def valid(in_domain: np.ndarray, flags, std: np.ndarray, max_std: float = DEFAUL
     return np.asarray(in_domain, dtype=bool) & clean & bounded
 
 
+# The same rule read from flag codes (bit b: FLAG_NAMES[b]), each code judged once here.
+_CLEAN_CODES = np.array([INVALIDATING_FLAGS.isdisjoint(flags) for flags in FLAG_SETS])
+
+
+def valid_codes(in_domain: np.ndarray, codes: np.ndarray, std: np.ndarray, max_std: float) -> np.ndarray:
+    """valid() for rows whose flags are given as codes (N,) int, std (N, 3) in m."""
+    return in_domain & _CLEAN_CODES[codes] & (std <= max_std).all(axis=1)
+
+
 # The path an answer took (Fixes.posterior):
 # - "network": refine off, the network's answer as is;
 # - "root": the root of E(p) = m is the answer (noise-free, or with noise stated

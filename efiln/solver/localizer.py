@@ -2,19 +2,34 @@
 
 The steps, over whole batches: the network's first guess; the root of
 E(p) = m (efiln.solver.search); the Cramer-Rao covariance there and, with
-noise stated, the posterior median (efiln.uncertainty), or the bundle's
+noise stated, the posterior median (efiln.solver.posterior), or the bundle's
 amortized head where it covers the request; each answer's flags
 (efiln.kernels.flags) and validity (efiln.solver.fixes).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from efiln.attitude import Attitude, NoiseParts
-from efiln.kernels import FLAG_NOISE, capped, diagonal, flag_codes, inverse3
+from efiln.kernels import FLAG_NOISE, diagonal, flag_codes, inverse3
+from efiln.kernels.answers import root_answers
 from efiln.physics import Domain, Layout, field_stacked
-from efiln.solver.fixes import AMORTIZED, DEFAULT_VALID_MAX_STD, FLAG_SETS, NETWORK, ROOT, SAMPLED, Fixes, merged, valid
+from efiln.solver.fixes import (
+    AMORTIZED,
+    DEFAULT_VALID_MAX_STD,
+    FLAG_SETS,
+    NETWORK,
+    ROOT,
+    SAMPLED,
+    Fixes,
+    merged,
+    valid,
+    valid_codes,
+)
+from efiln.solver.posterior import posterior_medians
 from efiln.solver.readings import (
     ReadingsError,
     check_readings,
@@ -29,25 +44,14 @@ from efiln.solver.sampling import Sampler
 from efiln.solver.search import RootSearch
 from efiln.uncertainty import (
     CHI2_GATE,
-    MIN_EFFECTIVE_SAMPLES,
-    MIN_EFFECTIVE_SAMPLES_FALLBACK,
+    INFORMATION_GUARD,
     RELATIVE_GUARD,
-    Depth,
     chi_square,
     covariance_from_jacobian,
     covariance_from_precision,
-    sigma,
 )
 
 IN_DOMAIN_TOLERANCE = 1e-9  # m: an answer on a face is in the domain
-# The posterior is sampled only for rows whose centre lies within this many spreads of the domain and
-# whose spread is below this share of its sides.
-NEAR_SPREADS = 3
-MAX_SPREAD_SHARE = 0.5
-# Wider rows (an azimuth barely fixed, an attitude error) are tried last with the proposal's axes capped
-# at this share of the shortest side: a median inside that explains the reading beats a far root.
-CAPPED_SPREAD_SHARE = 0.2
-FLOORED_SPREAD_SHARE = 0.02  # and the last try's, from the domain's best fit, no thinner than this share
 # A body-frame reading's noise kept this far (relative to |m|) from singular: an attitude error alone
 # keeps the field's magnitude, a shell much thinner than this the sampler cannot follow. Below any sensor.
 BODY_GUARD = 3e-3
@@ -79,6 +83,8 @@ class Localizer:
         self.search = RootSearch(layout, domain, floor)
         self.sampler = Sampler(layout, domain, floor)
         self.span = self.search.span
+        tolerance = IN_DOMAIN_TOLERANCE  # the domain's faces as Domain.contains widens them
+        self._faces = (np.asarray(domain.min) - tolerance, np.asarray(domain.max) + tolerance)
 
     @classmethod
     def from_bundle(cls, bundle, **kwargs) -> Localizer:
@@ -112,9 +118,9 @@ class Localizer:
         floor with it). Every reading is first corrected by the layout's sensor.
         """
         readings = np.asarray(readings, dtype=np.float64)
-        if not (np.isfinite(noise) and noise >= 0):
+        if not (math.isfinite(noise) and noise >= 0):
             raise ValueError("noise must be a finite number >= 0")
-        if not (np.isfinite(noise_floor) and noise_floor >= 0):
+        if not (math.isfinite(noise_floor) and noise_floor >= 0):
             raise ValueError("noise_floor must be a finite number >= 0 (V/m)")
         scales = source_scales(source_scale, len(readings)) if readings.ndim == 2 else None
         if scales is not None and noise_floor > 0 and np.ptp(scales) > 0:  # a floor per scale
@@ -215,11 +221,7 @@ class Localizer:
         lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
         p = np.clip(np.ascontiguousarray(self.amortized.predict(readings, noise).T), lo, hi)
         e, jac = field_stacked(self.layout, p, jacobian=True)
-        cov = covariance_from_jacobian(e, jac, 0.0, self.floor)  # per unit relative noise
-        chi2 = np.sum(((e - m) / sigma(e, noise, self.floor)) ** 2, axis=0)  # uncertainty.chi_square, e known
-        std = noise * np.sqrt(diagonal(cov))
-        converged = np.ones(m.shape[1], dtype=bool)
-        fixes = self._fixes(p, std, relative_miss(e, m), cov, converged, m, noise, 0.0, None, [AMORTIZED] * m.shape[1])
+        fixes, cov, chi2 = self._at_roots(m, p, np.ones(m.shape[1], dtype=bool), e, jac, noise, AMORTIZED)
         fixes.crb_shape = np.moveaxis(cov, -1, 0).copy()  # per unit noise, at the answer
         rejected = np.flatnonzero(~(chi2 <= CHI2_GATE) | ~fixes.answerable)
         if rejected.size:
@@ -230,6 +232,8 @@ class Localizer:
         m = np.ascontiguousarray(readings.T)
         guess = np.ascontiguousarray(self.predictor.predict(readings).T)
         p, converged, e, jac = self._roots(m, guess, refine, noise, noise_floor, depth)
+        if noise_floor == 0 and depth is None and not (refine and noise > 0):
+            return self._at_roots(m, p, converged, e, jac, noise, ROOT if refine else NETWORK)[0]
         # The covariance is scale^2 x cov. Relative noise alone (no floor, no
         # depth): cov per unit noise, scale the level, and the flags read cov.
         # With a floor or a depth, which do not scale with the level: cov as
@@ -255,6 +259,19 @@ class Localizer:
             fixes.fit_chi2 = self._fit_chi2(m, root, p, noise, noise_floor, depth)
         return fixes
 
+    def _at_roots(self, m, p, converged, e, jac, noise, path) -> tuple[Fixes, np.ndarray, np.ndarray]:
+        """The fixes where the answers are the points p as found (roots; guesses, refine off; the amortized
+        head's), with no floor nor depth, all taking `path`; with the covariance per unit noise (3, 3, N)
+        and the chi-square at `noise`: _localize's and _fixes' steps in one compiled loop (kernels.answers)."""
+        cov, std, residual, in_domain, answerable, codes, chi2 = root_answers(
+            m, p, e, jac, converged, noise, self.floor, INFORMATION_GUARD, self._faces, self.span
+        )
+        flags = list(map(FLAG_SETS.__getitem__, codes.tolist()))
+        std_rows = np.ascontiguousarray(std.T)
+        ok = valid_codes(in_domain, codes, std_rows, self.valid_max_std)
+        fixes = Fixes(np.ascontiguousarray(p.T), std_rows, residual, in_domain, flags, answerable, ok, [path] * len(ok))
+        return fixes, cov, chi2
+
     def _fit_chi2(self, m, root, answer, noise, noise_floor, depth, precision=None):
         """Each row's chi-square at its best fit where a depth over-determines it (NaN elsewhere): the
         lesser of the root's (the weighted least squares) and the answer's, both bounds on the least."""
@@ -278,7 +295,7 @@ class Localizer:
         paths = [NETWORK if not refine else ROOT] * m.shape[1]
         if not (refine and noisy):
             return p, std, relative_miss(e, m), paths
-        p, std, sampled = self._posterior(m, p, std, cov, scale, noise, noise_floor, depth, guess, precision)
+        p, std, sampled = posterior_medians(self, m, p, std, cov, scale, noise, noise_floor, depth, guess, precision)
         for row in np.flatnonzero(sampled).tolist():
             paths[row] = SAMPLED
         return p, std, self._misses(p, m), paths  # the answer moved off the root
@@ -310,73 +327,3 @@ class Localizer:
     def _misses(self, p, m):
         """Relative misfit |E(p) - m| / |m| per column; inf where not finite."""
         return relative_miss(field_stacked(self.layout, p)[0], m)
-
-    def _posterior(self, m, root, std, cov, scale, noise, noise_floor, depth, guess, precision=None):
-        """Posterior median and spread where the reading plausibly comes from the domain.
-
-        The proposal is centred on the root. A noisy reading can lack a root
-        near its true point and fit a far twin exactly instead: rows that
-        fail there are tried again centred on the network's guess (moved into
-        the domain; with a depth, at the measured z). A median is kept only
-        if it explains the reading (chi-square within the gate, counting the
-        depth where there is one) from enough effective samples, so a
-        reading from outside the domain is never pulled in: it keeps its
-        root and its Cramer-Rao std. The covariance is scale^2 x cov.
-        precision (3, 3, N): body-frame readings' inverse noise covariance
-        (scale 1), read instead of the noise model.
-        Returns positions, std and the mask of rows whose median was kept.
-        """
-        lo, hi = np.asarray(self.domain.min)[:, None], np.asarray(self.domain.max)[:, None]
-        p, std = root.copy(), std.copy()
-        pending = np.ones(root.shape[1], dtype=bool)
-        if depth is not None:
-            guess = np.vstack([guess[:2], np.where(np.isfinite(depth.z), depth.z, guess[2])])
-            depth = Depth(
-                np.where(np.isfinite(depth.z), depth.z, 0.0), np.where(np.isfinite(depth.z), depth.std, np.inf)
-            )
-        guess = np.clip(guess, lo, hi)
-        attempts = (
-            (root, cov, MIN_EFFECTIVE_SAMPLES, False),
-            (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, False),
-            (guess, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, True),
-            (None, None, MIN_EFFECTIVE_SAMPLES_FALLBACK, False),
-        )
-        for centre, centre_cov, min_ess, cap in attempts:
-            least = 0.0
-            if not pending.any():
-                break
-            if centre is None:  # last: from the domain's own best fit
-                centre = guess.copy()
-                rows = np.flatnonzero(pending)
-                weights = sigma(m[:, rows], noise if noise > 0 else FLAG_NOISE, self.floor, noise_floor) ** -2
-                if precision is not None:
-                    weights = diagonal(precision[:, :, rows])
-                centre[:, rows] = self.search.inside(m[:, rows], weights)
-                cap, least = True, FLOORED_SPREAD_SHARE
-            if centre_cov is None:
-                centre_cov = self.sampler.covariance_at(centre, scale, noise, noise_floor, depth, precision)
-            wide = scale * np.sqrt(diagonal(centre_cov))  # the Cramer-Rao spread there, before any cap
-            if cap:
-                side = np.min(hi - lo) / max(scale, 1e-300)
-                centre_cov = capped(centre_cov, (CAPPED_SPREAD_SHARE * side) ** 2, (least * side) ** 2)
-            spread = scale * np.sqrt(diagonal(centre_cov))
-            near = np.all((centre >= lo - NEAR_SPREADS * spread) & (centre <= hi + NEAR_SPREADS * spread), axis=0)
-            rows = np.flatnonzero(pending & near & np.all(spread < MAX_SPREAD_SHARE * (hi - lo), axis=0))
-            if rows.size == 0:
-                continue
-            cov_rows = scale * scale * centre_cov[:, :, rows]
-            rows_depth = None if depth is None else depth.rows(rows)
-            rows_precision = None if precision is None else precision[:, :, rows]
-            median, post_std, good = self.sampler.sampled(
-                m[:, rows], centre[:, rows], cov_rows, noise, noise_floor, rows_depth, rows_precision, min_ess
-            )
-            if cap:  # a capped proposal sees no wider than itself: the spread is at least the bound's,
-                # up to a uniform spread over the domain
-                post_std = np.maximum(post_std, np.minimum(wide[:, rows], (hi - lo) / np.sqrt(12.0)))
-            post_std = self.sampler.unseen(
-                median, post_std, spread[:, rows], scale, noise, noise_floor, rows_depth, rows_precision
-            )
-            p[:, rows[good]] = median[:, good]
-            std[:, rows[good]] = post_std[:, good]
-            pending[rows[good]] = False
-        return p, std, ~pending

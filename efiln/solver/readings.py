@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from efiln.physics import Sensor
+from efiln.physics import Sensor, compiled, loop_input
 from efiln.uncertainty import Depth
 
 DEFAULT_Z_STD = 0.05  # m: a depth sensor's std when a reading gives none
@@ -18,18 +18,30 @@ def check_readings(readings: np.ndarray) -> None:
     """Raise ReadingsError, naming the first bad row, for readings that carry no answer."""
     if readings.ndim != 2 or readings.shape[1] != 3:
         raise ReadingsError(f"readings must be N x 3, got shape {readings.shape}")
-    finite = np.isfinite(readings).all(axis=1)
-    if not finite.all():
-        raise ReadingsError(f"row {int(np.argmin(finite))} is not finite")
-    squared = np.einsum("ni,ni->n", readings, readings)
-    zero = ~(squared > 0)
-    if zero.any():
-        raise ReadingsError(
-            f"row {int(np.argmax(zero))} is a zero field (or too small to square in float64): it carries no position"
-        )
-    huge = ~np.isfinite(squared)
-    if huge.any():
-        raise ReadingsError(f"row {int(np.argmax(huge))} is too large to square in float64 (|E| >= 1e154 V/m)")
+    bad = np.zeros(3, dtype=np.int64)  # the first row of each fault, -1 for none: one compiled pass
+    _first_bad(loop_input(readings), bad)
+    not_finite, zero, huge = bad.tolist()
+    if not_finite >= 0:
+        raise ReadingsError(f"row {not_finite} is not finite")
+    if zero >= 0:
+        raise ReadingsError(f"row {zero} is a zero field (or too small to square in float64): it carries no position")
+    if huge >= 0:
+        raise ReadingsError(f"row {huge} is too large to square in float64 (|E| >= 1e154 V/m)")
+
+
+@compiled
+def _first_bad(readings, bad):
+    """bad[0..2]: the first row not finite, squaring to 0, squaring past float64 (-1: none)."""
+    bad[:] = -1
+    for n in range(readings.shape[0] - 1, -1, -1):  # backwards, so each keeps its first row
+        x, y, z = readings[n, 0], readings[n, 1], readings[n, 2]
+        squared = x * x + y * y + z * z
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            bad[0] = n
+        elif not squared > 0:
+            bad[1] = n
+        elif not np.isfinite(squared):
+            bad[2] = n
 
 
 def source_scales(source_scale, count: int) -> np.ndarray | None:

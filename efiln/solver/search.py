@@ -7,7 +7,7 @@ import functools
 import numpy as np
 
 from efiln.kernels import Weights, levenberg_marquardt, newton_best
-from efiln.physics import Domain, Layout, field_stacked
+from efiln.physics import Domain, Layout, compiled, field_stacked
 from efiln.solver.readings import relative_miss
 from efiln.uncertainty import CHI2_GATE_DEPTH, Depth, sigma
 
@@ -47,6 +47,8 @@ class RootSearch:
             for a, b in zip(lo, hi, strict=False)
         ]
         self.restarts = np.stack(np.meshgrid(*axes, indexing="ij")).reshape(3, -1)
+        tolerance = RETRY_OUTSIDE_SHARE * self.span  # a root past these faces is retried
+        self._retry_faces = (lo - tolerance, hi + tolerance)
 
     def _misses(self, p, m):
         return relative_miss(field_stacked(self.layout, p)[0], m)
@@ -63,9 +65,9 @@ class RootSearch:
         Returns positions, the converged mask, and the field and Jacobian there.
         """
         p, converged, e, jac = levenberg_marquardt(self.layout, m, start, self.max_step)
-        miss = relative_miss(e, m)
-        inside = self.domain.contains(p.T, tolerance=RETRY_OUTSIDE_SHARE * self.span)
-        retry = np.flatnonzero(~converged | (miss > RETRY_MISFIT) | ~inside)
+        unfinished = np.empty(m.shape[1], dtype=bool)
+        _unfinished(m, p, e, converged, *self._retry_faces, unfinished)
+        retry = np.flatnonzero(unfinished)
         if retry.size == 0:
             return p, converged, e, jac
         starts = np.concatenate([p[:, retry, None], np.repeat(self.restarts[:, None, :], retry.size, axis=1)], axis=2)
@@ -164,3 +166,16 @@ class RootSearch:
         """The fixed uniform points (3, K) of `inside` and their field (3, K), drawn once."""
         grid = np.random.default_rng(INSIDE_SEED).uniform(self.domain.min, self.domain.max, (INSIDE_SAMPLES, 3)).T
         return grid, field_stacked(self.layout, grid)[0]
+
+
+@compiled
+def _unfinished(m, p, e, converged, lo, hi, unfinished):
+    """Each row plain() retries: not converged, its misfit past RETRY_MISFIT, or outside the faces lo, hi
+    (one pass for what readings.relative_miss and Domain.contains would take a dozen array operations)."""
+    for n in range(m.shape[1]):
+        dx, dy, dz = e[0, n] - m[0, n], e[1, n] - m[1, n], e[2, n] - m[2, n]
+        miss = np.sqrt((dx * dx + dy * dy + dz * dz) / (m[0, n] * m[0, n] + m[1, n] * m[1, n] + m[2, n] * m[2, n]))
+        inside = True
+        for i in range(3):
+            inside = inside and lo[i] <= p[i, n] <= hi[i]
+        unfinished[n] = not converged[n] or not miss <= RETRY_MISFIT or not inside
