@@ -85,6 +85,9 @@ class Batcher:
             elif good:
                 self._solve(localizer, good, refine, noise)
             return
+        if len(group) == 1:  # a lone request (a quiet service) takes the fixes whole
+            group[0].future.set_result(fixes)
+            return
         start = 0
         for w in group:
             end = start + len(w.fields)

@@ -13,7 +13,6 @@ import numpy as np
 import orjson
 from fastapi import Request, Response
 from fastapi.routing import APIRoute
-from starlette.requests import ClientDisconnect
 
 NUMBER_TYPES = {int, float}
 
@@ -68,30 +67,23 @@ async def read_body(request: Request, max_bytes: int) -> bytes:
     """The body; 413 past `max_bytes` without reading the rest.
 
     Read from the ASGI scope and messages directly, which costs less a request
-    than request.headers and request.stream()."""
+    than request.headers and request.stream() (a small body is one message)."""
     declared = next((v.decode("latin-1") for k, v in request.scope["headers"] if k == b"content-length"), None)
     if declared is not None and declared.isascii() and declared.isdigit() and int(declared) > max_bytes:
         raise ApiError(413, f"body of {declared} bytes is over the limit of {max_bytes}")
-    chunks, size = [], 0
-    try:
-        async for chunk in _messages(request):
-            size += len(chunk)
-            if size > max_bytes:
-                raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
-            chunks.append(chunk)
-    except ClientDisconnect:  # nobody is left to answer; not a server error
-        raise ApiError(400, "client disconnected before sending the whole body") from None
-    return b"".join(chunks)
-
-
-async def _messages(request: Request):
+    chunks: list[bytes] = []
+    size = 0
     while True:
         message = await request.receive()
-        if message["type"] == "http.disconnect":
-            raise ClientDisconnect()
-        yield message.get("body", b"")
+        if message["type"] == "http.disconnect":  # nobody is left to answer; not a server error
+            raise ApiError(400, "client disconnected before sending the whole body")
+        chunk = message.get("body", b"")
+        size += len(chunk)
+        if size > max_bytes:
+            raise ApiError(413, f"body is over the limit of {max_bytes} bytes")
         if not message.get("more_body", False):
-            return
+            return b"".join((*chunks, chunk)) if chunks else chunk
+        chunks.append(chunk)
 
 
 def parse_json_object(raw: bytes) -> dict:

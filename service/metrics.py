@@ -47,6 +47,9 @@ FIT_TRACK_NIS = Gauge(
 class MetricsMiddleware:
     def __init__(self, app):
         self.app = app
+        # Each label set's children, found once: labels() validates and locks on every call, a share of a
+        # small request's time. As many entries as the metrics have series.
+        self._children: dict[tuple, tuple] = {}
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -64,9 +67,15 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_and_record)
         finally:
             route = getattr(scope.get("route"), "path", "unmatched")
-            model = scope.get("efiln.model", "")
-            REQUESTS.labels(route, scope["method"], str(status), model).inc()
-            LATENCY.labels(route, scope["method"]).observe(time.perf_counter() - start)
+            key = (route, scope["method"], status, scope.get("efiln.model", ""))
+            requests, latency = self._children.get(key) or self._children.setdefault(key, _children(*key))
+            requests.inc()
+            latency.observe(time.perf_counter() - start)
             rows = scope.get("efiln.rows")
             if rows:
-                ROWS.labels(route, model).inc(rows)
+                ROWS.labels(route, key[3]).inc(rows)
+
+
+def _children(route: str, method: str, status: int, model: str) -> tuple:
+    """The series a request with these labels counts in: requests and latency."""
+    return REQUESTS.labels(route, method, str(status), model), LATENCY.labels(route, method)
