@@ -25,28 +25,31 @@ def _root_answers(m, p, e, jac, converged, guard, information_guard, noise, lo, 
     answerable (as 0/1), chi-square at `noise`; codes (N,) the flag bits. lo, hi: the domain's faces, the
     tolerance applied."""
     allowance = RESIDUAL_LIMIT + RESIDUAL_NOISE_MULTIPLE * noise
-    a = np.empty((3, 3))
+    w, a, cof = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     for n in range(m.shape[1]):
         magnitude = np.sqrt(e[0, n] * e[0, n] + e[1, n] * e[1, n] + e[2, n] * e[2, n])
         s0 = max(abs(e[0, n]), guard * magnitude)
         s1 = max(abs(e[1, n]), guard * magnitude)
         s2 = max(abs(e[2, n]), guard * magnitude)
-        for i in range(3):  # the information J^T S^-2 J, as uncertainty.covariance_from_jacobian sums it
+        for i in range(3):  # J / sigma, row k by its component's sigma
+            w[0, i], w[1, i], w[2, i] = jac[0, i, n] / s0, jac[1, i, n] / s1, jac[2, i, n] / s2
+        for i in range(3):  # the information (J / sigma)^T (J / sigma), as covariance_from_jacobian sums it
             for j in range(3):
-                w0i, w1i, w2i = jac[0, i, n] / s0, jac[1, i, n] / s1, jac[2, i, n] / s2
-                w0j, w1j, w2j = jac[0, j, n] / s0, jac[1, j, n] / s1, jac[2, j, n] / s2
-                a[i, j] = w0i * w0j + w1i * w1j + w2i * w2j
+                a[i, j] = w[0, i] * w[0, j] + w[1, i] * w[1, j] + w[2, i] * w[2, j]
         ridge = (a[0, 0] + a[1, 1] + a[2, 2]) * information_guard + 1e-300
         for i in range(3):  # as the identity times the ridge (an inf ridge makes the rest NaN there too)
             for j in range(3):
                 a[i, j] += (1.0 if i == j else 0.0) * ridge
         # The inverse by cofactors, as kernels.inverse3: cof[i, j] / det transposed.
-        det = 0.0
-        for j in range(3):
-            det += a[0, j] * _cofactor(a, 0, j)
+        for i in range(3):
+            i1, i2 = (i + 1) % 3, (i + 2) % 3
+            for j in range(3):
+                j1, j2 = (j + 1) % 3, (j + 2) % 3
+                cof[i, j] = a[i1, j1] * a[i2, j2] - a[i1, j2] * a[i2, j1]
+        det = a[0, 0] * cof[0, 0] + a[0, 1] * cof[0, 1] + a[0, 2] * cof[0, 2]
         for i in range(3):
             for j in range(3):
-                cov[j, i, n] = _cofactor(a, i, j) / det
+                cov[j, i, n] = cof[i, j] / det
         finite = np.isfinite(p[0, n]) and np.isfinite(p[1, n]) and np.isfinite(p[2, n])
         inside = True
         for i in range(3):
@@ -63,12 +66,6 @@ def _root_answers(m, p, e, jac, converged, guard, information_guard, noise, lo, 
             p[0, n], p[1, n], cov[0, 0, n], cov[1, 1, n], cov[0, 1, n], cov[1, 0, n], cov[2, 2, n],
             converged[n], miss, inside, allowance, 0.0, False, span,
         )  # fmt: skip
-
-
-@compiled
-def _cofactor(a, i, j):
-    i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
-    return a[i1, j1] * a[i2, j2] - a[i1, j2] * a[i2, j1]
 
 
 def root_answers(
