@@ -46,8 +46,10 @@ services:
       - /tmp
       - /data
     depends_on:
+      # Started beside PostgreSQL, not after its healthcheck: localization is ready without the store, and
+      # each replica migrates the schema on its first contact with it (readiness reports it "down" until then).
       postgres:
-        condition: service_healthy
+        condition: service_started
     deploy:
       mode: replicated
       replicas: 2
@@ -64,7 +66,7 @@ services:
       - pgdata:/var/lib/postgresql/data
     healthcheck:
       test: ["CMD-SHELL", "pg_isready -U efiln -d efiln"]
-      interval: 1s  # the API replicas wait for it: polled often, they start within a second of it
+      interval: 1s
       timeout: 3s
       retries: 30
     restart: unless-stopped

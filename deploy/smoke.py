@@ -10,7 +10,8 @@ http://localhost:8000:
 
 - compose refuses to start while a secret is missing;
 - the serving image alone (read-only, as compose runs it): seconds from `podman run` to /readyz 200;
-- /readyz (time to ready reported); an exact localize of a known point;
+- /readyz 200 through :8000 with the store up (seconds from `up`, polled every 0.1 s), then every
+  healthcheck passing; an exact localize of a known point;
 - ingest needs the key, and with it stores a track that every replica serves;
 - a target's live stream through :8000: every fix posted arrives unbuffered
   (deploy/stream_check.py);
@@ -140,19 +141,23 @@ def ticker(dep: Deployment, stop: threading.Event) -> None:
 
 
 def wait_ready(dep: Deployment, client: httpx.Client, replicas: int = 2, timeout: float = 300) -> float:
-    start, last = time.monotonic(), "nothing yet"
-    while time.monotonic() - start < timeout:
+    """Seconds until /readyz answers 200 through :8000 with the store up, polled every 0.1 s (as the benches
+    poll a server); then, untimed, until PostgreSQL's and every replica's healthcheck passes."""
+    start, last, ready = time.monotonic(), "nothing yet", None
+    while ready is None and time.monotonic() - start < timeout:
         try:
-            health = {name: dep.healthy(name) for name in dep.containers("postgres") + dep.replicas()}
-            if len(health) > replicas and all(health.values()):
-                r = client.get(BASE + "/readyz")
-                last = f"{r.status_code} {r.text[:200]}"
-                if r.status_code == 200 and r.json()["store"] == "up":
-                    return time.monotonic() - start
-            else:
-                last = f"healthchecks {health}"
+            r = client.get(BASE + "/readyz", timeout=2)
+            last = f"{r.status_code} {r.text[:200]}"
+            if r.status_code == 200 and r.json()["store"] == "up":
+                ready = time.monotonic() - start
         except httpx.HTTPError as exc:
             last = repr(exc)
+        time.sleep(0 if ready is not None else 0.1)
+    while ready is not None and time.monotonic() - start < timeout:
+        health = {name: dep.healthy(name) for name in dep.containers("postgres") + dep.replicas()}
+        if len(health) > replicas and all(health.values()):
+            return ready
+        last = f"/readyz 200 after {ready:.1f} s, then healthchecks {health}"
         time.sleep(1)
     for name in dep.containers(running=False):
         logs = sh("podman", "logs", "--tail", "15", name, check_rc=False)
