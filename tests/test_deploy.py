@@ -143,7 +143,9 @@ def test_compose_services_volumes_and_ports():
     api = services["api"]
     assert api["deploy"] == {"mode": "replicated", "replicas": api["deploy"]["replicas"]}  # mode written out
     assert api["deploy"]["replicas"] >= 2
-    assert api["depends_on"]["postgres"]["condition"] == "service_healthy"
+    # Started beside PostgreSQL: localization is ready without the store, which each replica migrates on first
+    # contact (the store away at start and back: tests/service/test_faults.py).
+    assert api["depends_on"]["postgres"]["condition"] == "service_started"
     assert "healthcheck" in services["postgres"]
     assert "ports" not in api  # one address: only the proxy publishes
     assert set(api["expose"]) == set(instructions("EXPOSE"))
