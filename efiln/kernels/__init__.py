@@ -10,7 +10,9 @@ slow and meant to be read; tests/core/test_kernels.py holds the two alike.
   matrices, and the compiled symmetric solve;
 - roots: Levenberg-Marquardt and the Newton retry, one loop each for rows
   with and without a measured depth; references: their plain twins;
-- flags: each answer's flags as bits.
+- flags: each answer's flags as bits;
+- answers: the answers at the roots of plain readings in one loop, whose
+  reference is the numpy steps it stands for (uncertainty, flags, fixes).
 """
 
 from efiln.kernels.algebra import capped, cholesky, diagonal, inverse3, solve_symmetric, solve_symmetric_reference
