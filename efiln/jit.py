@@ -79,3 +79,8 @@ def njit(**options):
     """numba.njit as the core compiles: no GIL held, numpy's error model (1/0 is inf, not an exception),
     cached on disk where CACHE_DIR is set."""
     return numba.njit(nogil=True, error_model="numpy", cache=CACHE_DIR is not None, **options)
+
+
+# A compiled helper inlined where it is called (numba's own inlining, before typing): left to LLVM it stays a
+# call, which a loop's innermost step pays for. Not cached by itself: it is compiled into its callers.
+inlined = numba.njit(nogil=True, error_model="numpy", inline="always")

@@ -8,15 +8,29 @@ relative residual, in-domain and the flags. The numpy steps that give them
 efiln.physics.Domain.contains, flag_codes) are the reference; they cost a
 dozen array operations each, which at the service's batch sizes are most of
 a small request's time. This loop does the same arithmetic, row by row, in
-one call (tests/core/test_kernels.py holds the two alike).
+one call (tests/core/test_answers.py holds the two alike).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from efiln.jit import inlined
 from efiln.kernels.flags import RESIDUAL_LIMIT, RESIDUAL_NOISE_MULTIPLE, flag_code
 from efiln.physics import compiled, loop_input
+
+
+@inlined
+def row_miss(e, m, n):
+    """Column n's relative misfit |e - m| / |m| (readings.relative_miss for one row, NaN or inf kept)."""
+    dx, dy, dz = e[0, n] - m[0, n], e[1, n] - m[1, n], e[2, n] - m[2, n]
+    return np.sqrt((dx * dx + dy * dy + dz * dz) / (m[0, n] * m[0, n] + m[1, n] * m[1, n] + m[2, n] * m[2, n]))
+
+
+@inlined
+def row_inside(p, n, lo, hi):
+    """Whether column n of p lies within the faces lo, hi (Domain.contains for one row; NaN is not)."""
+    return lo[0] <= p[0, n] <= hi[0] and lo[1] <= p[1, n] <= hi[1] and lo[2] <= p[2, n] <= hi[2]
 
 
 @compiled
@@ -51,16 +65,15 @@ def _root_answers(m, p, e, jac, converged, guard, information_guard, noise, lo, 
             for j in range(3):
                 cov[j, i, n] = cof[i, j] / det
         finite = np.isfinite(p[0, n]) and np.isfinite(p[1, n]) and np.isfinite(p[2, n])
-        inside = True
         for i in range(3):
             std[i, n] = noise * np.sqrt(cov[i, i, n])
             finite = finite and np.isfinite(std[i, n])
-            inside = inside and lo[i] <= p[i, n] <= hi[i]
-        dx, dy, dz = e[0, n] - m[0, n], e[1, n] - m[1, n], e[2, n] - m[2, n]
-        miss = np.sqrt((dx * dx + dy * dy + dz * dz) / (m[0, n] * m[0, n] + m[1, n] * m[1, n] + m[2, n] * m[2, n]))
+        inside = row_inside(p, n, lo, hi)
+        miss = row_miss(e, m, n)
         miss = miss if np.isfinite(miss) else np.inf
         out[0, n], out[1, n], out[2, n] = miss, inside, finite and np.isfinite(miss)
         # The chi-square at the stated level (uncertainty.sigma's: noise times the guarded |e_i|).
+        dx, dy, dz = e[0, n] - m[0, n], e[1, n] - m[1, n], e[2, n] - m[2, n]
         out[3, n] = (dx / (noise * s0)) ** 2 + (dy / (noise * s1)) ** 2 + (dz / (noise * s2)) ** 2
         codes[n] = flag_code(
             p[0, n], p[1, n], cov[0, 0, n], cov[1, 1, n], cov[0, 1, n], cov[1, 0, n], cov[2, 2, n],

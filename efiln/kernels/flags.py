@@ -5,9 +5,9 @@ A flag code is an int64 per row, bit b standing for FLAG_NAMES[b].
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from efiln.jit import inlined
 from efiln.physics import compiled, loop_input
 
 # A direction is unobservable where 5 % noise would leave more than a quarter
@@ -37,11 +37,7 @@ FLAG_NAMES = (
 )
 
 
-# The rule for one row, inlined by numba into each loop that flags (here and efiln.kernels.answers).
-_inlined = numba.njit(nogil=True, error_model="numpy", inline="always")
-
-
-@_inlined
+@inlined  # the rule for one row, in each loop that flags (here and efiln.kernels.answers)
 def flag_code(x, y, c00, c11, c01, c10, c22, converged, residual, in_domain, allowance, depth_miss, below, span):
     """One row's flags as bits, in FLAG_NAMES' order: position (x, y), covariance entries per unit noise."""
     total = c00 + c11 + c22  # >= the largest eigenvalue

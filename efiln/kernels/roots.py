@@ -16,15 +16,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from efiln.jit import inlined
 from efiln.kernels.algebra import solve_symmetric_entries
 from efiln.physics import Layout, compiled, loop_input, point_field, store_field
-
-# The loops' helpers, inlined into them by numba itself: left to LLVM they
-# stay calls, which the loops' innermost steps pay for.
-_inlined = numba.njit(nogil=True, error_model="numpy", inline="always")
 
 # Levenberg-Marquardt: steps start undamped; a rejected step brings damping in
 # (from LM_DAMPING_START, times LM_DAMPING_UP per rejection), an accepted one
@@ -82,7 +78,7 @@ def _loop_inputs(
     )
 
 
-@_inlined
+@inlined
 def _row(readings, weights, n):
     """Row n's reading and weights, (mx, my, mz, wx, wy, wz, z_measured, w_d); w_d 0: no depth."""
     mx, my, mz = readings[0, n], readings[1, n], readings[2, n]
@@ -94,7 +90,7 @@ def _row(readings, weights, n):
     return (mx, my, mz, weights[0, n], weights[1, n], weights[2, n], weights[3, n], weights[4, n])
 
 
-@_inlined
+@inlined
 def _cost(ex, ey, ez, z, row):
     """The weighted sum of squares of the row's residuals at a point with field (ex, ey, ez)."""
     mx, my, mz, wx, wy, wz, zm, wd = row
@@ -104,7 +100,7 @@ def _cost(ex, ey, ez, z, row):
     return cost
 
 
-@_inlined
+@inlined
 def _step(ex, ey, ez, xx, yy, zz, xy, xz, yz, z, row, lam):
     """The step to subtract from the point: Gauss-Newton, Marquardt-damped by lam.
 

@@ -18,7 +18,7 @@ def check_readings(readings: np.ndarray) -> None:
     """Raise ReadingsError, naming the first bad row, for readings that carry no answer."""
     if readings.ndim != 2 or readings.shape[1] != 3:
         raise ReadingsError(f"readings must be N x 3, got shape {readings.shape}")
-    bad = np.zeros(3, dtype=np.int64)  # the first row of each fault, -1 for none: one compiled pass
+    bad = np.full(3, -1, dtype=np.int64)  # the first row of each fault, -1 for none: one compiled pass
     _first_bad(loop_input(readings), bad)
     not_finite, zero, huge = bad.tolist()
     if not_finite >= 0:
@@ -31,8 +31,7 @@ def check_readings(readings: np.ndarray) -> None:
 
 @compiled
 def _first_bad(readings, bad):
-    """bad[0..2]: the first row not finite, squaring to 0, squaring past float64 (-1: none)."""
-    bad[:] = -1
+    """bad[0..2] (-1 on entry): the first row not finite, squaring to 0, squaring past float64."""
     for n in range(readings.shape[0] - 1, -1, -1):  # backwards, so each keeps its first row
         x, y, z = readings[n, 0], readings[n, 1], readings[n, 2]
         squared = x * x + y * y + z * z

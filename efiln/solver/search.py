@@ -7,6 +7,7 @@ import functools
 import numpy as np
 
 from efiln.kernels import Weights, levenberg_marquardt, newton_best
+from efiln.kernels.answers import row_inside, row_miss
 from efiln.physics import Domain, Layout, compiled, field_stacked
 from efiln.solver.readings import relative_miss
 from efiln.uncertainty import CHI2_GATE_DEPTH, Depth, sigma
@@ -173,9 +174,4 @@ def _unfinished(m, p, e, converged, lo, hi, unfinished):
     """Each row plain() retries: not converged, its misfit past RETRY_MISFIT, or outside the faces lo, hi
     (one pass for what readings.relative_miss and Domain.contains would take a dozen array operations)."""
     for n in range(m.shape[1]):
-        dx, dy, dz = e[0, n] - m[0, n], e[1, n] - m[1, n], e[2, n] - m[2, n]
-        miss = np.sqrt((dx * dx + dy * dy + dz * dz) / (m[0, n] * m[0, n] + m[1, n] * m[1, n] + m[2, n] * m[2, n]))
-        inside = True
-        for i in range(3):
-            inside = inside and lo[i] <= p[i, n] <= hi[i]
-        unfinished[n] = not converged[n] or not miss <= RETRY_MISFIT or not inside
+        unfinished[n] = not converged[n] or not row_miss(e, m, n) <= RETRY_MISFIT or not row_inside(p, n, lo, hi)

@@ -11,18 +11,18 @@ twin of one in `imm.py`, which the tests hold it to: `mix_and_predict_into` (mix
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from efiln.jit import inlined
 from efiln.physics import compiled, point_field
 from efiln.tracking.algebra import cholesky_solve, merge_into, switching_into, symmetrize_into
 from efiln.tracking.state import FLAG_GATED, FLAG_NONE, FLAG_RESET
 from efiln.uncertainty import CHI2_GATE, CHI2_GATE_DEPTH
 
 MEASURE_FIX, MEASURE_READING = 0, 1
-# The parts of a step, inlined where they are called (numba's own inlining, before typing): the step
-# compiles and runs as one function, as fast as one written whole.
-part = numba.njit(nogil=True, error_model="numpy", inline="always")
+# The parts of a step, inlined where they are called (efiln.jit.inlined): the step compiles and runs as
+# one function, as fast as one written whole.
+part = inlined
 
 
 @part
