@@ -23,6 +23,7 @@ from typing import Any
 from xml.sax.saxutils import escape
 
 import geojson
+import orjson
 from gpxpy.gpx import GPXTrackPoint
 from gpxpy.gpxfield import gpx_fields_to_xml
 
@@ -155,9 +156,10 @@ def geojson_(track: Track) -> Iterator[bytes]:
     yield b'{"type": "FeatureCollection", "features": [\n'
     first = True
     for page in track.pages:
-        features = [geojson.dumps(feature(fix, track.kind)) for fix in on_earth(page)]
+        # Built by the geojson package, written by orjson: geojson.dumps goes through the json module
+        features = [orjson.dumps(feature(fix, track.kind)) for fix in on_earth(page)]
         if features:
-            yield (("" if first else ",\n") + ",\n".join(features)).encode()
+            yield (b"" if first else b",\n") + b",\n".join(features)
             first = False
     yield b"\n]}\n"
 

@@ -4,7 +4,8 @@ import csv
 import io
 import json
 import pathlib
-import tracemalloc
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 
 import fastkml
@@ -22,12 +23,12 @@ from efiln import physics, trajectories
 from efiln.clients.export import export
 from efiln.geo import Site
 from efiln.service import exports, mcap_export
-from efiln.service.settings import Settings
 
 pytestmark = pytest.mark.anyio
 LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
 SITE = {"site_origin": "59.91,10.75,35", "site_heading_deg": 37.5}
 T0 = 1_765_600_000.0
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 DEG, MM = 1e-7, 1e-3  # the round trip's tolerances
 KML = {"kml": "http://www.opengis.net/kml/2.2", "gx": "http://www.google.com/kml/ext/2.2"}
 
@@ -251,51 +252,33 @@ async def test_exports_take_the_read_key_as_the_track(make_client):
     assert r.status_code == 200
 
 
-def fake_pages(n: int, pulled: list[int], page: int = exports.PAGE):
-    """n fixes as the track answers them, made a page at a time (the store's pages, without a store);
-    `pulled` counts the pages taken."""
-    for first in range(0, n, page):
-        pulled[0] += 1
-        yield [
-            {
-                "seq": i + 1,
-                "t": T0 + i / 10,
-                "position": [40.0 + i * 1e-3, 30.0, 70.0],
-                "std": [0.1, 0.2, 0.3],
-                "residual": 1e-3,
-                "in_domain": True,
-                "flags": [],
-                "model": "efiln@2",
-                "velocity": [0.1, 0.0, 0.0],
-                "velocity_std": [0.01, 0.01, 0.01],
-                "mode_probability": 0.9,
-                "cov": [[0.01, 0.0, 0.0], [0.0, 0.04, 0.0], [0.0, 0.0, 0.09]],
-                "valid": True,
-                "geo": {"lat": 59.91 + i * 1e-8, "lon": 10.75, "depth": 35.0 - 70.0},
-            }
-            for i in range(first, min(n, first + page))
-        ]
+def written(fmt: str, *options: str) -> dict:
+    """One writer over a 100,000-fix track in a process of its own (tests/service/export_memory.py)."""
+    command = [sys.executable, "-m", "tests.service.export_memory", fmt, *options]
+    run = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return json.loads(run.stdout)
 
 
+# The track as dicts is ~150 MB; a page (1,000 fixes) ~2 MB, and MCAP adds its 1 MB chunk.
+BOUND = 30_000_000
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self/clear_refs").exists(), reason="peak memory is read from Linux's /proc")
 @pytest.mark.parametrize("fmt", ["gpx", "kml", "geojson", "csv", "mcap"])
 def test_a_100000_fix_track_is_written_in_bounded_memory(fmt):
-    """The writers take the pages lazily and hand each page's bytes on: the peak is about a page's
-    (1,000 fixes as dicts, ~2 MB; MCAP adds its 1 MB chunk), not the track's (~150 MB as dicts)."""
-    write = {"gpx": exports.gpx, "kml": exports.kml, "geojson": exports.geojson_, "csv": exports.csv_}
-    writer = write.get(fmt, mcap_export.mcap)
-    settings = Settings(site_origin="59.91,10.75,35")
-    size, chunks, pulled, ahead = 0, 0, [0], 0
-    tracemalloc.start()
-    try:
-        for chunk in writer(exports.Track("auv-1", "filtered", fake_pages(100_000, pulled), settings)):
-            size, chunks = size + len(chunk), chunks + 1
-            ahead = max(ahead, pulled[0] - chunks)
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert pulled[0] == 100 and ahead <= 1  # a page read, a chunk out: never more than one page ahead
-    assert size > 5_000_000  # MCAP's zstd makes its file the smallest
-    assert peak < 6_000_000, f"{fmt}: peak {peak / 1e6:.1f} MB for {size / 1e6:.0f} MB written"
+    """The writers take the pages lazily and hand each page's bytes on: the process's peak memory rises by
+    about a page's, not by the track's."""
+    result = written(fmt)
+    assert result["pulled"] == 100 and result["ahead"] <= 1  # a page read, a chunk out: never a page more ahead
+    assert result["size"] > 5_000_000  # MCAP's zstd makes its file the smallest
+    assert result["rise"] < BOUND, f"{fmt}: peak rose {result['rise'] / 1e6:.1f} MB for {result['size'] / 1e6:.0f} MB"
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self/clear_refs").exists(), reason="peak memory is read from Linux's /proc")
+def test_the_memory_bound_catches_a_writer_that_keeps_its_pages():
+    """The measure itself: the same writer, with every page it is handed kept, rises past the bound."""
+    assert written("kml", "--hold")["rise"] > 3 * BOUND
 
 
 async def test_efiln_export_streams_the_answer_to_a_file(sited, tmp_path):
