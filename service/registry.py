@@ -29,6 +29,8 @@ from efiln.solver import DEFAULT_VALID_MAX_STD, Localizer
 log = logging.getLogger("efiln.registry")
 
 PIN_FILE = "DEFAULT"
+# What `Registry.warm` compiles: the solver's paths and the tracking filter (apart, for efiln.service.warm).
+WARM_PARTS = ("solver", "tracking")
 
 
 class UnknownModel(LookupError):
@@ -168,10 +170,14 @@ class Registry:
     def ready(self) -> bool:
         return self.default_name in self.models
 
-    def warm(self) -> None:
-        """Run the default bundle down every path of the solver, so no request
-        pays a start-up cost: its loops are compiled on first use (~2 s)."""
+    def warm(self, parts: tuple[str, ...] = WARM_PARTS) -> None:
+        """Run the default bundle down every path of the solver ("solver") and the tracking filter
+        ("tracking"), so no request pays a start-up cost: their loops are compiled on first use."""
         served = self.resolve(None)
+        if "tracking" in parts:
+            tracking.warm(served.bundle.layout)  # the tracking filter's step
+        if "solver" not in parts:
+            return
         lo, hi = np.asarray(served.bundle.domain.min), np.asarray(served.bundle.domain.max)
         # The centre alone (a batch of one lays some arrays out otherwise), and
         # with a point far outside, whose root is retried from more starts.
@@ -186,7 +192,6 @@ class Registry:
             level = Attitude.from_degrees(np.zeros((len(batch), 3)), (0.5, 0.5, 2.0))
             served.localizer.localize(batch, refine=True, noise=0.05, attitude=level)
             served.localizer.localize(batch, refine=True, noise=0.05, z=z, attitude=level)
-        tracking.warm(served.bundle.layout)  # the tracking filter's step, compiled too
 
     def served(self) -> list[Served]:
         """Every served version of every name."""

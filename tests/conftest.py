@@ -1,3 +1,5 @@
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -5,6 +7,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+def pytest_configure(config):
+    """The compiled loops' disk cache filled once, before the xdist workers start (efiln.service.warm, its
+    parts side by side): otherwise each worker, and each server the tests start before the cache is full,
+    compiles every loop itself. Where the cache is already full, this loads it (seconds); with no cache
+    (EFILN_JIT_CACHE=0) it does nothing."""
+    if hasattr(config, "workerinput"):  # an xdist worker: the controller has run it
+        return
+    env = {**os.environ, "EFILN_MODELS_DIR": str(ROOT / "models")}
+    subprocess.run([sys.executable, "-m", "efiln.service.warm"], cwd=ROOT, env=env, check=False, capture_output=True)
 
 
 def pytest_collection_finish(session):
