@@ -6,9 +6,10 @@
 For every bundle under --models (default: this working tree's models/),
 readings from fresh random points in its domain (and a few from outside it),
 localized noise-free and with 5 % noise, raw and refined; the positions, std,
-residuals, flags and in-domain masks are compared bit for bit. With
---checkout, the answers are those of that checkout's code (on the same
-bundles), e.g. `save` with `--checkout` a worktree of the commit before.
+residuals, flags and in-domain masks are compared bit for bit (where they
+differ, the largest difference of each array is said). With --checkout, the
+answers are those of that checkout's code (on the same bundles), e.g. `save`
+with `--checkout` a worktree of the commit before.
 """
 
 from __future__ import annotations
@@ -67,6 +68,14 @@ def check(target: str, models: str) -> dict:
     bad += [k for k in saved.files if k not in arrays]  # a case that went missing
     new = sorted({k.split("/")[0] for k in arrays if k not in saved.files})  # bundles added since the save
     verdict = "bit-identical" if not bad else f"{len(bad)} arrays differ: {bad[:10]}"
+    for key in bad[:10]:  # how far: a change at rounding or a change of answers
+        if key in arrays and saved[key].dtype.kind == "f" and saved[key].shape == arrays[key].shape:
+            with np.errstate(invalid="ignore"):
+                gap = np.abs(saved[key] - arrays[key])
+            changed = np.isnan(saved[key]) != np.isnan(arrays[key])
+            verdict += (
+                f"\n  {key}: largest difference {np.nanmax(gap, initial=0.0):.3g}, NaN moved in {int(changed.sum())}"
+            )
     count = len(compared) // len(FIELDS)
     report = f"{count} cases, {count * POINTS} readings: {verdict}"
     if new:

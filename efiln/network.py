@@ -26,42 +26,63 @@ from efiln.physics import compiled, loop_input
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 
 
-def _simd_tanh_types() -> frozenset[str]:
-    """The dtype codes ('f', 'd') whose np.tanh runs a SIMD loop on this CPU (numpy's own dispatch report);
-    none where numpy cannot say."""
-    try:
-        from numpy.lib.introspect import opt_func_info
+# The SIMD targets at which numpy's own tanh beats 1 - 2 / (exp(2x) + 1), by dtype code: float32's at any
+# (AVX2 and up); float64's at AVX-512 only, whose loop is numpy's fast one: its AVX2 float64 loop is slower
+# than the exp form (docs/benchmarks.md).
+FAST_TANH_TARGETS = {"f": ("X86_V3", "X86_V4", "AVX512"), "d": ("X86_V4", "AVX512")}
 
-        loops = opt_func_info(func_name="^tanh$").get("tanh", {})
-    except (ImportError, AttributeError):
-        return frozenset()
+
+def fast_tanh_types(loops: dict) -> frozenset[str]:
+    """The dtype codes ('f', 'd') whose np.tanh runs a fast SIMD loop, from numpy's dispatch report of tanh's
+    loops ({"ff": {"current": target, ...}, ...}; FAST_TANH_TARGETS)."""
     return frozenset(
-        sig[0] for sig, info in loops.items() if not info.get("current", "baseline").startswith("baseline")
+        sig[0]
+        for sig, info in loops.items()
+        if info.get("current", "baseline").startswith(FAST_TANH_TARGETS.get(sig[0], ()))
     )
 
 
-SIMD_TANH = _simd_tanh_types()
+def _tanh_loops() -> dict:
+    """numpy's report of its tanh loops on this CPU; empty where numpy cannot say."""
+    try:
+        from numpy.lib.introspect import opt_func_info
+
+        return opt_func_info(func_name="^tanh$").get("tanh", {})
+    except (ImportError, AttributeError):
+        return {}
+
+
+SIMD_TANH = fast_tanh_types(_tanh_loops())
 
 
 def tanh(x: np.ndarray) -> np.ndarray:
-    """np.tanh where numpy runs it as a SIMD loop on this CPU (AVX2/AVX-512 builds: the fastest at every
-    size); elsewhere 1 - 2 / (exp(2x) + 1), in place on a temporary, as numpy's exp is vectorized where its
-    tanh is not. The activations are the serving network's largest cost. The two agree to rounding (a
-    test); |x| past 20 is +-1 in float64 either way, so clipping there keeps exp finite."""
+    """np.tanh where numpy runs it as a fast SIMD loop on this CPU (SIMD_TANH); elsewhere
+    1 - 2 / (exp(2x) + 1), in place on a temporary, as numpy's exp is vectorized where its tanh is not. The
+    activations are the serving network's largest cost. The two agree to rounding (a test); |x| past 20
+    is +-1 in float64 either way, so clipping there keeps exp finite."""
     if x.dtype.char in SIMD_TANH:
         return np.tanh(x)
     return exp_tanh(x)
 
 
 def exp_tanh(x: np.ndarray) -> np.ndarray:
-    """tanh by one exp (see tanh)."""
-    out = np.clip(x, -20.0, 20.0)
-    out *= 2.0
-    np.exp(out, out=out)
-    out += 1.0
-    np.divide(-2.0, out, out=out)
-    out += 1.0
+    """tanh by one exp (see tanh), element by element in a compiled loop: numpy's own exp form costs six
+    passes over the array and as many calls, which a small batch pays in calls and a large one in memory."""
+    x = np.ascontiguousarray(x)
+    out = np.empty_like(x)
+    _exp_tanh_into(x.reshape(-1), out.reshape(-1))
     return out
+
+
+@compiled
+def _exp_tanh_into(x, out):
+    for i in range(x.shape[0]):
+        v = x[i]
+        if v > 20.0:  # written as tests, not min/max, so that NaN stays NaN
+            v = 20.0
+        elif v < -20.0:
+            v = -20.0
+        out[i] = 1.0 - 2.0 / (np.exp(2.0 * v) + 1.0)
 
 
 # The activations as functions of numpy arrays, for mlp(); training holds the

@@ -10,6 +10,7 @@ from efiln.network import (
     MinMax,
     Predictor,
     exp_tanh,
+    fast_tanh_types,
     field_features,
     layer_names,
     tanh,
@@ -150,3 +151,11 @@ def test_the_serving_tanh_is_numpys_to_rounding_and_leaves_its_input(dtype, atol
 def test_the_serving_tanh_is_numpys_where_its_loop_is_simd_and_the_exp_form_elsewhere(char):
     x = np.linspace(-5, 5, 101).astype(np.dtype(char))
     np.testing.assert_array_equal(tanh(x), np.tanh(x) if char in SIMD_TANH else exp_tanh(x))
+
+
+def test_numpys_tanh_is_taken_for_float32_on_avx2_and_for_float64_on_avx512_only():
+    avx2 = {"ee": {"current": "baseline(X86_V2)"}, "ff": {"current": "X86_V3"}, "dd": {"current": "X86_V3"}}
+    avx512 = {"ff": {"current": "X86_V4"}, "dd": {"current": "AVX512_SKX"}}
+    assert fast_tanh_types(avx2) == {"f"}
+    assert fast_tanh_types(avx512) == {"f", "d"}
+    assert fast_tanh_types({"ff": {"current": "baseline(X86_V2)"}, "dd": {}}) == frozenset()
