@@ -7,6 +7,7 @@ wrk), checkout (another checkout's code, `--checkout DIR`), timing.
 # In the order `python -m bench` lists them: in process, then over HTTP, then the paper and the checks.
 BENCHES = (
     "solver",
+    "tanh",
     "amortized",
     "layouts",
     "depth_floor",

@@ -1,0 +1,90 @@
+"""Which tanh the network serves with: numpy's own against the exp form, side by side in one run.
+
+    python -m bench tanh [BUNDLE] [--repeats 9]
+
+1. The activation alone, on (rows, 64) arrays of float32 and float64: np.tanh
+   against efiln.network.exp_tanh (1 - 2 / (exp(2x) + 1), a compiled loop),
+   and which of them `tanh` serves each dtype with on this CPU
+   (efiln.network.SIMD_TANH, from numpy's dispatch report).
+2. The Localizer at 5 % noise stated (the amortized head: float64
+   activations) at batch 1, 8, 100 and 10,000, served once with each tanh for
+   float64, interleaved.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from bench.timing import interleaved
+from efiln import network, physics
+from efiln.bundle import find_bundles, load_bundle
+from efiln.solver import Localizer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def per_call(seconds: list[float], calls: int) -> float:
+    return statistics.median(seconds) / calls
+
+
+def repeated(function: Callable[[], object], calls: int, simd: frozenset[str] | None = None) -> Callable[[], None]:
+    """`function` called `calls` times; with `simd`, served by np.tanh for those dtypes (tanh() reads
+    SIMD_TANH at each call)."""
+
+    def run() -> None:
+        if simd is not None:
+            network.SIMD_TANH = simd
+        for _ in range(calls):
+            function()
+
+    return run
+
+
+def activations(repeats: int) -> None:
+    print(f"1. the activation alone, µs a call (median of {repeats}); served: {sorted(network.SIMD_TANH)} by np.tanh")
+    rng = np.random.default_rng(0)
+    for rows in (1, 8, 100, 2048):
+        for dtype in (np.float32, np.float64):
+            x = rng.uniform(-3, 3, (rows, 64)).astype(dtype)
+            calls = max(1, 20_000 // rows)
+            cases = {"np.tanh": partial(np.tanh, x), "exp form": partial(network.exp_tanh, x)}
+            seconds = interleaved({name: repeated(form, calls) for name, form in cases.items()}, repeats)
+            a, b = (per_call(seconds[k], calls) * 1e6 for k in ("np.tanh", "exp form"))
+            print(f"   ({rows:5d}, 64) {np.dtype(dtype).name:8s} np.tanh {a:9.1f}   exp form {b:9.1f}")
+
+
+def localizer(path: Path, repeats: int) -> None:
+    bundle = load_bundle(path)
+    located = Localizer.from_bundle(bundle)
+    print(f"2. {path}, 5 % noise stated, ms a call (median of {repeats}): float64 activations by each form")
+    served = network.SIMD_TANH
+    rng = np.random.default_rng(1)
+    try:
+        for batch in (1, 8, 100, 10_000):
+            fields = physics.add_noise(physics.field(bundle.layout, bundle.domain.sample(batch, rng)), 0.05, rng)
+            calls = max(1, 2_000 // batch)
+            call = partial(located.localize, fields, refine=True, noise=0.05)
+            cases = {"np": repeated(call, calls, served | {"d"}), "exp": repeated(call, calls, served - {"d"})}
+            seconds = interleaved(cases, repeats)
+            a, b = (per_call(seconds[k], calls) * 1e3 for k in ("np", "exp"))
+            print(f"   batch {batch:6d}: np.tanh {a:9.3f}   exp form {b:9.3f}   np / exp {a / b:5.2f}")
+    finally:
+        network.SIMD_TANH = served
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("bundle", nargs="?", help="a bundle with an amortized head (default: the newest under models/)")
+    parser.add_argument("--repeats", type=int, default=9)
+    args = parser.parse_args(argv)
+    activations(args.repeats)
+    headed = [path for path in find_bundles(ROOT / "models") if load_bundle(path).amortized is not None]
+    if not args.bundle and not headed:
+        parser.error("no bundle under models/ has an amortized head: name one")
+    localizer(Path(args.bundle or headed[-1]), args.repeats)
