@@ -57,9 +57,9 @@ SIMD_TANH = fast_tanh_types(_tanh_loops())
 
 def tanh(x: np.ndarray) -> np.ndarray:
     """np.tanh where numpy runs it as a fast SIMD loop on this CPU (SIMD_TANH); elsewhere
-    1 - 2 / (exp(2x) + 1), in place on a temporary, as numpy's exp is vectorized where its tanh is not. The
-    activations are the serving network's largest cost. The two agree to rounding (a test); |x| past 20
-    is +-1 in float64 either way, so clipping there keeps exp finite."""
+    1 - 2 / (exp(2x) + 1) in a compiled loop (exp_tanh). The activations are the serving network's largest
+    cost. The two agree to rounding (a test); |x| past 20 is +-1 in float64 either way, so clipping there
+    keeps exp finite."""
     if x.dtype.char in SIMD_TANH:
         return np.tanh(x)
     return exp_tanh(x)
