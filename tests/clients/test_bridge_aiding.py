@@ -2,7 +2,6 @@
 nothing; the bridge asks it for the messages and posts them as the target's aiding, to a stand-in service
 here and, end to end, to the real one with body-frame readings."""
 
-import argparse
 import json
 import math
 import os
@@ -18,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from efiln import cli, physics
+from efiln import physics
 from efiln.clients import aiding, bridge
 from tests.service.conftest import free_port, running_service
 
@@ -252,16 +251,9 @@ def test_samples_wait_for_a_service_that_is_down_and_a_refused_batch_is_dropped(
     assert "refused" in states[2] and "422" in states[2]
 
 
-def cli_has_aiding() -> bool:
-    sub = argparse.ArgumentParser().add_subparsers()
-    cli.add_bridge(sub)
-    return "--aiding" in sub.choices["bridge"]._option_string_actions
-
-
 CLI = [sys.executable, "-m", "efiln.cli"]
 
 
-@pytest.mark.skipif(not cli_has_aiding(), reason="efiln/cli.py has no --aiding yet (the lead applies helper C's patch)")
 def test_efiln_bridge_aiding_on_the_command_line(autopilot, stand_in):
     endpoint = f"udpout:127.0.0.1:{autopilot.port}"
     options = ["--aiding", "--aiding-rate", "12.5", "--attitude-std", "0.5,0.5,3", "--no-aiding-depth"]
