@@ -84,7 +84,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=9)
     args = parser.parse_args(argv)
     activations(args.repeats)
+    if args.bundle:
+        localizer(Path(args.bundle), args.repeats)
+        return
     headed = [path for path in find_bundles(ROOT / "models") if load_bundle(path).amortized is not None]
-    if not args.bundle and not headed:
+    if not headed:
         parser.error("no bundle under models/ has an amortized head: name one")
-    localizer(Path(args.bundle or headed[-1]), args.repeats)
+    localizer(headed[-1], args.repeats)

@@ -29,7 +29,8 @@ INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
 # The SIMD targets at which numpy's own tanh beats 1 - 2 / (exp(2x) + 1), by dtype code: float32's at any
 # (AVX2 and up); float64's at AVX-512 only, whose loop is numpy's fast one: its AVX2 float64 loop is slower
 # than the exp form (docs/benchmarks.md).
-FAST_TANH_TARGETS = {"f": ("X86_V3", "X86_V4", "AVX512"), "d": ("X86_V4", "AVX512")}
+# numpy 2.4 names the targets X86_V3 / X86_V4, numpy 2.0-2.3 FMA3__AVX2 / AVX512F / AVX512_SKX.
+FAST_TANH_TARGETS = {"f": ("X86_V3", "FMA3__AVX2", "X86_V4", "AVX512"), "d": ("X86_V4", "AVX512")}
 
 
 def fast_tanh_types(loops: dict) -> frozenset[str]:
@@ -67,7 +68,10 @@ def tanh(x: np.ndarray) -> np.ndarray:
 
 def exp_tanh(x: np.ndarray) -> np.ndarray:
     """tanh by one exp (see tanh), element by element in a compiled loop: numpy's own exp form costs six
-    passes over the array and as many calls, which a small batch pays in calls and a large one in memory."""
+    passes over the array and as many calls, which a small batch pays in calls and a large one in memory.
+    float32 and float64 arrays; anything else goes to np.tanh."""
+    if x.ndim == 0 or x.dtype.char not in "fd":
+        return np.tanh(x)
     x = np.ascontiguousarray(x)
     out = np.empty_like(x)
     _exp_tanh_into(x.reshape(-1), out.reshape(-1))

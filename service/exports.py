@@ -2,8 +2,8 @@
 
 Every writer takes the track as pages of fixes in their JSON answer's shape (`fixes.answers`: `geo`
 where the fix's model has a site) and yields one chunk of bytes per page, so a long track is
-written in the memory of a page, however long it is (tests/service/test_exports.py holds a
-100,000-fix track to a few MB).
+written in the memory of a page, however long it is (tests/service/test_exports.py holds the peak
+memory of a 100,000-fix track to about a page's).
 
 GPX and KML libraries build a whole document in memory, so the envelopes here are fixed text:
 GPX's trackpoints are each gpxpy's own serialization of a GPXTrackPoint; KML's few elements

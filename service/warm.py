@@ -6,8 +6,9 @@ compiling them at each start (efiln.jit: a cache folder the container cannot wri
 copy); the test suite runs it before its workers start (tests/conftest.py), so they and the servers they
 start load the loops instead of each compiling them. It warms the default bundle of EFILN_MODELS_DIR as
 the service's start does. Without --part, the parts compile side by side in processes of their own where
-there is more than one CPU: numba compiles holding the GIL, and its cache is safe to fill from several
-processes at once.
+there is more than one CPU: numba compiles holding the GIL. numba writes each cache file whole (a
+temporary file, renamed), so a function both parts compile at once is kept once; at worst an index
+written by both loses one signature, which is compiled again when first used.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(parts) > 1 and (os.cpu_count() or 1) > 1:
         command = [sys.executable, "-m", "efiln.service.warm", "--part"]
         runs = [subprocess.Popen([*command, part]) for part in parts]
-        if any(run.wait() for run in runs):
+        if any([run.wait() for run in runs]):  # every part waited for, even after one has failed
             return 1
     else:
         settings = get_settings()

@@ -9,15 +9,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def pytest_configure(config):
-    """The compiled loops' disk cache filled once, before the xdist workers start (efiln.service.warm, its
-    parts side by side): otherwise each worker, and each server the tests start before the cache is full,
-    compiles every loop itself. Where the cache is already full, this loads it (seconds); with no cache
-    (EFILN_JIT_CACHE=0) it does nothing."""
-    if hasattr(config, "workerinput"):  # an xdist worker: the controller has run it
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: its controller, just before the workers start
+def pytest_xdist_setupnodes(config, specs):
+    """The compiled loops' disk cache filled once, before the workers start (efiln.service.warm, its parts
+    side by side): otherwise each worker, and each server the tests start before the cache is full,
+    compiles every loop itself. Where the cache is already full, this loads it. With no cache
+    (EFILN_JIT_CACHE=0) it does nothing; if it fails, the tests compile as they go, and it says why."""
+    from efiln import jit
+
+    if jit.CACHE_DIR is None:
         return
     env = {**os.environ, "EFILN_MODELS_DIR": str(ROOT / "models")}
-    subprocess.run([sys.executable, "-m", "efiln.service.warm"], cwd=ROOT, env=env, check=False, capture_output=True)
+    command = [sys.executable, "-m", "efiln.service.warm"]
+    try:
+        run = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=False)
+    except subprocess.TimeoutExpired:
+        print("efiln warm: no answer within 600 s; the tests compile as they go", file=sys.stderr)
+        return
+    if run.returncode != 0:
+        print(
+            f"efiln warm failed ({run.returncode}); the tests compile as they go:\n{run.stderr[-2000:]}",
+            file=sys.stderr,
+        )
 
 
 def pytest_collection_finish(session):

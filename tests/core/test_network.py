@@ -147,6 +147,17 @@ def test_the_serving_tanh_is_numpys_to_rounding_and_leaves_its_input(dtype, atol
         np.testing.assert_array_equal(x, before)
 
 
+def test_the_exp_form_keeps_nan_and_shape_and_takes_any_layout():
+    x = np.array([[np.nan, np.inf, -np.inf], [0.5, -0.5, 30.0]])
+    got = exp_tanh(x)
+    assert np.isnan(got[0, 0]) and got[0, 1] == 1.0 and got[0, 2] == -1.0
+    np.testing.assert_allclose(got[1], np.tanh(x[1]), rtol=0, atol=2e-16)
+    strided = np.linspace(-3, 3, 60).reshape(6, 10)[:, ::3]  # neither C- nor F-contiguous
+    np.testing.assert_allclose(exp_tanh(strided), np.tanh(strided), rtol=0, atol=2e-15)
+    np.testing.assert_allclose(exp_tanh(np.asfortranarray(strided)), np.tanh(strided), rtol=0, atol=2e-15)
+    assert exp_tanh(np.float64(0.5)).shape == () and exp_tanh(np.arange(3)).dtype == np.tanh(np.arange(3)).dtype
+
+
 @pytest.mark.parametrize("char", ["f", "d"])
 def test_the_serving_tanh_is_numpys_where_its_loop_is_simd_and_the_exp_form_elsewhere(char):
     x = np.linspace(-5, 5, 101).astype(np.dtype(char))
@@ -159,3 +170,6 @@ def test_numpys_tanh_is_taken_for_float32_on_avx2_and_for_float64_on_avx512_only
     assert fast_tanh_types(avx2) == {"f"}
     assert fast_tanh_types(avx512) == {"f", "d"}
     assert fast_tanh_types({"ff": {"current": "baseline(X86_V2)"}, "dd": {}}) == frozenset()
+    older = {"ff": {"current": "FMA3__AVX2"}, "dd": {"current": "FMA3__AVX2"}}  # numpy 2.0-2.3's names
+    assert fast_tanh_types(older) == {"f"}
+    assert fast_tanh_types({"ff": {"current": "AVX512F"}, "dd": {"current": "AVX512_SKX"}}) == {"f", "d"}

@@ -4,7 +4,7 @@ written, and how many pages the writer ever held ahead of its output.
 
 Run as a process of its own (tests/service/test_exports.py) so the peak is the writer's alone, measured as
 the kernel counts it (VmHWM, reset through /proc/self/clear_refs; Linux) rather than through tracemalloc,
-which slows every allocation of these writers four- to fivefold. `--hold` keeps every page the writer is
+which slows every allocation of these writers several times over. `--hold` keeps every page the writer is
 handed, the failure the test guards against, so the test can show its bound would catch it.
 """
 

@@ -260,8 +260,9 @@ def written(fmt: str, *options: str) -> dict:
     return json.loads(run.stdout)
 
 
-# The track as dicts is ~150 MB; a page (1,000 fixes) ~2 MB, and MCAP adds its 1 MB chunk.
-BOUND = 30_000_000
+# How far each writer's peak may rise, about twice what it takes (a page of fixes as dicts and as text,
+# MCAP's chunk besides), and under the rise of one that kept its output (docs/benchmarks.md, The test suite).
+BOUND = {"gpx": 9_000_000, "kml": 9_000_000, "geojson": 26_000_000, "csv": 11_000_000, "mcap": 14_000_000}
 
 
 @pytest.mark.skipif(not pathlib.Path("/proc/self/clear_refs").exists(), reason="peak memory is read from Linux's /proc")
@@ -272,13 +273,14 @@ def test_a_100000_fix_track_is_written_in_bounded_memory(fmt):
     result = written(fmt)
     assert result["pulled"] == 100 and result["ahead"] <= 1  # a page read, a chunk out: never a page more ahead
     assert result["size"] > 5_000_000  # MCAP's zstd makes its file the smallest
-    assert result["rise"] < BOUND, f"{fmt}: peak rose {result['rise'] / 1e6:.1f} MB for {result['size'] / 1e6:.0f} MB"
+    rise, size = result["rise"] / 1e6, result["size"] / 1e6
+    assert result["rise"] < BOUND[fmt], f"{fmt}: peak rose {rise:.1f} MB for {size:.0f} MB written"
 
 
 @pytest.mark.skipif(not pathlib.Path("/proc/self/clear_refs").exists(), reason="peak memory is read from Linux's /proc")
 def test_the_memory_bound_catches_a_writer_that_keeps_its_pages():
     """The measure itself: the same writer, with every page it is handed kept, rises past the bound."""
-    assert written("kml", "--hold")["rise"] > 3 * BOUND
+    assert written("kml", "--hold")["rise"] > 3 * max(BOUND.values())
 
 
 async def test_efiln_export_streams_the_answer_to_a_file(sited, tmp_path):

@@ -1,4 +1,5 @@
-"""`python -m efiln.service.warm`: each part compiles its own loops, and the command fills the cache."""
+"""`python -m efiln.service.warm`: each part compiles its own loops and not the other's; an unknown part is
+refused."""
 
 import json
 import subprocess
