@@ -40,9 +40,12 @@ class Domain:
     min: tuple[float, float, float] = (10.0, 10.0, 10.0)
     max: tuple[float, float, float] = (110.0, 110.0, 110.0)
 
+    def faces(self, tolerance: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """The box's lower and upper faces, float64 (3,), each moved out by `tolerance` (m)."""
+        return np.asarray(self.min, dtype=np.float64) - tolerance, np.asarray(self.max, dtype=np.float64) + tolerance
+
     def contains(self, points: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
-        lo = np.asarray(self.min) - tolerance
-        hi = np.asarray(self.max) + tolerance
+        lo, hi = self.faces(tolerance)
         return np.all((points >= lo) & (points <= hi), axis=-1)
 
     def sample(self, count: int, rng: np.random.Generator) -> np.ndarray:

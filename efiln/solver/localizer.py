@@ -83,8 +83,7 @@ class Localizer:
         self.search = RootSearch(layout, domain, floor)
         self.sampler = Sampler(layout, domain, floor)
         self.span = self.search.span
-        tolerance = IN_DOMAIN_TOLERANCE  # the domain's faces as Domain.contains widens them
-        self._faces = (np.asarray(domain.min) - tolerance, np.asarray(domain.max) + tolerance)
+        self._faces = domain.faces(IN_DOMAIN_TOLERANCE)  # as Domain.contains judges in_domain
 
     @classmethod
     def from_bundle(cls, bundle, **kwargs) -> Localizer:

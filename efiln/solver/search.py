@@ -48,8 +48,7 @@ class RootSearch:
             for a, b in zip(lo, hi, strict=False)
         ]
         self.restarts = np.stack(np.meshgrid(*axes, indexing="ij")).reshape(3, -1)
-        tolerance = RETRY_OUTSIDE_SHARE * self.span  # a root past these faces is retried
-        self._retry_faces = (lo - tolerance, hi + tolerance)
+        self._retry_faces = domain.faces(RETRY_OUTSIDE_SHARE * self.span)  # a root past these faces is retried
 
     def _misses(self, p, m):
         return relative_miss(field_stacked(self.layout, p)[0], m)
