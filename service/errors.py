@@ -4,13 +4,13 @@ open inference protocol's /v2 routes), never a stack trace."""
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from efiln.service.body import ApiError, answer
+from efiln.service.lane import served_routes
 
 log = logging.getLogger("efiln.service")
 
@@ -19,20 +19,11 @@ def _location(loc) -> str:
     return ".".join(str(part) for part in loc if part != "body") or "body"
 
 
-def _served(routes) -> Iterator:
-    """Every route as the app serves it: an included router's own, however deeply included."""
-    for route in routes:
-        if hasattr(route, "effective_candidates"):
-            yield from _served(route.effective_candidates())
-        else:
-            yield route
-
-
 def allowed_methods(app: FastAPI, request: Request) -> list[str]:
     """The methods of the path the request names: of the routes whose path template matches it, those with
     the fewest parameters (so /v1/models/reload is its own path, not a name under /v1/models/{name})."""
     path, served = request.scope["path"], dict[int, set[str]]()
-    for route in _served(app.router.routes):
+    for route in served_routes(app.router.routes):
         regex, methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
         if regex is not None and methods and regex.match(path):  # a mount (no methods) answers its own 405
             served.setdefault(len(route.param_convertors), set()).update(methods)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 
-from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
@@ -13,6 +12,7 @@ from efiln.service import errors, schemas, streams
 from efiln.service.admission import Admission
 from efiln.service.batcher import Batcher
 from efiln.service.fit import FitMonitor
+from efiln.service.lane import LaneApp
 from efiln.service.lifespan import lifespan
 from efiln.service.metrics import MetricsMiddleware
 from efiln.service.registry import Registry
@@ -23,11 +23,11 @@ from efiln.service.stats import Stats
 from efiln.service.store import Store
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None) -> LaneApp:
     settings = settings or get_settings()
     # FastAPI's own OpenTelemetry hooks off: /metrics is Prometheus, and asking for a provider on every
     # request is a share of a small request's time.
-    app = FastAPI(
+    app = LaneApp(
         title="EFILN localization service",
         version=__version__,
         lifespan=lifespan,
@@ -54,4 +54,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC), name="static")
     schemas.bound_batches(app, settings.max_rows, settings.has_sites)
+    if settings.lane and not settings.cors_origins:  # CORS headers are the framework's middleware's to write
+        app.open_lane()
     return app
