@@ -62,7 +62,8 @@ class LaneApp(FastAPI):
             if handler is not None:
                 response = await handler(request, exc)
             else:  # a fault: answered by the app's last resort, then raised for the server, as Starlette does
-                await (await self.exception_handlers[Exception](request, exc))(scope, receive, send)
+                last_resort: Any = self.exception_handlers[Exception]  # errors.py's: async, as all of them
+                await (await last_resort(request, exc))(scope, receive, send)
                 raise
         await response(scope, receive, send)
 
