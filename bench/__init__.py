@@ -8,6 +8,7 @@ wrk), checkout (another checkout's code, `--checkout DIR`), timing.
 BENCHES = (
     "solver",
     "tanh",
+    "stack",
     "amortized",
     "layouts",
     "depth_floor",

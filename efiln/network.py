@@ -21,6 +21,7 @@ from functools import cached_property
 
 import numpy as np
 
+from efiln.jit import inlined
 from efiln.physics import compiled, loop_input
 
 INPUT_TRANSFORMS = {"raw": 3, "logdir": 8}
@@ -212,13 +213,86 @@ def check_architecture(arch: Architecture) -> None:
 
 # Rows per pass of the network: a chunk's activations stay in cache.
 CHUNK_ROWS = 2048
+# Up to this many rows a tanh network runs as one compiled loop (Stack), not mlp()'s matmuls: a matmul's and a
+# ufunc's call cost more than a row's arithmetic (docs/benchmarks.md, `python -m bench stack`).
+SMALL_ROWS = 8
 
 
-def run_chunked(x: np.ndarray, layers: list, activation) -> np.ndarray:
-    """mlp() over float64 inputs (N, F), in the layers' dtype, CHUNK_ROWS rows a pass; float64 (N, out) back."""
+def run_chunked(x: np.ndarray, layers: list, activation, stack: Stack | None = None) -> np.ndarray:
+    """mlp() over float64 inputs (N, F), in the layers' dtype, CHUNK_ROWS rows a pass; float64 (N, out) back.
+    With the layers' `stack`, up to SMALL_ROWS rows run in its compiled loop instead."""
     x = x.astype(layers[0][0].dtype)
+    if stack is not None and 0 < len(x) <= SMALL_ROWS:
+        return stack.run(x)
     chunks = range(0, max(len(x), 1), CHUNK_ROWS)  # at least one, so no rows give (0, 3)
     return np.concatenate([mlp(x[i : i + CHUNK_ROWS], layers, activation) for i in chunks]).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class Stack:
+    """A tanh network's layers stacked for the compiled loop: the first, the hidden ones as one (H, W, W)
+    array, the last. The same arithmetic as mlp() in the layers' dtype, summed in another order: the two
+    agree to that dtype's rounding (a test)."""
+
+    first: tuple[np.ndarray, np.ndarray]
+    hidden: tuple[np.ndarray, np.ndarray]
+    last: tuple[np.ndarray, np.ndarray]
+
+    @classmethod
+    def of(cls, layers: list, activation) -> Stack | None:
+        """The stack of mlp()'s layers, or None where the loop does not apply (another activation, no hidden
+        layer, or hidden layers of unequal widths)."""
+        (w0, b0), *hidden, last = layers
+        if activation is not tanh or not hidden or len({w.shape for w, _ in hidden}) != 1:
+            return None
+        if w0.shape[1] != hidden[0][0].shape[0]:
+            return None
+        stacked = (np.stack([w for w, _ in hidden]), np.stack([b for _, b in hidden]))
+        return cls((w0, b0), stacked, last)
+
+    def run(self, x: np.ndarray) -> np.ndarray:
+        """(N, F) rows in the layers' dtype -> (N, out) float64."""
+        out = np.empty((len(x), self.last[0].shape[1]))
+        _tanh_mlp_rows(np.ascontiguousarray(x), *self.first, *self.hidden, *self.last, out)
+        return out
+
+
+@compiled
+def _tanh_mlp_rows(x, w0, b0, wh, bh, wl, bl, out):
+    """mlp() with tanh, row by row, in the layers' dtype. Each layer sums input by input over whole rows of
+    its weights (contiguous, so that the inner loop runs in SIMD lanes); tanh as 1 - 2 / (exp(2x) + 1)."""
+    width = w0.shape[1]
+    a = np.empty(width, w0.dtype)
+    h = np.empty(width, w0.dtype)
+    for n in range(x.shape[0]):
+        _affine(x[n], w0, b0, h)
+        _tanh_into(h, a)
+        for layer in range(wh.shape[0]):
+            _affine(a, wh[layer], bh[layer], h)
+            _tanh_into(h, a)
+        _affine(a, wl, bl, out[n])
+
+
+@inlined
+def _affine(v, w, b, out):
+    """out = v @ w + b, input by input."""
+    for j in range(out.shape[0]):
+        out[j] = b[j]
+    for i in range(v.shape[0]):
+        vi = v[i]
+        for j in range(out.shape[0]):
+            out[j] += vi * w[i, j]
+
+
+@inlined
+def _tanh_into(x, out):
+    for i in range(x.shape[0]):
+        v = x[i]
+        if v > 20.0:  # as _exp_tanh_into
+            v = 20.0
+        elif v < -20.0:
+            v = -20.0
+        out[i] = 1.0 - 2.0 / (np.exp(2.0 * v) + 1.0)
 
 
 class Predictor:
@@ -241,13 +315,14 @@ class Predictor:
         self.position_scale = position_scale
         self.layers = stored_layers(tensors, arch)
         self.activation = ACTIVATIONS[arch.activation]
+        self.stack = Stack.of(self.layers, self.activation)
 
     def normalized_features(self, fields: np.ndarray) -> np.ndarray:
         return self.feature_scale.forward(field_features(fields, self.arch.input_transform))
 
     def predict(self, fields: np.ndarray) -> np.ndarray:
         x = self.normalized_features(np.ascontiguousarray(fields, dtype=np.float64))
-        return self.position_scale.inverse(run_chunked(x, self.layers, self.activation))
+        return self.position_scale.inverse(run_chunked(x, self.layers, self.activation, self.stack))
 
 
 # --- The amortized posterior head ------------------------------------------------
@@ -302,6 +377,7 @@ class AmortizedPredictor:
         # batch's size, so a reading's answer would depend on its batch (1e-5 m).
         self.layers = [(w.astype(np.float64), b.astype(np.float64)) for w, b in stored_layers(tensors, arch)]
         self.activation = ACTIVATIONS[arch.activation]
+        self.stack = Stack.of(self.layers, self.activation)
 
     def covers(self, noise: float, noise_floor: float = 0.0, depth: bool = False) -> bool:
         """Whether a request (relative level, floor in V/m, a depth or none) lies inside what it was trained for."""
@@ -316,4 +392,5 @@ class AmortizedPredictor:
 
     def predict(self, fields: np.ndarray, noise: float | np.ndarray) -> np.ndarray:
         """(N, 3) positions: the per-axis posterior median for readings at relative noise `noise`."""
-        return self.position_scale.inverse(run_chunked(self.inputs(fields, noise), self.layers, self.activation))
+        inputs = self.inputs(fields, noise)
+        return self.position_scale.inverse(run_chunked(inputs, self.layers, self.activation, self.stack))

@@ -3,16 +3,21 @@ import pytest
 
 from efiln import physics
 from efiln.network import (
+    ACTIVATIONS,
     CHUNK_ROWS,
     SIMD_TANH,
+    SMALL_ROWS,
     AmortizedPredictor,
     Architecture,
     MinMax,
     Predictor,
+    Stack,
     exp_tanh,
     fast_tanh_types,
     field_features,
     layer_names,
+    mlp,
+    run_chunked,
     tanh,
 )
 
@@ -173,3 +178,34 @@ def test_numpys_tanh_is_taken_for_float32_on_avx2_and_for_float64_on_avx512_only
     older = {"ff": {"current": "FMA3__AVX2"}, "dd": {"current": "FMA3__AVX2"}}  # numpy 2.0-2.3's names
     assert fast_tanh_types(older) == {"f"}
     assert fast_tanh_types({"ff": {"current": "AVX512F"}, "dd": {"current": "AVX512_SKX"}}) == {"f", "d"}
+
+
+def random_layers(sizes, dtype, seed=3):
+    rng = np.random.default_rng(seed)
+    return [
+        (rng.uniform(-0.5, 0.5, (a, b)).astype(dtype), rng.uniform(-0.5, 0.5, b).astype(dtype))
+        for a, b in zip(sizes, sizes[1:], strict=False)
+    ]
+
+
+@pytest.mark.parametrize(("dtype", "atol"), [(np.float32, 2e-6), (np.float64, 1e-13)])
+def test_small_batches_run_the_stacked_loop_and_agree_with_mlp(dtype, atol):
+    layers = random_layers([9, 16, 16, 16, 3], dtype)
+    stack = Stack.of(layers, tanh)
+    x = np.random.default_rng(5).uniform(-1, 1, (SMALL_ROWS + 1, 9))
+    for n in (1, 2, SMALL_ROWS, SMALL_ROWS + 1):
+        expected = mlp(x[:n].astype(dtype), layers, tanh).astype(np.float64)
+        np.testing.assert_allclose(stack.run(x[:n].astype(dtype)), expected, rtol=0, atol=atol)
+        np.testing.assert_allclose(run_chunked(x[:n], layers, tanh, stack), expected, rtol=0, atol=atol)
+    # the loop is taken up to SMALL_ROWS rows and mlp() past them: a stack that answers zeros shows which ran
+    zeros = Stack.of([(np.zeros_like(w), np.zeros_like(b)) for w, b in layers], tanh)
+    assert not run_chunked(x[:SMALL_ROWS], layers, tanh, zeros).any()
+    assert run_chunked(x[: SMALL_ROWS + 1], layers, tanh, zeros).all()
+
+
+def test_the_stacked_loop_is_for_tanh_networks_with_equal_hidden_layers():
+    assert Stack.of(random_layers([3, 8, 8, 3], np.float32), ACTIVATIONS["silu"]) is None
+    assert Stack.of(random_layers([3, 8, 6, 6, 3], np.float32), tanh) is None
+    assert Stack.of(random_layers([3, 8, 3], np.float32), tanh) is None  # no hidden layer
+    stack = Stack.of(random_layers([3, 8, 8, 8, 3], np.float32), tanh)
+    assert stack.hidden[0].shape == (2, 8, 8) and stack.hidden[1].shape == (2, 8)
