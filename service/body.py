@@ -14,6 +14,8 @@ import orjson
 from fastapi import Request, Response
 from fastapi.routing import APIRoute
 
+from efiln.solver import first_false
+
 NUMBER_TYPES = {int, float}
 
 
@@ -163,8 +165,9 @@ def _as_vectors(value: list, key: str) -> np.ndarray:
         array = np.array(flat, dtype=np.float64).reshape(-1, 3)
     except OverflowError:
         raise ApiError(422, f"{key!r} holds an integer beyond float64") from None
-    if not np.isfinite(array).all():
-        raise ApiError(422, f"{key!r} row {int(np.argmin(np.isfinite(array).all(axis=1)))} is not finite")
+    first = first_false(np.isfinite(array))
+    if first is not None:
+        raise ApiError(422, f"{key!r} row {first // 3} is not finite")
     return array
 
 

@@ -39,6 +39,7 @@ from efiln.solver.fixes import (
     ROOT,
     SAMPLED,
     Fixes,
+    first_false,
     valid,
 )
 from efiln.solver.localizer import Localizer
@@ -62,6 +63,7 @@ __all__ = [
     "Localizer",
     "ReadingsError",
     "check_readings",
+    "first_false",
     "fisher_covariance",
     "measured_depth",
     "relative_miss",

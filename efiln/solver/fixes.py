@@ -101,7 +101,16 @@ class Fixes:
 
     def first_unanswerable(self) -> int | None:
         """The first row with no finite answer (readings at the edge of float64's range), or None."""
-        return None if self.answerable.all() else int(np.argmin(self.answerable))
+        return first_false(self.answerable)
+
+
+def first_false(mask: np.ndarray) -> int | None:
+    """The flat index of a boolean array's first False, or None: one argmin, where `not mask.all()` and then
+    argmin would cost two calls, and ndarray.all's is several times argmin's (a share of a small request)."""
+    if mask.size == 0:
+        return None
+    first = int(mask.argmin())  # 0 where every value is True
+    return None if mask.flat[first] else first
 
 
 def merged(count: int, parts: list[tuple[np.ndarray, Fixes]]) -> Fixes:

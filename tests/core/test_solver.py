@@ -5,7 +5,7 @@ import pytest
 
 from efiln import physics, solver
 from efiln.bundle import load_bundle
-from efiln.solver import Localizer
+from efiln.solver import Localizer, first_false
 
 LAYOUT, DOMAIN = physics.paper_layout(), physics.Domain()
 
@@ -378,3 +378,11 @@ def test_the_amortized_answer_does_not_depend_on_its_batch():
     assert (np.array(whole.posterior) == "amortized").mean() > 0.9
     parts = np.concatenate([localizer.localize(fields[i : i + 7], noise=0.05).positions for i in range(0, 300, 7)])
     np.testing.assert_allclose(parts, whole.positions, rtol=0, atol=1e-9)
+
+
+def test_first_false_is_the_first_false_index_or_none():
+    assert first_false(np.ones(4, dtype=bool)) is None
+    assert first_false(np.zeros(0, dtype=bool)) is None
+    assert first_false(np.array([True, False, True, False])) == 1
+    assert first_false(np.array([False])) == 0
+    assert first_false(np.array([[True, True, True], [True, False, True]])) == 4  # flat: row 4 // 3 = 1
