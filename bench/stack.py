@@ -96,10 +96,11 @@ def localizer(located: Localizer, fields: np.ndarray, repeats: int) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("bundle", nargs="?", help="a bundle (default: the newest under models/)")
+    parser.add_argument("bundle", nargs="?", help="a bundle (default: the newest under models/ with an amortized head)")
     parser.add_argument("--repeats", type=int, default=9)
     args = parser.parse_args(argv)
-    path = Path(args.bundle) if args.bundle else find_bundles(ROOT / "models")[-1]
+    headed = [path for path in find_bundles(ROOT / "models") if load_bundle(path).amortized is not None]
+    path = Path(args.bundle) if args.bundle else (headed or find_bundles(ROOT / "models"))[-1]
     bundle = load_bundle(path)
     located = Localizer.from_bundle(bundle)
     rng = np.random.default_rng(2)
