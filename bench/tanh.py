@@ -1,11 +1,12 @@
-"""Which tanh the network serves with: numpy's own against the exp form, side by side in one run.
+"""Which tanh the network serves with: numpy's own against the exp and rational forms, side by side in one run.
 
     python -m bench tanh [BUNDLE] [--repeats 9]
 
 1. The activation alone, on (rows, 64) arrays of float32 and float64: np.tanh
-   against efiln.network.exp_tanh (1 - 2 / (exp(2x) + 1), a compiled loop),
-   and which of them `tanh` serves each dtype with on this CPU
-   (efiln.network.SIMD_TANH, from numpy's dispatch report).
+   against efiln.network.exp_tanh (1 - 2 / (exp(2x) + 1), a compiled loop)
+   and, for float32, efiln.network.rational_tanh (a ratio of polynomials, the
+   form float32 is served with); and whether `tanh` serves float64 with
+   numpy's own on this CPU (efiln.network.SIMD_TANH, from numpy's dispatch report).
 2. The Localizer at 5 % noise stated (the amortized head: float64
    activations) at batch 1, 8, 100 and 10,000, served once with each tanh for
    float64, interleaved.
@@ -47,16 +48,18 @@ def repeated(function: Callable[[], object], calls: int, simd: frozenset[str] | 
 
 
 def activations(repeats: int) -> None:
-    print(f"1. the activation alone, µs a call (median of {repeats}); served: {sorted(network.SIMD_TANH)} by np.tanh")
+    print(f"1. the activation alone, µs a call (median of {repeats}); served by np.tanh: {sorted(network.SIMD_TANH)}")
     rng = np.random.default_rng(0)
     for rows in (1, 8, 100, 2048):
         for dtype in (np.float32, np.float64):
             x = rng.uniform(-3, 3, (rows, 64)).astype(dtype)
             calls = max(1, 20_000 // rows)
             cases = {"np.tanh": partial(np.tanh, x), "exp form": partial(network.exp_tanh, x)}
+            if dtype == np.float32:
+                cases["rational"] = partial(network.rational_tanh, x)
             seconds = interleaved({name: repeated(form, calls) for name, form in cases.items()}, repeats)
-            a, b = (per_call(seconds[k], calls) * 1e6 for k in ("np.tanh", "exp form"))
-            print(f"   ({rows:5d}, 64) {np.dtype(dtype).name:8s} np.tanh {a:9.1f}   exp form {b:9.1f}")
+            line = "   ".join(f"{name} {per_call(seconds[name], calls) * 1e6:9.1f}" for name in cases)
+            print(f"   ({rows:5d}, 64) {np.dtype(dtype).name:8s} {line}")
 
 
 def localizer(path: Path, repeats: int) -> None:

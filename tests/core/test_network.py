@@ -17,6 +17,7 @@ from efiln.network import (
     field_features,
     layer_names,
     mlp,
+    rational_tanh,
     run_chunked,
     tanh,
 )
@@ -145,11 +146,23 @@ def test_the_serving_tanh_is_numpys_to_rounding_and_leaves_its_input(dtype, atol
     x = np.concatenate([np.linspace(-30, 30, 20_001), [0.0, -0.0, 1e-300, -1e-300, 710.0, -710.0, 3e38]])
     x = x.astype(dtype)
     before = x.copy()
-    for form in (tanh, exp_tanh):  # the one this CPU serves with, and the exp form wherever it is not it
+    forms = (tanh, exp_tanh) + ((rational_tanh,) if dtype == np.float32 else ())
+    for form in forms:  # the one this CPU serves with, and each form wherever it is not it
         got = form(x)
         assert got.dtype == dtype and np.isfinite(got).all()
         np.testing.assert_allclose(got, np.tanh(x), rtol=0, atol=atol)
         np.testing.assert_array_equal(x, before)
+
+
+def test_the_rational_form_is_within_its_bound_of_tanh_and_keeps_nan():
+    x = np.linspace(-12, 12, 1_000_001).astype(np.float32)
+    assert np.abs(rational_tanh(x) - np.tanh(x.astype(np.float64))).max() < 3.2e-7
+    got = rational_tanh(np.array([[np.nan, np.inf], [-np.inf, -0.0]], dtype=np.float32))
+    assert np.isnan(got[0, 0]) and got.shape == (2, 2) and 0.9999997 < got[0, 1] == -got[1, 0] <= 1.0
+    assert got[1, 1] == 0.0
+    strided = np.linspace(-3, 3, 60, dtype=np.float32).reshape(6, 10)[:, ::3]
+    np.testing.assert_allclose(rational_tanh(strided), np.tanh(strided), rtol=0, atol=4e-7)
+    assert rational_tanh(np.float32(0.5)).shape == () and rational_tanh(np.arange(3.0)).dtype == np.float64
 
 
 def test_the_exp_form_keeps_nan_and_shape_and_takes_any_layout():
@@ -164,20 +177,21 @@ def test_the_exp_form_keeps_nan_and_shape_and_takes_any_layout():
 
 
 @pytest.mark.parametrize("char", ["f", "d"])
-def test_the_serving_tanh_is_numpys_where_its_loop_is_simd_and_the_exp_form_elsewhere(char):
+def test_the_serving_tanh_is_rational_for_float32_and_numpys_or_the_exp_form_for_float64(char):
     x = np.linspace(-5, 5, 101).astype(np.dtype(char))
-    np.testing.assert_array_equal(tanh(x), np.tanh(x) if char in SIMD_TANH else exp_tanh(x))
+    expected = rational_tanh(x) if char == "f" else np.tanh(x) if "d" in SIMD_TANH else exp_tanh(x)
+    np.testing.assert_array_equal(tanh(x), expected)
 
 
-def test_numpys_tanh_is_taken_for_float32_on_avx2_and_for_float64_on_avx512_only():
+def test_numpys_tanh_is_taken_for_float64_on_avx512_only():
     avx2 = {"ee": {"current": "baseline(X86_V2)"}, "ff": {"current": "X86_V3"}, "dd": {"current": "X86_V3"}}
     avx512 = {"ff": {"current": "X86_V4"}, "dd": {"current": "AVX512_SKX"}}
-    assert fast_tanh_types(avx2) == {"f"}
-    assert fast_tanh_types(avx512) == {"f", "d"}
+    assert fast_tanh_types(avx2) == frozenset()
+    assert fast_tanh_types(avx512) == {"d"}
     assert fast_tanh_types({"ff": {"current": "baseline(X86_V2)"}, "dd": {}}) == frozenset()
     older = {"ff": {"current": "FMA3__AVX2"}, "dd": {"current": "FMA3__AVX2"}}  # numpy 2.0-2.3's names
-    assert fast_tanh_types(older) == {"f"}
-    assert fast_tanh_types({"ff": {"current": "AVX512F"}, "dd": {"current": "AVX512_SKX"}}) == {"f", "d"}
+    assert fast_tanh_types(older) == frozenset()
+    assert fast_tanh_types({"ff": {"current": "AVX512F"}, "dd": {"current": "AVX512_SKX"}}) == {"d"}
 
 
 def random_layers(sizes, dtype, seed=3):
