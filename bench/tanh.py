@@ -3,10 +3,10 @@
     python -m bench tanh [BUNDLE] [--repeats 9]
 
 1. The activation alone, on (rows, 64) arrays of float32 and float64: np.tanh
-   against efiln.network.exp_tanh (1 - 2 / (exp(2x) + 1), a compiled loop)
-   and, for float32, efiln.network.rational_tanh (a ratio of polynomials, the
+   against efiln.activations.exp_tanh (1 - 2 / (exp(2x) + 1), a compiled loop)
+   and, for float32, efiln.activations.rational_tanh (a ratio of polynomials, the
    form float32 is served with); and whether `tanh` serves float64 with
-   numpy's own on this CPU (efiln.network.SIMD_TANH, from numpy's dispatch report).
+   numpy's own on this CPU (efiln.activations.SIMD_TANH, from numpy's dispatch report).
 2. The Localizer at 5 % noise stated (the amortized head: float64
    activations) at batch 1, 8, 100 and 10,000, served once with each tanh for
    float64, interleaved.
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.timing import interleaved
-from efiln import network, physics
+from efiln import activations, physics
 from efiln.bundle import find_bundles, load_bundle
 from efiln.solver import Localizer
 
@@ -40,23 +40,25 @@ def repeated(function: Callable[[], object], calls: int, simd: frozenset[str] | 
 
     def run() -> None:
         if simd is not None:
-            network.SIMD_TANH = simd
+            activations.SIMD_TANH = simd
         for _ in range(calls):
             function()
 
     return run
 
 
-def activations(repeats: int) -> None:
-    print(f"1. the activation alone, µs a call (median of {repeats}); served by np.tanh: {sorted(network.SIMD_TANH)}")
+def alone(repeats: int) -> None:
+    print(
+        f"1. the activation alone, µs a call (median of {repeats}); served by np.tanh: {sorted(activations.SIMD_TANH)}"
+    )
     rng = np.random.default_rng(0)
     for rows in (1, 8, 100, 2048):
         for dtype in (np.float32, np.float64):
             x = rng.uniform(-3, 3, (rows, 64)).astype(dtype)
             calls = max(1, 20_000 // rows)
-            cases = {"np.tanh": partial(np.tanh, x), "exp form": partial(network.exp_tanh, x)}
+            cases = {"np.tanh": partial(np.tanh, x), "exp form": partial(activations.exp_tanh, x)}
             if dtype == np.float32:
-                cases["rational"] = partial(network.rational_tanh, x)
+                cases["rational"] = partial(activations.rational_tanh, x)
             seconds = interleaved({name: repeated(form, calls) for name, form in cases.items()}, repeats)
             line = "   ".join(f"{name} {per_call(seconds[name], calls) * 1e6:9.1f}" for name in cases)
             print(f"   ({rows:5d}, 64) {np.dtype(dtype).name:8s} {line}")
@@ -66,7 +68,7 @@ def localizer(path: Path, repeats: int) -> None:
     bundle = load_bundle(path)
     located = Localizer.from_bundle(bundle)
     print(f"2. {path}, 5 % noise stated, ms a call (median of {repeats}): float64 activations by each form")
-    served = network.SIMD_TANH
+    served = activations.SIMD_TANH
     rng = np.random.default_rng(1)
     try:
         for batch in (1, 8, 100, 10_000):
@@ -78,7 +80,7 @@ def localizer(path: Path, repeats: int) -> None:
             a, b = (per_call(seconds[k], calls) * 1e3 for k in ("np", "exp"))
             print(f"   batch {batch:6d}: np.tanh {a:9.3f}   exp form {b:9.3f}   np / exp {a / b:5.2f}")
     finally:
-        network.SIMD_TANH = served
+        activations.SIMD_TANH = served
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("bundle", nargs="?", help="a bundle with an amortized head (default: the newest under models/)")
     parser.add_argument("--repeats", type=int, default=9)
     args = parser.parse_args(argv)
-    activations(args.repeats)
+    alone(args.repeats)
     if args.bundle:
         localizer(Path(args.bundle), args.repeats)
         return

@@ -24,6 +24,7 @@ import numpy as np
 from efiln import physics, tracking
 from efiln.attitude import Attitude
 from efiln.bundle import Bundle, BundleError, find_bundles, is_version, load_bundle
+from efiln.network import SMALL_ROWS
 from efiln.solver import DEFAULT_VALID_MAX_STD, Localizer
 
 log = logging.getLogger("efiln.registry")
@@ -192,6 +193,10 @@ class Registry:
             level = Attitude.from_degrees(np.zeros((len(batch), 3)), (0.5, 0.5, 2.0))
             served.localizer.localize(batch, refine=True, noise=0.05, attitude=level)
             served.localizer.localize(batch, refine=True, noise=0.05, z=z, attitude=level)
+        # past network.SMALL_ROWS rows the networks run mlp() and its activations' loops, not the stacked one
+        wide = np.resize(fields, (SMALL_ROWS + 1, 3))
+        served.localizer.localize(wide, refine=True, noise=0.05)
+        served.localizer.localize(wide, refine=False)
 
     def served(self) -> list[Served]:
         """Every served version of every name."""

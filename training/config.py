@@ -10,7 +10,7 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from efiln.network import ACTIVATIONS
+from efiln.activations import ACTIVATIONS
 from efiln.physics import vector3
 
 PRESETS_DIR = Path(__file__).parent / "presets"

@@ -2,24 +2,19 @@ import numpy as np
 import pytest
 
 from efiln import physics
+from efiln.activations import ACTIVATIONS, SIMD_TANH, exp_tanh, fast_tanh_types, rational_tanh, tanh
 from efiln.network import (
-    ACTIVATIONS,
     CHUNK_ROWS,
-    SIMD_TANH,
     SMALL_ROWS,
     AmortizedPredictor,
     Architecture,
     MinMax,
     Predictor,
     Stack,
-    exp_tanh,
-    fast_tanh_types,
     field_features,
     layer_names,
     mlp,
-    rational_tanh,
     run_chunked,
-    tanh,
 )
 
 

@@ -12,13 +12,21 @@ ROOT = Path(__file__).resolve().parents[2]
 
 # In a fresh process: which loops a part's warm left compiled (a dispatcher has signatures once it has
 # compiled, or loaded from the cache, a call's types).
+# The network's loops: the stacked one for both dtypes (the float32 first guess, the float64 head), and past
+# its rows the activations' own (float32's rational form; float64's exp form where numpy's is not served).
 PROBE = """
 import json, sys
+from efiln import activations, network
 from efiln.kernels import answers
 from efiln.tracking import compiled
 from efiln.service.registry import Registry
 Registry.scan(sys.argv[1], "efiln").warm(tuple(sys.argv[2:]))
-print(json.dumps({"solver": bool(answers._root_answers.signatures), "tracking": bool(compiled.imm_run.signatures)}))
+networks = [len(network._tanh_mlp_rows.signatures) == 2, bool(activations._rational_tanh_into.signatures)]
+networks.append("d" in activations.SIMD_TANH or bool(activations._exp_tanh_into.signatures))
+print(json.dumps({
+    "solver": bool(answers._root_answers.signatures) and all(networks),
+    "tracking": bool(compiled.imm_run.signatures),
+}))
 """
 
 
