@@ -58,8 +58,9 @@ def tanh(x: np.ndarray) -> np.ndarray:
 
 def rational_tanh(x: np.ndarray) -> np.ndarray:
     """float32 tanh as the ratio of an odd degree-13 and an even degree-6 polynomial on [-7.9, 7.9] (the form
-    Eigen and ONNX Runtime's MLAS serve float32 tanh with), within 3.2e-7 of tanh: one compiled loop that runs
-    in SIMD lanes, several times numpy's float32 tanh (docs/benchmarks.md). Other dtypes and 0-d: np.tanh."""
+    Eigen and ONNX Runtime's MLAS serve float32 tanh with), within a few float32 ulps of tanh (a test bounds it):
+    one compiled loop that runs in SIMD lanes, faster than numpy's float32 tanh (docs/benchmarks.md). Other
+    dtypes and 0-d: np.tanh."""
     if x.ndim == 0 or x.dtype != np.float32:
         return np.tanh(x)
     x = np.ascontiguousarray(x)
@@ -76,7 +77,7 @@ _TANH_P = tuple(
 _TANH_Q = tuple(
     map(np.float32, (4.89352518554385e-03, 2.26843463243900e-03, 1.18534705686654e-04, 1.19825839466702e-06))
 )
-_TANH_CLAMP = np.float32(7.90531110763549805)  # where the ratio reaches 1 in float32
+_TANH_CLAMP = np.float32(7.90531110763549805)  # past it the ratio stays at its value there, a hair below 1
 
 
 # fastmath lets LLVM run the loop in SIMD lanes; NaN and infinities keep their meaning (no "nnan", "ninf").

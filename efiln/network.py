@@ -165,8 +165,8 @@ def run_chunked(x: np.ndarray, layers: list, activation, stack: Stack | None = N
 @dataclass(frozen=True)
 class Stack:
     """A tanh network's layers stacked for the compiled loop: the first, the hidden ones as one (H, W, W)
-    array, the last. The same arithmetic as mlp() in the layers' dtype, summed in another order: the two
-    agree to that dtype's rounding (a test)."""
+    array, the last. mlp()'s arithmetic, its sums in the layers' dtype taken in another order, the
+    activations and the last layer's sums in float64: the two agree to the layers' rounding (a test)."""
 
     first: tuple[np.ndarray, np.ndarray]
     hidden: tuple[np.ndarray, np.ndarray]
@@ -174,18 +174,31 @@ class Stack:
 
     @classmethod
     def of(cls, layers: list, activation) -> Stack | None:
-        """The stack of mlp()'s layers, or None where the loop does not apply (another activation, no hidden
-        layer, or hidden layers of unequal widths)."""
-        (w0, b0), *hidden, last = layers
-        if activation is not tanh or not hidden or len({w.shape for w, _ in hidden}) != 1:
+        """The stack of mlp()'s layers, or None where the loop does not apply: another activation, no hidden
+        layer, hidden layers not all (W, W), shapes that do not chain, or arrays not all float32 or all
+        float64 (the loop reads without bounds checks, so every shape is checked here)."""
+        (w0, b0), *hidden, (wl, bl) = layers
+        arrays = [w0, b0, wl, bl, *(a for layer in hidden for a in layer)]
+        if activation is not tanh or not hidden or {a.dtype.char for a in arrays} not in ({"f"}, {"d"}):
             return None
-        if w0.shape[1] != hidden[0][0].shape[0]:
+        width = w0.shape[1]
+        shapes_chain = (
+            b0.shape == (width,)
+            and all(w.shape == (width, width) and b.shape == (width,) for w, b in hidden)
+            and wl.shape[0] == width
+            and bl.shape == (wl.shape[1],)
+        )
+        if not shapes_chain:
             return None
         stacked = (np.stack([w for w, _ in hidden]), np.stack([b for _, b in hidden]))
-        return cls((w0, b0), stacked, last)
+        return cls((w0, b0), stacked, (wl, bl))
 
     def run(self, x: np.ndarray) -> np.ndarray:
         """(N, F) rows in the layers' dtype -> (N, out) float64."""
+        if x.ndim != 2 or x.shape[1] != self.first[0].shape[0] or x.dtype != self.first[0].dtype:
+            raise ValueError(
+                f"expected (N, {self.first[0].shape[0]}) {self.first[0].dtype} rows, got {x.dtype} {x.shape}"
+            )
         out = np.empty((len(x), self.last[0].shape[1]))
         _tanh_mlp_rows(np.ascontiguousarray(x), *self.first, *self.hidden, *self.last, out)
         return out
@@ -193,8 +206,8 @@ class Stack:
 
 @compiled
 def _tanh_mlp_rows(x, w0, b0, wh, bh, wl, bl, out):
-    """mlp() with tanh, row by row, in the layers' dtype. Each layer sums input by input over whole rows of
-    its weights (contiguous, so that the inner loop runs in SIMD lanes); tanh as 1 - 2 / (exp(2x) + 1)."""
+    """mlp() with tanh, row by row. Each layer sums input by input over whole rows of its weights (contiguous,
+    so that the inner loop runs in SIMD lanes); tanh as 1 - 2 / (exp(2x) + 1), in float64."""
     width = w0.shape[1]
     a = np.empty(width, w0.dtype)
     h = np.empty(width, w0.dtype)

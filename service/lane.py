@@ -18,6 +18,7 @@ only the framework's middleware writes. The setting `lane` turns it off.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Iterator
 from typing import Any
 
@@ -31,41 +32,62 @@ from efiln.service.metrics import MetricsMiddleware
 class LaneApp(FastAPI):
     """FastAPI with the lane in front: `open_lane()` after the routes are included."""
 
-    lanes: dict[tuple[str, str], Any] = {}  # none until open_lane
+    lanes: dict[tuple[str, str], PlainRoute] = {}  # none until open_lane
     _lane: MetricsMiddleware
 
     def open_lane(self) -> None:
-        """Every PlainRoute with a fixed path and no dependencies (its router's included), by (path, method)."""
-        self.lanes = {
-            (route.path, method): route
-            for route in served_routes(self.router.routes)
-            if isinstance(getattr(route, "original_route", route), PlainRoute)
-            and not route.param_convertors
-            and not getattr(route, "dependencies", None)
-            for method in route.methods
-        }
+        """The routes the lane serves as the framework would, by (path, method): PlainRoutes with a fixed
+        path, an async endpoint, no dependencies and no body limit of their own, that the router would match
+        first. None at all unless the app's middleware is the metrics' alone (CORS's is not), its exception
+        handlers are async and keyed by class, with a last resort for Exception, and debug is off."""
+        self.lanes = {}
+        handlers = self.exception_handlers
+        plain_app = (
+            not self.debug
+            and [m.cls for m in self.user_middleware] == [MetricsMiddleware]
+            and Exception in handlers
+            and all(isinstance(key, type) and inspect.iscoroutinefunction(h) for key, h in handlers.items())
+        )
+        routes = list(served_routes(self.router.routes)) if plain_app else []
+        for route in routes:
+            original = getattr(route, "original_route", route)
+            if not (
+                isinstance(original, PlainRoute)
+                and inspect.iscoroutinefunction(original.endpoint)
+                and not route.param_convertors
+                and not getattr(route, "dependencies", None)
+                and getattr(route, "max_body_size", None) is None
+            ):
+                continue
+            for method in route.methods:
+                if _first_match(routes, route.path, method) is route:
+                    self.lanes[(route.path, method)] = original
         self._lane = MetricsMiddleware(self._endpoint)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         route = self.lanes.get((scope["path"], scope["method"])) if scope["type"] == "http" else None
-        if route is None or scope.get("root_path"):
+        if route is None or scope.get("root_path") or self.root_path:
             return await super().__call__(scope, receive, send)
         scope["app"], scope["router"], scope["route"] = self, self.router, route
+        scope["endpoint"], scope["path_params"] = route.endpoint, {}
         await self._lane(scope, receive, send)
 
     async def _endpoint(self, scope: Scope, receive: Receive, send: Send) -> None:
         request = Request(scope, receive, send)
+        last_resort: Any = self.exception_handlers[Exception]  # errors.py's (open_lane checked it is async)
         try:
-            response = await scope["route"].endpoint(request)  # a PlainRoute's endpoint answers itself
+            response = await scope["endpoint"](request)  # a PlainRoute's endpoint answers itself
         except Exception as exc:
             handler = self._handler(exc)
-            if handler is not None:
-                response = await handler(request, exc)
-            else:  # a fault: answered by the app's last resort, then raised for the server, as Starlette does
-                last_resort: Any = self.exception_handlers[Exception]  # errors.py's: async, as all of them
+            if handler is None:  # a fault: answered by the last resort, then raised for the server, as Starlette
                 await (await last_resort(request, exc))(scope, receive, send)
                 raise
-        await response(scope, receive, send)
+            response = await handler(request, exc)
+        try:
+            await response(scope, receive, send)
+        except Exception as exc:  # the answer had begun or the client had gone: logged, and raised, as Starlette
+            await last_resort(request, exc)
+            raise
 
     def _handler(self, exc: Exception):
         """The app's handler for `exc` below the last resort, as Starlette's ExceptionMiddleware looks it up:
@@ -76,6 +98,16 @@ class LaneApp(FastAPI):
             if cls in self.exception_handlers:
                 return self.exception_handlers[cls]
         return None
+
+
+def _first_match(routes: list, path: str, method: str):
+    """The first route whose path matches `path` and that takes `method` (or any method, as a mount does):
+    the one Starlette's router would hand the request to."""
+    for route in routes:
+        regex, methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
+        if regex is not None and regex.match(path) and (methods is None or method in methods):
+            return route
+    return None
 
 
 def served_routes(routes) -> Iterator:

@@ -54,6 +54,6 @@ def create_app(settings: Settings | None = None) -> LaneApp:
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC), name="static")
     schemas.bound_batches(app, settings.max_rows, settings.has_sites)
-    if settings.lane and not settings.cors_origins:  # CORS headers are the framework's middleware's to write
+    if settings.lane:  # off by itself where other middleware (CORS's) must see every request
         app.open_lane()
     return app

@@ -216,5 +216,12 @@ def test_the_stacked_loop_is_for_tanh_networks_with_equal_hidden_layers():
     assert Stack.of(random_layers([3, 8, 8, 3], np.float32), ACTIVATIONS["silu"]) is None
     assert Stack.of(random_layers([3, 8, 6, 6, 3], np.float32), tanh) is None
     assert Stack.of(random_layers([3, 8, 3], np.float32), tanh) is None  # no hidden layer
+    assert Stack.of(random_layers([3, 8, 6, 3], np.float32), tanh) is None  # a hidden layer not (W, W)
+    assert Stack.of(random_layers([3, 8, 8, 3], np.float16), tanh) is None  # a dtype the loop has no code for
+    mixed = random_layers([3, 8, 8, 3], np.float32)
+    mixed[1] = (mixed[1][0].astype(np.float64), mixed[1][1])
+    assert Stack.of(mixed, tanh) is None
+    with pytest.raises(ValueError, match=r"expected \(N, 3\) float32 rows"):
+        Stack.of(random_layers([3, 8, 8, 3], np.float32), tanh).run(np.zeros((2, 4), np.float32))
     stack = Stack.of(random_layers([3, 8, 8, 8, 3], np.float32), tanh)
     assert stack.hidden[0].shape == (2, 8, 8) and stack.hidden[1].shape == (2, 8)

@@ -4,7 +4,9 @@ import httpx
 import numpy as np
 import orjson
 import pytest
+from fastapi import APIRouter
 from prometheus_client.parser import text_string_to_metric_families
+from starlette.middleware.gzip import GZipMiddleware
 
 from efiln import physics
 from efiln.service.main import create_app
@@ -35,14 +37,38 @@ def test_the_lane_holds_fixed_path_plain_routes_only(models_dir):
     assert create_app(Settings(models_dir=models_dir, cors_origins=["http://x"])).lanes == {}
 
 
+def test_the_lane_stays_closed_where_the_framework_would_answer_otherwise(models_dir):
+    """Middleware it would skip, a route matched before it, a handler it would run otherwise."""
+    app = create_app(Settings(models_dir=models_dir))
+    app.add_middleware(GZipMiddleware)
+    app.open_lane()
+    assert app.lanes == {}
+
+    app = create_app(Settings(models_dir=models_dir))
+    shadow = APIRouter()
+
+    @shadow.post("/v1/{anything}")
+    async def anything(anything: str):
+        return {}
+
+    app.router.routes.insert(0, *shadow.routes)
+    app.open_lane()
+    assert app.lanes == {}
+
+    app = create_app(Settings(models_dir=models_dir))
+    app.add_exception_handler(418, lambda request, exc: None)
+    app.open_lane()
+    assert app.lanes == {}
+
+
 async def test_each_answer_is_the_frameworks(make_client):
     lane, framework = await make_client(), await make_client(lane=False)
     for body in BODIES:
         content = body if isinstance(body, bytes) else orjson.dumps(body)
         a, b = [await c.post("/v1/localize", content=content) for c in (lane, framework)]
         assert (a.status_code, a.content) == (b.status_code, b.content), body
-        assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
-        assert a.headers["content-length"] == b.headers["content-length"]
+        assert a.headers.multi_items() == b.headers.multi_items()
+        assert a.headers["content-type"] == "application/json"
 
 
 def localize_counts(metrics: str) -> dict:
@@ -75,18 +101,25 @@ async def test_lane_requests_bypass_the_middleware_stack_and_are_counted(make_cl
         assert after[key] - before.get(key, 0) == 1
 
 
-async def test_an_unexpected_fault_is_the_same_logged_500(models_dir, tmp_path, monkeypatch):
-    answers = []
+async def test_an_unexpected_fault_is_the_same_logged_500_raised_for_the_server(models_dir, tmp_path, caplog):
     for lane in (True, False):
         app = create_app(Settings(models_dir=models_dir, database_url=f"sqlite:///{tmp_path}/s.db", lane=lane))
+        assert bool(app.lanes) == lane
         async with app.router.lifespan_context(app):
-            monkeypatch.setattr(app.state.registry, "resolve", broken)
-            transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)  # the framework re-raises
-            async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
-                answers.append(await client.post("/v1/localize", json={"fields": FIELDS}))
-    assert [a.status_code for a in answers] == [500, 500]
-    assert answers[0].json() == answers[1].json() == {"detail": "internal error; it has been logged"}
+            app.state.registry = Broken()
+            caplog.clear()
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as client:
+                with pytest.raises(RuntimeError, match="a fault of ours"):  # the server sees it, as Starlette raises
+                    await client.post("/v1/localize", json={"fields": FIELDS})
+            async with httpx.AsyncClient(
+                transport=httpx.ASGITransport(app=app, raise_app_exceptions=False), base_url="http://test"
+            ) as client:
+                answer = await client.post("/v1/localize", json={"fields": FIELDS})
+            assert answer.status_code == 500 and answer.json() == {"detail": "internal error; it has been logged"}
+            logged = [r for r in caplog.records if r.getMessage().startswith("unexpected error on POST /v1/localize")]
+            assert len(logged) == 2  # once a request
 
 
-def broken(selector):
-    raise RuntimeError("a fault of ours")
+class Broken:
+    def resolve(self, selector):
+        raise RuntimeError("a fault of ours")
