@@ -7,6 +7,7 @@ scope["efiln.model"]; the middleware reads it when the answer is sent.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from prometheus_client import Counter, Gauge, Histogram
 
@@ -50,6 +51,7 @@ class MetricsMiddleware:
         # Each label set's children, found once: labels() validates and locks on every call, a share of a
         # small request's time. As many entries as the metrics have series.
         self._children: dict[tuple, tuple] = {}
+        self._rows: dict[tuple, Any] = {}  # the rows counter's children, made on a route's first rows
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -73,7 +75,8 @@ class MetricsMiddleware:
             latency.observe(time.perf_counter() - start)
             rows = scope.get("efiln.rows")
             if rows:
-                ROWS.labels(route, key[3]).inc(rows)
+                counted = (route, key[3])
+                (self._rows.get(counted) or self._rows.setdefault(counted, ROWS.labels(*counted))).inc(rows)
 
 
 def _children(route: str, method: str, status: int, model: str) -> tuple:

@@ -16,7 +16,6 @@ bodies parsing at once do not fight over the GIL with each other's solvers.
 from __future__ import annotations
 
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -60,13 +59,21 @@ def is_large(raw: bytes, request: Request) -> bool:
     return len(raw) > request.app.state.settings.inline_bytes
 
 
-@contextmanager
-def refused(key: str, status: int):
-    """The solver's ReadingsError as an answer `status`; any other fault stays a logged 500."""
-    try:
-        yield
-    except ReadingsError as exc:
-        raise ApiError(status, f"{key!r} {exc}") from None
+class refused:
+    """The solver's ReadingsError as an answer `status`; any other fault stays a logged 500. A class, not
+    @contextmanager, whose generator costs a share of a small request's time."""
+
+    __slots__ = ("key", "status")
+
+    def __init__(self, key: str, status: int) -> None:
+        self.key, self.status = key, status
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, kind, exc, traceback) -> None:
+        if kind is not None and issubclass(kind, ReadingsError):
+            raise ApiError(self.status, f"{self.key!r} {exc}") from None
 
 
 def require_answers(fixes: Fixes, status: int, row: Callable[[int], str]) -> None:

@@ -17,6 +17,7 @@ import logging
 import os
 import tempfile
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +60,7 @@ class Served:
     def version(self) -> int:
         return self.bundle.version
 
-    @property
+    @cached_property  # read by every request (a small request's metrics label, its fixes)
     def model(self) -> str:
         """name@version: what a fix, a metric and a selector call this bundle."""
         return f"{self.name}@{self.version}"
