@@ -50,7 +50,10 @@ class Batcher:
         self._pending.setdefault(key, (localizer, []))[1].append(waiting)
         if not self._scheduled:
             self._scheduled = True
-            loop.call_later(self.window, self._flush)
+            if self.window > 0:
+                loop.call_later(self.window, self._flush)
+            else:  # the next turn, as call_later(0) would run it, without a timer's heap
+                loop.call_soon(self._flush)
         return await waiting.future
 
     def _flush(self) -> None:

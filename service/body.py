@@ -7,6 +7,7 @@ document still describes every body: see the package schemas.
 from __future__ import annotations
 
 import inspect
+import math
 from itertools import chain
 
 import numpy as np
@@ -17,6 +18,7 @@ from fastapi.routing import APIRoute
 from efiln.solver import first_false
 
 NUMBER_TYPES = {int, float}
+SMALL_VALUES = 24  # up to this many numbers (8 readings) a body's finiteness is checked in Python
 
 
 class ApiError(Exception):
@@ -165,6 +167,8 @@ def _as_vectors(value: list, key: str) -> np.ndarray:
         array = np.array(flat, dtype=np.float64).reshape(-1, 3)
     except OverflowError:
         raise ApiError(422, f"{key!r} holds an integer beyond float64") from None
+    if len(flat) <= SMALL_VALUES and all(map(math.isfinite, flat)):  # cheaper than numpy's two calls there
+        return array
     first = first_false(np.isfinite(array))
     if first is not None:
         raise ApiError(422, f"{key!r} row {first // 3} is not finite")

@@ -38,7 +38,8 @@ _CLEAN_CODES = np.array([INVALIDATING_FLAGS.isdisjoint(flags) for flags in FLAG_
 
 def valid_codes(in_domain: np.ndarray, codes: np.ndarray, std: np.ndarray, max_std: float) -> np.ndarray:
     """valid() for rows whose flags are given as codes (N,) int, std (N, 3) in m."""
-    return in_domain & _CLEAN_CODES[codes] & (std <= max_std).all(axis=1)
+    # logical_and.reduce, not .all(): the same in C, without ndarray.all's Python wrapper
+    return in_domain & _CLEAN_CODES[codes] & np.logical_and.reduce(std <= max_std, axis=1)
 
 
 # The path an answer took (Fixes.posterior):

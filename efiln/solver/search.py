@@ -67,9 +67,10 @@ class RootSearch:
         p, converged, e, jac = levenberg_marquardt(self.layout, m, start, self.max_step)
         unfinished = np.empty(m.shape[1], dtype=bool)
         _unfinished(m, p, e, converged, *self._retry_faces, unfinished)
-        retry = np.flatnonzero(unfinished)
-        if retry.size == 0:
+        # argmax: the first row to retry, 0 where there is none (one call, where flatnonzero takes several)
+        if unfinished.size == 0 or not unfinished[unfinished.argmax()]:
             return p, converged, e, jac
+        retry = np.flatnonzero(unfinished)
         starts = np.concatenate([p[:, retry, None], np.repeat(self.restarts[:, None, :], retry.size, axis=1)], axis=2)
         k = starts.shape[2]
         reps = np.repeat(m[:, retry], k, axis=1)

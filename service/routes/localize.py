@@ -33,7 +33,8 @@ async def localize(request: Request):
         refine = body.optional_bool(payload, "refine", True)
         noise = body.optional_noise(payload, settings.default_noise)
         served = resolve_model(request, body.optional_model(payload))
-        z, z_std = body.depth_aiding(payload, len(fields), settings.site_for(served.name))
+        site = settings.site_for(served.name)
+        z, z_std = body.depth_aiding(payload, len(fields), site)
         floor = body.optional_floor(payload)
         stated = attitude_input.request_attitude(payload, len(fields))
         attitude = attitude_input.attitude_for(settings, served.name, stated)
@@ -41,13 +42,22 @@ async def localize(request: Request):
             payload.get("source_scale"), "source_scale", len(fields), settings.source_scale_for(served.name)
         )
         return pipeline.Job(
-            served, fields, refine, noise, noise_floor=floor, z=z, z_std=z_std, attitude=attitude, source_scale=scale
+            served,
+            fields,
+            refine,
+            noise,
+            {"site": site},
+            noise_floor=floor,
+            z=z,
+            z_std=z_std,
+            attitude=attitude,
+            source_scale=scale,
         )
 
     def encode(job: pipeline.Job, fixes: Fixes) -> Response:
         content = {"model": pipeline.model_ref(job.served), **pipeline.outputs(fixes)}
         content["posterior_path"] = fixes.posterior  # how each answer was made (efiln.solver.POSTERIOR_PATHS)
-        site = settings.site_for(job.served.name)
+        site = job.extra["site"]  # the served bundle's, found in decode
         if site is not None:
             content["geo"] = site.to_geodetic(fixes.positions)
         return answer(content)
