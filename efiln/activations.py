@@ -63,9 +63,14 @@ def rational_tanh(x: np.ndarray) -> np.ndarray:
     dtypes and 0-d: np.tanh."""
     if x.ndim == 0 or x.dtype != np.float32:
         return np.tanh(x)
+    return _elementwise(_rational_tanh_into, x)
+
+
+def _elementwise(loop, x: np.ndarray) -> np.ndarray:
+    """loop(x, out) over x's elements, flat, in C order; out shaped as x."""
     x = np.ascontiguousarray(x)
     out = np.empty_like(x)
-    _rational_tanh_into(x.reshape(-1), out.reshape(-1))
+    loop(x.reshape(-1), out.reshape(-1))
     return out
 
 
@@ -102,14 +107,12 @@ def exp_tanh(x: np.ndarray) -> np.ndarray:
     float32 and float64 arrays; anything else goes to np.tanh."""
     if x.ndim == 0 or x.dtype.char not in "fd":
         return np.tanh(x)
-    x = np.ascontiguousarray(x)
-    out = np.empty_like(x)
-    _exp_tanh_into(x.reshape(-1), out.reshape(-1))
-    return out
+    return _elementwise(exp_tanh_into, x)
 
 
 @compiled
-def _exp_tanh_into(x, out):
+def exp_tanh_into(x, out):
+    """out = tanh(x) by the exp form, 1-D arrays; also the stacked network's activation (efiln.network)."""
     for i in range(x.shape[0]):
         v = x[i]
         if v > 20.0:  # written as tests, not min/max, so that NaN stays NaN

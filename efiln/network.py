@@ -22,7 +22,7 @@ from functools import cached_property
 
 import numpy as np
 
-from efiln.activations import ACTIVATIONS, tanh
+from efiln.activations import ACTIVATIONS, exp_tanh_into, tanh
 from efiln.jit import inlined
 from efiln.physics import compiled, loop_input
 
@@ -213,10 +213,10 @@ def _tanh_mlp_rows(x, w0, b0, wh, bh, wl, bl, out):
     h = np.empty(width, w0.dtype)
     for n in range(x.shape[0]):
         _affine(x[n], w0, b0, h)
-        _tanh_into(h, a)
+        exp_tanh_into(h, a)
         for layer in range(wh.shape[0]):
             _affine(a, wh[layer], bh[layer], h)
-            _tanh_into(h, a)
+            exp_tanh_into(h, a)
         _affine(a, wl, bl, out[n])
 
 
@@ -229,17 +229,6 @@ def _affine(v, w, b, out):
         vi = v[i]
         for j in range(out.shape[0]):
             out[j] += vi * w[i, j]
-
-
-@inlined
-def _tanh_into(x, out):
-    for i in range(x.shape[0]):
-        v = x[i]
-        if v > 20.0:  # as activations._exp_tanh_into
-            v = 20.0
-        elif v < -20.0:
-            v = -20.0
-        out[i] = 1.0 - 2.0 / (np.exp(2.0 * v) + 1.0)
 
 
 class Predictor:

@@ -22,7 +22,7 @@ from efiln.tracking import compiled
 from efiln.service.registry import Registry
 Registry.scan(sys.argv[1], "efiln").warm(tuple(sys.argv[2:]))
 networks = [len(network._tanh_mlp_rows.signatures) == 2, bool(activations._rational_tanh_into.signatures)]
-networks.append("d" in activations.SIMD_TANH or bool(activations._exp_tanh_into.signatures))
+networks.append("d" in activations.SIMD_TANH or bool(activations.exp_tanh_into.signatures))
 print(json.dumps({
     "solver": bool(answers._root_answers.signatures) and all(networks),
     "tracking": bool(compiled.imm_run.signatures),
