@@ -15,13 +15,12 @@
 from __future__ import annotations
 
 import argparse
-import statistics
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from bench.timing import interleaved
+from bench.timing import interleaved, per_call, repeated
 from efiln import network, physics
 from efiln.bundle import find_bundles, load_bundle
 from efiln.solver import Localizer
@@ -29,16 +28,8 @@ from efiln.solver import Localizer
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def repeated(function, calls: int):
-    def run() -> None:
-        for _ in range(calls):
-            function()
-
-    return run
-
-
 def microseconds(seconds: list[float], calls: int) -> float:
-    return statistics.median(seconds) / calls * 1e6
+    return per_call(seconds, calls) * 1e6
 
 
 def networks(located: Localizer, fields: np.ndarray, repeats: int) -> None:

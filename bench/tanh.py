@@ -15,14 +15,13 @@
 from __future__ import annotations
 
 import argparse
-import statistics
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from bench.timing import interleaved
+from bench.timing import interleaved, per_call, repeated
 from efiln import activations, physics
 from efiln.bundle import find_bundles, load_bundle
 from efiln.solver import Localizer
@@ -30,21 +29,14 @@ from efiln.solver import Localizer
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def per_call(seconds: list[float], calls: int) -> float:
-    return statistics.median(seconds) / calls
+def served_by(simd: frozenset[str], run: Callable[[], None]) -> Callable[[], None]:
+    """`run` with np.tanh serving the dtypes `simd` (tanh() reads SIMD_TANH at each call)."""
 
+    def with_simd() -> None:
+        activations.SIMD_TANH = simd
+        run()
 
-def repeated(function: Callable[[], object], calls: int, simd: frozenset[str] | None = None) -> Callable[[], None]:
-    """`function` called `calls` times; with `simd`, served by np.tanh for those dtypes (tanh() reads
-    SIMD_TANH at each call)."""
-
-    def run() -> None:
-        if simd is not None:
-            activations.SIMD_TANH = simd
-        for _ in range(calls):
-            function()
-
-    return run
+    return with_simd
 
 
 def alone(repeats: int) -> None:
@@ -75,7 +67,10 @@ def localizer(path: Path, repeats: int) -> None:
             fields = physics.add_noise(physics.field(bundle.layout, bundle.domain.sample(batch, rng)), 0.05, rng)
             calls = max(1, 2_000 // batch)
             call = partial(located.localize, fields, refine=True, noise=0.05)
-            cases = {"np": repeated(call, calls, served | {"d"}), "exp": repeated(call, calls, served - {"d"})}
+            cases = {
+                "np": served_by(served | {"d"}, repeated(call, calls)),
+                "exp": served_by(served - {"d"}, repeated(call, calls)),
+            }
             seconds = interleaved(cases, repeats)
             a, b = (per_call(seconds[k], calls) * 1e3 for k in ("np", "exp"))
             print(f"   batch {batch:6d}: np.tanh {a:9.3f}   exp form {b:9.3f}   np / exp {a / b:5.2f}")

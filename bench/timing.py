@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import statistics
 import time
 from collections.abc import Callable
 
@@ -18,3 +19,18 @@ def interleaved(cases: dict[str, Callable[[], object]], repeats: int) -> dict[st
             run()
             seconds[name].append(time.perf_counter() - start)
     return seconds
+
+
+def repeated(function: Callable[[], object], calls: int) -> Callable[[], None]:
+    """`function` called `calls` times: one case of `interleaved` for a call too short to time alone."""
+
+    def run() -> None:
+        for _ in range(calls):
+            function()
+
+    return run
+
+
+def per_call(seconds: list[float], calls: int) -> float:
+    """Seconds a call: the median of a `repeated` case's rounds over its calls."""
+    return statistics.median(seconds) / calls
