@@ -12,8 +12,9 @@ the same metrics middleware and the same exception handlers (errors.py) as
 the full path: the answers, status codes, headers and metrics are the same
 (tests/service/test_lane.py sends each request both ways). Anything else (a
 path with parameters, another method, a mounted root path) takes the full
-path, and so does every request while CORS is configured, whose headers
-only the framework's middleware writes. The setting `lane` turns it off.
+path, and so does every request of an app whose middleware or handlers the
+lane would not run as the framework does (`open_lane` says which: CORS's
+middleware, for one). The setting `lane` turns it off.
 """
 
 from __future__ import annotations
