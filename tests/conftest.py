@@ -7,6 +7,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+# The suite's processes keep bytecode caches even where the shell says not to (PYTHONDONTWRITEBYTECODE): the
+# xdist workers and every server and CLI the tests start would otherwise compile each module from source,
+# and pytest rewrite its plugins' asserts anew, in every process. Read here, in the controller, before the
+# workers start (they and the tests' subprocesses inherit this environment).
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 
 @pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: its controller, just before the workers start

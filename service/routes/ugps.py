@@ -168,7 +168,7 @@ async def put_depth(target: Target, payload: ExternalDepth, store: StoreDep, set
     return vendor(OperationJSON, {"success": True})
 
 
-@router.put("/v1/external/orientation", response_model=Operation, response_class=OperationJSON, responses=READ_ERRORS)
+@router.put("/v1/external/orientation", response_model=Operation, response_class=OperationJSON, responses=PUT_ERRORS)
 async def put_orientation(target: Target, payload: ExternalOrientation, store: StoreDep, settings: SettingsDep):
     """The vehicle's heading, stored as an aiding attitude at the time it arrived (roll and pitch 0 with
     EFILN_UGPS_LEVEL_STD_DEG as their std); -1 (no heading) stores nothing."""

@@ -13,6 +13,9 @@ The first test's run and the last test's run differ in their checks only: with
 of them, compared request by request in their HAR reports), so the last test's
 run, which has every check but one, holds the first test's four checks too. It
 runs once, for both (`every_check`); where it fails, the first test runs its own.
+The two positive-mode tests share one run likewise (`positive`): its four checks
+are chosen in schemathesis-positive.toml, the positive-data one left off the
+physics there, and where it fails, each test runs its own.
 """
 
 import os
@@ -31,11 +34,12 @@ pytestmark = pytest.mark.xdist_group("fuzz")
 EXAMPLES = os.environ.get("EFILN_FUZZ_EXAMPLES", "30")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
 CONFIG = Path(__file__).with_name("schemathesis.toml")
+POSITIVE_CONFIG = Path(__file__).with_name("schemathesis-positive.toml")  # the shared positive run's checks
 PHYSICS = "(localize|forward|fixes|infer)$"  # the operations that take readings or positions
 EVERY_CHECK = ["--checks", "all", "--exclude-checks", "positive_data_acceptance"]
 
 
-def schemathesis(models, tmp_path, *options: str) -> subprocess.CompletedProcess:
+def schemathesis(models, tmp_path, *options: str, config: Path = CONFIG) -> subprocess.CompletedProcess:
     """The schemathesis CLI against a real server on its own copy of the models
     (the fuzzer pins defaults with the admin key); its cache lands in tmp_path."""
     cli = shutil.which("schemathesis") or str(Path(sys.executable).parent / "schemathesis")
@@ -44,7 +48,7 @@ def schemathesis(models, tmp_path, *options: str) -> subprocess.CompletedProcess
         command = [
             cli,
             "--config-file",
-            str(CONFIG),
+            str(config),
             "run",
             f"{url}/openapi.json",
             *options,
@@ -64,6 +68,17 @@ def every_check(models_dir, tmp_path_factory) -> subprocess.CompletedProcess:
     return schemathesis(root / "models", root, *EVERY_CHECK, "--report-dir", str(root / "report"))
 
 
+@pytest.fixture(scope="module")
+def positive(models_dir, tmp_path_factory) -> subprocess.CompletedProcess:
+    """The positive-mode run of the two tests that send schema-valid requests only, once for the module:
+    the not-a-server-error, status code and content type checks on every operation, and the positive-data
+    check on every operation but the physics (schemathesis-positive.toml)."""
+    assert f'"{PHYSICS}"' in POSITIVE_CONFIG.read_text(), "the config leaves the physics operations as PHYSICS names"
+    root = tmp_path_factory.mktemp("fuzz-positive")
+    shutil.copytree(models_dir, root / "models")
+    return schemathesis(root / "models", root, "--mode", "positive", config=POSITIVE_CONFIG)
+
+
 def test_no_5xx_and_every_answer_matches_the_schema(every_check, own_models, tmp_path):
     run = every_check  # the same requests, checked by these four checks among the others
     if run.returncode != 0:  # a check of the others failed there: this test's own run says whether its four hold
@@ -72,22 +87,26 @@ def test_no_5xx_and_every_answer_matches_the_schema(every_check, own_models, tmp
     assert "operations" in run.stdout.lower() or "api operations" in run.stdout.lower(), run.stdout[-2000:]
 
 
-def test_schema_valid_requests_are_never_answered_5xx(own_models, tmp_path):
+def test_schema_valid_requests_are_never_answered_5xx(positive, own_models, tmp_path):
     """Positive mode only: every request the document calls valid; none may be a server error."""
-    checks = "not_a_server_error,status_code_conformance,content_type_conformance"
-    run = schemathesis(own_models, tmp_path, "--mode", "positive", "--checks", checks)
+    run = positive  # these three checks, and the positive-data one off the physics
+    if run.returncode != 0:  # which check failed there: this test's own run says whether its three hold
+        checks = "not_a_server_error,status_code_conformance,content_type_conformance"
+        run = schemathesis(own_models, tmp_path, "--mode", "positive", "--checks", checks)
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
 
 
-def test_schema_valid_requests_are_accepted(own_models, tmp_path):
+def test_schema_valid_requests_are_accepted(positive, own_models, tmp_path):
     """Positive mode, and every schema-valid request answered 2xx (or 404 for names that do not exist).
 
     Left out: the four operations that take readings or positions, where the
     physics refuses what JSON Schema cannot state (a zero field, a point on an
     electrode, a v2 data count that does not match its shape; docs/http-api.md).
     """
-    options = ["--mode", "positive", "--checks", "positive_data_acceptance", "--exclude-path-regex", PHYSICS]
-    run = schemathesis(own_models, tmp_path, *options)
+    run = positive  # the positive-data check off the physics, beside three others
+    if run.returncode != 0:  # which check failed there: this test's own run says whether its check holds
+        options = ["--mode", "positive", "--checks", "positive_data_acceptance", "--exclude-path-regex", PHYSICS]
+        run = schemathesis(own_models, tmp_path, *options)
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     assert " passed" in run.stdout, run.stdout[-2000:]
 

@@ -193,6 +193,20 @@ def test_bad_input_is_a_422_and_changes_nothing(server, path, body):
     assert aiding(http, url, "rov-2") == before
 
 
+@pytest.mark.parametrize("path", ["depth", "orientation"])
+def test_a_body_that_is_not_json_is_a_documented_400_and_changes_nothing(server, path):
+    """Bytes that are not UTF-8 (found by the fuzzer's stateful phase on the orientation PUT, whose
+    document listed no 400)."""
+    url, http = server
+    before = aiding(http, url, "rov-2")
+    body, json_type = b"r\xff4\xe0(\xce\xbd\xfd;", {"Content-Type": "application/json"}
+    r = http.put(f"{url}/ugps/rov-2/api/v1/external/{path}", content=body, headers=json_type)
+    assert r.status_code == 400 and r.json()["detail"], r.text
+    assert aiding(http, url, "rov-2") == before
+    documented = http.get(f"{url}/openapi.json").json()["paths"][f"/ugps/{{target_id}}/api/v1/external/{path}"]
+    assert "400" in documented["put"]["responses"]
+
+
 def test_a_current_fix_is_answered_in_the_acoustic_and_global_frames_then_goes_stale(server):
     url, http = server
     client = UgpsClient(http, f"{url}/ugps/rov-1")
