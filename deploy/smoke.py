@@ -33,6 +33,7 @@ SMOKE_KEEP=1 (leave the deployment up at the end).
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import shutil
@@ -117,6 +118,19 @@ class Deployment:
     def replicas(self) -> list[str]:
         return self.containers("api")
 
+    def running_ids(self) -> list[tuple[str, str]]:
+        """(id, name) of each running container of the project."""
+        out = sh("podman", "ps", "--filter", f"label=io.podman.compose.project={PROJECT}", "--format", "json")
+        return [(row["Id"], row["Names"][0]) for row in json.loads(out.stdout or "[]") if row["State"] == "running"]
+
+    def healthcheck_interval_s(self, container: str) -> float | None:
+        """The interval of the container's healthcheck (its image's or compose's), s; None: it has none."""
+        out = sh("podman", "inspect", "--format", "{{json .Config.Healthcheck}}", container, check_rc=False).stdout
+        check = json.loads(out.strip() or "null")
+        if not check or not check.get("Test") or check["Test"][0] == "NONE":
+            return None
+        return (check.get("Interval") or 30e9) / 1e9  # nanoseconds; 30 s is podman's and Docker's default
+
     def healthy(self, name: str) -> bool:
         """Runs the container's healthcheck once: podman ticks them from systemd timers, absent here."""
         return sh("podman", "healthcheck", "run", name, check_rc=False, quiet=True).returncode == 0
@@ -134,10 +148,26 @@ class Deployment:
 
 
 def ticker(dep: Deployment, stop: threading.Event) -> None:
-    """Keeps healthchecks ticking (no systemd timers here), so health states are current."""
-    while not stop.wait(3):
-        for name in dep.containers():
-            dep.healthy(name)
+    """Keeps healthchecks ticking as podman's systemd timers would (absent here), so health states are
+    current: each running container's own check (none: nginx's) every interval it states, the first one
+    interval after it started. Not every check every few seconds: a replica's check is a Python process
+    in its container, which run while the replicas start would slow the start being timed."""
+    due: dict[str, float] = {}  # container id -> when its next check is due
+    every: dict[str, float | None] = {}  # container id -> its healthcheck's interval, s (None: no check)
+    running: list[tuple[str, str]] = []
+    listed = -math.inf
+    while not stop.wait(0.25):
+        now = time.monotonic()
+        if now - listed >= 1:  # a container started since is found within a second
+            running, listed = dep.running_ids(), now
+        for cid, name in running:
+            if cid not in every:
+                every[cid] = dep.healthcheck_interval_s(cid)
+                due[cid] = now + (every[cid] or 0)
+            interval = every[cid]
+            if interval is not None and now >= due[cid]:
+                dep.healthy(name)
+                due[cid] = time.monotonic() + interval
 
 
 def wait_ready(dep: Deployment, client: httpx.Client, replicas: int = 2, timeout: float = 300) -> float:
@@ -293,14 +323,22 @@ def alone_ready_s(timeout: float = 120) -> float:
         container.wait(timeout=60)
 
 
+def up_until_ready(dep: Deployment, client: httpx.Client) -> tuple[float, float]:
+    """`up -d`, then `wait_ready`: seconds from `up`'s return to /readyz 200, and from `up` itself (its
+    containers' creation included) to the same moment; the healthchecks waited for after it are not timed."""
+    t0 = time.monotonic()
+    dep.run("up", "-d", "--no-build")
+    up = time.monotonic() - t0
+    ready = wait_ready(dep, client)
+    return ready, up + ready
+
+
 def checks(dep: Deployment, client: httpx.Client) -> dict[str, float]:
     figures: dict[str, float] = {}
     figures["alone_ready_s"] = alone_ready_s()
     check(True, f"the serving image alone: /readyz 200 {figures['alone_ready_s']:.1f} s after `podman run`")
     t0 = time.monotonic()
-    dep.run("up", "-d", "--no-build")
-    figures["ready_s"] = wait_ready(dep, client)
-    figures["up_s"] = time.monotonic() - t0  # from `up` itself, its containers' creation included
+    figures["ready_s"], figures["up_s"] = up_until_ready(dep, client)
     check(True, f"/readyz 200 through :8000, store up, {len(dep.replicas())} replicas healthy")
 
     fields = physics.field(physics.paper_layout(), TRUTH).tolist()
@@ -385,12 +423,9 @@ def checks(dep: Deployment, client: httpx.Client) -> dict[str, float]:
     check(len(listed) >= 2 and all(listed.values()), f"after SIGHUP every replica lists the bundle ({listed})")
 
     dep.run("down")
-    t2 = time.monotonic()
-    dep.run("up", "-d", "--no-build")
-    figures["ready_again_s"] = wait_ready(dep, client)
+    figures["ready_again_s"], figures["up_again_s"] = up_until_ready(dep, client)
     r = client.get(BASE + track_path)
     check(r.status_code == 200 and r.json()["fixes"] == stored, "down then up keeps the tracks")
-    figures["up_again_s"] = time.monotonic() - t2
     figures["checks_s"] = time.monotonic() - t0
     return figures
 
