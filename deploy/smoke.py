@@ -105,23 +105,21 @@ class Deployment:
         prefix = ["--profile", profile] if profile else []
         return sh(*self.compose, *prefix, "-p", PROJECT, "-f", str(self.work / "docker-compose.yml"), *args, **kw)
 
-    def containers(self, service: str | None = None, running: bool = True) -> list[str]:
+    def listed(self, service: str | None = None, running: bool = True) -> list[dict]:
+        """`podman ps`'s rows of the project's containers (of `service`; only the running ones)."""
         out = sh("podman", "ps", "-a", "--filter", f"label=io.podman.compose.project={PROJECT}", "--format", "json")
-        rows = json.loads(out.stdout or "[]")
-        return sorted(
-            row["Names"][0]
-            for row in rows
+        return [
+            row
+            for row in json.loads(out.stdout or "[]")
             if (service is None or row["Labels"].get("com.docker.compose.service") == service)
             and (not running or row["State"] == "running")
-        )
+        ]
+
+    def containers(self, service: str | None = None, running: bool = True) -> list[str]:
+        return sorted(row["Names"][0] for row in self.listed(service, running))
 
     def replicas(self) -> list[str]:
         return self.containers("api")
-
-    def running_ids(self) -> list[tuple[str, str]]:
-        """(id, name) of each running container of the project."""
-        out = sh("podman", "ps", "--filter", f"label=io.podman.compose.project={PROJECT}", "--format", "json")
-        return [(row["Id"], row["Names"][0]) for row in json.loads(out.stdout or "[]") if row["State"] == "running"]
 
     def healthcheck_interval_s(self, container: str) -> float | None:
         """The interval of the container's healthcheck (its image's or compose's), s; None: it has none."""
@@ -155,11 +153,11 @@ def ticker(dep: Deployment, stop: threading.Event) -> None:
     due: dict[str, float] = {}  # container id -> when its next check is due
     every: dict[str, float | None] = {}  # container id -> its healthcheck's interval, s (None: no check)
     running: list[tuple[str, str]] = []
-    listed = -math.inf
+    last_listed = -math.inf
     while not stop.wait(0.25):
         now = time.monotonic()
-        if now - listed >= 1:  # a container started since is found within a second
-            running, listed = dep.running_ids(), now
+        if now - last_listed >= 1:  # a container started since is found within a second
+            running, last_listed = [(row["Id"], row["Names"][0]) for row in dep.listed()], now
         for cid, name in running:
             if cid not in every:
                 every[cid] = dep.healthcheck_interval_s(cid)
