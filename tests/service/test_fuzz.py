@@ -34,7 +34,7 @@ pytestmark = pytest.mark.xdist_group("fuzz")
 EXAMPLES = os.environ.get("EFILN_FUZZ_EXAMPLES", "30")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
 CONFIG = Path(__file__).with_name("schemathesis.toml")
-POSITIVE_CONFIG = Path(__file__).with_name("schemathesis-positive.toml")  # the shared positive run's checks
+POSITIVE_CHECKS = Path(__file__).with_name("schemathesis-positive.toml")  # the shared positive run's checks
 PHYSICS = "(localize|forward|fixes|infer)$"  # the operations that take readings or positions
 EVERY_CHECK = ["--checks", "all", "--exclude-checks", "positive_data_acceptance"]
 
@@ -73,10 +73,13 @@ def positive(models_dir, tmp_path_factory) -> subprocess.CompletedProcess:
     """The positive-mode run of the two tests that send schema-valid requests only, once for the module:
     the not-a-server-error, status code and content type checks on every operation, and the positive-data
     check on every operation but the physics (schemathesis-positive.toml)."""
-    assert f'"{PHYSICS}"' in POSITIVE_CONFIG.read_text(), "the config leaves the physics operations as PHYSICS names"
+    checks = POSITIVE_CHECKS.read_text()
+    assert f'"{PHYSICS}"' in checks, "the config leaves the physics operations as PHYSICS names"
     root = tmp_path_factory.mktemp("fuzz-positive")
     shutil.copytree(models_dir, root / "models")
-    return schemathesis(root / "models", root, "--mode", "positive", config=POSITIVE_CONFIG)
+    config = root / "schemathesis.toml"  # the module's operations, then the positive run's checks
+    config.write_text(CONFIG.read_text() + "\n" + checks)
+    return schemathesis(root / "models", root, "--mode", "positive", config=config)
 
 
 def test_no_5xx_and_every_answer_matches_the_schema(every_check, own_models, tmp_path):
