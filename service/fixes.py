@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from efiln.service.settings import Settings
-from efiln.solver import Fixes, valid
+from efiln.solver import valid
 
 
 @dataclass(slots=True)
@@ -98,25 +98,3 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
         for i, (lat, lon, depth) in zip(rows, geo.tolist(), strict=True):
             out[i]["geo"] = {"lat": lat, "lon": lon, "depth": depth}
     return out
-
-
-def raw_fixes(
-    times: list[float], fixes: Fixes, model: str, cov: np.ndarray, readings: np.ndarray, stated: np.ndarray
-) -> list[Fix]:
-    """The solver's batch as one raw Fix per reading, with each one's 3x3 covariance (N, 3, 3), reading (N, 3)
-    and stated noise and depth (N, 4)."""
-    return [
-        Fix("raw", t, p, s, r, d, f, model, None, None, 0, c, None, m, None, q)  # positional: cheaper than keywords
-        for t, p, s, r, d, f, c, m, q in zip(
-            times,
-            fixes.positions.tolist(),
-            fixes.std.tolist(),
-            fixes.residual.tolist(),
-            fixes.in_domain.tolist(),
-            fixes.flags,
-            cov.tolist(),
-            readings.tolist(),
-            stated.tolist(),
-            strict=True,
-        )
-    ]

@@ -32,7 +32,7 @@ from starlette.concurrency import run_in_threadpool
 from efiln.service import aiding, attitude_input, body, pipeline, tracks
 from efiln.service.admission import Turn
 from efiln.service.body import ApiError, answer
-from efiln.service.fixes import answers
+from efiln.service.fixtable import answers
 from efiln.service.metrics import REPLANS
 from efiln.service.registry import Served
 from efiln.service.settings import Settings, TrackSettings
@@ -187,7 +187,7 @@ async def record(
     commit's rows are built off the event loop. `turn`: the batch's admission, released once its commit is
     queued."""
     for _ in range(COMMIT_ATTEMPTS):
-        head = await step(store.head, batch.target_id, batch.raw[0].t, batch.raw[-1].t)
+        head = await step(store.head, batch.target_id, float(batch.t[0]), float(batch.t[-1]))
         triaged = tracks.triage(head, batch, track.reorder_s)
         since = None if triaged.rerun_from is None else await step(store.since, batch.target_id, triaged.rerun_from)
         plan = await step(tracks.plan, track, batch, triaged, since, bundle)
@@ -242,9 +242,8 @@ async def ingest(
         turn.release()  # the target's previous batch is committing: the next batch need not wait for it too
     async with one_at_a_time:
         plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline, turn)
-    written = plan.batch.raw + plan.batch.filtered
-    if written:  # this replica's streams of the target read now, not at their next poll
-        state.streams.committed(target_id, max(fix.seq for fix in written))
+    if plan.batch.raw or plan.batch.filtered:  # this replica's streams of the target read now, not at their next poll
+        state.streams.committed(target_id, plan.batch.last_seq)
     state.fit.observe_track(job.served, plan.innovations)
     request.scope["efiln.rows"] = len(batch.raw)
     return encode(plan.batch, job.repeats + plan.skipped, settings)

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from efiln.attitude import Attitude
-from efiln.service.fixes import Fix, raw_fixes
+from efiln.service.fixes import Fix
+from efiln.service.fixtable import FixTable
 from efiln.service.registry import Served
 from efiln.service.store import Batch, Head, Since, Store
 from efiln.solver import Fixes, Localizer
@@ -168,12 +169,12 @@ def nominal(
 
 @dataclass
 class Localized:
-    """One batch localized: its raw fixes in time order, one a time, and what they hold as arrays, row for
-    row (for the filter to take a batch that is all new in one go)."""
+    """One batch localized: its raw fixes in time order, one a time, as a table (fixtable.py), and what the
+    filter takes of them as arrays, row for row (a batch that is all new goes in one go)."""
 
     target_id: str
     served: Served
-    raw: list[Fix]
+    raw: FixTable
     order: list[int]  # each raw fix's item in the request (the request's own numbering)
     t: np.ndarray  # (n,)
     positions: np.ndarray  # (n, 3)
@@ -213,7 +214,10 @@ def localized(
         stated[attitude.stated, :2] = 0.0
     stated[:, 2] = np.nan if z is None else z
     stated[:, 3] = np.nan if depth_std is None else depth_std
-    raw = raw_fixes(t.tolist(), fixes, served.model, cov, stored, stated)
+    raw = FixTable(
+        "raw", served.model, t, fixes.positions, fixes.std, fixes.residual, fixes.in_domain, fixes.flags, cov,
+        reading=stored, stated=stated,
+    )  # fmt: skip
     level, floor, z_stated, z_std_stated = stated.T
     readings = Readings(served.localizer.layout, field, level, floor, z_stated, z_std_stated, served.localizer.floor)
     return Localized(target_id, served, raw, order, t, fixes.positions, cov, readings)
@@ -224,10 +228,11 @@ class Triage:
     """A batch's raw fixes against the target's stored track: `fresh` are to be stored (those behind the
     filter beyond the window flagged late), and `window` filtered by a rerun from before the first of them."""
 
-    fresh: list[Fix]
+    fresh: Sequence[Fix]
     duplicates: list[dict]  # readings whose time is already stored (a resent batch), skipped
     window: list[Fix]
     state: TrackState  # the filter's newest
+    all_new: bool = False  # fresh is the whole batch, every reading after the filter's newest
 
     @property
     def rerun_from(self) -> float | None:
@@ -240,6 +245,9 @@ def triage(head: Head, batch: Localized, reorder_s: float) -> Triage:
     the filter's newest state, within the window (refiltered) or beyond it (late)."""
     state = TrackState() if head.state is None else TrackState.from_bytes(head.state)
     newest = -math.inf if state.t is None else state.t
+    after = not len(batch.t) or batch.t[0] > newest
+    if after and (not head.taken or head.taken.isdisjoint(batch.t.tolist())):  # as a fleet posts: tables
+        return Triage(batch.raw, [], [], state, all_new=True)
     duplicates = [{"t": fix.t, "reason": "duplicate"} for fix in batch.raw if fix.t in head.taken]
     fresh, window = [], []
     for fix in batch.raw:
@@ -267,6 +275,8 @@ def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since |
     """The rows a batch writes onto the target's stored track, and the filter's state after them (since:
     the track from `triaged.rerun_from` on, where it has one). Raises Unanswerable for a new reading whose
     filtered residual is not finite."""
+    if triaged.all_new:
+        return _all_new(params, batch, triaged)
     fresh, state, replace_after = triaged.fresh, triaged.state, None
     if triaged.window:
         assert since is not None and since.after < triaged.window[0].t, "a rerun starts before its readings"
@@ -278,17 +288,11 @@ def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since |
         newest = -math.inf if state.t is None else state.t
         inputs = [fix for fix in fresh if fix.t > newest]
     track = TrackFilter(params, state)
-    if replace_after is None and len(inputs) == len(batch.raw):  # all of it new (as a fleet posts): its arrays
-        run = track.run(batch.t, batch.positions, batch.cov, batch.readings)
-        sensor, fields = batch.served.localizer.layout.sensor, batch.readings.fields  # the field, corrected
-        readings = fields if sensor.identity else sensor.measure(fields)  # as misfit takes them: as read
-        misses = batch.served.localizer.misfit(run.mean[:, :3], readings).tolist()
-    else:  # fix by fix: a rerun takes stored fixes, maybe of other bundles
-        run = track.run(
-            [f.t for f in inputs], [f.position for f in inputs], [f.cov for f in inputs],
-            [reading_of(f, bundle) for f in inputs],
-        )  # fmt: skip
-        misses = residuals(inputs, run.mean[:, :3].tolist(), bundle)
+    run = track.run(  # fix by fix: a rerun takes stored fixes, maybe of other bundles
+        [f.t for f in inputs], [f.position for f in inputs], [f.cov for f in inputs],
+        [reading_of(f, bundle) for f in inputs],
+    )  # fmt: skip
+    misses = residuals(inputs, run.mean[:, :3].tolist(), bundle)
     if not all(map(math.isfinite, misses)):  # found by fuzzing: a reading of ~1e-150 V/m
         item = {id(fix): i for fix, i in zip(batch.raw, batch.order, strict=True)}
         for fix, miss in zip(inputs, misses, strict=True):
@@ -301,6 +305,24 @@ def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since |
     innovations = run.nis[own & (run.nis_dof == 4)]
     batch_out = Batch(batch.target_id, fresh, filtered, track.state.to_bytes(), replace_after)
     return Plan(batch_out, triaged.duplicates, innovations)
+
+
+def _all_new(params: FilterParams, batch: Localized, triaged: Triage) -> Plan:
+    """`plan` of a batch that is all new: the filter fed the batch's arrays, its fixes kept as tables."""
+    track = TrackFilter(params, triaged.state)
+    run = track.run(batch.t, batch.positions, batch.cov, batch.readings)
+    sensor, fields = batch.served.localizer.layout.sensor, batch.readings.fields  # the field, corrected
+    misses = batch.served.localizer.misfit(run.mean[:, :3], fields if sensor.identity else sensor.measure(fields))
+    unanswerable = ~np.isfinite(misses)
+    if unanswerable.any():  # found by fuzzing: a reading of ~1e-150 V/m
+        raise Unanswerable(batch.order[int(np.argmax(unanswerable))], "residual in float64 at its filtered position")
+    sd, raw = run.std(), batch.raw
+    filtered = FixTable(
+        "filtered", raw.model, run.t, run.mean[:, :3], sd[:, :3], misses, raw.in_domain, run.named_flags(),
+        run.cov[:, :3, :3], run.mean[:, 3:], sd[:, 3:], run.mode_probability, state=run.packed,
+    )  # fmt: skip
+    out = Batch(batch.target_id, raw, filtered, track.state.to_bytes())
+    return Plan(out, triaged.duplicates, run.nis[run.nis_dof == 4])
 
 
 def _smoothed(filtered: Fix, e: Estimate) -> Fix:

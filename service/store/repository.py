@@ -23,7 +23,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import anyio
@@ -34,6 +34,7 @@ from sqlalchemy.exc import IntegrityError, ProgrammingError
 
 from efiln.service import migrate
 from efiln.service.fixes import Fix
+from efiln.service.fixtable import last, newest, number
 from efiln.service.store import aiding, rows
 from efiln.service.store.tables import UNAVAILABLE, StoreUnavailable, TargetMoved, UnknownTarget, fixes, targets
 from efiln.service.store.writer import GroupCommit
@@ -68,10 +69,11 @@ class Batch:
     t are deleted first (-inf: all of them; None: none)."""
 
     target_id: str
-    raw: list[Fix]
-    filtered: list[Fix]
+    raw: Sequence[Fix]  # a list, or a FixTable (an all-new batch's)
+    filtered: Sequence[Fix]
     state: bytes
     replace_after: float | None = None
+    last_seq: int = 0  # once committed: the seq of its newest fix (the target's last_seq)
 
 
 def _sqlite_pragmas(engine: Engine) -> None:
@@ -231,19 +233,17 @@ class Store:
     def _prepare(self, batch: Batch, expected: int):
         """The commit's statements, with its fixes' sequence numbers from `expected` on; as work for a
         connection in a write transaction."""
-        written = batch.raw + batch.filtered
-        for seq, fix in enumerate(written, start=expected + 1):
-            fix.seq = seq
-        inserts = self.sql.inserts(batch.target_id, written, time.time())
-        newest_raw = max(batch.raw, key=lambda f: f.t, default=None)
+        batch.last_seq = number(batch.filtered, number(batch.raw, expected + 1)) - 1
+        inserts = self.sql.inserts(batch.target_id, (batch.raw, batch.filtered), time.time())
+        newest_raw, newest_filtered = newest(batch.raw), last(batch.filtered)
         update = (
             len(batch.raw),
             bytearray(batch.state),
-            orjson.dumps(batch.filtered[-1].to_json()).decode() if batch.filtered else None,
+            None if newest_filtered is None else orjson.dumps(newest_filtered.to_json()).decode(),
             batch.target_id,
             None if newest_raw is None else newest_raw.t,
             None if newest_raw is None else orjson.dumps(newest_raw.to_json()).decode(),
-            expected + len(written),
+            batch.last_seq,
             batch.target_id,
             expected,
         )

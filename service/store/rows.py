@@ -4,7 +4,8 @@ The reads are SQLAlchemy Core. A commit's statements are built here once per
 dialect and run by the driver itself (`execute`): compiled by SQLAlchemy each
 time, and with its per-row parameter processing, a batch's statements cost
 more than SQLite takes to run them. The fixes go in as plain tuples flattened
-into multi-row inserts (`INSERT_CHUNK` rows a statement).
+into multi-row inserts (`INSERT_CHUNK` rows a statement), a table's
+(fixtable.py) made from its columns (`table_rows`).
 """
 
 from __future__ import annotations
@@ -12,13 +13,16 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import orjson
 from sqlalchemy.engine import Connection
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from efiln.service.fixes import Fix
+from efiln.service.fixtable import FixTable, cov_texts
 from efiln.service.store.tables import fixes, targets
 
 # The columns of the table, in the order the insert names them (the table's own order is the migrations').
@@ -89,6 +93,30 @@ def row(target_id: str, fix: Fix, now: float) -> tuple[str, tuple]:
     return "raw", (*head, depth, depth_std)
 
 
+def table_rows(target_id: str, table: FixTable, now: float) -> list[tuple[str, tuple]]:
+    """`row` of each row of a table, from its columns' lists (table.lists), each cov's JSON made at once."""
+    t, position, std, residual, in_domain, flags, _, *rest = table.lists()
+    seqs, cov, ids = table.seqs(), cov_texts(table.cov), table.in_domain.astype(np.int8).tolist()
+    named, model = {f: ",".join(f) for f in set(flags)}, table.model
+    if table.kind == "filtered":
+        velocity, velocity_std, mode, states = rest
+        return [
+            ("filtered", (target_id, seq, ti, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, r, d, named[f], model,
+                          now, c, m, bytearray(state)))
+            for seq, ti, (x, y, z), (sx, sy, sz), (vx, vy, vz), (svx, svy, svz), r, d, f, c, m, state in zip(
+                seqs, t, position, std, velocity, velocity_std, residual, ids, flags, cov, mode, states, strict=True
+            )
+        ]  # fmt: skip
+    reading, stated = rest
+    out: list[tuple[str, tuple]] = []
+    for seq, ti, (x, y, z), (sx, sy, sz), r, d, f, c, (ex, ey, ez), (noise, floor, depth, depth_std) in zip(
+        seqs, t, position, std, residual, ids, flags, cov, reading, stated, strict=True
+    ):
+        head = (target_id, seq, ti, x, y, z, sx, sy, sz, r, d, named[f], model, now, c, ex, ey, ez, noise, floor)
+        out.append(("raw_plain", head) if depth != depth else ("raw", (*head, depth, depth_std)))  # NaN: none
+    return out
+
+
 def fix(row) -> Fix:
     """A stored row (a mapping of some or all of its columns) as a Fix."""
     filtered = row["kind"] == "filtered"
@@ -140,14 +168,20 @@ class DriverSql:
         by_shape = dict(self.rows)
         return self.insert_into + ", ".join(", ".join([by_shape[shape]] * count) for shape, count in runs)
 
-    def inserts(self, target_id: str, written: list[Fix], now: float) -> list[tuple[str, tuple]]:
-        """The statements and values that insert `written`, INSERT_CHUNK rows a statement."""
+    def inserts(self, target_id: str, parts: Sequence[Sequence[Fix]], now: float) -> list[tuple[str, tuple]]:
+        """The statements and values that insert the fixes of `parts` in order, INSERT_CHUNK rows a statement."""
+        rows: list[tuple[str, Sequence]] = []
+        for part in parts:
+            if isinstance(part, FixTable):
+                rows += table_rows(target_id, part, now)
+            else:
+                rows += [row(target_id, f, now) for f in part]
         out = []
-        for start in range(0, len(written), INSERT_CHUNK):
-            rows = [row(target_id, f, now) for f in written[start : start + INSERT_CHUNK]]
+        for start in range(0, len(rows), INSERT_CHUNK):
+            chunk = rows[start : start + INSERT_CHUNK]
             # the statement: each row's template (its shape), run by run of one shape
-            runs = tuple((shape, len(list(group))) for shape, group in itertools.groupby(shape for shape, _ in rows))
-            out.append((self.insert_fixes(runs), tuple(itertools.chain.from_iterable(v for _, v in rows))))
+            runs = tuple((shape, len(list(group))) for shape, group in itertools.groupby(shape for shape, _ in chunk))
+            out.append((self.insert_fixes(runs), tuple(itertools.chain.from_iterable(v for _, v in chunk))))
         return out
 
 
