@@ -88,12 +88,12 @@ class FixTable(Sequence[Fix]):
         """Row i as a Fix of its own, without building the others."""
         if self._fixes is not None:
             return self._fixes[i]
-        return self._build([self.seqs()[i]], *([column[i]] for column in self.lists()))[0]
+        return self._build([self.seqs()[i]], *([column[i]] for column in self.lists()), rows=slice(i, i + 1))[0]
 
     def lists(self) -> tuple[list, ...]:
         """The columns as Python lists, made once (rows, answers and Fixes share their values): t,
         position, std, residual, in_domain, flags, cov, then a raw table's reading and stated, a filtered
-        one's velocity, velocity_std, mode_probability and state (bytes)."""
+        one's velocity, velocity_std and mode_probability (its states stay packed rows)."""
         if self._lists is None:
             common = (
                 self.t.tolist(), self.position.tolist(), self.std.tolist(), self.residual.tolist(),
@@ -107,11 +107,10 @@ class FixTable(Sequence[Fix]):
                 assert self.mode_probability is not None and self.state is not None, "a filtered row keeps its state"
                 self._lists = (
                     *common, self.velocity.tolist(), self.velocity_std.tolist(), self.mode_probability.tolist(),
-                    [row.tobytes() for row in self.state],
                 )  # fmt: skip
         return self._lists
 
-    def _build(self, seqs: Sequence[int], *columns: list) -> list[Fix]:
+    def _build(self, seqs: Sequence[int], *columns: list, rows: slice = slice(None)) -> list[Fix]:
         model = self.model
         if self.kind == "raw":
             return [
@@ -119,9 +118,13 @@ class FixTable(Sequence[Fix]):
                 for seq, t, p, s, r, d, f, c, m, q in zip(seqs, *columns, strict=True)
             ]
         return [
-            Fix("filtered", t, p, s, r, d, f, model, v, sv, seq, c, mode, None, state)
-            for seq, t, p, s, r, d, f, c, v, sv, mode, state in zip(seqs, *columns, strict=True)
+            Fix("filtered", t, p, s, r, d, f, model, v, sv, seq, c, mode, None, state.tobytes())
+            for seq, t, p, s, r, d, f, c, v, sv, mode, state in zip(seqs, *columns, self._states(rows), strict=True)
         ]
+
+    def _states(self, rows: slice) -> np.ndarray:
+        assert self.state is not None, "a filtered row keeps its state"
+        return self.state[rows]
 
 
 def cov_texts(cov: np.ndarray) -> list[str]:
@@ -173,7 +176,7 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict]:
             for q, t, p, s, r, d, f, c, v in zip(*columns, cov, ok, strict=True)
         ]  # fmt: skip
     else:
-        velocity, velocity_std, mode, _ = rest
+        velocity, velocity_std, mode = rest
         out = [
             {"seq": q, "t": t, "position": p, "std": s, "residual": r, "in_domain": d, "flags": f, "model": model,
              "velocity": u, "velocity_std": su, "mode_probability": m, "cov": c, "valid": v}

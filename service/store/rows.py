@@ -99,12 +99,14 @@ def table_rows(target_id: str, table: FixTable, now: float) -> list[tuple[str, t
     seqs, cov, ids = table.seqs(), cov_texts(table.cov), table.in_domain.astype(np.int8).tolist()
     named, model = {f: ",".join(f) for f in set(flags)}, table.model
     if table.kind == "filtered":
-        velocity, velocity_std, mode, states = rest
+        velocity, velocity_std, mode = rest
+        assert table.state is not None, "a filtered row keeps its state"
         return [
             ("filtered", (target_id, seq, ti, x, y, z, sx, sy, sz, vx, vy, vz, svx, svy, svz, r, d, named[f], model,
                           now, c, m, bytearray(state)))
             for seq, ti, (x, y, z), (sx, sy, sz), (vx, vy, vz), (svx, svy, svz), r, d, f, c, m, state in zip(
-                seqs, t, position, std, velocity, velocity_std, residual, ids, flags, cov, mode, states, strict=True
+                seqs, t, position, std, velocity, velocity_std, residual, ids, flags, cov, mode, table.state,
+                strict=True,
             )
         ]  # fmt: skip
     reading, stated = rest
