@@ -48,6 +48,7 @@ class FixTable(Sequence[Fix]):
     first_seq: int = 0  # row i's seq is first_seq + i once numbered (0: not yet)
     _fixes: list[Fix] | None = field(default=None, repr=False)
     _lists: tuple[list, ...] | None = field(default=None, repr=False)
+    _cov_json: list[str] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.cov = np.ascontiguousarray(self.cov, dtype=np.float64)
@@ -84,6 +85,12 @@ class FixTable(Sequence[Fix]):
             self._fixes = self._build(self.seqs(), *self.lists())
         return self._fixes
 
+    def cov_json(self) -> list[str]:
+        """Each row's cov as JSON (the store's text, and the answer's as it is), made once."""
+        if self._cov_json is None:
+            self._cov_json = cov_texts(self.cov)
+        return self._cov_json
+
     def one(self, i: int) -> Fix:
         """Row i as a Fix of its own, without building the others."""
         if self._fixes is not None:
@@ -92,12 +99,13 @@ class FixTable(Sequence[Fix]):
 
     def lists(self) -> tuple[list, ...]:
         """The columns as Python lists, made once (rows, answers and Fixes share their values): t,
-        position, std, residual, in_domain, flags, cov, then a raw table's reading and stated, a filtered
-        one's velocity, velocity_std and mode_probability (its states stay packed rows)."""
+        position, std, residual, in_domain, flags, then a raw table's reading and stated, a filtered
+        one's velocity, velocity_std and mode_probability (its covs go as JSON, `cov_json`, and its states
+        stay packed rows)."""
         if self._lists is None:
             common = (
                 self.t.tolist(), self.position.tolist(), self.std.tolist(), self.residual.tolist(),
-                self.in_domain.tolist(), self.flags, self.cov.tolist(),
+                self.in_domain.tolist(), self.flags,
             )  # fmt: skip
             if self.kind == "raw":
                 assert self.reading is not None and self.stated is not None, "a raw row keeps its reading"
@@ -111,20 +119,19 @@ class FixTable(Sequence[Fix]):
         return self._lists
 
     def _build(self, seqs: Sequence[int], *columns: list, rows: slice = slice(None)) -> list[Fix]:
-        model = self.model
+        model, (t, p, s, r, d, f, *rest), cov = self.model, columns, self.cov[rows].tolist()
         if self.kind == "raw":
             return [
                 Fix("raw", t, p, s, r, d, f, model, None, None, seq, c, None, m, None, q)  # positional: cheaper
-                for seq, t, p, s, r, d, f, c, m, q in zip(seqs, *columns, strict=True)
+                for seq, t, p, s, r, d, f, c, m, q in zip(seqs, t, p, s, r, d, f, cov, *rest, strict=True)
             ]
+        assert self.state is not None, "a filtered row keeps its state"
         return [
             Fix("filtered", t, p, s, r, d, f, model, v, sv, seq, c, mode, None, state.tobytes())
-            for seq, t, p, s, r, d, f, c, v, sv, mode, state in zip(seqs, *columns, self._states(rows), strict=True)
+            for seq, t, p, s, r, d, f, c, v, sv, mode, state in zip(
+                seqs, t, p, s, r, d, f, cov, *rest, self.state[rows], strict=True
+            )
         ]
-
-    def _states(self, rows: slice) -> np.ndarray:
-        assert self.state is not None, "a filtered row keeps its state"
-        return self.state[rows]
 
 
 def cov_texts(cov: np.ndarray) -> list[str]:
@@ -165,7 +172,8 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict]:
     if not isinstance(fixes, FixTable):
         return records.answers(fixes, settings)
     table, model = fixes, fixes.model
-    t, position, std, residual, in_domain, flags, cov, *rest = table.lists()
+    t, position, std, residual, in_domain, flags, *rest = table.lists()
+    cov = [orjson.Fragment(text) for text in table.cov_json()]  # written as it is: no float formatted again
     named = {f: list(f) for f in set(flags)}
     ok = valid(table.in_domain, flags, table.std, settings.valid_max_std).tolist()
     columns = (table.seqs(), t, position, std, residual, in_domain, [named[f] for f in flags])

@@ -22,7 +22,7 @@ from sqlalchemy.engine import Connection
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from efiln.service.fixes import Fix
-from efiln.service.fixtable import FixTable, cov_texts
+from efiln.service.fixtable import FixTable
 from efiln.service.store.tables import fixes, targets
 
 # The columns of the table, in the order the insert names them (the table's own order is the migrations').
@@ -94,9 +94,9 @@ def row(target_id: str, fix: Fix, now: float) -> tuple[str, tuple]:
 
 
 def table_rows(target_id: str, table: FixTable, now: float) -> list[tuple[str, tuple]]:
-    """`row` of each row of a table, from its columns' lists (table.lists), each cov's JSON made at once."""
-    t, position, std, residual, in_domain, flags, _, *rest = table.lists()
-    seqs, cov, ids = table.seqs(), cov_texts(table.cov), table.in_domain.astype(np.int8).tolist()
+    """`row` of each row of a table, from its columns' lists and its covs' JSON (table.lists, .cov_json)."""
+    t, position, std, residual, in_domain, flags, *rest = table.lists()
+    seqs, cov, ids = table.seqs(), table.cov_json(), table.in_domain.astype(np.int8).tolist()
     named, model = {f: ",".join(f) for f in set(flags)}, table.model
     if table.kind == "filtered":
         velocity, velocity_std, mode = rest
