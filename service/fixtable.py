@@ -2,10 +2,12 @@
 
 A batch that is all new (the common case: readings after the track's newest,
 none of them stored) goes from the solver's and the filter's arrays to the
-store's rows (store.rows) and to its answer (fixes.answers) without a `Fix`
-object per reading: each of those steps reads whole columns at once. Where a
-step needs fixes one by one (a rerun, a duplicate, the newest fix kept in the
-target's row), the table is a sequence of `Fix`es, built on first use.
+store's rows (store.rows.table_rows) and to its answer (`answers`) without a
+`Fix` object per reading: each column becomes a Python list once, shared by
+both, and each covariance's JSON is made once, the row's text and the
+answer's as it is. Where a step needs fixes one by one (a rerun, a
+duplicate, the newest fix kept in the target's row), the table is a
+sequence of `Fix`es, built on first use.
 
 The columns are the record: a Fix built from a row is a copy, and only its
 seq, handed out by `number`, is kept in step with the table.
