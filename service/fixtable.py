@@ -121,17 +121,18 @@ class FixTable(Sequence[Fix]):
         return self._lists
 
     def _build(self, seqs: Sequence[int], *columns: list, rows: slice = slice(None)) -> list[Fix]:
-        model, (t, p, s, r, d, f, *rest), cov = self.model, columns, self.cov[rows].tolist()
+        model, cov = self.model, self.cov[rows].tolist()
+        common, rest = columns[:6], columns[6:]  # `lists`: t ... flags, then the kind's own
         if self.kind == "raw":
             return [
                 Fix("raw", t, p, s, r, d, f, model, None, None, seq, c, None, m, None, q)  # positional: cheaper
-                for seq, t, p, s, r, d, f, c, m, q in zip(seqs, t, p, s, r, d, f, cov, *rest, strict=True)
+                for seq, t, p, s, r, d, f, c, m, q in zip(seqs, *common, cov, *rest, strict=True)
             ]
         assert self.state is not None, "a filtered row keeps its state"
         return [
             Fix("filtered", t, p, s, r, d, f, model, v, sv, seq, c, mode, None, state.tobytes())
             for seq, t, p, s, r, d, f, c, v, sv, mode, state in zip(
-                seqs, t, p, s, r, d, f, cov, *rest, self.state[rows], strict=True
+                seqs, *common, cov, *rest, self.state[rows], strict=True
             )
         ]
 
