@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from efiln.geo import Site
 from efiln.service.settings import Settings
 from efiln.solver import valid
 
@@ -94,7 +95,13 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict[str, Any]]:
         if site is None:
             continue
         rows = [i for i, fix in enumerate(fixes) if fix.model == model]
-        geo = site.to_geodetic(np.array([fixes[i].position for i in rows], dtype=np.float64))
-        for i, (lat, lon, depth) in zip(rows, geo.tolist(), strict=True):
-            out[i]["geo"] = {"lat": lat, "lon": lon, "depth": depth}
+        add_geo([out[i] for i in rows], np.array([fixes[i].position for i in rows], dtype=np.float64), site)
     return out
+
+
+def add_geo(answers: Sequence[dict[str, Any]], positions: np.ndarray, site: Site) -> None:
+    """Each answer's `geo` {lat, lon, depth}: its position (N, 3) on the Earth, by the site of its model."""
+    if not len(answers):
+        return
+    for answer, (lat, lon, depth) in zip(answers, site.to_geodetic(positions).tolist(), strict=True):
+        answer["geo"] = {"lat": lat, "lon": lon, "depth": depth}

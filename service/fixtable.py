@@ -194,7 +194,6 @@ def answers(fixes: Sequence[Fix], settings: Settings) -> list[dict]:
             for q, t, p, s, r, d, f, u, su, m, c, v in zip(*columns, velocity, velocity_std, mode, cov, ok, strict=True)
         ]  # fmt: skip
     site = settings.site_for(model)
-    if site is not None and out:
-        for answer, (lat, lon, depth) in zip(out, site.to_geodetic(table.position).tolist(), strict=True):
-            answer["geo"] = {"lat": lat, "lon": lon, "depth": depth}
+    if site is not None:
+        records.add_geo(out, table.position, site)
     return out
