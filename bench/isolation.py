@@ -94,10 +94,24 @@ def spell(server: Server, tmp: Path, duration: int, connections: int, base: floa
         print(f"   {label:<22} {percentiles(poller.latency[name])}; failed {poller.failed[name]}", flush=True)
 
 
+INGEST_ROUTE = "/v1/targets/{target_id}/fixes"
+
+
+def served_within(url: str) -> dict[float, float]:
+    """The server's own count of ingest answers (every status) taken within each bucket's seconds, from its
+    efiln_request_seconds histogram on /metrics."""
+    counts = {}
+    for line in httpx.get(f"{url}/metrics").text.splitlines():
+        if line.startswith("efiln_request_seconds_bucket{") and f'route="{INGEST_ROUTE}"' in line:
+            le = line.split('le="', 1)[1].split('"', 1)[0]
+            counts[float(le)] = counts.get(float(le), 0.0) + float(line.rsplit(" ", 1)[1])
+    return counts
+
+
 def flood(server: Server, connections: int, duration: float) -> None:
     """Ingest past capacity from Python threads (wrk does not report statuses one by one): 429s with
-    Retry-After, how long answers took (as the clients saw them: their threads share one GIL), and every
-    201 in the store."""
+    Retry-After, how long answers took (as the clients saw them: their threads share one GIL; and as the
+    server did, by its latency histogram's buckets), and every 201 in the store."""
     layout, domain = default_model(server.url)
     rng = np.random.default_rng(2)
     fields = physics.add_noise(physics.field(layout, domain.sample(BATCH, rng)), 0.05, rng).tolist()
@@ -125,17 +139,21 @@ def flood(server: Server, connections: int, duration: float) -> None:
                 if r.status_code == 429:
                     time.sleep(float(r.headers.get("retry-after", "1")) * 0.1)  # impatient: a tenth of it
 
-    before = stored_raw(server.url)
+    before, served_before = stored_raw(server.url), served_within(server.url)
     threads = [threading.Thread(target=client, args=(k,)) for k in range(connections)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
     stored = stored_raw(server.url) - before
+    served = {le: n - served_before.get(le, 0.0) for le, n in served_within(server.url).items()}
+    total = served.get(float("inf"), 0.0)
+    late = ", ".join(f"{total - served.get(le, 0.0):.0f} past {le:g} s" for le in (0.5, 1.0))
     flooded = sum(1 for t in httpx.get(f"{server.url}/v1/targets").json()["targets"] if "flood" in t["id"])
     print(
-        f"   flood, {connections} clients for {duration:.0f} s: {counts}; answers {percentiles(took_s)}; "
-        f"acknowledged {counts['201'] * BATCH:,} readings, stored {stored:,} ({flooded} targets)",
+        f"   flood, {connections} clients for {duration:.0f} s: {counts}; answers {percentiles(took_s)} "
+        f"(the server's own: {late} of {total:.0f}); acknowledged {counts['201'] * BATCH:,} readings, "
+        f"stored {stored:,} ({flooded} targets)",
         flush=True,
     )
 

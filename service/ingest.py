@@ -239,9 +239,13 @@ async def ingest(
     read = steps(inline and store.local, state.ingest_slots)  # a store over the network is read off the loop
     one_at_a_time = state.ingest_turns(target_id)  # this process's batches of the target, from plan to commit
     if one_at_a_time.locked() and turn is not None:
-        turn.release()  # the target's previous batch is committing: the next batch need not wait for it too
-    async with one_at_a_time:
+        await turn.wait_for(one_at_a_time)  # its previous batch is committing: the next batch need not wait too
+    else:
+        await one_at_a_time.acquire()
+    try:
         plan = await record(store, batch, settings.track, tracks.bundles(job.served, bundles), read, not inline, turn)
+    finally:
+        one_at_a_time.release()
     if plan.batch.raw or plan.batch.filtered:  # this replica's streams of the target read now, not at their next poll
         state.streams.committed(target_id, plan.batch.last_seq)
     state.fit.observe_track(job.served, plan.innovations)

@@ -28,7 +28,7 @@ GROUP_COMMIT = Histogram(
 REPLANS = Counter("efiln_ingest_replans", "Ingest batches planned again after another writer stored their target")
 # Admission (admission.py): batches waiting for a turn, and those answered 429 after waiting too long.
 INGEST_WAITING = Gauge("efiln_ingest_waiting", "Ingest batches waiting for a turn in the pipeline")
-INGEST_REFUSED = Counter("efiln_ingest_refused", "Ingest batches answered 429: no turn within ingest_queue_s")
+INGEST_REFUSED = Counter("efiln_ingest_refused", "Ingest batches answered 429: still waiting after ingest_queue_s")
 
 # Drift (fit.py): each served bundle's window of the chi-square of readings a depth over-determines.
 FIT_READINGS = Gauge("efiln_fit_readings", "Readings with a depth in the drift window", ["model", "version"])

@@ -127,8 +127,8 @@ class Settings(BaseSettings):
     ingest_queue_s: float = Field(
         0.5,
         gt=0,
-        description="the longest an ingest batch waits for its turn (ingest_active); past it, 429 with "
-        "Retry-After, nothing decoded or stored",
+        description="the longest an ingest batch waits, for its turn (ingest_active) and then for its target's "
+        "earlier batch to commit; past it, 429 with Retry-After, nothing stored",
     )
     ingest_concurrency: int = Field(
         2,

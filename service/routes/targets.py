@@ -49,7 +49,8 @@ router = APIRouter(tags=["targets"], responses=VALIDATION_ERROR)
 OVER_CAPACITY = {
     429: {
         "model": ErrorBody,
-        "description": "ingest is over capacity: no turn within EFILN_INGEST_QUEUE_S; retry after Retry-After seconds",
+        "description": "ingest is over capacity: no turn, or the target's earlier batch not committed, within "
+        "EFILN_INGEST_QUEUE_S; retry after Retry-After seconds",
     }
 }
 

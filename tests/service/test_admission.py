@@ -16,6 +16,11 @@ def app_of(client):
     return client._transport.app
 
 
+def refusals(metrics: str) -> float:
+    line = next(line for line in metrics.splitlines() if line.startswith("efiln_ingest_refused_total"))
+    return float(line.split()[1])
+
+
 async def test_a_batch_with_no_turn_within_the_bound_is_429_with_retry_after_and_stores_nothing(make_client):
     client = await make_client(ingest_active=1, ingest_queue_s=0.05)
     t, truth = flight(20)
@@ -85,3 +90,48 @@ async def test_a_refusal_leaves_the_places_as_they_were():
     assert refused.value.status == 429 and refused.value.headers == {"Retry-After": "1"}
     async with admission.turn():  # the place is free again
         pass
+
+
+async def test_a_batch_whose_target_stays_busy_past_the_bound_is_429_and_stores_nothing(make_client):
+    client = await make_client(ingest_active=1, ingest_queue_s=0.05)
+    t, truth = flight(20)
+    state = app_of(client).state
+    before = refusals((await client.get("/metrics")).text)
+    busy = state.ingest_turns("auv-1")
+    async with busy:  # the target's earlier batch, still committing
+        refused = await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))
+        assert state.admission._slots._value == 1  # the refused batch gave its place back
+    assert refused.status_code == 429 and refused.headers["retry-after"] == "1"
+    assert "earlier batches did not commit" in refused.json()["detail"]
+    assert (await client.get("/v1/targets")).json()["targets"] == []
+    assert refusals((await client.get("/metrics")).text) == before + 1  # the counter is the process's
+    accepted = await client.post("/v1/targets/auv-1/fixes", json=batch(t, truth))
+    assert accepted.status_code == 201 and len(accepted.json()["fixes"]) == 20
+
+
+async def test_waiting_for_the_target_counts_against_the_time_left_since_the_door():
+    admission = Admission(active=1, queue_s=0.2)
+    target = asyncio.Lock()
+    await target.acquire()  # held by the target's previous batch
+    loop = asyncio.get_running_loop()
+
+    async def commit_after(seconds):
+        await asyncio.sleep(seconds)
+        target.release()
+
+    async with admission.turn() as turn:
+        assert turn.deadline == pytest.approx(loop.time() + 0.2, abs=0.05)
+        releasing = asyncio.ensure_future(commit_after(0.02))
+        await turn.wait_for(target)  # the previous batch commits in time: the lock is this batch's
+        assert target.locked() and admission._slots._value == 1
+        await releasing
+    target.release()
+    async with admission.turn() as turn:
+        await target.acquire()  # another batch of the target holds it past the deadline
+        await asyncio.sleep(0.1)  # half the time spent before asking
+        started = loop.time()
+        with pytest.raises(ApiError) as refused:
+            await turn.wait_for(target)
+        assert refused.value.status == 429 and refused.value.headers == {"Retry-After": "1"}
+        assert loop.time() - started < 0.15  # what was left of 0.2 s, not 0.2 s more
+    assert target.locked() and admission._slots._value == 1
