@@ -9,25 +9,33 @@ together migrate once.
 A database written before migrations existed holds the first revision's
 tables but no alembic_version: it is stamped at that revision, then
 upgraded, with its rows as they were.
+
+A store already at this code's newest revision (every start but the first)
+is told so by one read of alembic_version, without loading Alembic, whose
+import costs a process a fifth of a second of its start; Alembic is loaded
+only to migrate, or to name the head of the migrations folder.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from alembic import command
-from alembic.config import Config
-from alembic.runtime.migration import MigrationContext
-from alembic.script import ScriptDirectory
 from sqlalchemy import inspect
 from sqlalchemy.engine import Connection, Engine
 
+if TYPE_CHECKING:
+    from alembic.config import Config
+
 MIGRATIONS = Path(__file__).with_name("migrations")
 FIRST = "0001"
+HEAD = "0006"  # the newest revision in MIGRATIONS (a test holds the two together): what a start checks for
 LOCK_KEY = 0x4546494C4E  # "EFILN": the advisory lock every replica's migration takes
 
 
 def _config(connection: Connection) -> Config:
+    from alembic.config import Config
+
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))
     config.attributes["connection"] = connection
@@ -35,19 +43,37 @@ def _config(connection: Connection) -> Config:
 
 
 def head() -> str:
-    """The newest revision this code knows."""
+    """The newest revision in the migrations folder, as Alembic reads it."""
+    from alembic.script import ScriptDirectory
+
     revision = ScriptDirectory(str(MIGRATIONS)).get_current_head()
     assert revision is not None, "the migrations folder has no revision"
     return revision
 
 
 def current(connection: Connection) -> str | None:
-    """The revision the database is at (None: never migrated)."""
+    """The revision the database is at (None: never migrated), as Alembic reads it."""
+    from alembic.runtime.migration import MigrationContext
+
     return MigrationContext.configure(connection).get_current_revision()
+
+
+def stored(connection: Connection) -> str | None:
+    """The revision alembic_version holds, read without Alembic (None: no table, or no row). The
+    revisions are one line, so the table holds one row."""
+    if not inspect(connection).has_table("alembic_version"):
+        return None
+    return connection.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
 
 
 def upgrade(engine: Engine, revision: str = "head") -> str:
     """Bring the database to `revision` under the migration lock; returns the revision it is at."""
+    if revision in ("head", HEAD):
+        with engine.connect() as connection:
+            if stored(connection) == HEAD:  # nothing to do: no lock, no Alembic (another replica's is done)
+                return HEAD
+    from alembic import command
+
     with engine.connect() as connection:
         postgres = connection.dialect.name == "postgresql"
         if postgres:

@@ -137,7 +137,7 @@ class Store:
 
     def _check_revision(self) -> None:
         with self.engine.connect() as conn:
-            found, wanted = migrate.current(conn), migrate.head()
+            found, wanted = migrate.stored(conn), migrate.HEAD
         if found != wanted:
             self.last_error = f"schema at revision {found}, this code needs {wanted}: run efiln db upgrade"
             log.error("store unavailable: %s", self.last_error)

@@ -6,6 +6,8 @@ every filter state packed and every fix complete, and the tracks answer as they 
 import base64
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -229,6 +231,32 @@ def test_an_empty_store_is_migrated_to_exactly_the_models_schema(store_url):
     assert migrate.upgrade(engine) == migrate.head()  # a second run changes nothing
     assert rows(engine)["efiln_schema"] == [{"version": 1}]
     engine.dispose()
+
+
+def test_a_start_on_a_store_at_the_head_reads_its_revision_without_alembic(store_url):
+    assert migrate.HEAD == migrate.head() == HEAD  # what a start checks for is the migrations folder's head
+    engine = store_engine(store_url)
+    migrate.upgrade(engine)  # the first start migrated it
+    with engine.connect() as conn:
+        assert migrate.stored(conn) == migrate.current(conn) == HEAD
+    engine.dispose()
+    start = (
+        "import sys\n"
+        "from efiln.service.store import Store\n"
+        f"store = Store({store_url!r})\n"
+        "store.ensure_schema()\n"
+        "assert store.schema_ready and store.healthy()\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'alembic'))\n"
+    )
+    again = subprocess.run([sys.executable, "-c", start], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.strip() == "[]"  # a second start loads no Alembic at all
+    empty = store_engine(store_url.replace("store.sqlite3", "empty.sqlite3")) if "sqlite" in store_url else None
+    if empty is not None:  # an empty store is migrated by Alembic, as before
+        with empty.connect() as conn:
+            assert migrate.stored(conn) is None
+        assert migrate.upgrade(empty) == HEAD
+        empty.dispose()
 
 
 def test_a_store_of_0004_upgrades_with_every_value_kept_and_every_state_packed(store_url, fixture):
