@@ -25,6 +25,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from prometheus_client.parser import text_string_to_metric_families
 
 from bench import checkout
 from bench.ab import settings
@@ -100,11 +101,12 @@ INGEST_ROUTE = "/v1/targets/{target_id}/fixes"
 def served_within(url: str) -> dict[float, float]:
     """The server's own count of ingest answers (every status) taken within each bucket's seconds, from its
     efiln_request_seconds histogram on /metrics."""
-    counts = {}
-    for line in httpx.get(f"{url}/metrics").text.splitlines():
-        if line.startswith("efiln_request_seconds_bucket{") and f'route="{INGEST_ROUTE}"' in line:
-            le = line.split('le="', 1)[1].split('"', 1)[0]
-            counts[float(le)] = counts.get(float(le), 0.0) + float(line.rsplit(" ", 1)[1])
+    counts: dict[float, float] = {}
+    for family in text_string_to_metric_families(httpx.get(f"{url}/metrics").text):
+        for sample in family.samples:
+            if sample.name == "efiln_request_seconds_bucket" and sample.labels["route"] == INGEST_ROUTE:
+                le = float(sample.labels["le"])
+                counts[le] = counts.get(le, 0.0) + sample.value
     return counts
 
 

@@ -3,6 +3,7 @@
 import asyncio
 
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from efiln.service import ingest
 from efiln.service.admission import Admission
@@ -17,8 +18,8 @@ def app_of(client):
 
 
 def refusals(metrics: str) -> float:
-    line = next(line for line in metrics.splitlines() if line.startswith("efiln_ingest_refused_total"))
-    return float(line.split()[1])
+    families = text_string_to_metric_families(metrics)
+    return next(s.value for f in families for s in f.samples if s.name == "efiln_ingest_refused_total")
 
 
 async def test_a_batch_with_no_turn_within_the_bound_is_429_with_retry_after_and_stores_nothing(make_client):
