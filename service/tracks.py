@@ -45,6 +45,10 @@ SMOOTH_HORIZON_S = 120.0
 LocalizerFor = Callable[[str], Localizer | None]
 
 
+# What a new reading lacks when its filtered position has no finite residual (both paths of `plan`).
+FILTERED_RESIDUAL = "residual in float64 at its filtered position"
+
+
 class Unanswerable(ValueError):
     """A reading with no finite answer in float64 (the request's fault, not the server's)."""
 
@@ -298,7 +302,7 @@ def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since |
         for fix, miss in zip(inputs, misses, strict=True):
             # (a stored fix's was finite when stored, so its bundle changed since: kept)
             if not math.isfinite(miss) and id(fix) in item:
-                raise Unanswerable(item[id(fix)], "residual in float64 at its filtered position")
+                raise Unanswerable(item[id(fix)], FILTERED_RESIDUAL)
     filtered = filtered_fixes(inputs, run, misses)
     new = {id(fix) for fix in fresh}  # a rerun's stored fixes were counted when they came
     own = np.fromiter((id(fix) in new for fix in inputs), dtype=bool, count=len(inputs))
@@ -315,7 +319,7 @@ def _all_new(params: FilterParams, batch: Localized, triaged: Triage) -> Plan:
     misses = batch.served.localizer.misfit(run.mean[:, :3], fields if sensor.identity else sensor.measure(fields))
     unanswerable = ~np.isfinite(misses)
     if unanswerable.any():  # found by fuzzing: a reading of ~1e-150 V/m
-        raise Unanswerable(batch.order[int(np.argmax(unanswerable))], "residual in float64 at its filtered position")
+        raise Unanswerable(batch.order[int(np.argmax(unanswerable))], FILTERED_RESIDUAL)
     sd, raw = run.std(), batch.raw
     filtered = FixTable(
         "filtered", raw.model, run.t, run.mean[:, :3], sd[:, :3], misses, raw.in_domain, run.named_flags(),
