@@ -95,13 +95,16 @@ def free_port() -> int:
 def wait_ready(url: str, server: subprocess.Popen, timeout: float = 300) -> float:
     """Seconds until /readyz answers 200 (loading and compiling take a minute on a busy machine)."""
     start = time.perf_counter()
-    while time.perf_counter() - start < timeout and server.poll() is None:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return time.perf_counter() - start
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
+    # One client for the polls: each httpx.get() would build its own, loading the CA bundle (tens of ms of
+    # CPU, taken from the server starting beside it). No keep-alive: each poll connects, as a new client would.
+    with httpx.Client(limits=httpx.Limits(max_keepalive_connections=0), timeout=1) as client:
+        while time.perf_counter() - start < timeout and server.poll() is None:
+            try:
+                if client.get(f"{url}/readyz").status_code == 200:
+                    return time.perf_counter() - start
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
     raise RuntimeError(f"the service at {url} did not become ready (exit status {server.poll()})")
 
 

@@ -10,14 +10,13 @@ import sys
 import threading
 import time
 
-import httpx
 import numpy as np
 import pynmea2
 import pytest
 
 from efiln import physics
 from efiln.clients import bridge, mavlink, nmea, outputs
-from tests.service.conftest import free_port, running_service
+from tests.service.conftest import free_port, http, running_service
 
 os.environ["MAVLINK20"] = "1"  # the bridge speaks MAVLink 2; the receiver must parse it
 from pymavlink import mavutil  # noqa: E402
@@ -32,7 +31,7 @@ def report(url: str, target: str = "auv", n: int = 1) -> float:
     """The vehicle posts n readings ending now; returns the newest t."""
     now = time.time()
     readings = [{"t": now - 0.05 * (n - 1 - i), "field": FIELD} for i in range(n)]
-    httpx.post(f"{url}/v1/targets/{target}/fixes", json={"readings": readings, "noise": 0.01}).raise_for_status()
+    http.post(f"{url}/v1/targets/{target}/fixes", json={"readings": readings, "noise": 0.01}).raise_for_status()
     return now
 
 
@@ -128,7 +127,7 @@ def test_gps_input_at_the_rate_with_the_fix_geo_going_stale_and_back(models_dir,
             for _ in range(6):  # the vehicle reports for a while
                 time.sleep(0.25)
                 last_t = report(url)
-            fix = httpx.get(f"{url}/v1/targets/auv/latest").json()
+            fix = http.get(f"{url}/v1/targets/auv/latest").json()
             assert fix["valid"] and "geo" in fix
             # the next messages carry that fix, to 1e-7 degrees (degE7)
             t_seen, gps = receiver.wait_for(lambda m: m.time_usec == int(fix["t"] * 1e6), timeout=1)

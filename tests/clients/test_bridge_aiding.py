@@ -19,7 +19,7 @@ import pytest
 
 from efiln import physics
 from efiln.clients import aiding, bridge
-from tests.service.conftest import free_port, running_service
+from tests.service.conftest import free_port, http, running_service
 
 os.environ["MAVLINK20"] = "1"  # the bridge speaks MAVLink 2
 from pymavlink import mavutil  # noqa: E402
@@ -335,7 +335,7 @@ def body_field(attitude_deg) -> list[float]:
 
 
 def stored(url: str) -> list[dict]:
-    return httpx.get(f"{url}/v1/targets/auv/track", params={"kind": "raw"}).json()["fixes"]
+    return http.get(f"{url}/v1/targets/auv/track", params={"kind": "raw"}).json()["fixes"]
 
 
 def test_end_to_end_body_frame_readings_of_a_hovering_vehicle_take_the_bridges_aiding(models_dir, tmp_path):
@@ -348,11 +348,11 @@ def test_end_to_end_body_frame_readings_of_a_hovering_vehicle_take_the_bridges_a
         with running_service(models_dir, tmp_path, **SITE) as (url, _):
             run = Bridge(url, autopilot, aiding.AidingOptions(attitude_std=0.0, depth_std=0.01), key="write-key")
             try:
-                aided = lambda: httpx.get(f"{url}/v1/targets/auv/aiding").json().get("samples")  # noqa: E731
+                aided = lambda: http.get(f"{url}/v1/targets/auv/aiding").json().get("samples")  # noqa: E731
                 wait_until(aided, 10, "the bridge's aiding stored")
                 for _ in range(5):  # the sensor driver posts as it reads, 5 Hz
                     reading = {"t": time.time(), "field": field, "frame": "body"}
-                    r = httpx.post(f"{url}/v1/targets/auv/fixes", json={"readings": [reading], "noise": 0}, headers=key)
+                    r = http.post(f"{url}/v1/targets/auv/fixes", json={"readings": [reading], "noise": 0}, headers=key)
                     assert r.status_code == 201, r.text
                     time.sleep(0.2)
                 fixes = stored(url)
@@ -362,7 +362,7 @@ def test_end_to_end_body_frame_readings_of_a_hovering_vehicle_take_the_bridges_a
                 autopilot.streaming.clear()
                 time.sleep(1.0)
                 reading = {"t": time.time(), "field": field, "frame": "body"}
-                r = httpx.post(f"{url}/v1/targets/auv/fixes", json={"readings": [reading], "noise": 0}, headers=key)
+                r = http.post(f"{url}/v1/targets/auv/fixes", json={"readings": [reading], "noise": 0}, headers=key)
                 assert 400 <= r.status_code < 500 and "'readings' item 0" in r.text and "aiding" in r.text, r.text
                 assert len(stored(url)) == 5
             finally:

@@ -14,6 +14,12 @@ from sqlalchemy import create_engine, text
 from efiln.service.main import create_app
 from efiln.service.settings import Settings
 
+# The tests' calls to real servers: httpx.get() and its like build a client per call, and a client loads
+# the CA bundle (tens of ms of CPU, more than the call), which for polling loops was a share of the suite.
+# No keep-alive: each call has a connection of its own, as httpx.get's, so a server restarted on the same
+# port is met afresh.
+http = httpx.Client(limits=httpx.Limits(max_keepalive_connections=0))
+
 
 @pytest.fixture
 def anyio_backend():
@@ -76,7 +82,7 @@ def running_service(models_dir, tmp_path, port=None, **env):
         deadline = time.monotonic() + 180  # numba compiles the loops at start: slow on a busy machine
         while True:
             try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                if http.get(f"{url}/readyz", timeout=1).status_code == 200:
                     break
             except httpx.HTTPError:
                 pass

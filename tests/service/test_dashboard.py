@@ -5,12 +5,11 @@ import shutil
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
 from efiln import physics, trajectories
-from tests.service.conftest import running_service
+from tests.service.conftest import http, running_service
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(
@@ -31,7 +30,7 @@ def post_track(url, target, start, n=150, noise=0.05):
     fields = physics.add_noise(physics.field(physics.paper_layout(), truth[:n]), noise, np.random.default_rng(0))
     readings = [{"t": start + t, "field": f} for t, f in zip(times[:n].tolist(), fields.tolist(), strict=False)]
     assert (
-        httpx.post(
+        http.post(
             f"{url}/v1/targets/{target}/fixes", json={"readings": readings, "noise": noise}, timeout=30
         ).status_code
         == 201
@@ -46,7 +45,7 @@ def test_dashboard_draws_live_and_stale_targets(server):
     post_track(server, "auv-old", now - 3600.0)  # an hour ago: stale
     # auv-live's autopilot reports its attitude: the newest yaw near the last fix is its heading
     samples = [{"t": now - 2.0 + 0.5 * i, "attitude": [2.0, -1.0, 100.0 + 10 * i]} for i in range(3)]
-    assert httpx.post(f"{server}/v1/targets/auv-live/aiding", json={"samples": samples}).status_code == 201
+    assert http.post(f"{server}/v1/targets/auv-live/aiding", json={"samples": samples}).status_code == 201
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         # The page's CSP forbids eval, which Playwright's waits use; the header itself is checked below.
@@ -72,7 +71,7 @@ def test_dashboard_draws_live_and_stale_targets(server):
         assert page.inner_text('tr[data-target="auv-live"] td:last-child') == "valid"
         assert page.inner_text('tr[data-target="auv-old"] td:last-child') == "no fix"
         # with a site: lat/lon and depth beside x, y, z; the heading from the aiding where there is one
-        last = httpx.get(f"{server}/v1/targets/auv-live/latest").json()
+        last = http.get(f"{server}/v1/targets/auv-live/latest").json()
         page.wait_for_function("Math.abs(window.efilnDrawn['auv-live'].heading - 120) < 1e-9", timeout=10_000)
         cells = page.locator('tr[data-target="auv-live"] td').all_inner_texts()
         assert cells[2] == f"{last['geo']['lat']:.7f}, {last['geo']['lon']:.7f}"

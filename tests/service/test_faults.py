@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from efiln import physics
-from tests.service.conftest import add_version, free_port, postgres_schema, postgres_url, running_service
+from tests.service.conftest import add_version, free_port, http, postgres_schema, postgres_url, running_service
 
 LAYOUT = physics.paper_layout()
 rng = np.random.default_rng(0)
@@ -24,7 +24,7 @@ def batch(t0, n=20):
 def raw_times(url, target):
     times, cursor = [], 0
     while True:
-        page = httpx.get(
+        page = http.get(
             f"{url}/v1/targets/{target}/track", params={"kind": "raw", "after": cursor, "limit": 10000}
         ).json()
         times += [f["t"] for f in page["fixes"]]
@@ -129,25 +129,25 @@ def test_postgres_away_at_start_and_later_then_back(models_dir, tmp_path):
     with postgres_schema() as schema:
         db = postgres_url(schema, f"127.0.0.1:{proxy.port}")
         with running_service(models_dir, tmp_path, EFILN_DATABASE_URL=db) as (url, _):  # the store is down at start
-            ready = httpx.get(f"{url}/readyz")
+            ready = http.get(f"{url}/readyz")
             assert ready.status_code == 200 and ready.json()["store"].startswith("down")
-            assert httpx.post(f"{url}/v1/localize", json={"fields": FIELDS}).status_code == 200
-            refused = httpx.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9))
+            assert http.post(f"{url}/v1/localize", json={"fields": FIELDS}).status_code == 200
+            refused = http.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9))
             assert refused.status_code == 503 and refused.headers["retry-after"] == "5"
 
             proxy.up()  # the database returns: the service recovers by itself
-            first = httpx.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9), timeout=30)
+            first = http.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9), timeout=30)
             assert first.status_code == 201
-            assert httpx.get(f"{url}/readyz").json()["store"] == "up"
+            assert http.get(f"{url}/readyz").json()["store"] == "up"
 
             proxy.down()  # and goes away again, with connections open in the pool
-            later = httpx.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9 + 10), timeout=30)
+            later = http.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9 + 10), timeout=30)
             assert later.status_code == 503 and "retry-after" in later.headers
-            assert httpx.post(f"{url}/v1/localize", json={"fields": FIELDS}).status_code == 200
-            assert httpx.get(f"{url}/readyz").json()["store"].startswith("down")
+            assert http.post(f"{url}/v1/localize", json={"fields": FIELDS}).status_code == 200
+            assert http.get(f"{url}/readyz").json()["store"].startswith("down")
 
             proxy.up()
-            again = httpx.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9 + 10), timeout=30)
+            again = http.post(f"{url}/v1/targets/auv-1/fixes", json=batch(1e9 + 10), timeout=30)
             assert again.status_code == 201
             assert len(raw_times(url, "auv-1")) == 40  # both acknowledged batches, nothing from the refused ones
         proxy.down()
@@ -163,9 +163,9 @@ def test_a_corrupt_bundle_at_start_is_refused_and_logged(own_models, tmp_path, c
     assert f"refused bundle {bad}" in caplog.text and "sha256" in caplog.text
     assert sorted(registry.models["efiln"]) == [1, 2] and registry.resolve(None).version == 2
     with running_service(own_models, tmp_path) as (url, _):
-        ready = httpx.get(f"{url}/readyz").json()
+        ready = http.get(f"{url}/readyz").json()
         assert str(bad) in ready["refused_bundles"]
-        assert httpx.post(f"{url}/v1/localize", json={"fields": FIELDS}).json()["model"]["version"] == "2"
+        assert http.post(f"{url}/v1/localize", json={"fields": FIELDS}).json()["model"]["version"] == "2"
 
 
 def read_response(sock, timeout=5.0) -> bytes:

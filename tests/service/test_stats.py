@@ -1,7 +1,6 @@
 """The statistics extension: what /v2/models/{name}[/versions/{v}]/stats and gRPC ModelStatistics count is
 what was sent, on both transports, and agrees with the Prometheus counters."""
 
-import httpx
 import numpy as np
 import pytest
 import tritonclient.grpc as tgrpc
@@ -10,7 +9,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from tritonclient.utils import InferenceServerException
 
 from efiln import physics
-from tests.service.conftest import free_port, running_service
+from tests.service.conftest import free_port, http, running_service
 
 # The module's fixture is started once: under pytest-xdist (--dist loadgroup) one worker runs the whole module.
 pytestmark = pytest.mark.xdist_group("stats")
@@ -29,7 +28,7 @@ def service(models_dir, tmp_path_factory):
 
 def stats(url: str, path: str = "/v2/models/efiln/stats") -> dict[str, dict]:
     """model_stats by version."""
-    answer = httpx.get(f"{url}{path}")
+    answer = http.get(f"{url}{path}")
     assert answer.status_code == 200, answer.text
     return {entry["version"]: entry for entry in answer.json()["model_stats"]}
 
@@ -65,7 +64,7 @@ def send(module, address: str, good: list[int], bad: int, version: str = "") -> 
 def requests_counter(url: str) -> dict[tuple[str, str, str], float]:
     """efiln_requests_total by (route, status, model), and efiln_rows_total by (route, '', model)."""
     found = {}
-    for family in text_string_to_metric_families(httpx.get(f"{url}/metrics").text):
+    for family in text_string_to_metric_families(http.get(f"{url}/metrics").text):
         for sample in family.samples:
             if sample.name == "efiln_requests_total":
                 found[(sample.labels["route"], sample.labels["status"], sample.labels["model"])] = sample.value
@@ -96,7 +95,7 @@ def test_counts_are_the_requests_sent(service, transport):
     assert after["2"]["last_inference"] > 0 and after["2"]["last_inference"] >= before["2"]["last_inference"]
     # one version's route gives that version's entry alone; the all-models route has it too
     assert list(stats(url, "/v2/models/efiln/versions/1/stats")) == ["1"]
-    everything = httpx.get(f"{url}/v2/models/stats").json()["model_stats"]
+    everything = http.get(f"{url}/v2/models/stats").json()["model_stats"]
     assert {(e["name"], e["version"]) for e in everything} == {("efiln", "1"), ("efiln", "2")}
 
 
@@ -140,7 +139,7 @@ def test_http_successes_agree_with_the_prometheus_counter(service):
 def test_unknown_models_have_no_statistics(service):
     url, _ = service
     for path in ("/v2/models/nope/stats", "/v2/models/efiln/versions/9/stats"):
-        answer = httpx.get(f"{url}{path}")
+        answer = http.get(f"{url}{path}")
         assert answer.status_code == 404 and "error" in answer.json()
-    http = thttp.InferenceServerClient(url.removeprefix("http://"))
-    assert {"statistics", "binary_tensor_data"} <= set(http.get_server_metadata()["extensions"])
+    triton = thttp.InferenceServerClient(url.removeprefix("http://"))
+    assert {"statistics", "binary_tensor_data"} <= set(triton.get_server_metadata()["extensions"])

@@ -17,7 +17,7 @@ from efiln.service.main import create_app
 from efiln.service.routes.streams import Held
 from efiln.service.settings import Settings
 from efiln.service.streams import parse_vector, vector
-from tests.service.conftest import free_port, postgres_schema, postgres_url
+from tests.service.conftest import free_port, http, postgres_schema, postgres_url
 from tests.service.test_targets import batch, flight
 
 
@@ -68,7 +68,7 @@ def take(response: httpx.Response, n: int) -> list[dict]:
 
 
 def post(base: str, target: str, t, truth, seed=0):
-    r = httpx.post(f"{base}/v1/targets/{target}/fixes", json=batch(t, truth, seed=seed), timeout=60)
+    r = http.post(f"{base}/v1/targets/{target}/fixes", json=batch(t, truth, seed=seed), timeout=60)
     assert r.status_code == 201, r.text
     return r.json()
 
@@ -82,8 +82,8 @@ def test_events_are_the_stored_fixes_with_their_cursors(models_dir, sqlite_url):
     t, truth = flight(40)
     with serving(models_dir, sqlite_url) as base:
         stored = post(base, "auv-1", t[:20], truth[:20])
-        track = httpx.get(f"{base}/v1/targets/auv-1/track").json()["fixes"]
-        with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
+        track = http.get(f"{base}/v1/targets/auv-1/track").json()["fixes"]
+        with http.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
             assert stream.status_code == 200
             assert stream.headers["content-type"].startswith("text/event-stream")
             assert stream.headers["x-accel-buffering"] == "no" and stream.headers["cache-control"] == "no-cache"
@@ -94,7 +94,7 @@ def test_events_are_the_stored_fixes_with_their_cursors(models_dir, sqlite_url):
             later = post(base, "auv-1", t[20:], truth[20:])  # stored while the stream is open
             assert [e["data"]["seq"] for e in take(stream, 20)] == [f["seq"] for f in later["filtered"]]
         raw = stored["fixes"]
-        with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream?kind=raw", timeout=30) as stream:
+        with http.stream("GET", f"{base}/v1/targets/auv-1/stream?kind=raw", timeout=30) as stream:
             assert [e["id"] for e in take(stream, 20)] == [str(f["seq"]) for f in raw]
 
 
@@ -106,14 +106,14 @@ def test_a_reconnect_with_last_event_id_misses_nothing_and_repeats_nothing(model
         cursor = None
         for start in range(40, 240, 40):  # a batch stored between each drop and reconnect
             headers = {} if cursor is None else {"Last-Event-ID": cursor}
-            with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream", headers=headers, timeout=30) as stream:
+            with http.stream("GET", f"{base}/v1/targets/auv-1/stream", headers=headers, timeout=30) as stream:
                 got = take(stream, 25)  # drops mid-way through what is there
             seen += [int(e["id"]) for e in got]
             cursor = got[-1]["id"]
             post(base, "auv-1", t[start : start + 40], truth[start : start + 40])
-        with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream?after={cursor}", timeout=30) as stream:
+        with http.stream("GET", f"{base}/v1/targets/auv-1/stream?after={cursor}", timeout=30) as stream:
             seen += [int(e["id"]) for e in take(stream, 240 - len(seen))]
-        stored = [f["seq"] for f in httpx.get(f"{base}/v1/targets/auv-1/track?limit=1000").json()["fixes"]]
+        stored = [f["seq"] for f in http.get(f"{base}/v1/targets/auv-1/track?limit=1000").json()["fixes"]]
     assert seen == stored and len(seen) == 240
 
 
@@ -121,7 +121,7 @@ def test_a_rerun_arrives_as_corrections(models_dir, sqlite_url):
     t, truth = flight(30)
     with serving(models_dir, sqlite_url) as base:
         post(base, "auv-1", t[:20], truth[:20])
-        with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
+        with http.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
             take(stream, 20)
             late = [i for i in range(20, 30) if i != 24]
             post(base, "auv-1", t[late], truth[late])
@@ -138,16 +138,16 @@ def test_the_every_target_stream_resumes_each_target(models_dir, sqlite_url):
     t, truth = flight(20)
     with serving(models_dir, sqlite_url) as base:
         post(base, "auv-1", t[:10], truth[:10])  # before the stream: not sent (it starts from now)
-        with httpx.stream("GET", f"{base}/v1/targets/stream", timeout=30) as stream:
+        with http.stream("GET", f"{base}/v1/targets/stream", timeout=30) as stream:
             post(base, "auv-2", t[:5], truth[:5])
             got = take(stream, 5)
             assert {e["data"]["target_id"] for e in got} == {"auv-2"}
             assert parse_vector(got[-1]["id"]) == {"auv-1": 20, "auv-2": 10}
         post(base, "auv-1", t[10:], truth[10:])
         post(base, "auv-2", t[5:], truth[5:], seed=1)
-        with httpx.stream("GET", f"{base}/v1/targets/stream", headers={"Last-Event-ID": got[-1]["id"]}) as stream:
+        with http.stream("GET", f"{base}/v1/targets/stream", headers={"Last-Event-ID": got[-1]["id"]}) as stream:
             rest = take(stream, 25)
-        bad = httpx.get(f"{base}/v1/targets/stream", headers={"Last-Event-ID": "auv-1:x"})
+        bad = http.get(f"{base}/v1/targets/stream", headers={"Last-Event-ID": "auv-1:x"})
     assert sorted((e["data"]["target_id"], e["data"]["t"]) for e in rest) == sorted(
         [("auv-1", x) for x in t[10:].tolist()] + [("auv-2", x) for x in t[5:].tolist()]
     )
@@ -157,15 +157,15 @@ def test_the_every_target_stream_resumes_each_target(models_dir, sqlite_url):
 def test_streams_beyond_the_limit_are_429_and_an_unknown_target_404(models_dir, sqlite_url):
     t, truth = flight(5)
     with serving(models_dir, sqlite_url, max_streams=1) as base:
-        assert httpx.get(f"{base}/v1/targets/nobody/stream").status_code == 404  # as /track answers
-        assert httpx.get(f"{base}/v1/targets/auv-1/stream", headers={"Last-Event-ID": "-3"}).status_code == 422
+        assert http.get(f"{base}/v1/targets/nobody/stream").status_code == 404  # as /track answers
+        assert http.get(f"{base}/v1/targets/auv-1/stream", headers={"Last-Event-ID": "-3"}).status_code == 422
         post(base, "auv-1", t, truth)
-        with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
+        with http.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
             take(stream, 1)
-            busy = httpx.get(f"{base}/v1/targets/auv-1/stream")
+            busy = http.get(f"{base}/v1/targets/auv-1/stream")
             assert busy.status_code == 429 and busy.headers["retry-after"] and "streams" in busy.json()["detail"]
         for _ in range(100):  # the slot is given back once the server sees the client gone
-            with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as again:
+            with http.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as again:
                 if again.status_code == 200:
                     break
             time.sleep(0.05)
@@ -174,8 +174,8 @@ def test_streams_beyond_the_limit_are_429_and_an_unknown_target_404(models_dir, 
 
 def test_reads_need_a_key_where_the_track_does(models_dir, sqlite_url):
     with serving(models_dir, sqlite_url, api_keys=["k"], protect_reads=True) as base:
-        assert httpx.get(f"{base}/v1/targets/stream").status_code == 401
-        assert httpx.get(f"{base}/v1/targets/auv-1/stream").status_code == 401
+        assert http.get(f"{base}/v1/targets/stream").status_code == 401
+        assert http.get(f"{base}/v1/targets/auv-1/stream").status_code == 401
 
 
 def test_an_idle_stream_is_pinged(models_dir, sqlite_url, monkeypatch):
@@ -183,7 +183,7 @@ def test_an_idle_stream_is_pinged(models_dir, sqlite_url, monkeypatch):
     t, truth = flight(3)
     with serving(models_dir, sqlite_url) as base:
         post(base, "auv-1", t, truth)
-        with httpx.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
+        with http.stream("GET", f"{base}/v1/targets/auv-1/stream", timeout=30) as stream:
             kinds = []
             for item in events(stream):
                 kinds.append(item.get("event", item.get("comment")))
@@ -197,7 +197,7 @@ def test_a_fix_through_one_replica_reaches_a_stream_on_the_other(models_dir):
     with postgres_schema() as schema, serving(models_dir, postgres_url(schema)) as one:
         with serving(models_dir, postgres_url(schema)) as two:
             post(one, "auv-1", t[:10], truth[:10])
-            with httpx.stream("GET", f"{two}/v1/targets/auv-1/stream", timeout=30) as stream:
+            with http.stream("GET", f"{two}/v1/targets/auv-1/stream", timeout=30) as stream:
                 take(stream, 10)
                 later = post(one, "auv-1", t[10:], truth[10:])  # the other replica's poll finds it
                 assert [int(e["id"]) for e in take(stream, 10)] == [f["seq"] for f in later["filtered"]]

@@ -8,7 +8,7 @@ import httpx
 import numpy as np
 
 from efiln import physics
-from tests.service.conftest import add_version, running_service
+from tests.service.conftest import add_version, http, running_service
 
 
 def test_efiln_serve_answers_over_loopback(models_dir, tmp_path):
@@ -30,7 +30,7 @@ def test_sigterm_finishes_what_is_in_flight_then_exits_0(models_dir, tmp_path):
         answers = []
         slow = threading.Thread(
             target=lambda: answers.append(
-                httpx.post(f"{url}/v1/localize", json={"fields": fields, "noise": 0.05}, timeout=120)
+                http.post(f"{url}/v1/localize", json={"fields": fields, "noise": 0.05}, timeout=120)
             )
         )
         slow.start()
@@ -40,7 +40,7 @@ def test_sigterm_finishes_what_is_in_flight_then_exits_0(models_dir, tmp_path):
         assert server.wait(timeout=60) == 0
         assert answers and answers[0].status_code == 200 and len(answers[0].json()["positions"]) == 60_000
         try:
-            httpx.get(f"{url}/healthz", timeout=2)
+            http.get(f"{url}/healthz", timeout=2)
             raise AssertionError("still accepting after SIGTERM")
         except httpx.ConnectError:
             pass
@@ -48,10 +48,10 @@ def test_sigterm_finishes_what_is_in_flight_then_exits_0(models_dir, tmp_path):
 
 def test_sighup_reloads_the_models(own_models, tmp_path):
     with running_service(own_models, tmp_path) as (url, server):
-        assert httpx.get(f"{url}/v1/models/efiln").json()["default"] == "2"
+        assert http.get(f"{url}/v1/models/efiln").json()["default"] == "2"
         add_version(own_models, 3)
         server.send_signal(signal.SIGHUP)
         deadline = time.monotonic() + 30
-        while httpx.get(f"{url}/v1/models/efiln").json()["default"] != "3":
+        while http.get(f"{url}/v1/models/efiln").json()["default"] != "3":
             assert time.monotonic() < deadline, "SIGHUP did not load version 3"
             time.sleep(0.2)

@@ -1,13 +1,12 @@
 """The open inference protocol, spoken by a client nobody here wrote: tritonclient[http]."""
 
-import httpx
 import numpy as np
 import pytest
 import tritonclient.http as triton
 from tritonclient.utils import InferenceServerException
 
 from efiln import physics
-from tests.service.conftest import running_service
+from tests.service.conftest import http, running_service
 
 # The module's fixture is started once: under pytest-xdist (--dist loadgroup) one worker runs the whole module.
 pytestmark = pytest.mark.xdist_group("v2")
@@ -59,7 +58,7 @@ def test_infer_gives_what_v1_localize_gives(service, binary, datatype):
         "efiln", [fields_input(FIELDS, datatype, binary)], outputs=outputs, parameters={"noise": 0.05}
     )
     sent = FIELDS.astype(np.float32).astype(np.float64) if datatype == "FP32" else FIELDS
-    v1 = httpx.post(f"{service}/v1/localize", json={"fields": sent.tolist(), "noise": 0.05}).json()
+    v1 = http.post(f"{service}/v1/localize", json={"fields": sent.tolist(), "noise": 0.05}).json()
     np.testing.assert_array_equal(result.as_numpy("positions"), np.array(v1["positions"]))
     np.testing.assert_array_equal(result.as_numpy("std"), np.array(v1["std"]))
     np.testing.assert_array_equal(result.as_numpy("residual"), np.array(v1["residual"]))
@@ -88,11 +87,11 @@ def test_depth_aiding_as_an_optional_input_gives_what_v1_gives(service, binary):
             {"name": "z", "datatype": "FP64", "shape": [len(z)], "data": [None if np.isnan(v) else v for v in z]},
         ]
         body = {"inputs": tensors, "parameters": {"noise": 0.05, "z_std": 0.05}}
-        answer = httpx.post(f"{service}/v2/models/efiln/infer", json=body).json()
+        answer = http.post(f"{service}/v2/models/efiln/infer", json=body).json()
         by_name = {o["name"]: np.array(o["data"]).reshape(o["shape"]) for o in answer["outputs"]}
         positions, std = by_name["positions"], by_name["std"]
     zs = [None if np.isnan(v) else v for v in z]
-    v1 = httpx.post(
+    v1 = http.post(
         f"{service}/v1/localize", json={"fields": FIELDS.tolist(), "noise": 0.05, "z": zs, "z_std": 0.05}
     ).json()
     np.testing.assert_array_equal(positions, np.array(v1["positions"]))
@@ -100,7 +99,7 @@ def test_depth_aiding_as_an_optional_input_gives_what_v1_gives(service, binary):
     aided = ~np.isnan(z)
     assert np.all(std[aided, 2] < 0.06)  # depth fixes z where it is given ...
     none = {"fields": FIELDS.tolist(), "noise": 0.05, "z": [None] * len(z), "z_std": 0.05}
-    plain = httpx.post(f"{service}/v1/localize", json=none).json()
+    plain = http.post(f"{service}/v1/localize", json=none).json()
     np.testing.assert_array_equal(positions[~aided], np.array(plain["positions"])[~aided])  # ... and only there
 
 
@@ -114,9 +113,9 @@ def test_a_depth_input_that_does_not_fit_is_400(service):
         [fields, fields],
     ]
     for inputs in bad:
-        r = httpx.post(url, json={"inputs": inputs})
+        r = http.post(url, json={"inputs": inputs})
         assert r.status_code == 400 and "error" in r.json(), (inputs, r.text)
-    r = httpx.post(url, json={"inputs": [fields], "parameters": {"z_std": 0.1}})
+    r = http.post(url, json={"inputs": [fields], "parameters": {"z_std": 0.1}})
     assert r.status_code == 400 and "z_std" in r.json()["error"]
 
 
@@ -135,9 +134,9 @@ def test_errors_are_v2_errors(service):
         client.infer("efiln", [fields_input(FIELDS[:2].reshape(3, 2))])
     with pytest.raises(InferenceServerException, match="zero field"):
         client.infer("efiln", [fields_input(np.zeros((1, 3)))])
-    raw = httpx.post(f"{service}/v2/models/efiln/infer", content=b"{not json")
+    raw = http.post(f"{service}/v2/models/efiln/infer", content=b"{not json")
     assert raw.status_code == 400 and "error" in raw.json()
-    bad = httpx.post(
+    bad = http.post(
         f"{service}/v2/models/efiln/infer",
         json={"inputs": [{"name": "fields", "datatype": "INT8", "shape": [1, 3], "data": [1, 2, 3]}]},
     )
@@ -177,20 +176,20 @@ def test_errors_are_v2_errors(service):
     ],
 )
 def test_malformed_v2_requests_are_400(service, body, headers):
-    r = httpx.post(f"{service}/v2/models/efiln/infer", json=body, headers=headers)
+    r = http.post(f"{service}/v2/models/efiln/infer", json=body, headers=headers)
     assert r.status_code == 400 and "error" in r.json()
 
 
 def test_a_float_binary_size_and_odd_version_digits_are_refused(service):
     header = b'{"inputs":[{"name":"fields","datatype":"FP64","shape":[1,3],"parameters":{"binary_data_size":24.0}}]}'
     raw = header + np.array([1.0, 2.0, 3.0]).tobytes()
-    r = httpx.post(
+    r = http.post(
         f"{service}/v2/models/efiln/infer", content=raw, headers={"Inference-Header-Content-Length": str(len(header))}
     )
     assert r.status_code == 400
     for path in ("/v2/models/efiln/versions/²/ready", "/v2/models/efiln/versions/" + "9" * 5000):
-        assert httpx.get(f"{service}{path}").status_code == 404
-    r = httpx.post(f"{service}/v1/localize", json={"fields": FIELDS[:1].tolist(), "model": "efiln@²"})
+        assert http.get(f"{service}{path}").status_code == 404
+    r = http.post(f"{service}/v1/localize", json={"fields": FIELDS[:1].tolist(), "model": "efiln@²"})
     assert r.status_code == 404
 
 
@@ -209,7 +208,7 @@ def test_a_source_scale_input_gives_what_the_nominal_readings_give(service):
     fields = {"name": "fields", "datatype": "FP64", "shape": [2, 3], "data": FIELDS[:2].ravel().tolist()}
     for data, says in (([0.9, 0.0], "'SOURCE_SCALE' row 1 must be a number > 0"), ([0.9, 0.9, 0.9], "3 rows")):
         tensor = {"name": "SOURCE_SCALE", "datatype": "FP64", "shape": [len(data)], "data": data}
-        r = httpx.post(url, json={"inputs": [fields, tensor]})
+        r = http.post(url, json={"inputs": [fields, tensor]})
         assert r.status_code == 400 and says in r.json()["error"], r.text
     nan = triton.InferInput("SOURCE_SCALE", [1], "FP64")
     nan.set_data_from_numpy(np.array([np.nan]), binary_data=True)
