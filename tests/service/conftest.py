@@ -6,11 +6,13 @@ import sys
 import time
 import uuid
 from contextlib import AsyncExitStack, contextmanager
+from pathlib import Path
 
 import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
+from efiln.service import migrate
 from efiln.service.main import create_app
 from efiln.service.settings import Settings
 
@@ -37,15 +39,33 @@ def models_dir(tmp_path_factory, tiny_bundle):
     return root
 
 
+@pytest.fixture(scope="session")
+def migrated_store(tmp_path_factory) -> Path:
+    """An empty SQLite store at the newest revision, migrated once a session: what a fresh store is after
+    the service's first start. Migrating each test's store anew is Alembic's work, not the test's (tens
+    of ms each, for hundreds of apps); the migrations themselves are test_migrations.py's."""
+    path = tmp_path_factory.mktemp("migrated") / "store.sqlite3"
+    engine = create_engine(f"sqlite:///{path}")
+    try:
+        assert migrate.upgrade(engine) == migrate.HEAD
+    finally:
+        engine.dispose()
+    return path
+
+
 @pytest.fixture
-async def make_client(models_dir, tmp_path):
+async def make_client(models_dir, tmp_path, migrated_store):
     """Build an httpx client on a fresh app (lifespan run) with settings overrides.
 
-    The store defaults to a SQLite file of the test's own."""
+    The store defaults to a SQLite file of the test's own: an empty store at the newest revision (a copy
+    of `migrated_store`) unless the test has put a file there already."""
     async with AsyncExitStack() as stack:
 
         async def make(**overrides) -> httpx.AsyncClient:
-            defaults = {"models_dir": models_dir, "database_url": f"sqlite:///{tmp_path}/store.sqlite3"}
+            store = tmp_path / "store.sqlite3"
+            if "database_url" not in overrides and not store.exists():
+                shutil.copyfile(migrated_store, store)
+            defaults = {"models_dir": models_dir, "database_url": f"sqlite:///{store}"}
             app = create_app(Settings(**{**defaults, **overrides}))
             await stack.enter_async_context(app.router.lifespan_context(app))
             transport = httpx.ASGITransport(app=app)
