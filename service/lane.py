@@ -20,7 +20,7 @@ middleware, for one). The setting `lane` turns it off.
 from __future__ import annotations
 
 import inspect
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -40,7 +40,12 @@ class LaneApp(FastAPI):
         """The routes the lane serves as the framework would, by (path, method): PlainRoutes with a fixed
         path, an async endpoint, no dependencies and no body limit of their own, that the router would match
         first. None at all unless the app's middleware is the metrics' alone (CORS's is not), its exception
-        handlers are async and keyed by class, with a last resort for Exception, and debug is off."""
+        handlers are async and keyed by class, with a last resort for Exception, and debug is off.
+
+        The candidates are found among the routes as the routers define them; each is then looked for as the
+        router serves it, route by route up to its first match. FastAPI builds a router's served routes on
+        first use (a pydantic model for every parameter and answer, tens of ms for all of this app's), so
+        only the routers up to the lane's last route are built here; the others, on their first request."""
         self.lanes = {}
         handlers = self.exception_handlers
         plain_app = (
@@ -49,20 +54,12 @@ class LaneApp(FastAPI):
             and Exception in handlers
             and all(isinstance(key, type) and inspect.iscoroutinefunction(h) for key, h in handlers.items())
         )
-        routes = list(served_routes(self.router.routes)) if plain_app else []
-        for route in routes:
-            original = getattr(route, "original_route", route)
-            if not (
-                isinstance(original, PlainRoute)
-                and inspect.iscoroutinefunction(original.endpoint)
-                and not route.param_convertors
-                and not getattr(route, "dependencies", None)
-                and getattr(route, "max_body_size", None) is None
-            ):
-                continue
-            for method in route.methods:
-                if _first_match(routes, route.path, method) is route:
-                    self.lanes[(route.path, method)] = original
+        candidates = [r for r in defined_routes(self.router.routes) if _plain(r)] if plain_app else []
+        for candidate in candidates:
+            for method in candidate.methods:
+                route = _first_match(served_routes(self.router.routes), candidate.path, method)
+                if getattr(route, "original_route", route) is candidate and _plain(route):
+                    self.lanes[(route.path, method)] = candidate
         self._lane = MetricsMiddleware(self._endpoint)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -101,7 +98,20 @@ class LaneApp(FastAPI):
         return None
 
 
-def _first_match(routes: list, path: str, method: str):
+def _plain(route) -> bool:
+    """Whether a route (as defined, or as served) is one the lane may serve: a PlainRoute with a fixed
+    path, an async endpoint, and no dependencies nor body limit of its own."""
+    original = getattr(route, "original_route", route)
+    return (
+        isinstance(original, PlainRoute)
+        and inspect.iscoroutinefunction(original.endpoint)
+        and not route.param_convertors
+        and not getattr(route, "dependencies", None)
+        and getattr(route, "max_body_size", None) is None
+    )
+
+
+def _first_match(routes: Iterable, path: str, method: str):
     """The first route whose path matches `path` and that takes `method` (or any method, as a mount does):
     the one Starlette's router would hand the request to."""
     for route in routes:
@@ -112,10 +122,20 @@ def _first_match(routes: list, path: str, method: str):
 
 
 def served_routes(routes) -> Iterator:
-    """Every route as the app serves it: an included router's own, however deeply included (FastAPI
-    keeps an included router whole and serves its routes through contexts that carry the prefix)."""
+    """Every route as the app serves it, in order, built as they are reached: an included router's own,
+    however deeply included (FastAPI keeps an included router whole and serves its routes through contexts
+    that carry the prefix)."""
     for route in routes:
         if hasattr(route, "effective_candidates"):
             yield from served_routes(route.effective_candidates())
+        else:
+            yield route
+
+
+def defined_routes(routes) -> Iterator:
+    """Every route as its router defines it (an included router's as it was written), none built."""
+    for route in routes:
+        if hasattr(route, "original_router"):
+            yield from defined_routes(route.original_router.routes)
         else:
             yield route
