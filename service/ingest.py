@@ -202,6 +202,16 @@ async def record(
     raise Contended(f"target {batch.target_id!r} was stored by others {COMMIT_ATTEMPTS} times in a row; retry")
 
 
+def stored_only(chi2: np.ndarray | None, t: np.ndarray, skipped: list[dict]) -> np.ndarray | None:
+    """The chi-square of the readings a batch stored (chi2 and t row for row, `skipped` the plan's): a
+    reading stored before (a batch sent again after a lost answer, or after a 429) was shown to the drift
+    monitor then, and a batch refused before its commit shows it nothing."""
+    if chi2 is None or not skipped:
+        return chi2
+    stored_before = {item["t"] for item in skipped}
+    return chi2[np.fromiter((ti not in stored_before for ti in t.tolist()), dtype=bool, count=len(t))]
+
+
 def encode(written: Batch, skipped: list[dict], settings: Settings) -> Response:
     content = {
         "target_id": written.target_id,
@@ -230,7 +240,7 @@ async def ingest(
     job = await step(decode, raw, settings, resolve)
     await aid(job, store, target_id, settings, off_loop=not (inline and store.local))
     with pipeline.refused("readings", 422):
-        fixes = await pipeline.solve(request, job, inline)
+        fixes = await pipeline.solve(request, job, inline, observe=False)  # shown to the drift monitor once stored
     pipeline.require_answers(fixes, 422, job.item)
     batch = await step(
         tracks.localized, target_id, job.served, job.order, job.t, job.fields, fixes, job.noise, job.noise_floor,
@@ -248,6 +258,7 @@ async def ingest(
         one_at_a_time.release()
     if plan.batch.raw or plan.batch.filtered:  # this replica's streams of the target read now, not at their next poll
         state.streams.committed(target_id, plan.batch.last_seq)
+    state.fit.observe(job.served, stored_only(fixes.fit_chi2, job.t, plan.skipped))
     state.fit.observe_track(job.served, plan.innovations)
     request.scope["efiln.rows"] = len(batch.raw)
     return encode(plan.batch, job.repeats + plan.skipped, settings)

@@ -116,10 +116,11 @@ Decode = Callable[[bytes], Job]
 Encode = Callable[[Job, Fixes], Response]
 
 
-async def solve(request: Request, job: Job, inline: bool | None = None) -> Fixes:
+async def solve(request: Request, job: Job, inline: bool | None = None, observe: bool = True) -> Fixes:
     """Fixes for one job on the event loop when small (`inline`; None: up to the setting inline_rows
     readings), batched with others when plain; else in a worker thread, a few at a time (shared by every
-    route that localizes). Every answer is shown to the drift monitor (fit.py) here, or in `_whole`."""
+    route that localizes). Every answer is shown to the drift monitor (fit.py) here, or in `_whole`;
+    `observe` False leaves that to the caller (ingest, which shows what it stored)."""
     state = request.app.state
     if len(job.fields) <= state.settings.inline_rows if inline is None else inline:
         if job.plain:
@@ -131,7 +132,8 @@ async def solve(request: Request, job: Job, inline: bool | None = None) -> Fixes
     else:
         async with state.localize_slots:
             fixes = await run_in_threadpool(job.localize)
-    state.fit.observe(job.served, fixes.fit_chi2)
+    if observe:
+        state.fit.observe(job.served, fixes.fit_chi2)
     return fixes
 
 

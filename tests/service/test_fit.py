@@ -171,6 +171,21 @@ async def test_readings_from_a_drifted_field_turn_drift_true_through_ingest(hub)
     assert metrics["efiln_fit_drift"] == 1 and metrics["efiln_fit_readings"] == 300
 
 
+async def test_a_batch_sent_again_is_shown_to_the_monitor_once(hub):
+    """A client that lost a 201 sends its batch again: the readings stored before are skipped, and the drift
+    monitor counts only the new ones (it sees a batch once stored, not as it is solved)."""
+    fields, z = survey(load_bundle(HUB).layout, n=60, seed=3)
+    readings = [
+        {"t": 2000.0 + 0.1 * i, "field": f, "z": zi, "z_std": 0.05}
+        for i, (f, zi) in enumerate(zip(fields.tolist(), z.tolist(), strict=True))
+    ]
+    first = await hub.post("/v1/targets/auv-2/fixes", json={"readings": readings[:40], "noise": 0.01})
+    assert first.status_code == 201 and (await fit_of(hub))["readings"] == 40
+    again = await hub.post("/v1/targets/auv-2/fixes", json={"readings": readings, "noise": 0.01})
+    assert again.status_code == 201 and len(again.json()["skipped"]) == 40 and len(again.json()["fixes"]) == 20
+    assert (await fit_of(hub))["readings"] == 60
+
+
 async def test_readings_without_a_depth_show_nothing(hub):
     fields, _ = survey(drifted(load_bundle(HUB).layout), n=50)
     assert (await hub.post("/v1/localize", json={"fields": fields.tolist(), "noise": 0.01})).status_code == 200
