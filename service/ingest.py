@@ -204,8 +204,9 @@ async def record(
 
 def stored_only(chi2: np.ndarray | None, t: np.ndarray, skipped: list[dict]) -> np.ndarray | None:
     """The chi-square of the readings a batch stored (chi2 and t row for row, `skipped` the plan's): a
-    reading stored before (a batch sent again after a lost answer, or after a 429) was shown to the drift
-    monitor then, and a batch refused before its commit shows it nothing."""
+    reading stored before (a batch sent again after a lost answer) was shown to the drift monitor then.
+    A batch refused after its solve (a 429 while it waited for its target, a 422 or 503 from its plan or
+    commit) shows nothing, and its readings once when it is sent again."""
     if chi2 is None or not skipped:
         return chi2
     stored_before = {item["t"] for item in skipped}

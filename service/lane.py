@@ -54,10 +54,10 @@ class LaneApp(FastAPI):
             and Exception in handlers
             and all(isinstance(key, type) and inspect.iscoroutinefunction(h) for key, h in handlers.items())
         )
-        candidates = [r for r in defined_routes(self.router.routes) if _plain(r)] if plain_app else []
-        for candidate in candidates:
+        candidates = [(r, path) for r, path in defined_routes(self.router.routes) if _plain(r)] if plain_app else []
+        for candidate, path in candidates:
             for method in candidate.methods:
-                route = _first_match(served_routes(self.router.routes), candidate.path, method)
+                route = _first_match(served_routes(self.router.routes), path, method)
                 if getattr(route, "original_route", route) is candidate and _plain(route):
                     self.lanes[(route.path, method)] = candidate
         self._lane = MetricsMiddleware(self._endpoint)
@@ -132,10 +132,12 @@ def served_routes(routes) -> Iterator:
             yield route
 
 
-def defined_routes(routes) -> Iterator:
-    """Every route as its router defines it (an included router's as it was written), none built."""
+def defined_routes(routes, prefix: str = "") -> Iterator[tuple[Any, str]]:
+    """Every route as its router defines it (an included router's as it was written), none built, with the
+    path it is served at: the prefixes it is included under before its own (as FastAPI's include contexts
+    join them)."""
     for route in routes:
         if hasattr(route, "original_router"):
-            yield from defined_routes(route.original_router.routes)
+            yield from defined_routes(route.original_router.routes, prefix + route.include_context.prefix)
         else:
-            yield route
+            yield route, prefix + getattr(route, "path", "")

@@ -15,6 +15,7 @@ from sqlalchemy import create_engine, text
 from efiln.service import migrate
 from efiln.service.main import create_app
 from efiln.service.settings import Settings
+from efiln.service.store import Store
 
 # The tests' calls to real servers: httpx.get() and its like build a client per call, and a client loads
 # the CA bundle (tens of ms of CPU, more than the call), which for polling loops was a share of the suite.
@@ -45,11 +46,13 @@ def migrated_store(tmp_path_factory) -> Path:
     the service's first start. Migrating each test's store anew is Alembic's work, not the test's (tens
     of ms each, for hundreds of apps); the migrations themselves are test_migrations.py's."""
     path = tmp_path_factory.mktemp("migrated") / "store.sqlite3"
-    engine = create_engine(f"sqlite:///{path}")
+    store = Store(f"sqlite:///{path}")  # as the service's start migrates it (WAL, its write transaction)
     try:
-        assert migrate.upgrade(engine) == migrate.HEAD
+        store.ensure_schema()
+        with store.engine.connect() as conn:
+            assert migrate.stored(conn) == migrate.HEAD
     finally:
-        engine.dispose()
+        store.dispose()
     return path
 
 

@@ -13,6 +13,7 @@ import pytest
 
 from efiln import physics, trajectories
 from efiln.bundle import load_bundle
+from efiln.service import tracks
 from efiln.service.fit import CAP, FitMonitor, chi2_quantile
 
 pytestmark = pytest.mark.anyio
@@ -184,6 +185,24 @@ async def test_a_batch_sent_again_is_shown_to_the_monitor_once(hub):
     again = await hub.post("/v1/targets/auv-2/fixes", json={"readings": readings, "noise": 0.01})
     assert again.status_code == 201 and len(again.json()["skipped"]) == 40 and len(again.json()["fixes"]) == 20
     assert (await fit_of(hub))["readings"] == 60
+
+
+async def test_a_batch_refused_after_its_solve_shows_the_monitor_nothing(hub, monkeypatch):
+    fields, z = survey(load_bundle(HUB).layout, n=30, seed=4)
+    readings = [
+        {"t": 3000.0 + 0.1 * i, "field": f, "z": zi, "z_std": 0.05}
+        for i, (f, zi) in enumerate(zip(fields.tolist(), z.tolist(), strict=True))
+    ]
+
+    def unanswerable(*args, **kwargs):
+        raise tracks.Unanswerable(0, "filtered residual")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(tracks, "plan", unanswerable)  # solved, then refused by its plan
+        refused = await hub.post("/v1/targets/auv-3/fixes", json={"readings": readings, "noise": 0.01})
+    assert refused.status_code == 422 and (await fit_of(hub))["readings"] == 0
+    stored = await hub.post("/v1/targets/auv-3/fixes", json={"readings": readings, "noise": 0.01})
+    assert stored.status_code == 201 and (await fit_of(hub))["readings"] == 30
 
 
 async def test_readings_without_a_depth_show_nothing(hub):

@@ -37,6 +37,21 @@ def test_the_lane_holds_fixed_path_plain_routes_only(models_dir):
     assert create_app(Settings(models_dir=models_dir, cors_origins=["http://x"])).lanes == {}
 
 
+def test_a_router_included_under_a_prefix_keeps_its_lane(models_dir):
+    """The lane's route looked for where it is served: under the prefixes it is included with, nested or
+    twice."""
+    from efiln.service.routes import localize
+
+    app = create_app(Settings(models_dir=models_dir))
+    outer = APIRouter()
+    outer.include_router(localize.router, prefix="/inner")
+    app.include_router(localize.router, prefix="/api")
+    app.include_router(outer, prefix="/outer")
+    app.open_lane()
+    served = {"/v1/localize", "/api/v1/localize", "/outer/inner/v1/localize"}
+    assert set(app.lanes) == {(path, "POST") for path in served}
+
+
 def test_the_lane_stays_closed_where_the_framework_would_answer_otherwise(models_dir):
     """Middleware it would skip, a route matched before it, a handler it would run otherwise."""
     app = create_app(Settings(models_dir=models_dir))
