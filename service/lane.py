@@ -115,7 +115,8 @@ def _first_match(routes: Iterable, path: str, method: str):
     """The first route whose path matches `path` and that takes `method` (or any method, as a mount does):
     the one Starlette's router would hand the request to."""
     for route in routes:
-        regex, methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
+        matched = getattr(route, "starlette_route", None) or route  # a plain Route or Mount served in a context
+        regex, methods = getattr(matched, "path_regex", None), getattr(matched, "methods", None)
         if regex is not None and regex.match(path) and (methods is None or method in methods):
             return route
     return None

@@ -7,6 +7,8 @@ import pytest
 from fastapi import APIRouter
 from prometheus_client.parser import text_string_to_metric_families
 from starlette.middleware.gzip import GZipMiddleware
+from starlette.responses import PlainTextResponse
+from starlette.routing import Route
 
 from efiln import physics
 from efiln.service.main import create_app
@@ -67,6 +69,14 @@ def test_the_lane_stays_closed_where_the_framework_would_answer_otherwise(models
         return {}
 
     app.router.routes.insert(0, *shadow.routes)
+    app.open_lane()
+    assert app.lanes == {}
+
+    app = create_app(Settings(models_dir=models_dir))  # a plain Starlette route, in a router included first
+    plain = APIRouter()
+    plain.routes.append(Route("/v1/localize", PlainTextResponse, methods=["POST"]))
+    app.include_router(plain)
+    app.router.routes.insert(0, app.router.routes.pop())
     app.open_lane()
     assert app.lanes == {}
 
