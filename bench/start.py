@@ -42,16 +42,15 @@ def main(argv: list[str] | None = None) -> None:
     checkout.add_option(parser, "the servers")
     args = parser.parse_args(argv)
     wheres: list[Checkout | None] = args.checkout or [None]
-    stores = {}
-    for i, where in enumerate(wheres):
-        stores[i] = Path(tempfile.mkdtemp(prefix="efiln-start-")) / "s.db"
-        ready_s({}, where, stores[i])  # the cache filled, if an edit emptied it; the store migrated
-    found: dict[tuple[int, str], list[tuple[float, float]]] = {}
+    stores = [Path(tempfile.mkdtemp(prefix="efiln-start-")) / "s.db" for _ in wheres]
+    for where, store in zip(wheres, stores, strict=True):
+        ready_s({}, where, store)  # the cache filled, if an edit emptied it; the store migrated
+    found: dict[tuple[int, str], list[tuple[float, float]]] = {(i, way): [] for i in range(len(wheres)) for way in WAYS}
     for _ in range(args.rounds):
         for i, where in enumerate(wheres):
-            found.setdefault((i, WAYS[0]), []).append(ready_s({}, where))
-            found.setdefault((i, WAYS[1]), []).append(ready_s({}, where, stores[i]))
-            found.setdefault((i, WAYS[2]), []).append(ready_s({"EFILN_JIT_CACHE": "0"}, where))
+            found[(i, WAYS[0])].append(ready_s({}, where))
+            found[(i, WAYS[1])].append(ready_s({}, where, stores[i]))
+            found[(i, WAYS[2])].append(ready_s({"EFILN_JIT_CACHE": "0"}, where))
     print("start: efiln serve to /readyz 200, seconds per round (the server's CPU seconds by then)")
     for i, where in enumerate(wheres):
         if len(wheres) > 1:
