@@ -1,19 +1,22 @@
-"""The small-request lane: fixed-path PlainRoutes served past the framework's per-request path.
+"""The small-request lane: PlainRoutes served past the framework's per-request path.
 
 Before an endpoint runs, Starlette and FastAPI pass a request through about
 ten layers: the error, telemetry and body-limit middleware, exception
 handling, the exit stack, and every included router's match. For a
 one-reading POST /v1/localize those layers cost as much CPU as the answer
-itself (docs/benchmarks.md). A PlainRoute (body.py) uses none of them: it
-takes the Request, resolves no dependencies, and answers a Response.
+itself, and for an ingest batch a share of it (docs/benchmarks.md). A
+PlainRoute (body.py) uses none of them: it takes the Request, resolves no
+dependencies, and answers a Response.
 
 So the app hands a request for such a route straight to its endpoint, with
 the same metrics middleware and the same exception handlers (errors.py) as
 the full path: the answers, status codes, headers and metrics are the same
-(tests/service/test_lane.py sends each request both ways). Anything else (a
-path with parameters, another method, a mounted root path) takes the full
-path, and so does every request of an app whose middleware or handlers the
-lane would not run as the framework does (`open_lane` says which: CORS's
+(tests/service/test_lane.py sends each request both ways). A fixed path is
+found in a dict; a path with parameters (ingest's target id) by its route's
+pattern, where no route ahead of it would take the request (`ParamLane`).
+Anything else (another method, a mounted root path) takes the full path,
+and so does every request of an app whose middleware or handlers the lane
+would not run as the framework does (`open_lane` says which: CORS's
 middleware, for one). The setting `lane` turns it off.
 """
 
@@ -21,19 +24,42 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi import FastAPI, Request
+from starlette.routing import compile_path
 from starlette.types import Receive, Scope, Send
 
 from efiln.service.body import PlainRoute
 from efiln.service.metrics import MetricsMiddleware
 
 
+@dataclass(frozen=True)
+class ParamLane:
+    """A lane route with path parameters, as served (`served`: its pattern and convertors), and the patterns
+    of the routes served ahead of it that take its method and could match some of its paths (`ahead`,
+    checked per request: the router hands a request to the first route that takes it)."""
+
+    route: PlainRoute
+    served: Any
+    ahead: tuple[Any, ...]
+
+    def params(self, path: str) -> dict[str, Any] | None:
+        """The path's parameters, converted as the router would; None where the route would not get it."""
+        found = self.served.path_regex.match(path)
+        if found is None or any(regex.match(path) for regex in self.ahead):
+            return None
+        convert = self.served.param_convertors
+        return {name: convert[name].convert(value) for name, value in found.groupdict().items()}
+
+
 class LaneApp(FastAPI):
     """FastAPI with the lane in front: `open_lane()` after the routes are included."""
 
-    lanes: dict[tuple[str, str], PlainRoute] = {}  # none until open_lane
+    lanes: dict[tuple[str, str], PlainRoute] = {}  # by served path (a pattern's as written) and method
+    _fixed: dict[tuple[str, str], PlainRoute] = {}  # none until open_lane
+    _by_pattern: dict[str, list[ParamLane]] = {}  # by method
     _lane: MetricsMiddleware
 
     def open_lane(self) -> None:
@@ -46,7 +72,7 @@ class LaneApp(FastAPI):
         router serves it, route by route up to its first match. FastAPI builds a router's served routes on
         first use (a pydantic model for every parameter and answer, tens of ms for all of this app's), so
         only the routers up to the lane's last route are built here; the others, on their first request."""
-        self.lanes = {}
+        self.lanes, self._fixed, self._by_pattern = {}, {}, {}
         handlers = self.exception_handlers
         plain_app = (
             not self.debug
@@ -57,17 +83,30 @@ class LaneApp(FastAPI):
         candidates = [(r, path) for r, path in defined_routes(self.router.routes) if _plain(r)] if plain_app else []
         for candidate, path in candidates:
             for method in candidate.methods:
-                route = _first_match(served_routes(self.router.routes), path, method)
-                if getattr(route, "original_route", route) is candidate and _plain(route):
-                    self.lanes[(route.path, method)] = candidate
+                if not candidate.param_convertors:
+                    route = _first_match(served_routes(self.router.routes), path, method)
+                    if getattr(route, "original_route", route) is candidate and _plain(route):
+                        self.lanes[(route.path, method)] = self._fixed[(route.path, method)] = candidate
+                    continue
+                lane = _param_lane(served_routes(self.router.routes), candidate, path, method)
+                if lane is not None:
+                    self.lanes[(path, method)] = candidate
+                    self._by_pattern.setdefault(method, []).append(lane)
         self._lane = MetricsMiddleware(self._endpoint)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        route = self.lanes.get((scope["path"], scope["method"])) if scope["type"] == "http" else None
+        route, params = None, {}
+        if scope["type"] == "http":
+            route = self._fixed.get((scope["path"], scope["method"]))
+            if route is None:
+                for lane in self._by_pattern.get(scope["method"], ()):
+                    if (found := lane.params(scope["path"])) is not None:
+                        route, params = lane.route, found
+                        break
         if route is None or scope.get("root_path") or self.root_path:
             return await super().__call__(scope, receive, send)
         scope["app"], scope["router"], scope["route"] = self, self.router, route
-        scope["endpoint"], scope["path_params"] = route.endpoint, {}
+        scope["endpoint"], scope["path_params"] = route.endpoint, params
         await self._lane(scope, receive, send)
 
     async def _endpoint(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -99,26 +138,47 @@ class LaneApp(FastAPI):
 
 
 def _plain(route) -> bool:
-    """Whether a route (as defined, or as served) is one the lane may serve: a PlainRoute with a fixed
-    path, an async endpoint, and no dependencies nor body limit of its own."""
+    """Whether a route (as defined, or as served) is one the lane may serve: a PlainRoute with an async
+    endpoint, and no dependencies nor body limit of its own."""
     original = getattr(route, "original_route", route)
     return (
         isinstance(original, PlainRoute)
         and inspect.iscoroutinefunction(original.endpoint)
-        and not route.param_convertors
         and not getattr(route, "dependencies", None)
         and getattr(route, "max_body_size", None) is None
     )
+
+
+def _pattern(route) -> tuple[Any, set[str] | None]:
+    """A served route's path regex and methods (None: any, as a mount takes), where it has a path."""
+    matched = getattr(route, "starlette_route", None) or route  # a plain Route or Mount served in a context
+    return getattr(matched, "path_regex", None), getattr(matched, "methods", None)
 
 
 def _first_match(routes: Iterable, path: str, method: str):
     """The first route whose path matches `path` and that takes `method` (or any method, as a mount does):
     the one Starlette's router would hand the request to."""
     for route in routes:
-        matched = getattr(route, "starlette_route", None) or route  # a plain Route or Mount served in a context
-        regex, methods = getattr(matched, "path_regex", None), getattr(matched, "methods", None)
+        regex, methods = _pattern(route)
         if regex is not None and regex.match(path) and (methods is None or method in methods):
             return route
+    return None
+
+
+def _param_lane(routes: Iterable, candidate: PlainRoute, path: str, method: str) -> ParamLane | None:
+    """The lane of a route with path parameters where it is served at `path` (its pattern, prefixed), with
+    the routes ahead of it that could take some of its requests: any with parameters or none of a path (a
+    mount), and a fixed path its pattern matches. None where it is not served there as the lane may."""
+    ahead, served_pattern = [], compile_path(path)[0]
+    for route in routes:
+        regex, methods = _pattern(route)
+        if getattr(route, "original_route", route) is candidate and route.path == path:
+            return ParamLane(candidate, route, tuple(ahead)) if _plain(route) else None
+        if regex is None or (methods is not None and method not in methods):
+            continue
+        fixed = getattr(route, "param_convertors", None) == {} and methods is not None
+        if not fixed or served_pattern.match(route.path):
+            ahead.append(regex)
     return None
 
 

@@ -32,9 +32,12 @@ BODIES = [
 ]
 
 
-def test_the_lane_holds_fixed_path_plain_routes_only(models_dir):
+INGEST_LANE = ("/v1/targets/{target_id}/fixes", "POST")
+
+
+def test_the_lane_holds_plain_routes_only(models_dir):
     app = create_app(Settings(models_dir=models_dir))
-    assert set(app.lanes) == {("/v1/localize", "POST")}  # ingest is a PlainRoute too, with a path parameter
+    assert set(app.lanes) == {("/v1/localize", "POST"), INGEST_LANE}
     assert create_app(Settings(models_dir=models_dir, lane=False)).lanes == {}
     assert create_app(Settings(models_dir=models_dir, cors_origins=["http://x"])).lanes == {}
 
@@ -42,16 +45,20 @@ def test_the_lane_holds_fixed_path_plain_routes_only(models_dir):
 def test_a_router_included_under_a_prefix_keeps_its_lane(models_dir):
     """The lane's route looked for where it is served: under the prefixes it is included with, nested or
     twice."""
-    from efiln.service.routes import localize
+    from efiln.service.routes import localize, targets
 
     app = create_app(Settings(models_dir=models_dir))
     outer = APIRouter()
     outer.include_router(localize.router, prefix="/inner")
+    outer.include_router(targets.router, prefix="/inner")
     app.include_router(localize.router, prefix="/api")
     app.include_router(outer, prefix="/outer")
     app.open_lane()
     served = {"/v1/localize", "/api/v1/localize", "/outer/inner/v1/localize"}
+    served |= {"/v1/targets/{target_id}/fixes", "/outer/inner/v1/targets/{target_id}/fixes"}
     assert set(app.lanes) == {(path, "POST") for path in served}
+    matched = [lane.served.path for lane in app._by_pattern["POST"] if lane.params("/outer/inner/v1/targets/a/fixes")]
+    assert matched == ["/outer/inner/v1/targets/{target_id}/fixes"]
 
 
 def test_the_lane_stays_closed_where_the_framework_would_answer_otherwise(models_dir):
@@ -70,7 +77,7 @@ def test_the_lane_stays_closed_where_the_framework_would_answer_otherwise(models
 
     app.router.routes.insert(0, *shadow.routes)
     app.open_lane()
-    assert app.lanes == {}
+    assert set(app.lanes) == {INGEST_LANE}  # its pattern matches no path of ingest's
 
     app = create_app(Settings(models_dir=models_dir))  # a plain Starlette route, in a router included first
     plain = APIRouter()
@@ -78,12 +85,58 @@ def test_the_lane_stays_closed_where_the_framework_would_answer_otherwise(models
     app.include_router(plain)
     app.router.routes.insert(0, app.router.routes.pop())
     app.open_lane()
-    assert app.lanes == {}
+    assert set(app.lanes) == {INGEST_LANE}
 
     app = create_app(Settings(models_dir=models_dir))
     app.add_exception_handler(418, lambda request, exc: None)
     app.open_lane()
     assert app.lanes == {}
+
+
+async def test_a_route_with_parameters_leaves_to_the_framework_what_a_route_ahead_of_it_takes(models_dir, tmp_path):
+    """Ingest's pattern in the lane, but a request that a route served before it matches goes to that route:
+    a fixed path the pattern matches, or another pattern; one that takes another method does not count."""
+    app = create_app(Settings(models_dir=models_dir, database_url=f"sqlite:///{tmp_path}/s.db"))
+    ahead = APIRouter()
+
+    @ahead.post("/v1/targets/special/fixes")
+    async def special():
+        return {"special": True}
+
+    @ahead.post("/v1/targets/{target_id}/fixes/")  # a pattern of its own, with the slash
+    async def slashed(target_id: str):
+        return {"slashed": target_id}
+
+    @ahead.get("/v1/targets/{target_id}/fixes")  # another method: the lane's POSTs are not its
+    async def listed(target_id: str):
+        return {"get": target_id}
+
+    app.include_router(ahead)
+    app.router.routes.insert(0, app.router.routes.pop())
+    app.open_lane()
+    assert INGEST_LANE in app.lanes
+    async with app.router.lifespan_context(app):
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as client:
+            assert (await client.post("/v1/targets/special/fixes", json={})).json() == {"special": True}
+            assert (await client.post("/v1/targets/a-1/fixes/", json={})).json() == {"slashed": "a-1"}
+            assert (await client.get("/v1/targets/a-1/fixes")).json() == {"get": "a-1"}
+            body = {"readings": [{"t": 1.0, "field": FIELDS[0]}]}
+            assert (await client.post("/v1/targets/a-1/fixes", json=body)).status_code == 201
+
+    app = create_app(Settings(models_dir=models_dir))
+    catch_all = APIRouter()
+
+    @catch_all.post("/v1/{rest:path}")
+    async def anything(rest: str):
+        return {"rest": rest}
+
+    app.include_router(catch_all)
+    app.router.routes.insert(0, app.router.routes.pop())
+    app.open_lane()
+    assert set(app.lanes) == {INGEST_LANE}  # a path, not a pattern, is seen to be another route's up front
+    async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as client:
+        assert (await client.post("/v1/targets/a-1/fixes", json={})).json() == {"rest": "targets/a-1/fixes"}
+        assert (await client.post("/v1/localize", json={})).json() == {"rest": "localize"}
 
 
 async def test_each_answer_is_the_frameworks(make_client):
@@ -96,13 +149,50 @@ async def test_each_answer_is_the_frameworks(make_client):
         assert a.headers["content-type"] == "application/json"
 
 
-def localize_counts(metrics: str) -> dict:
+# Ingest bodies that each take another branch: all new, a repeat of a stored time, one out of order, and
+# refusals (a bad target id, an unknown key, a reading the solver refuses, no JSON, an unknown model).
+INGEST = [
+    ("v-1", {"readings": [{"t": 10.0 + i, "field": f} for i, f in enumerate(FIELDS)], "noise": 0.05}),
+    ("v-1", {"readings": [{"t": 11.0, "field": FIELDS[1]}, {"t": 20.0, "field": FIELDS[0]}]}),
+    ("v-1", {"readings": [{"t": 19.5, "field": FIELDS[2]}]}),
+    ("not a target!", {"readings": [{"t": 1.0, "field": FIELDS[0]}]}),
+    ("v-2", {"readings": [{"t": 1.0, "field": FIELDS[0]}], "colour": "red"}),
+    ("v-2", {"readings": [{"t": 1.0, "field": [0.0, 0.0, 0.0]}]}),
+    ("v-2", b"{not json"),
+    ("v-2", {"readings": [{"t": 1.0, "field": FIELDS[0]}], "model": "nobody"}),
+]
+
+
+async def test_each_ingest_answer_is_the_frameworks(make_client, tmp_path):
+    """Batches of one target sent both ways, each way into a store of its own: the same answers, and the same
+    requests counted (one registry serves both apps: each way's counts are what it added)."""
+    lane = await make_client()
+    framework = await make_client(lane=False, database_url=f"sqlite:///{tmp_path}/framework.sqlite3")
+    assert INGEST_LANE in lane._transport.app.lanes
+    answers, counted = [], []
+    for client in (lane, framework):
+        before = route_counts((await client.get("/metrics")).text, INGEST_LANE[0])
+        sent = [await client.post(f"/v1/targets/{t}/fixes", content=b if isinstance(b, bytes) else orjson.dumps(b))
+                for t, b in INGEST]  # fmt: skip
+        answers.append([(a.status_code, a.content, a.headers.multi_items()) for a in sent])
+        after = route_counts((await client.get("/metrics")).text, INGEST_LANE[0])
+        counted.append({key: after[key] - before.get(key, 0) for key in after})
+    assert answers[0] == answers[1]
+    assert {status for status, _, _ in answers[0]} == {201, 400, 404, 422}
+    assert counted[0] == counted[1] and sum(counted[0].values()) == len(INGEST)
+
+
+def route_counts(metrics: str, route: str) -> dict:
     return {
         (s.labels["status"], s.labels["model"]): s.value
         for family in text_string_to_metric_families(metrics)
         for s in family.samples
-        if s.name == "efiln_requests_total" and s.labels["route"] == "/v1/localize" and s.labels["method"] == "POST"
+        if s.name == "efiln_requests_total" and s.labels["route"] == route and s.labels["method"] == "POST"
     }
+
+
+def localize_counts(metrics: str) -> dict:
+    return route_counts(metrics, "/v1/localize")
 
 
 async def test_lane_requests_bypass_the_middleware_stack_and_are_counted(make_client):
