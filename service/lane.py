@@ -169,7 +169,8 @@ def _param_lane(routes: Iterable, candidate: PlainRoute, path: str, method: str)
     """The lane of a route with path parameters where it is served at `path` (its pattern, prefixed), with
     the routes ahead of it that could take some of its requests: any with parameters or none of a path (a
     mount), and a fixed path its pattern matches. None where it is not served there as the lane may."""
-    ahead, served_pattern = [], compile_path(path)[0]
+    ahead: list[Any] = []
+    served_pattern = compile_path(path)[0]
     for route in routes:
         regex, methods = _pattern(route)
         if getattr(route, "original_route", route) is candidate and route.path == path:
