@@ -36,7 +36,8 @@ def create_app(settings: Settings | None = None) -> LaneApp:
     app.state.settings = settings
     app.state.batcher = Batcher(settings.batch_window_ms / 1000)
     app.state.registry = Registry(settings.default_model, settings.models_dir)  # empty until the lifespan has loaded
-    app.state.store = Store(settings.database_url, settings.migrate_on_start)  # connects on first use
+    # connects on first use; one worker is the store's only writer (a second process on it is caught at commit)
+    app.state.store = Store(settings.database_url, settings.migrate_on_start, sole_writer=settings.workers == 1)
     app.state.admission = Admission(settings.ingest_active, settings.ingest_queue_s)
     app.state.ingest_slots = asyncio.Semaphore(settings.ingest_concurrency)
     app.state.ingest_turns = targets.Turns()

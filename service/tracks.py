@@ -307,7 +307,7 @@ def plan(params: FilterParams, batch: Localized, triaged: Triage, since: Since |
     new = {id(fix) for fix in fresh}  # a rerun's stored fixes were counted when they came
     own = np.fromiter((id(fix) in new for fix in inputs), dtype=bool, count=len(inputs))
     innovations = run.nis[own & (run.nis_dof == 4)]
-    batch_out = Batch(batch.target_id, fresh, filtered, track.state.to_bytes(), replace_after)
+    batch_out = Batch(batch.target_id, fresh, filtered, track.state.to_bytes(), replace_after, state_t=track.state.t)
     return Plan(batch_out, triaged.duplicates, innovations)
 
 
@@ -325,7 +325,7 @@ def _all_new(params: FilterParams, batch: Localized, triaged: Triage) -> Plan:
         "filtered", raw.model, run.t, run.mean[:, :3], sd[:, :3], misses, raw.in_domain, run.named_flags(),
         run.cov[:, :3, :3], run.mean[:, 3:], sd[:, 3:], run.mode_probability, state=run.packed,
     )  # fmt: skip
-    out = Batch(batch.target_id, raw, filtered, track.state.to_bytes())
+    out = Batch(batch.target_id, raw, filtered, track.state.to_bytes(), state_t=track.state.t)
     return Plan(out, triaged.duplicates, run.nis[run.nis_dof == 4])
 
 

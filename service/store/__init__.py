@@ -8,7 +8,8 @@ on first contact, or by `efiln db upgrade` once per deployment.
 The store is a repository: it reads and writes rows, and knows nothing of
 what goes into them (tables.py: the tables and the store's faults; rows.py: a
 fix as a row and the write path's driver SQL; writer.py: SQLite's group
-commit; aiding.py: a target's aiding samples; repository.py: the Store).
+commit; heads.py: the heads a sole writer keeps; aiding.py: a target's aiding samples;
+repository.py: the Store).
 """
 
 from efiln.service.store.aiding import SAMPLE_COLUMNS, Sample

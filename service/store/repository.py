@@ -36,6 +36,7 @@ from efiln.service import migrate
 from efiln.service.fixes import Fix
 from efiln.service.fixtable import last, newest, number
 from efiln.service.store import aiding, rows
+from efiln.service.store.heads import LIMIT, Heads
 from efiln.service.store.tables import UNAVAILABLE, StoreUnavailable, TargetMoved, UnknownTarget, fixes, targets
 from efiln.service.store.writer import GroupCommit
 
@@ -74,6 +75,7 @@ class Batch:
     state: bytes
     replace_after: float | None = None
     last_seq: int = 0  # once committed: the seq of its newest fix (the target's last_seq)
+    state_t: float | None = None  # the filter state's time (None: not told, or no state)
 
 
 def _sqlite_pragmas(engine: Engine) -> None:
@@ -94,7 +96,7 @@ def _sqlite_pragmas(engine: Engine) -> None:
 
 
 class Store:
-    def __init__(self, url: str, migrate: bool = True):
+    def __init__(self, url: str, migrate: bool = True, sole_writer: bool = False):
         self.url = url
         self.migrate = migrate
         self.is_sqlite = url.startswith("sqlite")
@@ -106,6 +108,8 @@ class Store:
             _sqlite_pragmas(self.engine)
         self.sql = rows.driver_sql(self.engine.dialect.paramstyle, not self.is_sqlite)
         self._writer = GroupCommit(self.engine, self.ensure_schema, self._unavailable) if self.is_sqlite else None
+        # The only process writing it (one worker) keeps the heads it writes; PostgreSQL is shared by replicas.
+        self.heads = Heads(LIMIT if sole_writer and self.is_sqlite else 0)
         self.schema_ready = False
         self._schema_lock = threading.Lock()
         self.last_error: str | None = None
@@ -178,7 +182,10 @@ class Store:
     # -- the write path ---------------------------------------------------
 
     def head(self, target_id: str, first_t: float, last_t: float) -> Head:
-        """The target's last_seq and filter state, and which times from first_t to last_t its raw fixes hold."""
+        """The target's last_seq and filter state, and which times from first_t to last_t its raw fixes hold
+        (as this process's last commit of it left them, where it keeps them and the batch is after them)."""
+        if (known := self.heads.get(target_id, first_t)) is not None:
+            return Head(known.last_seq, known.state, frozenset())
 
         def work(conn: Connection) -> Head:
             found = rows.execute(conn, self.sql.read_target, (target_id,)).fetchone()
@@ -227,7 +234,12 @@ class Store:
             handed = self._writer.write(work)
         if queued is not None:
             queued()
-        await handed
+        try:
+            await handed
+        except BaseException:
+            self.heads.forget(batch.target_id)  # moved by another writer, or not written: read it again
+            raise
+        self.heads.committed(batch.target_id, batch.last_seq, batch.state, batch.state_t)
         return batch
 
     def _prepare(self, batch: Batch, expected: int):
