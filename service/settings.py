@@ -49,8 +49,8 @@ class Settings(BaseSettings):
     log_level: str = Field("info", description="uvicorn and service log level")
     lane: bool = Field(
         True,
-        description="serve POST /v1/localize past the framework's per-request layers, with the same answers "
-        "and metrics (lane.py); off while cors_origins is set",
+        description="serve POST /v1/localize and ingest past the framework's per-request layers, with the same "
+        "answers and metrics (lane.py); off while cors_origins is set",
     )
     workers: int = Field(1, gt=0, description="uvicorn worker processes")
     shutdown_timeout_s: float = Field(
