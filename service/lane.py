@@ -149,36 +149,49 @@ def _plain(route) -> bool:
     )
 
 
-def _pattern(route) -> tuple[Any, set[str] | None]:
-    """A served route's path regex and methods (None: any, as a mount takes), where it has a path."""
-    matched = getattr(route, "starlette_route", None) or route  # a plain Route or Mount served in a context
-    return getattr(matched, "path_regex", None), getattr(matched, "methods", None)
+def _served(route):
+    """What a served route matches by: itself, or the plain Route, Mount or Host a context serves (its own
+    path, pattern and convertors; the context keeps none for them)."""
+    return getattr(route, "starlette_route", None) or route
+
+
+def _takes_any_path(route) -> bool:
+    """A Host: it takes every request with its host, whatever the path (it has no path of its own)."""
+    return getattr(_served(route), "host_regex", None) is not None
 
 
 def _first_match(routes: Iterable, path: str, method: str):
     """The first route whose path matches `path` and that takes `method` (or any method, as a mount does):
-    the one Starlette's router would hand the request to."""
+    the one Starlette's router would hand the request to. A Host is taken as matching (the lane cannot
+    tell by the path)."""
     for route in routes:
-        regex, methods = _pattern(route)
-        if regex is not None and regex.match(path) and (methods is None or method in methods):
+        matched = _served(route)
+        regex, methods = getattr(matched, "path_regex", None), getattr(matched, "methods", None)
+        if _takes_any_path(route) or (
+            regex is not None and regex.match(path) and (methods is None or method in methods)
+        ):
             return route
     return None
 
 
 def _param_lane(routes: Iterable, candidate: PlainRoute, path: str, method: str) -> ParamLane | None:
     """The lane of a route with path parameters where it is served at `path` (its pattern, prefixed), with
-    the routes ahead of it that could take some of its requests: any with parameters or none of a path (a
-    mount), and a fixed path its pattern matches. None where it is not served there as the lane may."""
+    the routes ahead of it that could take some of its requests: any with parameters or with no methods of
+    its own (a mount), and a fixed path its pattern matches. None where it is not served there as the lane
+    may, or a Host is ahead of it."""
     ahead: list[Any] = []
     served_pattern = compile_path(path)[0]
     for route in routes:
-        regex, methods = _pattern(route)
         if getattr(route, "original_route", route) is candidate and route.path == path:
             return ParamLane(candidate, route, tuple(ahead)) if _plain(route) else None
+        matched = _served(route)
+        regex, methods = getattr(matched, "path_regex", None), getattr(matched, "methods", None)
+        if _takes_any_path(route):
+            return None
         if regex is None or (methods is not None and method not in methods):
             continue
-        fixed = getattr(route, "param_convertors", None) == {} and methods is not None
-        if not fixed or served_pattern.match(route.path):
+        fixed = getattr(matched, "param_convertors", None) == {} and methods is not None
+        if not fixed or served_pattern.match(matched.path):
             ahead.append(regex)
     return None
 

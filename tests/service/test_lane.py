@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from prometheus_client.parser import text_string_to_metric_families
 from starlette.middleware.gzip import GZipMiddleware
 from starlette.responses import PlainTextResponse
-from starlette.routing import Route
+from starlette.routing import Host, Route, Router
 
 from efiln import physics
 from efiln.service.main import create_app
@@ -92,6 +92,18 @@ def test_the_lane_stays_closed_where_the_framework_would_answer_otherwise(models
     app.open_lane()
     assert app.lanes == {}
 
+    for host_first in (Host("api.other.example", app=Router()), None):  # a Host takes whatever its host asks
+        app = create_app(Settings(models_dir=models_dir))
+        hosted = APIRouter()
+        if host_first is None:
+            hosted.host("api.other.example", app=Router())
+        else:
+            hosted.routes.append(host_first)
+        app.include_router(hosted)
+        app.router.routes.insert(0, app.router.routes.pop())
+        app.open_lane()
+        assert app.lanes == {}
+
 
 async def test_a_route_with_parameters_leaves_to_the_framework_what_a_route_ahead_of_it_takes(models_dir, tmp_path):
     """Ingest's pattern in the lane, but a request that a route served before it matches goes to that route:
@@ -111,6 +123,11 @@ async def test_a_route_with_parameters_leaves_to_the_framework_what_a_route_ahea
     async def listed(target_id: str):
         return {"get": target_id}
 
+    async def plain(request):  # plain Starlette routes, served in a context that keeps no path of theirs
+        return PlainTextResponse(f"plain {dict(request.path_params)}")
+
+    ahead.routes.append(Route("/v1/targets/plain/fixes", plain, methods=["POST"]))
+    ahead.routes.append(Route("/v1/targets/{x:int}/fixes", plain, methods=["POST"]))
     app.include_router(ahead)
     app.router.routes.insert(0, app.router.routes.pop())
     app.open_lane()
@@ -120,6 +137,8 @@ async def test_a_route_with_parameters_leaves_to_the_framework_what_a_route_ahea
             assert (await client.post("/v1/targets/special/fixes", json={})).json() == {"special": True}
             assert (await client.post("/v1/targets/a-1/fixes/", json={})).json() == {"slashed": "a-1"}
             assert (await client.get("/v1/targets/a-1/fixes")).json() == {"get": "a-1"}
+            assert (await client.post("/v1/targets/plain/fixes", json={})).text == "plain {}"
+            assert (await client.post("/v1/targets/42/fixes", json={})).text == "plain {'x': 42}"
             body = {"readings": [{"t": 1.0, "field": FIELDS[0]}]}
             assert (await client.post("/v1/targets/a-1/fixes", json=body)).status_code == 201
 
