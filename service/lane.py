@@ -13,7 +13,7 @@ the same metrics middleware and the same exception handlers (errors.py) as
 the full path: the answers, status codes, headers and metrics are the same
 (tests/service/test_lane.py sends each request both ways). A fixed path is
 found in a dict; a path with parameters (ingest's target id) by its route's
-pattern, where no route ahead of it would take the request (`ParamLane`).
+pattern, where no route ahead of it would take the request (`Lane`).
 Anything else (another method, a mounted root path) takes the full path,
 and so does every request of an app whose middleware or handlers the lane
 would not run as the framework does (`open_lane` says which: CORS's
@@ -36,10 +36,11 @@ from efiln.service.metrics import MetricsMiddleware
 
 
 @dataclass(frozen=True)
-class ParamLane:
-    """A lane route with path parameters, as served (`served`: its pattern and convertors), and the patterns
-    of the routes served ahead of it that take its method and could match some of its paths (`ahead`,
-    checked per request: the router hands a request to the first route that takes it)."""
+class Lane:
+    """A lane route as served (`served`: its pattern and convertors), and the patterns of the routes served
+    ahead of it that take its method and could match some of its paths (`ahead`: the router hands a
+    request to the first route that takes it; checked per request for a route with path parameters, once
+    for a fixed path)."""
 
     route: PlainRoute
     served: Any
@@ -59,14 +60,14 @@ class LaneApp(FastAPI):
 
     lanes: dict[tuple[str, str], PlainRoute] = {}  # by served path (a pattern's as written) and method
     _fixed: dict[tuple[str, str], PlainRoute] = {}  # none until open_lane
-    _by_pattern: dict[str, list[ParamLane]] = {}  # by method
+    _by_pattern: dict[str, list[Lane]] = {}  # by method
     _lane: MetricsMiddleware
 
     def open_lane(self) -> None:
-        """The routes the lane serves as the framework would, by (path, method): PlainRoutes with a fixed
-        path, an async endpoint, no dependencies and no body limit of their own, that the router would match
-        first. None at all unless the app's middleware is the metrics' alone (CORS's is not), its exception
-        handlers are async and keyed by class, with a last resort for Exception, and debug is off.
+        """The routes the lane serves as the framework would, by (path, method): PlainRoutes with an async
+        endpoint, no dependencies and no body limit of their own, that the router would hand the request to.
+        None at all unless the app's middleware is the metrics' alone (CORS's is not), its exception handlers
+        are async and keyed by class, with a last resort for Exception, and debug is off.
 
         The candidates are found among the routes as the routers define them; each is then looked for as the
         router serves it, route by route up to its first match. FastAPI builds a router's served routes on
@@ -83,15 +84,12 @@ class LaneApp(FastAPI):
         candidates = [(r, path) for r, path in defined_routes(self.router.routes) if _plain(r)] if plain_app else []
         for candidate, path in candidates:
             for method in candidate.methods:
-                if not candidate.param_convertors:
-                    route = _first_match(served_routes(self.router.routes), path, method)
-                    if getattr(route, "original_route", route) is candidate and _plain(route):
-                        self.lanes[(route.path, method)] = self._fixed[(route.path, method)] = candidate
-                    continue
-                lane = _param_lane(served_routes(self.router.routes), candidate, path, method)
-                if lane is not None:
-                    self.lanes[(path, method)] = candidate
+                lane = _lane_at(served_routes(self.router.routes), candidate, path, method)
+                if lane is not None and candidate.param_convertors:
                     self._by_pattern.setdefault(method, []).append(lane)
+                    self.lanes[(path, method)] = candidate
+                elif lane is not None and lane.params(path) is not None:  # no route ahead takes its one path
+                    self.lanes[(path, method)] = self._fixed[(path, method)] = candidate
         self._lane = MetricsMiddleware(self._endpoint)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -149,44 +147,19 @@ def _plain(route) -> bool:
     )
 
 
-def _served(route):
-    """What a served route matches by: itself, or the plain Route, Mount or Host a context serves (its own
-    path, pattern and convertors; the context keeps none for them)."""
-    return getattr(route, "starlette_route", None) or route
-
-
-def _takes_any_path(route) -> bool:
-    """A Host: it takes every request with its host, whatever the path (it has no path of its own)."""
-    return getattr(_served(route), "host_regex", None) is not None
-
-
-def _first_match(routes: Iterable, path: str, method: str):
-    """The first route whose path matches `path` and that takes `method` (or any method, as a mount does):
-    the one Starlette's router would hand the request to. A Host is taken as matching (the lane cannot
-    tell by the path)."""
-    for route in routes:
-        matched = _served(route)
-        regex, methods = getattr(matched, "path_regex", None), getattr(matched, "methods", None)
-        if _takes_any_path(route) or (
-            regex is not None and regex.match(path) and (methods is None or method in methods)
-        ):
-            return route
-    return None
-
-
-def _param_lane(routes: Iterable, candidate: PlainRoute, path: str, method: str) -> ParamLane | None:
-    """The lane of a route with path parameters where it is served at `path` (its pattern, prefixed), with
-    the routes ahead of it that could take some of its requests: any with parameters or with no methods of
-    its own (a mount), and a fixed path its pattern matches. None where it is not served there as the lane
-    may, or a Host is ahead of it."""
+def _lane_at(routes: Iterable, candidate: PlainRoute, path: str, method: str) -> Lane | None:
+    """The lane of a route where it is served at `path` (its path or pattern, prefixed), with the routes
+    ahead of it that take `method` and could take some of its requests: any with parameters or with no
+    methods of its own (a mount), and a fixed path its pattern matches. None where it is not served there
+    as the lane may, or a Host is ahead of it (it takes requests by their host, whatever the path)."""
     ahead: list[Any] = []
     served_pattern = compile_path(path)[0]
     for route in routes:
         if getattr(route, "original_route", route) is candidate and route.path == path:
-            return ParamLane(candidate, route, tuple(ahead)) if _plain(route) else None
-        matched = _served(route)
+            return Lane(candidate, route, tuple(ahead)) if _plain(route) else None
+        matched = getattr(route, "starlette_route", None) or route  # a Route, Mount or Host served in a context
         regex, methods = getattr(matched, "path_regex", None), getattr(matched, "methods", None)
-        if _takes_any_path(route):
+        if getattr(matched, "host_regex", None) is not None:
             return None
         if regex is None or (methods is not None and method not in methods):
             continue
