@@ -3,23 +3,19 @@ head the last commit left, without a read; a write by another process is caught 
 
 import asyncio
 
-import numpy as np
 import pytest
 from prometheus_client import REGISTRY
 
-from efiln import physics
-from efiln.service.fixes import Fix
 from efiln.service.store import Batch, Head, Store, TargetMoved
 from efiln.service.store.heads import Heads
-
-COV = [[0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.0, 0.01]]
-STATE = bytes(range(24))
+from tests.service.test_store import STATE, raw_fix
+from tests.service.test_targets import batch as readings
+from tests.service.test_targets import flight
 
 
 def batch(target: str, t0: float, n: int = 3, state: bytes = STATE) -> Batch:
     """n raw fixes from t0 on, 1 s apart, and a filter state at the last of them."""
-    fixes = [Fix("raw", t0 + i, [1.0, 2.0, 3.0], [0.1] * 3, 0.0, True, (), "efiln@1", cov=COV) for i in range(n)]
-    return Batch(target, fixes, [], state, state_t=t0 + n - 1)
+    return Batch(target, [raw_fix(t0 + i) for i in range(n)], [], state, state_t=t0 + n - 1)
 
 
 def test_a_head_is_known_after_its_state_only_and_the_oldest_is_dropped_first():
@@ -82,20 +78,15 @@ def replans() -> float:
 async def test_ingest_beside_another_writer_plans_again_and_keeps_every_fix(make_client):
     """Two apps on one store file, each believing it writes alone: the second's batch of a target the first
     wrote moves its head; the first's next batch is refused at commit, planned again from a read, stored."""
-    layout, rng = physics.paper_layout(), np.random.default_rng(2)
-    fields = physics.field(layout, physics.Domain().sample(9, rng)).tolist()
-
-    def readings(t0: float, rows: list) -> dict:
-        return {"readings": [{"t": t0 + i, "field": f} for i, f in enumerate(rows)], "noise": 0.05}
-
+    t, truth = flight(10)
     first, second = await make_client(), await make_client()  # the same file (the test's own)
-    for client, t0, rows in ((first, 0.0, fields[:3]), (second, 3.0, fields[3:6])):
-        assert (await client.post("/v1/targets/v/fixes", json=readings(t0, rows))).status_code == 201
+    for client, part in ((first, slice(0, 3)), (second, slice(3, 6))):
+        assert (await client.post("/v1/targets/v/fixes", json=readings(t[part], truth[part]))).status_code == 201
     before = replans()
-    answer = await first.post("/v1/targets/v/fixes", json=readings(6.0, fields[6:]))
+    answer = await first.post("/v1/targets/v/fixes", json=readings(t[6:9], truth[6:9]))
     assert answer.status_code == 201 and replans() - before == 1
     assert [f["seq"] for f in answer.json()["fixes"]] == [13, 14, 15]  # after the other app's 7 to 12
     track = (await first.get("/v1/targets/v/track", params={"kind": "raw"})).json()["fixes"]
-    assert [f["t"] for f in track] == [float(t) for t in range(9)]
-    later = await first.post("/v1/targets/v/fixes", json=readings(9.0, fields[:1]))
+    assert [f["t"] for f in track] == t[:9].tolist()
+    later = await first.post("/v1/targets/v/fixes", json=readings(t[9:], truth[9:]))
     assert later.status_code == 201 and replans() - before == 1  # its own commit left the head it starts from
