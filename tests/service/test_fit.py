@@ -123,6 +123,14 @@ def survey(layout, n=300, seed=0, sensor=None):
     return fields, truth[:, 2] + rng.normal(0, 0.05, n)
 
 
+def timed(fields, z, t0: float) -> list[dict]:
+    """A survey's readings for ingest, 0.1 s apart from t0, each with its depth."""
+    return [
+        {"t": t0 + 0.1 * i, "field": f, "z": zi, "z_std": 0.05}
+        for i, (f, zi) in enumerate(zip(fields.tolist(), z.tolist(), strict=True))
+    ]
+
+
 async def fit_of(client, name="seabed-hub", version="1"):
     listed = (await client.get("/v1/models")).json()["models"]
     one = next(m for m in listed if (m["name"], m["version"]) == (name, version))
@@ -159,10 +167,7 @@ async def test_readings_from_the_planned_field_leave_drift_false(hub):
 
 async def test_readings_from_a_drifted_field_turn_drift_true_through_ingest(hub):
     fields, z = survey(drifted(load_bundle(HUB).layout), seed=1, sensor=physics.Sensor(gain=(1.02, 0.99, 1.0)))
-    readings = [
-        {"t": 1000.0 + 0.1 * i, "field": f, "z": zi, "z_std": 0.05}
-        for i, (f, zi) in enumerate(zip(fields.tolist(), z.tolist(), strict=True))
-    ]
+    readings = timed(fields, z, 1000.0)
     r = await hub.post("/v1/targets/auv-1/fixes", json={"readings": readings, "noise": 0.01})
     assert r.status_code == 201, r.text
     assert sum(f["valid"] for f in r.json()["fixes"]) < 0.5 * len(readings)  # flagged, as the issue measured
@@ -176,10 +181,7 @@ async def test_a_batch_sent_again_is_shown_to_the_monitor_once(hub):
     """A client that lost a 201 sends its batch again: the readings stored before are skipped, and the drift
     monitor counts only the new ones (it sees a batch once stored, not as it is solved)."""
     fields, z = survey(load_bundle(HUB).layout, n=60, seed=3)
-    readings = [
-        {"t": 2000.0 + 0.1 * i, "field": f, "z": zi, "z_std": 0.05}
-        for i, (f, zi) in enumerate(zip(fields.tolist(), z.tolist(), strict=True))
-    ]
+    readings = timed(fields, z, 2000.0)
     first = await hub.post("/v1/targets/auv-2/fixes", json={"readings": readings[:40], "noise": 0.01})
     assert first.status_code == 201 and (await fit_of(hub))["readings"] == 40
     again = await hub.post("/v1/targets/auv-2/fixes", json={"readings": readings, "noise": 0.01})
@@ -189,10 +191,7 @@ async def test_a_batch_sent_again_is_shown_to_the_monitor_once(hub):
 
 async def test_a_batch_refused_after_its_solve_shows_the_monitor_nothing(hub, monkeypatch):
     fields, z = survey(load_bundle(HUB).layout, n=30, seed=4)
-    readings = [
-        {"t": 3000.0 + 0.1 * i, "field": f, "z": zi, "z_std": 0.05}
-        for i, (f, zi) in enumerate(zip(fields.tolist(), z.tolist(), strict=True))
-    ]
+    readings = timed(fields, z, 3000.0)
 
     def unanswerable(*args, **kwargs):
         raise tracks.Unanswerable(0, "filtered residual")
