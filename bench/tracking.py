@@ -2,6 +2,7 @@
 
     python -m bench tracking [--seeds 5] [--duration 15] [--connections 8]
     python -m bench tracking --only ingest [--checkout DIR ...] [--rounds 3] [--healthz]
+    python -m bench tracking --only ingest --in-turn [--checkout DIR ...] [--rounds 10] [VARIANT ...]
 
 1. Accuracy: `efiln simulate`'s vehicle flies the paper's spiral at 1.5 m/s,
    read at 10 Hz with 5 % noise, once per seed, into a running service; the
@@ -15,6 +16,10 @@
    with `--checkout A --checkout B`, both at the same time, for `--rounds`
    rounds, with B's readings over A's (the fair A/B on a noisy machine);
    with `--healthz`, a client polling /healthz meanwhile and how long it waited.
+   With `--in-turn`, a server for every checkout and every VARIANT (EFILN_*
+   settings, "A=1 B=2"; "" the default), each alone in its turn: two servers
+   at once share the two cores, so they compare CPU a batch, not what one
+   server gets alone, which is what ingest's rate is.
 3. Out of order: the spiral's readings posted in batches of 10, once in
    time order and once with each batch up to 3 batches (3 s) late, within
    EFILN_TRACK__REORDER_S; the wall time of each and the largest difference
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import statistics
 import tempfile
 import threading
 import time
@@ -37,6 +43,7 @@ import httpx
 import numpy as np
 
 from bench import checkout
+from bench.ab import settings
 from bench.checkout import Checkout
 from bench.loadgen import Server, default_model, serve, wrk
 from efiln import physics, trajectories
@@ -191,6 +198,41 @@ def ingest_at_once(checkouts: list[Checkout], tmp: Path, duration: int, connecti
             print(f"   round {r}: readings acknowledged, each against the first: {ratios}", flush=True)
 
 
+def ingest_in_turn(runs: list, tmp: Path, duration: int, connections: int, rounds: int) -> dict[str, list[float]]:
+    """Section 2 for each of `runs` ((checkout or None, variant, its settings)), each server alone in its
+    turn: every server starts first, then each round drives each of them, the order reversed every other
+    round, so a slow spell of the machine falls on all alike. Each server's readings/s, round by round."""
+    with ExitStack() as stack:
+        servers = []
+        for i, (where, variant, env) in enumerate(runs):
+            label = f"{where.name if where else 'installed'}: {variant or '(as configured)'}"
+            store = f"sqlite:///{tmp}/store{i}.sqlite3"
+            env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": store, **env}
+            servers.append((label, stack.enter_context(serve(env, where))))
+        rates: dict[str, list[float]] = {label: [] for label, _ in servers}
+        for r in range(rounds):
+            for label, server in servers if r % 2 == 0 else servers[::-1]:
+                base = 1765600000 + 1e7 * r  # later than the round before: none of its readings repeats one stored
+                rates[label].append(
+                    ingest(server, tmp, duration, connections, f" ({label}, round {r + 1})", base) / duration
+                )
+    return rates
+
+
+def in_turn_summary(rates: dict[str, list[float]]) -> list[str]:
+    """A line per server: its median readings/s, and round by round its rate over the first server's
+    in the same round, with the median of those ratios."""
+    first = next(iter(rates.values()))
+    lines = []
+    for label, got in rates.items():
+        ratios = [b / a for a, b in zip(first, got, strict=True)]
+        lines.append(
+            f"   {label}: median {statistics.median(got):,.0f} readings/s; over the first, round by round "
+            f"{' / '.join(f'{x:.3f}' for x in ratios)}: median {statistics.median(ratios):.3f}"
+        )
+    return lines
+
+
 def accuracy(url: str, seeds: int) -> None:
     """Section 1: the simulator's spiral, once per seed."""
     from efiln.clients.simulator import simulate  # the client program; only this section needs it
@@ -213,19 +255,29 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--only", choices=["ingest"], help="run one section alone")
     checkout.add_option(parser, "the server (--only ingest; several: their ingests at the same time)")
-    parser.add_argument("--rounds", type=int, default=3, help="rounds of ingests at the same time")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of ingests (at the same time, or in turn)")
+    parser.add_argument("--in-turn", action="store_true", help="--only ingest: each server alone, in turn")
+    parser.add_argument(
+        "variants", nargs="*", default=[""], metavar="VARIANT", help="with --in-turn: a server's settings"
+    )
     parser.add_argument(
         "--healthz", action="store_true", help="ingest alone: also poll /healthz meanwhile, and give its latency"
     )
     args = parser.parse_args(argv)
-    if args.checkout and args.only != "ingest":
-        parser.error("--checkout runs the ingest section: add --only ingest")
+    if (args.checkout or args.in_turn) and args.only != "ingest":
+        parser.error("--checkout and --in-turn run the ingest section: add --only ingest")
+    if args.variants != [""] and not args.in_turn:
+        parser.error("a VARIANT runs with --in-turn")
     if args.healthz and args.duration < 3:
         parser.error("--healthz polls from 1 s in to 1 s before the end: --duration 3 or more")
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
-    if args.checkout and len(args.checkout) > 1:
+    if args.in_turn:
+        runs = [(c, v, settings(v)) for c in args.checkout or [None] for v in args.variants]
+        rates = ingest_in_turn(runs, tmp, args.duration, args.connections, args.rounds)
+        print("\n".join(in_turn_summary(rates)))
+    elif args.checkout and len(args.checkout) > 1:
         ingest_at_once(args.checkout, tmp, args.duration, args.connections, args.rounds)
     elif args.only == "ingest":
         with serve(env, (args.checkout or [None])[0]) as server:

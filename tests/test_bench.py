@@ -96,3 +96,11 @@ def test_the_attitude_bench_runs_in_process(tmp_path):
     bound = [line for line in first.stdout.splitlines() if "Bayes bound MAE" in line]
     assert bound == [line for line in again.stdout.splitlines() if "Bayes bound MAE" in line]
     assert "refined, attitude stated" in again.stdout
+
+
+def test_ingest_in_turn_gives_each_servers_rate_over_the_first_round_by_round():
+    from bench.tracking import in_turn_summary
+
+    lines = in_turn_summary({"a": [100.0, 200.0, 150.0], "b": [110.0, 180.0, 300.0]})
+    assert "median 150 readings/s" in lines[0] and "1.000 / 1.000 / 1.000: median 1.000" in lines[0]
+    assert "median 180 readings/s" in lines[1] and "1.100 / 0.900 / 2.000: median 1.100" in lines[1]
