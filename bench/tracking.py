@@ -268,6 +268,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--checkout and --in-turn run the ingest section: add --only ingest")
     if args.variants != [""] and not args.in_turn:
         parser.error("a VARIANT runs with --in-turn")
+    if args.healthz and (args.in_turn or len(args.checkout or []) > 1):
+        parser.error("--healthz polls a server that ingests alone: one server, not --in-turn")
     if args.healthz and args.duration < 3:
         parser.error("--healthz polls from 1 s in to 1 s before the end: --duration 3 or more")
 
