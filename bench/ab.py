@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import checkout
-from bench.loadgen import post_script, serve, wrk
+from bench.loadgen import Server, post_script, serve, wrk
 from efiln import physics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,6 +38,18 @@ def settings(variant: str) -> dict[str, str]:
     if "CHECKOUT" in pairs:
         raise SystemExit(f"{variant!r}: another checkout's code runs with --checkout DIR")
     return pairs
+
+
+def start(servers: ExitStack, checkouts: list | None, variants: list[str], tmp: Path) -> dict[str, Server]:
+    """A server for every checkout (None: this working tree, as installed) and every VARIANT, each on a
+    SQLite store of its own under tmp, all up before this returns; by label ("checkout: variant")."""
+    started = {}
+    for i, (where, variant) in enumerate((c, v) for c in checkouts or [None] for v in variants):
+        label = f"{where.name if where else 'installed'}: {variant or '(as configured)'}"
+        store = f"sqlite:///{tmp}/store{i}.sqlite3"
+        env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": store, **settings(variant)}
+        started[label] = servers.enter_context(serve(env, where))
+    return started
 
 
 def report(rows: int, args: argparse.Namespace, localize: dict[str, list[float]], healthz: dict[str, list[float]]):
@@ -66,18 +78,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-refine", action="store_true", help='send "refine": false')
     parser.add_argument("--healthz", action="store_true", help="also measure /healthz and each server's share of it")
     args = parser.parse_args(argv)
-    runs = [(c, v, settings(v)) for c in args.checkout or [None] for v in args.variants]
 
     tmp = Path(tempfile.mkdtemp(prefix="efiln-ab-"))
     fields = physics.field(physics.paper_layout(), physics.Domain().sample(args.rows, np.random.default_rng(0)))
     lua = post_script(tmp, "body", {"fields": fields, **({"refine": False} if args.no_refine else {})})
     with ExitStack() as servers:  # every server is up before the first is measured
-        urls = {}
-        for i, (where, variant, env) in enumerate(runs):
-            label = f"{where.name if where else 'installed'}: {variant or '(as configured)'}"
-            store = f"sqlite:///{tmp}/store{i}.sqlite3"
-            env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": store, **env}
-            urls[label] = servers.enter_context(serve(env, where)).url
+        urls = {label: server.url for label, server in start(servers, args.checkout, args.variants, tmp).items()}
         localize: dict[str, list[float]] = {label: [] for label in urls}
         healthz: dict[str, list[float]] = {label: [] for label in urls}
         for _ in range(args.rounds):

@@ -43,7 +43,7 @@ import httpx
 import numpy as np
 
 from bench import checkout
-from bench.ab import settings
+from bench.ab import start
 from bench.checkout import Checkout
 from bench.loadgen import Server, default_model, serve, wrk
 from efiln import physics, trajectories
@@ -198,24 +198,19 @@ def ingest_at_once(checkouts: list[Checkout], tmp: Path, duration: int, connecti
             print(f"   round {r}: readings acknowledged, each against the first: {ratios}", flush=True)
 
 
-def ingest_in_turn(runs: list, tmp: Path, duration: int, connections: int, rounds: int) -> dict[str, list[float]]:
-    """Section 2 for each of `runs` ((checkout or None, variant, its settings)), each server alone in its
-    turn: every server starts first, then each round drives each of them, the order reversed every other
-    round, so a slow spell of the machine falls on all alike. Each server's readings/s, round by round."""
-    with ExitStack() as stack:
-        servers = []
-        for i, (where, variant, env) in enumerate(runs):
-            label = f"{where.name if where else 'installed'}: {variant or '(as configured)'}"
-            store = f"sqlite:///{tmp}/store{i}.sqlite3"
-            env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": store, **env}
-            servers.append((label, stack.enter_context(serve(env, where))))
-        rates: dict[str, list[float]] = {label: [] for label, _ in servers}
-        for r in range(rounds):
-            for label, server in servers if r % 2 == 0 else servers[::-1]:
-                base = 1765600000 + 1e7 * r  # later than the round before: none of its readings repeats one stored
-                rates[label].append(
-                    ingest(server, tmp, duration, connections, f" ({label}, round {r + 1})", base) / duration
-                )
+def ingest_in_turn(
+    servers: dict[str, Server], tmp: Path, duration: int, connections: int, rounds: int
+) -> dict[str, list[float]]:
+    """Section 2 for each of `servers` (by label, all started: ab.start), each alone in its turn: each round
+    drives each of them, the order reversed every other round, so a slow spell of the machine falls on all
+    alike. Each server's readings/s, round by round."""
+    rates: dict[str, list[float]] = {label: [] for label in servers}
+    for r in range(rounds):
+        for label, server in list(servers.items())[:: 1 if r % 2 == 0 else -1]:
+            base = 1765600000 + 1e7 * r  # later than the round before: none of its readings repeats one stored
+            rates[label].append(
+                ingest(server, tmp, duration, connections, f" ({label}, round {r + 1})", base) / duration
+            )
     return rates
 
 
@@ -276,8 +271,9 @@ def main(argv: list[str] | None = None) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="efiln-tracking-"))
     env = {"EFILN_MODELS_DIR": str(ROOT / "models"), "EFILN_DATABASE_URL": f"sqlite:///{tmp}/store.sqlite3"}
     if args.in_turn:
-        runs = [(c, v, settings(v)) for c in args.checkout or [None] for v in args.variants]
-        rates = ingest_in_turn(runs, tmp, args.duration, args.connections, args.rounds)
+        with ExitStack() as stack:
+            servers = start(stack, args.checkout, args.variants, tmp)
+            rates = ingest_in_turn(servers, tmp, args.duration, args.connections, args.rounds)
         print("\n".join(in_turn_summary(rates)))
     elif args.checkout and len(args.checkout) > 1:
         ingest_at_once(args.checkout, tmp, args.duration, args.connections, args.rounds)
